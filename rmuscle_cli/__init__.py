@@ -1,0 +1,1 @@
+"""The `rmuscle` command line: thin modules that parse, call library code, print."""

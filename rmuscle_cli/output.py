@@ -1,0 +1,33 @@
+"""Output channels: with --json, stdout carries exactly one JSON object; everything else
+(progress, tables, logs) goes to stderr or, in human mode, to stdout through rich."""
+
+from __future__ import annotations
+
+import json
+import sys
+from typing import Any
+
+from rich.console import Console
+
+err_console = Console(stderr=True)
+
+
+def console(as_json: bool) -> Console:
+    return err_console if as_json else Console()
+
+
+def emit_json(obj: Any) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, default=_default) + "\n")
+
+
+def _default(o: Any):
+    try:
+        import numpy as np
+
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+    except ImportError:  # pragma: no cover
+        pass
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")

@@ -1,0 +1,239 @@
+"""LeRobot pi05 checkpoints ↔ our `Pi05`: one key table used for both load and export.
+
+Layout (LeRobot `save_pretrained`): a directory with `config.json` (draccus PI05Config,
+`"type": "pi05"`) and `model.safetensors` (every key under `model.`; the token embedding is
+tied to `paligemma.lm_head.weight` and not saved). Traps handled here (DESIGN.md): tied
+embeddings, an optional `model.` prefix, mixed bf16/fp32 tensors, the expert's unused
+`lm_head`, normaliser statistics in the pre/post-processor safetensors.
+
+We also write `rmuscle_config.json` beside them with our exact sizes, because LeRobot's
+config only names the variants `gemma_2b`/`gemma_300m`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from runtime.config import Pi05Config, from_name, resolve
+from runtime.errors import CheckpointError
+from runtime.model import Pi05
+
+PALI = "paligemma_with_expert.paligemma.model."
+VIS = PALI + "vision_tower.vision_model."
+LANG = PALI + "language_model."
+EXPERT = "paligemma_with_expert.gemma_expert.model."
+LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
+EXPERT_LM_HEAD = "paligemma_with_expert.gemma_expert.lm_head.weight"
+
+# ours (with {} for a layer index) → LeRobot's (without the `model.` prefix)
+KEY_TABLE: dict[str, str] = {
+    "vision.patch_embed.weight": VIS + "embeddings.patch_embedding.weight",
+    "vision.patch_embed.bias": VIS + "embeddings.patch_embedding.bias",
+    "vision.pos_embed": VIS + "embeddings.position_embedding.weight",
+    "vision.layers.{}.norm1.weight": VIS + "encoder.layers.{}.layer_norm1.weight",
+    "vision.layers.{}.norm1.bias": VIS + "encoder.layers.{}.layer_norm1.bias",
+    "vision.layers.{}.norm2.weight": VIS + "encoder.layers.{}.layer_norm2.weight",
+    "vision.layers.{}.norm2.bias": VIS + "encoder.layers.{}.layer_norm2.bias",
+    **{f"vision.layers.{{}}.{p}.{wb}": VIS + f"encoder.layers.{{}}.self_attn.{p}.{wb}"
+       for p in ("q_proj", "k_proj", "v_proj", "out_proj") for wb in ("weight", "bias")},
+    **{f"vision.layers.{{}}.mlp.{p}.{wb}": VIS + f"encoder.layers.{{}}.mlp.{p}.{wb}"
+       for p in ("fc1", "fc2") for wb in ("weight", "bias")},
+    "vision.post_norm.weight": VIS + "post_layernorm.weight",
+    "vision.post_norm.bias": VIS + "post_layernorm.bias",
+    "projector.weight": PALI + "multi_modal_projector.linear.weight",
+    "projector.bias": PALI + "multi_modal_projector.linear.bias",
+    "embed_tokens.weight": LM_HEAD,  # tied: LeRobot saves only lm_head
+    "vlm_norm.weight": LANG + "norm.weight",
+    "vlm_layers.{}.attn_norm.weight": LANG + "layers.{}.input_layernorm.weight",
+    "vlm_layers.{}.ffn_norm.weight": LANG + "layers.{}.post_attention_layernorm.weight",
+    **{f"{tower}_layers.{{}}.attn.{p}.weight": f"{prefix}layers.{{}}.self_attn.{p}.weight"
+       for tower, prefix in (("vlm", LANG), ("expert", EXPERT)) for p in ("q_proj", "k_proj", "v_proj", "o_proj")},
+    **{f"{tower}_layers.{{}}.ffn.{p}.weight": f"{prefix}layers.{{}}.mlp.{p}.weight"
+       for tower, prefix in (("vlm", LANG), ("expert", EXPERT)) for p in ("gate_proj", "up_proj", "down_proj")},
+    **{f"expert_layers.{{}}.{ours}.dense.{wb}": EXPERT + f"layers.{{}}.{theirs}.dense.{wb}"
+       for ours, theirs in (("attn_norm", "input_layernorm"), ("ffn_norm", "post_attention_layernorm"))
+       for wb in ("weight", "bias")},
+    "expert_norm.dense.weight": EXPERT + "norm.dense.weight",
+    "expert_norm.dense.bias": EXPERT + "norm.dense.bias",
+    **{f"{p}.{wb}": f"{p}.{wb}" for p in ("action_in_proj", "action_out_proj", "time_mlp_in", "time_mlp_out")
+       for wb in ("weight", "bias")},
+}
+
+# Keys a LeRobot checkpoint may hold that our model deliberately has no use for.
+SKIP_KEYS = (
+    EXPERT_LM_HEAD,  # the expert never decodes tokens
+    LANG + "embed_tokens.weight",  # a duplicate of the tied lm_head when a writer keeps both
+)
+
+CONFIG_FILE, WEIGHTS_FILE, OURS_FILE = "config.json", "model.safetensors", "rmuscle_config.json"
+
+
+def _expand(cfg: Pi05Config) -> dict[str, str]:
+    """Our full parameter names → LeRobot's, for every layer of `cfg`."""
+    depth = {"vision": cfg.vision.depth, "vlm": cfg.vlm.depth, "expert": cfg.expert.depth}
+    out = {}
+    for ours, theirs in KEY_TABLE.items():
+        if "{}" in ours:
+            for i in range(depth[ours.split("_")[0].split(".")[0]]):
+                out[ours.format(i)] = theirs.format(i)
+        else:
+            out[ours] = theirs
+    return out
+
+
+# ----------------------------------------------------------------------------- load
+def read_lerobot_config(path: Path) -> dict[str, Any]:
+    f = path / CONFIG_FILE
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing: a LeRobot checkpoint directory holds {CONFIG_FILE} and "
+                              f"{WEIGHTS_FILE} (save one with policy.save_pretrained(dir))")
+    try:
+        conf = json.loads(f.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+    if conf.get("type") != "pi05":
+        raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'pi05'; "
+                              "rMuscle runs π0.5 checkpoints only")
+    return conf
+
+
+def config_for(path: Path, conf: dict[str, Any], override: str | Pi05Config | None) -> Pi05Config:
+    if override is not None:
+        base = resolve(override)
+    elif (path / OURS_FILE).is_file():
+        return Pi05Config.from_dict(json.loads((path / OURS_FILE).read_text()))
+    elif (conf.get("paligemma_variant"), conf.get("action_expert_variant")) == ("gemma_2b", "gemma_300m"):
+        base = from_name("pi05")
+    else:
+        raise CheckpointError(f"{path / CONFIG_FILE}: variants {conf.get('paligemma_variant')!r}/"
+                              f"{conf.get('action_expert_variant')!r} have no known sizes; pass config=NAME")
+    res = conf.get("image_resolution") or [base.vision.image_size] * 2
+    cams = sum(1 for f in (conf.get("input_features") or {}).values() if f.get("type") == "VISUAL")
+    return base.replace(
+        chunk_size=conf.get("chunk_size", base.chunk_size),
+        max_action_dim=conf.get("max_action_dim", base.max_action_dim),
+        max_state_dim=conf.get("max_state_dim", base.max_state_dim),
+        num_steps=conf.get("num_inference_steps", base.num_steps),
+        tokenizer_max_length=conf.get("tokenizer_max_length", base.tokenizer_max_length),
+        min_period=conf.get("min_period", base.min_period),
+        max_period=conf.get("max_period", base.max_period),
+        num_cameras=cams + conf.get("empty_cameras", 0) or base.num_cameras,
+        vision=base.vision.__class__(**{**base.vision.__dict__, "image_size": int(res[0])}),
+    )
+
+
+def read_safetensors(f: Path) -> dict[str, torch.Tensor]:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing: export the weights with policy.save_pretrained(dir) "
+                              "or runtime.checkpoint.export_checkpoint(model, dir)")
+    try:
+        return load_file(str(f))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"{f} is truncated or corrupt ({str(exc).splitlines()[0]}); "
+                              "copy or download it again") from exc
+
+
+def _listing(keys: list[str], limit: int = 10) -> str:
+    shown = ", ".join(keys[:limit])
+    return shown + (f" (+{len(keys) - limit} more)" if len(keys) > limit else "")
+
+
+def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -> dict[str, torch.Tensor]:
+    """LeRobot state dict → ours, checking every key and shape and reporting all problems at once."""
+    theirs = {k.removeprefix("model."): v for k, v in raw.items()}
+    if LM_HEAD not in theirs and LANG + "embed_tokens.weight" in theirs:
+        theirs[LM_HEAD] = theirs[LANG + "embed_tokens.weight"]
+    wanted = _expand(cfg)
+    reference = Pi05(cfg).to("meta").state_dict()
+    missing = [t for t in wanted.values() if t not in theirs]
+    known = set(wanted.values()) | set(SKIP_KEYS)
+    unexpected = sorted(k for k in theirs if k not in known)
+    mismatched = [f"{t} (expected {tuple(reference[o].shape)}, got {tuple(theirs[t].shape)})"
+                  for o, t in wanted.items() if t in theirs and theirs[t].shape != reference[o].shape]
+    problems = []
+    if missing:
+        problems.append(f"missing keys: {_listing(missing)}")
+    if unexpected:
+        problems.append(f"unexpected keys: {_listing(unexpected)}")
+    if mismatched:
+        problems.append(f"wrong shapes: {_listing(mismatched)}")
+    if problems:
+        raise CheckpointError(f"{where}: {'; '.join(problems)} — is this checkpoint of config "
+                              f"{cfg.name!r}? pass config=NAME (one of tiny, bench, pi05) or re-export it")
+    dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+    return {o: theirs[t].to(dtype) for o, t in wanted.items()}  # mixed bf16/fp32 → one policy dtype
+
+
+def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
+    path = Path(path)
+    if not path.is_dir():
+        raise CheckpointError(f"{path} is not a directory; pass a LeRobot pi05 checkpoint directory")
+    conf = read_lerobot_config(path)
+    cfg = config_for(path, conf, config)
+    weights = map_state_dict(read_safetensors(path / WEIGHTS_FILE), cfg, path / WEIGHTS_FILE)
+    with torch.device("meta"):
+        model = Pi05(cfg)
+    model.load_state_dict(weights, strict=True, assign=True)
+    left = [n for n, p in model.named_parameters() if p.is_meta]
+    if left:
+        raise CheckpointError(f"{path}: parameters left unloaded: {_listing(left)}")
+    model.checkpoint_path = str(path)
+    return model.eval()
+
+
+# ----------------------------------------------------------------------------- export
+def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int) -> dict[str, Any]:
+    """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our model."""
+    size = cfg.vision.image_size
+    features = {f"observation.images.cam{i}": {"type": "VISUAL", "shape": [3, size, size]}
+                for i in range(cfg.num_cameras)}
+    features["observation.state"] = {"type": "STATE", "shape": [state_dim]}
+    return {
+        "type": "pi05", "n_obs_steps": 1, "input_features": features,
+        "output_features": {"action": {"type": "ACTION", "shape": [action_dim]}},
+        "device": "cpu", "use_amp": False,
+        "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "dtype": cfg.dtype,
+        "chunk_size": cfg.chunk_size, "n_action_steps": cfg.chunk_size,
+        "max_state_dim": cfg.max_state_dim, "max_action_dim": cfg.max_action_dim,
+        "num_inference_steps": cfg.num_steps, "image_resolution": [size, size],
+        "tokenizer_max_length": cfg.tokenizer_max_length,
+        "min_period": cfg.min_period, "max_period": cfg.max_period,
+        "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "QUANTILES", "ACTION": "QUANTILES"},
+    }
+
+
+def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim: int | None = None) -> Path:
+    """Write `model` in LeRobot's layout (plus `rmuscle_config.json`); LeRobot loads it as is."""
+    from safetensors.torch import save_file
+
+    cfg = model.cfg
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    ours = model.state_dict()
+    tensors = {"model." + theirs: ours[o].contiguous() for o, theirs in _expand(cfg).items()}
+    # LeRobot's model has the expert lm_head as a parameter; strict loading needs it present.
+    tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
+    save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt"})
+    conf = lerobot_config_dict(cfg, action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim)
+    (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
+    (out / OURS_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
+    return out
+
+
+def weights_hash(model: Pi05) -> str:
+    """A content hash of the weights (for pack fingerprints)."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for name, t in sorted(model.state_dict().items()):
+        h.update(name.encode())
+        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+    return h.hexdigest()[:16]
+

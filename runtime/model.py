@@ -1,0 +1,430 @@
+"""Native π0.5 in plain torch, read top to bottom.
+
+SigLIP tower → projector → Gemma VLM prefix (bidirectional over images + prompt) → KV cache;
+then the Gemma action expert (adaRMS, shared attention over prefix + suffix) runs the
+flow-matching Euler sampler, reusing the prefix KV for every step.
+
+Tensor letters: B batch, P visual rows, L text rows, S prefix length, C action chunk,
+A max action dim, D width, Hq/Hkv heads, Dh head dim, F FFN hidden, T flow steps.
+
+Every FFN is its own module (`GemmaFFN`, `SiglipMLP`) so the caches can wrap it. To capture
+what an FFN sees, use `capture_ffn(model, "vlm")` (or `"expert"`): it records, per call of
+each FFN, the post-norm input `x`, the post-GeGLU activation `h` and the output `y`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from dataclasses import dataclass
+from typing import Callable, Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from runtime.config import GemmaConfig, Pi05Config, VisionConfig, resolve
+
+# LeRobot/openpi's additive mask value (finite, so fully masked pad rows never turn NaN).
+MASK_VALUE = -2.3819763e38
+
+
+# ----------------------------------------------------------------------------- SigLIP
+class SiglipMLP(nn.Module):
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        self.fc1 = nn.Linear(cfg.width, cfg.mlp_dim)
+        self.fc2 = nn.Linear(cfg.mlp_dim, cfg.width)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class SiglipLayer(nn.Module):
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        self.num_heads = cfg.num_heads
+        self.norm1 = nn.LayerNorm(cfg.width, eps=cfg.layer_norm_eps)
+        self.q_proj = nn.Linear(cfg.width, cfg.width)
+        self.k_proj = nn.Linear(cfg.width, cfg.width)
+        self.v_proj = nn.Linear(cfg.width, cfg.width)
+        self.out_proj = nn.Linear(cfg.width, cfg.width)
+        self.norm2 = nn.LayerNorm(cfg.width, eps=cfg.layer_norm_eps)
+        self.mlp = SiglipMLP(cfg)
+
+    def forward(self, x: Tensor) -> Tensor:
+        B, N, D = x.shape
+        h = self.norm1(x)
+        q, k, v = (p(h).view(B, N, self.num_heads, -1).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj))
+        a = F.scaled_dot_product_attention(q, k, v)  # [B, H, N, Dh]
+        x = x + self.out_proj(a.transpose(1, 2).reshape(B, N, D))
+        return x + self.mlp(self.norm2(x))
+
+
+class SiglipTower(nn.Module):
+    def __init__(self, cfg: VisionConfig):
+        super().__init__()
+        self.patch_embed = nn.Conv2d(3, cfg.width, kernel_size=cfg.patch_size, stride=cfg.patch_size)
+        self.pos_embed = nn.Parameter(torch.zeros(cfg.tokens_per_image, cfg.width))
+        self.layers = nn.ModuleList(SiglipLayer(cfg) for _ in range(cfg.depth))
+        self.post_norm = nn.LayerNorm(cfg.width, eps=cfg.layer_norm_eps)
+
+    def forward(self, images: Tensor, feature_layer: int | None = None) -> tuple[Tensor, Tensor | None]:
+        """images [B, 3, H, W] in [-1, 1] → (tokens [B, N, D], features after `feature_layer` or None)."""
+        x = self.patch_embed(images.to(self.patch_embed.weight.dtype)).flatten(2).transpose(1, 2)  # [B, N, D]
+        x = x + self.pos_embed
+        feature = None
+        for i, layer in enumerate(self.layers, start=1):
+            x = layer(x)
+            if i == feature_layer:
+                feature = x
+        return self.post_norm(x), feature
+
+
+# ----------------------------------------------------------------------------- Gemma
+class RMSNorm(nn.Module):
+    """Gemma RMSNorm: x·rsqrt(mean(x²)+eps)·(1 + w), computed in fp32 whatever the weight dtype."""
+
+    def __init__(self, dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.weight = nn.Parameter(torch.zeros(dim))
+
+    def forward(self, x: Tensor) -> Tensor:
+        xf = x.float()
+        normed = xf * torch.rsqrt(xf.square().mean(-1, keepdim=True) + self.eps)
+        return (normed * (1.0 + self.weight.float())).to(x.dtype)
+
+
+class AdaRMSNorm(nn.Module):
+    """adaRMS: Dense(cond) → (scale, shift, gate); returns rms(x)·(1+scale)+shift and the gate.
+
+    `modulation(cond)` is split out so the sampler computes it once per step for all rows.
+    """
+
+    def __init__(self, dim: int, cond_dim: int, eps: float):
+        super().__init__()
+        self.eps = eps
+        self.dense = nn.Linear(cond_dim, 3 * dim)
+
+    def modulation(self, cond: Tensor) -> Tensor:
+        return self.dense(cond)  # [..., 3D]
+
+    def forward(self, x: Tensor, modulation: Tensor) -> tuple[Tensor, Tensor]:
+        scale, shift, gate = modulation.unsqueeze(-2).chunk(3, dim=-1)  # each [B, 1, D]
+        xf = x.float()  # fp32 normalisation, as the reference does
+        normed = xf * torch.rsqrt(xf.square().mean(-1, keepdim=True) + self.eps)
+        return (normed * (1 + scale.float()) + shift.float()).to(x.dtype), gate.to(x.dtype)
+
+
+class GemmaFFN(nn.Module):
+    """GeGLU FFN: down(gelu_tanh(gate(x)) · up(x)). `recorder`, when set, sees (self, x, h, y)."""
+
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.gate_proj = nn.Linear(width, mlp_dim, bias=False)
+        self.up_proj = nn.Linear(width, mlp_dim, bias=False)
+        self.down_proj = nn.Linear(mlp_dim, width, bias=False)
+        self.recorder: Callable[[GemmaFFN, Tensor, Tensor, Tensor], None] | None = None
+
+    def activation(self, x: Tensor) -> Tensor:
+        return F.gelu(self.gate_proj(x), approximate="tanh") * self.up_proj(x)  # [B, R, F]
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.activation(x)
+        y = self.down_proj(h)  # [B, R, D]
+        if self.recorder is not None:
+            self.recorder(self, x, h, y)
+        return y
+
+
+def rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+    """Rotate-half RoPE. x [B, H, R, Dh], cos/sin [B, 1, R, Dh]."""
+    x1, x2 = x.chunk(2, dim=-1)
+    return x * cos + torch.cat((-x2, x1), dim=-1) * sin
+
+
+def rope_tables(positions: Tensor, head_dim: int, theta: float, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
+    """positions [B, R] → cos, sin [B, 1, R, Dh] (computed in fp32)."""
+    inv_freq = 1.0 / (theta ** (torch.arange(0, head_dim, 2, dtype=torch.int64, device=positions.device).float() / head_dim))
+    freqs = positions.float()[..., None] * inv_freq  # [B, R, Dh/2]
+    emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, R, Dh]
+    return emb.cos().to(dtype), emb.sin().to(dtype)
+
+
+class GemmaAttention(nn.Module):
+    def __init__(self, cfg: GemmaConfig):
+        super().__init__()
+        self.num_heads, self.num_kv_heads, self.head_dim = cfg.num_heads, cfg.num_kv_heads, cfg.head_dim
+        self.q_proj = nn.Linear(cfg.width, cfg.num_heads * cfg.head_dim, bias=False)
+        self.k_proj = nn.Linear(cfg.width, cfg.num_kv_heads * cfg.head_dim, bias=False)
+        self.v_proj = nn.Linear(cfg.width, cfg.num_kv_heads * cfg.head_dim, bias=False)
+        self.o_proj = nn.Linear(cfg.num_heads * cfg.head_dim, cfg.width, bias=False)
+
+    def qkv(self, x: Tensor, cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        B, R, _ = x.shape
+        q = self.q_proj(x).view(B, R, self.num_heads, self.head_dim).transpose(1, 2)  # [B, Hq, R, Dh]
+        k = self.k_proj(x).view(B, R, self.num_kv_heads, self.head_dim).transpose(1, 2)  # [B, Hkv, R, Dh]
+        v = self.v_proj(x).view(B, R, self.num_kv_heads, self.head_dim).transpose(1, 2)  # [B, Hkv, R, Dh]
+        return rope(q, cos, sin), rope(k, cos, sin), v
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+        """q [B, Hq, R, Dh], k/v [B, Hkv, K, Dh], additive mask [B, 1, R, K] → [B, R, Hq·Dh]."""
+        B, Hq, R, Dh = q.shape
+        g = Hq // self.num_kv_heads
+        # Grouped-query attention without copying K/V: fold the g query heads sharing a KV head
+        # into the row axis (the mask is the same for every head).
+        qg = q.reshape(B, self.num_kv_heads, g * R, Dh)
+        mg = mask.expand(B, 1, R, mask.shape[-1]).repeat(1, 1, g, 1) if g > 1 else mask
+        a = F.scaled_dot_product_attention(qg, k, v, attn_mask=mg)  # [B, Hkv, g·R, Dh]
+        return self.o_proj(a.reshape(B, Hq, R, Dh).transpose(1, 2).reshape(B, R, Hq * Dh))
+
+
+class GemmaLayer(nn.Module):
+    """One decoder layer; the VLM uses RMSNorm, the expert adaRMS (`cond_dim` given)."""
+
+    def __init__(self, cfg: GemmaConfig, eps: float, cond_dim: int | None = None):
+        super().__init__()
+        norm = (lambda: AdaRMSNorm(cfg.width, cond_dim, eps)) if cond_dim else (lambda: RMSNorm(cfg.width, eps))
+        self.attn_norm = norm()
+        self.attn = GemmaAttention(cfg)
+        self.ffn_norm = norm()
+        self.ffn = GemmaFFN(cfg.width, cfg.mlp_dim)
+
+
+# ----------------------------------------------------------------------------- time
+def sinusoidal_time(t: Tensor, dim: int, min_period: float, max_period: float) -> Tensor:
+    """t [N] → [N, dim]; computed in float64 like the reference, then cast to fp32."""
+    fraction = torch.linspace(0.0, 1.0, dim // 2, dtype=torch.float64, device=t.device)
+    period = min_period * (max_period / min_period) ** fraction
+    arg = (2 * math.pi / period)[None, :] * t[:, None].to(torch.float64)
+    return torch.cat([torch.sin(arg), torch.cos(arg)], dim=1).to(torch.float32)
+
+
+# ----------------------------------------------------------------------------- model
+@dataclass
+class Prefix:
+    """What the expert needs from the prefill: per-layer K/V and the prefix padding."""
+
+    keys: list[Tensor]  # per layer [B, Hkv, S, Dh]
+    values: list[Tensor]  # per layer [B, Hkv, S, Dh]
+    pad_mask: Tensor  # [B, S] bool
+    hidden: list[Tensor] | None = None  # per layer input + final output [B, S, D], if asked
+    vit_feature: Tensor | None = None  # [B, P, Dv] at cfg.feature_layer, if asked
+
+
+@dataclass
+class FlowState:
+    """The denoise step being computed; wrappers such as the Action Cache read it."""
+
+    step: int = -1
+    num_steps: int = 0
+
+
+class Pi05(nn.Module):
+    def __init__(self, cfg: Pi05Config):
+        super().__init__()
+        self.cfg = cfg
+        self.vision = SiglipTower(cfg.vision)
+        self.projector = nn.Linear(cfg.vision.width, cfg.vlm.width)
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.vlm.width)
+        self.vlm_layers = nn.ModuleList(GemmaLayer(cfg.vlm, cfg.rms_norm_eps) for _ in range(cfg.vlm.depth))
+        self.vlm_norm = RMSNorm(cfg.vlm.width, cfg.rms_norm_eps)
+        we = cfg.expert.width
+        self.expert_layers = nn.ModuleList(GemmaLayer(cfg.expert, cfg.rms_norm_eps, cond_dim=we) for _ in range(cfg.expert.depth))
+        self.expert_norm = AdaRMSNorm(we, we, cfg.rms_norm_eps)
+        self.action_in_proj = nn.Linear(cfg.max_action_dim, we)
+        self.action_out_proj = nn.Linear(we, cfg.max_action_dim)
+        self.time_mlp_in = nn.Linear(we, we)
+        self.time_mlp_out = nn.Linear(we, we)
+        self.flow = FlowState()
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, name_or_config: str | Pi05Config, seed: int = 0) -> Pi05:
+        """A randomly initialised model (deterministic in `seed`), in eval mode."""
+        cfg = resolve(name_or_config)
+        gen = torch.Generator().manual_seed(seed)
+        model = cls(cfg)
+        with torch.no_grad():
+            for m in model.modules():
+                if isinstance(m, RMSNorm):
+                    m.weight.zero_()  # Gemma's (1 + w): zero is the identity scale
+                elif isinstance(m, nn.LayerNorm):
+                    m.weight.fill_(1.0)
+                    m.bias.zero_()
+                elif isinstance(m, (nn.Linear, nn.Conv2d)):
+                    fan_in = m.weight[0].numel()
+                    m.weight.copy_(torch.randn(m.weight.shape, generator=gen) / math.sqrt(fan_in))
+                    if m.bias is not None:
+                        m.bias.zero_()
+                elif isinstance(m, nn.Embedding):  # scaled by sqrt(D) at use, so rows come out unit-RMS
+                    m.weight.copy_(torch.randn(m.weight.shape, generator=gen) / math.sqrt(m.weight.shape[1]))
+            model.vision.pos_embed.copy_(0.02 * torch.randn(model.vision.pos_embed.shape, generator=gen))
+            # adaRMS starts as identity modulation with an open gate (bias of the gate third = 1);
+            # a zero gate, as LeRobot initialises it, would make an untrained expert ignore the prefix.
+            for norm in model.ada_norms():
+                norm.dense.weight.mul_(0.1)
+                norm.dense.bias.zero_()
+                norm.dense.bias[2 * cfg.expert.width:] = 1.0
+        return model.to(_dtype(cfg)).eval()
+
+    @classmethod
+    def from_checkpoint(cls, path, config: str | Pi05Config | None = None) -> Pi05:
+        from runtime.checkpoint import load_checkpoint  # keeps the model file free of I/O
+
+        return load_checkpoint(path, config=config)
+
+    def ada_norms(self) -> Iterator[AdaRMSNorm]:
+        for layer in self.expert_layers:
+            yield layer.attn_norm
+            yield layer.ffn_norm
+        yield self.expert_norm
+
+    # -- prefix ----------------------------------------------------------------------------
+    def embed_prefix(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                     want_feature: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
+        """→ embeddings [B, S, D], pad mask [B, S], ViT feature [B, P, Dv] (if asked)."""
+        embs, pads, feats = [], [], []
+        for img, img_mask in zip(images, img_masks, strict=True):
+            tok, feat = self.vision(img, self.cfg.feature_layer if want_feature else None)
+            emb = self.projector(tok)  # [B, N, D]
+            embs.append(emb)
+            pads.append(img_mask[:, None].expand(emb.shape[0], emb.shape[1]))
+            feats.append(feat)
+        lang = self.embed_tokens(tokens)  # [B, L, D]
+        embs.append(lang * math.sqrt(lang.shape[-1]))
+        pads.append(masks.bool())
+        feature = torch.cat(feats, dim=1) if want_feature else None  # [B, P, Dv]
+        return torch.cat(embs, dim=1), torch.cat(pads, dim=1), feature
+
+    def prefill(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                keep_hidden: bool = False, want_feature: bool = False) -> Prefix:
+        x, pad, feature = self.embed_prefix(images, img_masks, tokens, masks, want_feature)
+        x = x.to(_dtype(self.cfg))
+        mask = torch.where(pad[:, None, :, None] & pad[:, None, None, :], 0.0, MASK_VALUE).to(x.dtype)  # [B,1,S,S]
+        cos, sin = rope_tables(torch.cumsum(pad, dim=1) - 1, self.cfg.vlm.head_dim, self.cfg.rope_theta, x.dtype)
+        keys, values, hidden = [], [], [x] if keep_hidden else None
+        for layer in self.vlm_layers:
+            q, k, v = layer.attn.qkv(layer.attn_norm(x), cos, sin)
+            keys.append(k)
+            values.append(v)
+            x = x + layer.attn.attend(q, k, v, mask)
+            x = x + layer.ffn(layer.ffn_norm(x))  # [B, S, D]
+            if keep_hidden:
+                hidden.append(x)
+        if keep_hidden:
+            hidden.append(self.vlm_norm(x))
+        return Prefix(keys, values, pad, hidden, feature)
+
+    # -- suffix ----------------------------------------------------------------------------
+    def time_conditions(self, times: Tensor) -> Tensor:
+        """times [N] → adaRMS condition [N, We] (sinusoid → Linear → swish → Linear → swish)."""
+        emb = sinusoidal_time(times, self.cfg.expert.width, self.cfg.min_period, self.cfg.max_period)
+        return F.silu(self.time_mlp_out(F.silu(self.time_mlp_in(emb.to(self.time_mlp_in.weight.dtype)))))
+
+    def velocity(self, prefix: Prefix, x_t: Tensor, mods: list[Tensor], kv: list[tuple[Tensor, Tensor]],
+                 mask: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
+        """One expert pass. x_t [B, C, A]; mods: modulation [B, 3We] per adaRMS norm, in
+        `ada_norms()` order; kv: per layer preallocated [B, Hkv, S+C, Dh] buffers holding the
+        prefix K/V; mask [B, 1, C, S+C]. → v_t [B, C, A] in fp32."""
+        S = prefix.pad_mask.shape[1]
+        x = self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))  # [B, C, We]
+        for i, layer in enumerate(self.expert_layers):
+            h, gate = layer.attn_norm(x, mods[2 * i])
+            q, k, v = layer.attn.qkv(h, cos, sin)
+            kbuf, vbuf = kv[i]
+            kbuf[:, :, S:] = k
+            vbuf[:, :, S:] = v
+            x = x + layer.attn.attend(q, kbuf, vbuf, mask) * gate
+            h, gate = layer.ffn_norm(x, mods[2 * i + 1])
+            x = x + layer.ffn(h) * gate  # [B, C, We]
+        x, _ = self.expert_norm(x, mods[-1])
+        return self.action_out_proj(x).float()
+
+    def denoise(self, prefix: Prefix, noise: Tensor, num_steps: int | None = None) -> Tensor:
+        """Euler integration of the flow from t=1 (noise) to t=0 (actions). noise [B, C, A]."""
+        T = num_steps or self.cfg.num_steps
+        B, C, _ = noise.shape
+        S = prefix.pad_mask.shape[1]
+        dt = -1.0 / T
+        dtype = _dtype(self.cfg)
+        # Everything that does not depend on x_t is computed once per call, not per step.
+        times = torch.tensor([1.0 + s * dt for s in range(T)], dtype=torch.float32, device=noise.device)
+        cond = self.time_conditions(times)  # [T, We]
+        mods_per_norm = [n.modulation(cond) for n in self.ada_norms()]  # each [T, 3We]
+        valid = torch.cat([prefix.pad_mask, prefix.pad_mask.new_ones(B, C)], dim=1)  # [B, S+C]
+        mask = torch.where(valid[:, None, None, :], 0.0, MASK_VALUE).to(dtype).expand(B, 1, C, S + C)
+        positions = prefix.pad_mask.sum(-1, keepdim=True) + torch.arange(C, device=noise.device)  # [B, C]
+        cos, sin = rope_tables(positions, self.cfg.expert.head_dim, self.cfg.rope_theta, dtype)
+        kv = []
+        for k, v in zip(prefix.keys, prefix.values):
+            kbuf = k.new_empty(B, k.shape[1], S + C, k.shape[3])
+            vbuf = v.new_empty(B, v.shape[1], S + C, v.shape[3])
+            kbuf[:, :, :S] = k
+            vbuf[:, :, :S] = v
+            kv.append((kbuf, vbuf))
+        x_t = noise.float()
+        self.flow.num_steps = T
+        try:
+            for s in range(T):
+                self.flow.step = s
+                mods = [m[s].expand(B, -1) for m in mods_per_norm]
+                v_t = self.velocity(prefix, x_t, mods, kv, mask, cos, sin)
+                x_t = x_t + dt * v_t  # fp32 flow update
+        finally:
+            self.flow.step = -1
+        return x_t
+
+    @torch.no_grad()
+    def sample_actions(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                       noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:
+        """Same arguments and output as LeRobot 0.4.4 `PI05Pytorch.sample_actions`:
+        images: list of [B, 3, H, W] float in [-1, 1]; img_masks: list of bool [B];
+        tokens int64 [B, L]; masks bool [B, L]; noise [B, C, A] → actions [B, C, A] (all A columns)."""
+        B = tokens.shape[0]
+        if noise is None:
+            noise = torch.randn(B, self.cfg.chunk_size, self.cfg.max_action_dim, device=tokens.device)
+        return self.denoise(self.prefill(images, img_masks, tokens, masks), noise, num_steps)
+
+
+def _dtype(cfg: Pi05Config) -> torch.dtype:
+    return torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+
+
+# ----------------------------------------------------------------------------- capture
+@dataclass
+class FFNRecord:
+    layer: int
+    x: Tensor  # post-norm input [B, R, D]
+    h: Tensor  # post-GeGLU activation [B, R, F]
+    y: Tensor  # output [B, R, D]
+    step: int  # flow step for the expert, -1 for the VLM
+
+
+def ffn_modules(model: Pi05, tower: str) -> list[nn.Module]:
+    layers = {"vlm": model.vlm_layers, "expert": model.expert_layers}[tower]
+    return [layer.ffn for layer in layers]
+
+
+def _base_ffn(m: nn.Module) -> GemmaFFN:
+    while not isinstance(m, GemmaFFN):
+        m = m.inner  # cache wrappers keep the original module as `.inner`
+    return m
+
+
+@contextlib.contextmanager
+def capture_ffn(model: Pi05, tower: str) -> Iterator[list[FFNRecord]]:
+    """Record every FFN call of `tower` ("vlm" or "expert") while the block runs.
+
+    Works with cache wrappers installed: it records the inner `GemmaFFN`'s dense calls.
+    """
+    records: list[FFNRecord] = []
+    ffns = [_base_ffn(m) for m in ffn_modules(model, tower)]
+    for i, ffn in enumerate(ffns):
+        ffn.recorder = lambda _m, x, h, y, i=i: records.append(FFNRecord(i, x.detach(), h.detach(), y.detach(), model.flow.step))
+    try:
+        yield records
+    finally:
+        for ffn in ffns:
+            ffn.recorder = None
