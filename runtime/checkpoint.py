@@ -151,7 +151,8 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     if LM_HEAD not in theirs and LANG + "embed_tokens.weight" in theirs:
         theirs[LM_HEAD] = theirs[LANG + "embed_tokens.weight"]
     wanted = _expand(cfg)
-    reference = Pi05(cfg).to("meta").state_dict()
+    with torch.device("meta"):
+        reference = Pi05(cfg).state_dict()
     missing = [t for t in wanted.values() if t not in theirs]
     known = set(wanted.values()) | set(SKIP_KEYS)
     unexpected = sorted(k for k in theirs if k not in known)
@@ -218,7 +219,9 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     out.mkdir(parents=True, exist_ok=True)
     ours = model.state_dict()
     tensors = {"model." + theirs: ours[o].contiguous() for o, theirs in _expand(cfg).items()}
-    # LeRobot's model has the expert lm_head as a parameter; strict loading needs it present.
+    # LeRobot's strict load wants the tied embedding under its own name too, and the expert
+    # lm_head (a parameter it never uses): without them it loads, but reports missing keys.
+    tensors["model." + LANG + "embed_tokens.weight"] = ours["embed_tokens.weight"].clone()
     tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
     save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt"})
     conf = lerobot_config_dict(cfg, action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim)

@@ -1,0 +1,43 @@
+"""Shared fixtures: seeded tiny models and inputs built from the config (no downloads)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from runtime.config import from_name
+
+
+@pytest.fixture(autouse=True)
+def _deterministic():
+    torch.manual_seed(0)
+    torch.set_num_threads(2)
+    yield
+
+
+@pytest.fixture
+def tiny_cfg():
+    return from_name("tiny")
+
+
+def make_inputs(cfg, batch: int = 2, seed: int = 1, masked_camera: bool = True):
+    """Random model inputs: images in [-1, 1], one camera masked out for sample 1, uneven padding."""
+    g = torch.Generator().manual_seed(seed)
+    s = cfg.vision.image_size
+    images = [torch.rand(batch, 3, s, s, generator=g) * 2 - 1 for _ in range(cfg.num_cameras)]
+    img_masks = [torch.ones(batch, dtype=torch.bool) for _ in images]
+    if masked_camera and batch > 1:
+        img_masks[-1][1] = False
+    L = cfg.tokenizer_max_length
+    tokens = torch.randint(0, cfg.vocab_size, (batch, L), generator=g)
+    masks = torch.zeros(batch, L, dtype=torch.bool)
+    for b in range(batch):
+        masks[b, : L // 2 + 3 * b] = True
+    noise = torch.randn(batch, cfg.chunk_size, cfg.max_action_dim, generator=g)
+    return images, img_masks, tokens, masks, noise
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)

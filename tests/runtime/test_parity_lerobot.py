@@ -1,0 +1,120 @@
+"""Parity with LeRobot 0.4.4's PI05Pytorch at tiny sizes, through our production loader.
+
+Stages are compared one by one (vision features, prefix hidden states and KV, one velocity,
+the whole sampler) so a failure names where the models part.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from profiling.lerobot_ref import build_policy, load_policy
+from runtime.checkpoint import export_checkpoint, load_checkpoint
+from runtime.model import Pi05
+from tests.conftest import make_inputs
+
+TOL = 1e-4
+
+
+@pytest.fixture(scope="module")
+def pair(tmp_path_factory):
+    from runtime.config import from_name
+
+    cfg = from_name("tiny")
+    policy = build_policy(cfg, seed=0)  # every parameter randomised, norms and adaRMS included
+    d = tmp_path_factory.mktemp("lerobot_ckpt")
+    policy.save_pretrained(d)  # LeRobot's own save code
+    return cfg, policy, load_checkpoint(d, config="tiny")
+
+
+def _max_diff(a, b):
+    return (a - b).abs().max().item()
+
+
+def test_vision_features_match(pair):
+    cfg, policy, ours = pair
+    images, *_ = make_inputs(cfg)
+    with torch.no_grad():
+        theirs = policy.model.paligemma_with_expert.embed_image(images[0])
+        mine = ours.projector(ours.vision(images[0])[0])
+    assert theirs.shape == mine.shape == (2, cfg.vision.tokens_per_image, cfg.vlm.width)
+    assert _max_diff(theirs, mine) < TOL
+
+
+def test_prefix_hidden_states_and_kv_match(pair):
+    cfg, policy, ours = pair
+    images, img_masks, tokens, masks, _ = make_inputs(cfg)
+    m = policy.model
+    from lerobot.policies.pi05.modeling_pi05 import make_att_2d_masks
+
+    with torch.no_grad():
+        embs, pad, att = m.embed_prefix(images, img_masks, tokens, masks)
+        mask4d = m._prepare_attention_masks_4d(make_att_2d_masks(pad, att))
+        out = m.paligemma_with_expert.paligemma.language_model.forward(
+            inputs_embeds=embs, attention_mask=mask4d, position_ids=torch.cumsum(pad, 1) - 1,
+            use_cache=True, output_hidden_states=True)
+        prefix = ours.prefill(images, img_masks, tokens, masks, keep_hidden=True)
+    n = cfg.vlm.depth
+    theirs_h = out.hidden_states  # input, after layers 0..n-2, final norm
+    for i in range(n):
+        assert _max_diff(theirs_h[i], prefix.hidden[i]) < TOL, f"hidden state before VLM layer {i}"
+    assert _max_diff(theirs_h[-1], prefix.hidden[-1]) < TOL, "final VLM norm"
+    for i in range(n):
+        k, v = out.past_key_values[i]
+        assert _max_diff(k, prefix.keys[i]) < TOL, f"keys of layer {i}"
+        assert _max_diff(v, prefix.values[i]) < TOL, f"values of layer {i}"
+
+
+def test_one_velocity_matches(pair):
+    cfg, policy, ours = pair
+    images, img_masks, tokens, masks, noise = make_inputs(cfg)
+    m = policy.model
+    with torch.no_grad():
+        # LeRobot: one denoise step at t = 1 on the prefix KV.
+        embs, pad, att = m.embed_prefix(images, img_masks, tokens, masks)
+        from lerobot.policies.pi05.modeling_pi05 import make_att_2d_masks
+
+        mask4d = m._prepare_attention_masks_4d(make_att_2d_masks(pad, att))
+        _, kv = m.paligemma_with_expert.forward(attention_mask=mask4d, position_ids=torch.cumsum(pad, 1) - 1,
+                                                past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
+        v_theirs = m.denoise_step(pad, kv, noise, torch.ones(2))
+        # Ours: the sampler with one step takes exactly x ← x − v, so v = noise − x.
+        x1 = ours.denoise(ours.prefill(images, img_masks, tokens, masks), noise, num_steps=1)
+    assert _max_diff(v_theirs, noise - x1) < TOL
+
+
+def test_sample_actions_match(pair):
+    cfg, policy, ours = pair
+    images, img_masks, tokens, masks, noise = make_inputs(cfg)
+    with torch.no_grad():
+        theirs = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    mine = ours.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    assert mine.shape == theirs.shape == (2, cfg.chunk_size, cfg.max_action_dim)
+    assert theirs.abs().max() > 0.1  # not a degenerate model
+    assert _max_diff(theirs, mine) < TOL
+
+
+def test_num_steps_argument_matches(pair):
+    cfg, policy, ours = pair
+    images, img_masks, tokens, masks, noise = make_inputs(cfg)
+    with torch.no_grad():
+        theirs = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), num_steps=4)
+    mine = ours.sample_actions(images, img_masks, tokens, masks, noise=noise.clone(), num_steps=4)
+    assert _max_diff(theirs, mine) < TOL
+
+
+def test_our_export_loads_in_lerobot_with_same_actions(tmp_path, tiny_cfg, capsys):
+    ours = Pi05.from_config("tiny", seed=7)
+    export_checkpoint(ours, tmp_path)
+    policy = load_policy(tmp_path, tiny_cfg)
+    printed = capsys.readouterr().out
+    assert "All keys loaded successfully" in printed, printed  # LeRobot swallows load errors: check its words
+    images, img_masks, tokens, masks, noise = make_inputs(tiny_cfg)
+    with torch.no_grad():
+        theirs = policy.model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    mine = ours.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    assert _max_diff(theirs, mine) < TOL
+    assert math.isfinite(theirs.abs().max().item())
