@@ -171,13 +171,8 @@ class GemmaAttention(nn.Module):
     def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
         """q [B, Hq, R, Dh], k/v [B, Hkv, K, Dh], additive mask [B, 1, R, K] → [B, R, Hq·Dh]."""
         B, Hq, R, Dh = q.shape
-        g = Hq // self.num_kv_heads
-        # Grouped-query attention without copying K/V: fold the g query heads sharing a KV head
-        # into the row axis (the mask is the same for every head).
-        qg = q.reshape(B, self.num_kv_heads, g * R, Dh)
-        mg = mask.expand(B, 1, R, mask.shape[-1]).repeat(1, 1, g, 1) if g > 1 else mask
-        a = F.scaled_dot_product_attention(qg, k, v, attn_mask=mg)  # [B, Hkv, g·R, Dh]
-        return self.o_proj(a.reshape(B, Hq, R, Dh).transpose(1, 2).reshape(B, R, Hq * Dh))
+        a = F.scaled_dot_product_attention(q, k, v, attn_mask=mask, enable_gqa=Hq != self.num_kv_heads)  # [B, Hq, R, Dh]
+        return self.o_proj(a.transpose(1, 2).reshape(B, R, Hq * Dh))
 
 
 class GemmaLayer(nn.Module):
@@ -292,6 +287,7 @@ class Pi05(nn.Module):
             embs.append(emb)
             pads.append(img_mask[:, None].expand(emb.shape[0], emb.shape[1]))
             feats.append(feat)
+        tokens, masks = trim_padding(tokens, masks)
         lang = self.embed_tokens(tokens)  # [B, L, D]
         embs.append(lang * math.sqrt(lang.shape[-1]))
         pads.append(masks.bool())
@@ -386,6 +382,17 @@ class Pi05(nn.Module):
         if noise is None:
             noise = torch.randn(B, self.cfg.chunk_size, self.cfg.max_action_dim, device=tokens.device)
         return self.denoise(self.prefill(images, img_masks, tokens, masks), noise, num_steps)
+
+
+def trim_padding(tokens: Tensor, masks: Tensor) -> tuple[Tensor, Tensor]:
+    """Drop trailing prompt columns that are padding in every sample.
+
+    Exact: padded rows are masked out as keys for every valid row and for the suffix, so no
+    valid output depends on them; computing them is pure waste (LeRobot computes them).
+    """
+    valid = masks.bool().any(dim=0)  # [L]
+    keep = int(valid.nonzero().max()) + 1 if bool(valid.any()) else 1
+    return tokens[:, :keep], masks[:, :keep]
 
 
 def _dtype(cfg: Pi05Config) -> torch.dtype:

@@ -69,7 +69,8 @@ def test_capture_ffn_records_input_activation_output(tiny_cfg):
     assert len(expert) == tiny_cfg.num_steps * tiny_cfg.expert.depth
     assert [r.step for r in expert[::2]] == list(range(tiny_cfg.num_steps))
     r = vlm[0]
-    assert r.x.shape == (2, tiny_cfg.prefix_len, 64) and r.h.shape == (2, tiny_cfg.prefix_len, 128)
+    S = tiny_cfg.num_visual_tokens + 27  # prompt columns padded in every sample are not computed
+    assert r.x.shape == (2, S, 64) and r.h.shape == (2, S, 128)
     ffn = m.vlm_layers[0].ffn
     assert torch.allclose(ffn.down_proj(r.h), r.y) and torch.allclose(ffn.activation(r.x), r.h)
     assert all(layer.ffn.recorder is None for layer in m.vlm_layers)  # removed on exit
@@ -90,3 +91,14 @@ def test_ffn_is_a_swappable_module(tiny_cfg):
 
     m.expert_layers[0].ffn = Zero(m.expert_layers[0].ffn)
     assert not torch.allclose(base, m.sample_actions(images, img_masks, tokens, masks, noise=noise))
+
+
+def test_trim_padding_keeps_every_column_some_sample_uses():
+    from runtime.model import trim_padding
+
+    tokens = torch.arange(12).view(2, 6)
+    masks = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 0, 1, 0, 0, 0]], dtype=torch.bool)
+    t, m = trim_padding(tokens, masks)
+    assert t.tolist() == [[0, 1, 2], [6, 7, 8]] and m.shape == (2, 3)
+    t, m = trim_padding(tokens, torch.zeros(2, 6, dtype=torch.bool))
+    assert t.shape == (2, 1)

@@ -58,14 +58,18 @@ def test_prefix_hidden_states_and_kv_match(pair):
             use_cache=True, output_hidden_states=True)
         prefix = ours.prefill(images, img_masks, tokens, masks, keep_hidden=True)
     n = cfg.vlm.depth
+    S = prefix.pad_mask.shape[1]  # ours drops prompt columns padded in every sample
+    valid = prefix.pad_mask  # compare the rows any output can depend on
+    assert S < pad.shape[1] and torch.equal(pad[:, :S], valid) and not pad[:, S:].any()
     theirs_h = out.hidden_states  # input, after layers 0..n-2, final norm
     for i in range(n):
-        assert _max_diff(theirs_h[i], prefix.hidden[i]) < TOL, f"hidden state before VLM layer {i}"
-    assert _max_diff(theirs_h[-1], prefix.hidden[-1]) < TOL, "final VLM norm"
+        assert _max_diff(theirs_h[i][:, :S][valid], prefix.hidden[i][valid]) < TOL, f"hidden state before VLM layer {i}"
+    assert _max_diff(theirs_h[-1][:, :S][valid], prefix.hidden[-1][valid]) < TOL, "final VLM norm"
     for i in range(n):
         k, v = out.past_key_values[i]
-        assert _max_diff(k, prefix.keys[i]) < TOL, f"keys of layer {i}"
-        assert _max_diff(v, prefix.values[i]) < TOL, f"values of layer {i}"
+        kv_valid = valid[:, None, :]  # [B, 1, S] over the KV head axis
+        assert _max_diff(k[:, :, :S][kv_valid], prefix.keys[i][kv_valid]) < TOL, f"keys of layer {i}"
+        assert _max_diff(v[:, :, :S][kv_valid], prefix.values[i][kv_valid]) < TOL, f"values of layer {i}"
 
 
 def test_one_velocity_matches(pair):

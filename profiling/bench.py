@@ -1,0 +1,41 @@
+"""Benchmarks: `python -m profiling.bench NAME [--quick] [--json]`.
+
+NAME is one of the registered benchmarks (model, cache, ...). Timings are only meaningful as
+ratios measured side by side in one run on this shared machine; results go to BENCHMARKS.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import sys
+
+BENCHMARKS = {"model": "profiling.bench_model"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m profiling.bench", description=__doc__.splitlines()[0])
+    p.add_argument("name", choices=sorted(BENCHMARKS))
+    p.add_argument("--quick", action="store_true", help="fewer repetitions (under 2 minutes here)")
+    p.add_argument("--json", action="store_true", help="print one JSON object only")
+    args = p.parse_args(argv)
+    mod = importlib.import_module(BENCHMARKS[args.name])
+    result = mod.run(quick=args.quick)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return 0
+    from rich.console import Console
+    from rich.table import Table
+
+    t = Table(title=f"benchmark {args.name}{' (quick)' if args.quick else ''}")
+    for col in ("metric", "ours", "reference"):
+        t.add_column(col, justify="right" if col != "metric" else "left")
+    for row in mod.table(result):
+        t.add_row(*row)
+    Console().print(t)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

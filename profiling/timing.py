@@ -1,0 +1,61 @@
+"""Timing helpers for benchmarks: medians/p90 of repeated calls, and per-module time shares."""
+
+from __future__ import annotations
+
+import contextlib
+import platform
+import statistics
+import time
+from typing import Callable, Iterator
+
+import torch
+
+
+def measure(fn: Callable[[], object], calls: int, warmup: int = 1) -> list[float]:
+    """Wall times in ms of `calls` runs of fn after `warmup` runs."""
+    for _ in range(warmup):
+        fn()
+    out = []
+    for _ in range(calls):
+        t = time.perf_counter()
+        fn()
+        out.append(1e3 * (time.perf_counter() - t))
+    return out
+
+
+def median(xs: list[float]) -> float:
+    return float(statistics.median(xs))
+
+
+def p90(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return float(xs[min(len(xs) - 1, int(round(0.9 * (len(xs) - 1))))])
+
+
+class ModuleTimer:
+    """Adds up wall time spent inside given modules (CPU: synchronous, so wall time is honest)."""
+
+    def __init__(self) -> None:
+        self.totals: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def track(self, modules: dict[str, list[torch.nn.Module]]) -> Iterator[ModuleTimer]:
+        handles = []
+        starts: dict[int, float] = {}
+        for label, mods in modules.items():
+            self.totals.setdefault(label, 0.0)
+            for m in mods:
+                handles.append(m.register_forward_pre_hook(lambda mod, _a: starts.__setitem__(id(mod), time.perf_counter())))
+                handles.append(m.register_forward_hook(
+                    lambda mod, _a, _o, label=label: self.totals.__setitem__(
+                        label, self.totals[label] + 1e3 * (time.perf_counter() - starts.pop(id(mod))))))
+        try:
+            yield self
+        finally:
+            for h in handles:
+                h.remove()
+
+
+def machine() -> dict:
+    return {"cpu": platform.processor() or platform.machine(), "cores": torch.get_num_threads(),
+            "torch": torch.__version__, "python": platform.python_version()}
