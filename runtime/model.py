@@ -80,6 +80,13 @@ class SiglipTower(nn.Module):
                 feature = x
         return self.post_norm(x), feature
 
+    def resume(self, feature: Tensor, feature_layer: int) -> Tensor:
+        """Continue from the output of layer `feature_layer` ([B, N, D]) to the final tokens."""
+        x = feature.to(self.patch_embed.weight.dtype)
+        for layer in self.layers[feature_layer:]:
+            x = layer(x)
+        return self.post_norm(x)
+
 
 # ----------------------------------------------------------------------------- Gemma
 class RMSNorm(nn.Module):
@@ -168,6 +175,13 @@ class GemmaAttention(nn.Module):
         v = self.v_proj(x).view(B, R, self.num_kv_heads, self.head_dim).transpose(1, 2)  # [B, Hkv, R, Dh]
         return rope(q, cos, sin), rope(k, cos, sin), v
 
+    def kv(self, x: Tensor, cos: Tensor, sin: Tensor) -> tuple[Tensor, Tensor]:
+        """Keys and values only ([B, Hkv, R, Dh]): all the last VLM layer must produce."""
+        B, R, _ = x.shape
+        k = self.k_proj(x).view(B, R, self.num_kv_heads, self.head_dim).transpose(1, 2)
+        v = self.v_proj(x).view(B, R, self.num_kv_heads, self.head_dim).transpose(1, 2)
+        return rope(k, cos, sin), v
+
     def attend(self, q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
         """q [B, Hq, R, Dh], k/v [B, Hkv, K, Dh], additive mask [B, 1, R, K] → [B, R, Hq·Dh]."""
         B, Hq, R, Dh = q.shape
@@ -204,7 +218,8 @@ class Prefix:
     keys: list[Tensor]  # per layer [B, Hkv, S, Dh]
     values: list[Tensor]  # per layer [B, Hkv, S, Dh]
     pad_mask: Tensor  # [B, S] bool
-    hidden: list[Tensor] | None = None  # per layer input + final output [B, S, D], if asked
+    # per layer input + final normed output [B, S, D], if asked (then every layer runs in full)
+    hidden: list[Tensor] | None = None
     vit_feature: Tensor | None = None  # [B, P, Dv] at cfg.feature_layer, if asked
 
 
@@ -277,12 +292,21 @@ class Pi05(nn.Module):
         yield self.expert_norm
 
     # -- prefix ----------------------------------------------------------------------------
-    def embed_prefix(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
-                     want_feature: bool = False) -> tuple[Tensor, Tensor, Tensor | None]:
-        """→ embeddings [B, S, D], pad mask [B, S], ViT feature [B, P, Dv] (if asked)."""
+    def embed_prefix(self, images: list[Tensor] | None, img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                     want_feature: bool = False, features: list[Tensor] | None = None,
+                     ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """→ embeddings [B, S, D], pad mask [B, S], ViT feature [B, P, Dv] (if asked).
+
+        `features` (per camera [B, N, Dv], the output of SigLIP layer `cfg.feature_layer`) replace
+        `images`: the tower resumes from there. This is how a compact cache entry is expanded.
+        """
         embs, pads, feats = [], [], []
-        for img, img_mask in zip(images, img_masks, strict=True):
-            tok, feat = self.vision(img, self.cfg.feature_layer if want_feature else None)
+        for cam, img_mask in enumerate(img_masks):
+            if features is not None:
+                feat = features[cam]
+                tok = self.vision.resume(feat, self.cfg.feature_layer)
+            else:
+                tok, feat = self.vision(images[cam], self.cfg.feature_layer if want_feature else None)
             emb = self.projector(tok)  # [B, N, D]
             embs.append(emb)
             pads.append(img_mask[:, None].expand(emb.shape[0], emb.shape[1]))
@@ -291,18 +315,27 @@ class Pi05(nn.Module):
         lang = self.embed_tokens(tokens)  # [B, L, D]
         embs.append(lang * math.sqrt(lang.shape[-1]))
         pads.append(masks.bool())
-        feature = torch.cat(feats, dim=1) if want_feature else None  # [B, P, Dv]
+        feature = torch.cat(feats, dim=1) if (want_feature or features is not None) else None  # [B, P, Dv]
         return torch.cat(embs, dim=1), torch.cat(pads, dim=1), feature
 
-    def prefill(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
-                keep_hidden: bool = False, want_feature: bool = False) -> Prefix:
-        x, pad, feature = self.embed_prefix(images, img_masks, tokens, masks, want_feature)
+    def prefill(self, images: list[Tensor] | None, img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                keep_hidden: bool = False, want_feature: bool = False, features: list[Tensor] | None = None) -> Prefix:
+        x, pad, feature = self.embed_prefix(images, img_masks, tokens, masks, want_feature, features)
         x = x.to(_dtype(self.cfg))
         mask = torch.where(pad[:, None, :, None] & pad[:, None, None, :], 0.0, MASK_VALUE).to(x.dtype)  # [B,1,S,S]
         cos, sin = rope_tables(torch.cumsum(pad, dim=1) - 1, self.cfg.vlm.head_dim, self.cfg.rope_theta, x.dtype)
         keys, values, hidden = [], [], [x] if keep_hidden else None
-        for layer in self.vlm_layers:
-            q, k, v = layer.attn.qkv(layer.attn_norm(x), cos, sin)
+        last = len(self.vlm_layers) - 1
+        for i, layer in enumerate(self.vlm_layers):
+            h = layer.attn_norm(x)
+            if i == last and not keep_hidden:
+                # The expert reads only the prefix K/V; the last layer's attention output, FFN and
+                # the final norm feed nothing (π0.5 decodes no text), so they are not computed.
+                k, v = layer.attn.kv(h, cos, sin)
+                keys.append(k)
+                values.append(v)
+                break
+            q, k, v = layer.attn.qkv(h, cos, sin)
             keys.append(k)
             values.append(v)
             x = x + layer.attn.attend(q, k, v, mask)

@@ -65,7 +65,7 @@ def test_capture_ffn_records_input_activation_output(tiny_cfg):
     images, img_masks, tokens, masks, noise = make_inputs(tiny_cfg)
     with capture_ffn(m, "vlm") as vlm, capture_ffn(m, "expert") as expert:
         m.sample_actions(images, img_masks, tokens, masks, noise=noise)
-    assert [r.layer for r in vlm] == [0, 1] and all(r.step == -1 for r in vlm)
+    assert [r.layer for r in vlm] == [0] and all(r.step == -1 for r in vlm)  # the last VLM FFN is dead code
     assert len(expert) == tiny_cfg.num_steps * tiny_cfg.expert.depth
     assert [r.step for r in expert[::2]] == list(range(tiny_cfg.num_steps))
     r = vlm[0]
