@@ -11,7 +11,7 @@ import importlib
 import json
 import sys
 
-BENCHMARKS = {"model": "profiling.bench_model"}
+BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache"}
 
 
 def main(argv: list[str] | None = None) -> int:
