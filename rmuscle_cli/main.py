@@ -57,9 +57,10 @@ def root(
 
 
 def _register() -> None:
-    from rmuscle_cli import demo
+    from rmuscle_cli import cluster, demo, record
 
-    app.add_typer(demo.app)
+    for module in (record, cluster, demo):
+        app.add_typer(module.app)
 
 
 _register()

@@ -80,6 +80,13 @@ class SiglipTower(nn.Module):
                 feature = x
         return self.post_norm(x), feature
 
+    def features(self, images: Tensor, feature_layer: int) -> Tensor:
+        """Only as far as the retrieval layer: [B, 3, H, W] → [B, N, D] (what retrieval compares)."""
+        x = self.patch_embed(images.to(self.patch_embed.weight.dtype)).flatten(2).transpose(1, 2) + self.pos_embed
+        for layer in self.layers[:feature_layer]:
+            x = layer(x)
+        return x
+
     def resume(self, feature: Tensor, feature_layer: int) -> Tensor:
         """Continue from the output of layer `feature_layer` ([B, N, D]) to the final tokens."""
         x = feature.to(self.patch_embed.weight.dtype)

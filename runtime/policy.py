@@ -20,6 +20,7 @@ from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_s
 
 ACTION_KEY = "action"
 EMBEDDED = "embedded"
+EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded model sees
 
 
 @dataclass
@@ -73,8 +74,8 @@ def embedded_bundle() -> Bundle:
     (A trained embedded policy replaces these weights once it ships; the interface stays.)
     """
     model = Pi05.from_config("tiny", seed=0)
-    return Bundle(model, load_tokenizer(None), Normalizer.identity(), ObservationSpec.for_model(model.cfg, 14),
-                  action_dim=14)
+    spec = ObservationSpec.for_model(model.cfg, 14, cameras=EMBEDDED_CAMERAS)
+    return Bundle(model, load_tokenizer(None), Normalizer.identity(), spec, action_dim=14)
 
 
 def prepare_inputs(bundle: Bundle, observations: list[Observation]) -> ModelInputs:

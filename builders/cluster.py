@@ -1,0 +1,217 @@
+"""`rmuscle cluster`: group recorded policy calls by what the cameras see, find the clusters
+with too few references, and record more episodes aimed at them (paper §5, second round).
+
+Features per call are the model's intermediate ViT features at the retrieval layer (the same
+vectors retrieval compares), flattened; or, with `features="image"`, a cheap embedding: each
+camera average-pooled to 8x8 RGB. Both are standardised and reduced with PCA before k-means;
+k is given or chosen by silhouette score.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from builders.episodes import Calls, load_calls
+from runtime.errors import BadInputError
+
+
+def image_embedding(calls: Calls) -> np.ndarray:
+    """Cheap embedding: per camera, 8x8 average-pooled RGB in [0, 1], concatenated → [N, cams·192]."""
+    rows = []
+    for c in calls.calls:
+        parts = []
+        for cam in calls.cameras:
+            img = c.images[cam].astype(np.float32) / 255.0
+            s = img.shape[0] // 8
+            parts.append(img[: s * 8, : s * 8].reshape(8, s, 8, s, 3).mean(axis=(1, 3)).ravel())
+        rows.append(np.concatenate(parts))
+    return np.stack(rows)
+
+
+def model_features(calls: Calls, model: str = "embedded", batch: int = 32) -> np.ndarray:
+    """Flattened intermediate ViT features at the model's retrieval layer → [N, P·Dv]."""
+    import torch
+
+    from runtime.policy import load_bundle
+
+    bundle = load_bundle(model)
+    cfg = bundle.cfg
+    missing = set(bundle.spec.cameras) - set(calls.cameras)
+    if missing:
+        raise BadInputError(f"the model sees cameras {sorted(bundle.spec.cameras)} but {calls.root} has "
+                            f"{sorted(calls.cameras)}; record with this model's cameras or pass --features image")
+    out = []
+    with torch.inference_mode():
+        for start in range(0, len(calls.calls), batch):
+            chunk = calls.calls[start : start + batch]
+            feats = []
+            for cam in bundle.spec.cameras:
+                imgs = np.stack([c.images[cam] for c in chunk])
+                if imgs.shape[1] != cfg.vision.image_size:
+                    raise BadInputError(f"images are {imgs.shape[1]} px, the model takes {cfg.vision.image_size}")
+                x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0 * 2 - 1
+                feats.append(bundle.model.vision.features(x, cfg.feature_layer).flatten(1))
+            out.append(torch.cat(feats, dim=1).numpy())
+    return np.concatenate(out)
+
+
+def cluster_features(x: np.ndarray, k: int | None = None, seed: int = 0, k_max: int = 8) -> tuple[np.ndarray, int, dict]:
+    """Standardise → PCA → k-means; k by silhouette when not given. → labels, k, scores."""
+    from sklearn.cluster import KMeans
+    from sklearn.decomposition import PCA
+    from sklearn.metrics import silhouette_score
+    from sklearn.preprocessing import StandardScaler
+
+    n = len(x)
+    if n < 3:
+        raise BadInputError(f"clustering needs at least 3 policy calls, got {n}; record more episodes")
+    z = StandardScaler().fit_transform(x)
+    z = PCA(n_components=min(32, n - 1, z.shape[1]), random_state=seed).fit_transform(z)
+    if k is not None:
+        if not 2 <= k < n:
+            raise BadInputError(f"--k must be in 2..{n - 1} for {n} calls, got {k}")
+        return KMeans(k, n_init=10, random_state=seed).fit_predict(z), k, {}
+    scores, best = {}, None
+    for kk in range(2, min(k_max, n - 1) + 1):
+        labels = KMeans(kk, n_init=10, random_state=seed).fit_predict(z)
+        scores[kk] = float(silhouette_score(z, labels))
+        if best is None or scores[kk] > scores[best[0]]:
+            best = (kk, labels)
+    return best[1], best[0], scores
+
+
+@dataclass
+class ClusterInfo:
+    cluster: int
+    size: int
+    regions: dict[int, int]
+    tasks: dict[str, int]
+    under_represented: bool
+
+
+@dataclass
+class ClusterReport:
+    dataset: str
+    features: str
+    calls: int
+    k: int
+    silhouette: dict[int, float]
+    threshold: int
+    clusters: list[ClusterInfo]
+    fill: list[dict] = field(default_factory=list)
+
+    @property
+    def under_represented(self) -> list[int]:
+        return [c.cluster for c in self.clusters if c.under_represented]
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["under_represented"] = self.under_represented
+        d["smallest"] = min(c.size for c in self.clusters)
+        return d
+
+
+def summarise(calls: Calls, labels: np.ndarray, k: int, threshold: int) -> list[ClusterInfo]:
+    out = []
+    for j in range(k):
+        members = [c for c, l in zip(calls.calls, labels) if l == j]
+        regions, tasks = {}, {}
+        for m in members:
+            regions[m.region] = regions.get(m.region, 0) + 1
+            tasks[m.task] = tasks.get(m.task, 0) + 1
+        out.append(ClusterInfo(j, len(members), dict(sorted(regions.items())), tasks, len(members) < threshold))
+    return out
+
+
+def _features(calls: Calls, kind: str, model: str) -> np.ndarray:
+    if kind == "image":
+        return image_embedding(calls)
+    if kind == "model":
+        return model_features(calls, model)
+    raise BadInputError(f"--features must be 'model' or 'image', got {kind!r}")
+
+
+def analyse(root: Path, k: int | None = None, features: str = "model", model: str = "embedded", seed: int = 0,
+            min_size: int | None = None) -> tuple[ClusterReport, Calls, np.ndarray, np.ndarray]:
+    calls = load_calls(root)
+    x = _features(calls, features, model)
+    labels, k, scores = cluster_features(x, k, seed)
+    threshold = min_size if min_size is not None else max(2, math.ceil(0.5 * len(x) / k))
+    report = ClusterReport(str(root), features, len(x), k, scores, threshold, summarise(calls, labels, k, threshold))
+    return report, calls, x, labels
+
+
+def fill(root: Path, report: ClusterReport, calls: Calls, labels: np.ndarray, episodes: int | None = None,
+         features: str = "model", model: str = "embedded", seed: int = 0, rounds: int = 3,
+         on_round: Callable[[int, list[int]], None] | None = None) -> tuple[ClusterReport, Calls, np.ndarray, np.ndarray]:
+    """Record episodes in the regions of under-represented clusters until none is left (or `rounds`)."""
+    from builders.record import RecordSettings, record
+
+    meta = calls.meta["settings"]
+    x = None
+    for rnd in range(rounds):
+        small = report.under_represented
+        if not small:
+            break
+        regions = sorted({max(c.regions, key=c.regions.get) for c in report.clusters if c.cluster in small and c.regions})
+        if on_round:
+            on_round(rnd, regions)
+        base = {k: v for k, v in meta.items() if k in RecordSettings.__dataclass_fields__}
+        base.update(region_list=regions, episodes_per_region=episodes or meta["episodes_per_region"],
+                    seed=meta["seed"] + 1000 * (rnd + 1 + len(report.fill)))
+        s = RecordSettings(**base)
+        summary = record(root, s, append=True)
+        calls = load_calls(root)
+        x = _features(calls, features, model)
+        labels, _, _ = cluster_features(x, report.k, seed)
+        before = {c.cluster: c.size for c in report.clusters}
+        report = ClusterReport(report.dataset, features, len(x), report.k, report.silhouette, report.threshold,
+                               summarise(calls, labels, report.k, report.threshold),
+                               report.fill + [{"round": rnd, "regions": regions, "episodes": summary.recorded,
+                                               "sizes_before": before}])
+    if x is None:
+        x = _features(calls, features, model)
+    return report, calls, x, labels
+
+
+def plot(x: np.ndarray, labels: np.ndarray, report: ClusterReport, path: Path) -> Path:
+    """2-D PCA of the call features coloured by cluster; under-represented clusters as crosses."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from sklearn.decomposition import PCA
+    from sklearn.preprocessing import StandardScaler
+
+    xy = PCA(n_components=2, random_state=0).fit_transform(StandardScaler().fit_transform(x))
+    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
+    cmap = plt.get_cmap("tab10")
+    for c in report.clusters:
+        m = labels == c.cluster
+        ax.scatter(xy[m, 0], xy[m, 1], s=40 if c.under_represented else 18, marker="x" if c.under_represented else "o",
+                   color=cmap(c.cluster % 10), label=f"cluster {c.cluster} (n={c.size}){' — under-represented' if c.under_represented else ''}")
+    ax.set_title(f"{Path(report.dataset).name}: {report.calls} policy calls, k={report.k} ({report.features} features)")
+    ax.set_xlabel("PC 1")
+    ax.set_ylabel("PC 2")
+    ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def write_report(report: ClusterReport, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(report.as_dict(), indent=2))
+    tmp.replace(path)
+    return path

@@ -1,0 +1,247 @@
+"""`rmuscle record`: episodes on the workstation into a LeRobotDataset (v3), with LeRobot's API.
+
+Per frame: every camera image, `observation.state`, `action`, the task text, and rMuscle's
+columns — `rmuscle.call` (policy-call index within the episode, -1 between calls),
+`rmuscle.region`, `rmuscle.episode_seed`, `rmuscle.success` (the episode's outcome).
+`meta/rmuscle.json` records how the dataset was made, so `--resume` and `cluster --fill`
+continue with the same settings.
+
+Crash safety: each episode is written by reopening the dataset, saving the episode and
+finalising (LeRobot writes parquet footers only on finalize), so a run killed mid-episode
+loses at most that episode, and `--resume` continues after the last finished one.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+import warnings
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from builders.rollout import Actor, Episode, ExpertActor, PolicyActor, run_episode
+from builders.workstation import REGIONS, StationConfig, task
+from runtime import __version__
+from runtime.errors import BadInputError
+from runtime.policy import EMBEDDED_CAMERAS
+
+META_FILE = "meta/rmuscle.json"
+RMUSCLE_COLUMNS = ("rmuscle.call", "rmuscle.region", "rmuscle.episode_seed", "rmuscle.success")
+
+
+@dataclass
+class RecordSettings:
+    task: str
+    policy: str = "expert"
+    episodes_per_region: int = 2
+    regions: int = 4
+    seed: int = 0
+    arms: int = 2
+    image_size: int = 56
+    cameras: tuple[str, ...] = EMBEDDED_CAMERAS
+    n_action_steps: int = 10
+    fps: int = 10
+    max_steps: int = 220
+    region_list: list[int] | None = None  # explicit regions (cluster --fill); else range(regions)
+    tool_version: str = __version__
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        task(self.task)
+        if self.episodes_per_region < 1:
+            raise BadInputError(f"--episodes-per-region must be at least 1, got {self.episodes_per_region}")
+        if not 1 <= self.regions <= len(REGIONS):
+            raise BadInputError(f"--regions must be in 1..{len(REGIONS)}, got {self.regions}")
+        self.cameras = tuple(self.cameras)
+
+    def station(self) -> StationConfig:
+        return StationConfig(task=self.task, arms=self.arms, image_size=self.image_size, cameras=self.cameras,
+                             max_steps=self.max_steps)
+
+    def plan(self) -> list[tuple[int, int]]:
+        """(region, episode seed) for every episode, in recording order (region-interleaved)."""
+        regions = self.region_list if self.region_list is not None else list(range(self.regions))
+        return [(r, self.seed * 100_003 + i * len(REGIONS) + r)
+                for i in range(self.episodes_per_region) for r in regions]
+
+    def same_recipe(self, other: dict) -> list[str]:
+        keys = ("task", "policy", "arms", "image_size", "cameras", "n_action_steps", "fps")
+        mine = asdict(self)
+        return [k for k in keys if (list(mine[k]) if isinstance(mine[k], tuple) else mine[k]) != other.get(k)]
+
+
+def features(s: RecordSettings) -> dict:
+    dim = s.station().state_dim
+    f = {f"observation.images.{c}": {"dtype": "image", "shape": (s.image_size, s.image_size, 3),
+                                     "names": ["height", "width", "channels"]} for c in s.cameras}
+    f["observation.state"] = {"dtype": "float32", "shape": (dim,), "names": None}
+    f["action"] = {"dtype": "float32", "shape": (dim,), "names": None}
+    f["rmuscle.call"] = {"dtype": "int64", "shape": (1,), "names": None}
+    f["rmuscle.region"] = {"dtype": "int64", "shape": (1,), "names": None}
+    f["rmuscle.episode_seed"] = {"dtype": "int64", "shape": (1,), "names": None}
+    f["rmuscle.success"] = {"dtype": "bool", "shape": (1,), "names": None}
+    return f
+
+
+def _quiet():
+    import datasets
+
+    datasets.disable_progress_bars()
+    warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
+
+
+def read_meta(root: Path) -> dict:
+    f = root / META_FILE
+    if not f.is_file():
+        raise BadInputError(f"{root} has no {META_FILE}: it was not recorded by rmuscle record "
+                            "(record episodes with `rmuscle record --task NAME --out DIR`)")
+    return json.loads(f.read_text())
+
+
+def drop_unfinished_files(root: Path) -> list[Path]:
+    """Remove parquet files a killed run left without a footer (they would break every reader)."""
+    import pyarrow.parquet as pq
+
+    dropped = []
+    for f in sorted((root / "data").glob("*/*.parquet")) + sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        try:
+            pq.read_metadata(f)
+        except Exception:  # noqa: BLE001 - any unreadable file is unfinished
+            f.unlink()
+            dropped.append(f)
+    shutil.rmtree(root / "images", ignore_errors=True)  # per-frame PNGs of an unsaved episode
+    return dropped
+
+
+def finished_episodes(root: Path) -> int:
+    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
+
+    if not (root / "meta" / "info.json").is_file():
+        return 0
+    return LeRobotDatasetMetadata("local/rmuscle", root=root).total_episodes
+
+
+def _write_episode(root: Path, s: RecordSettings, ep: Episode, create: bool) -> None:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    if create:
+        ds = LeRobotDataset.create("local/rmuscle", fps=s.fps, features=features(s), root=root, use_videos=False)
+        # Written with the (still empty) dataset, so even a run killed in its first episode resumes.
+        (root / META_FILE).write_text(json.dumps({"tool": "rmuscle", "version": __version__,
+                                                  "settings": _jsonable(asdict(s))}, indent=2))
+    else:
+        ds = LeRobotDataset("local/rmuscle", root=root)
+    try:
+        for fr in ep.frames:
+            frame = {f"observation.images.{c}": fr.images[c] for c in s.cameras}
+            frame.update({"observation.state": fr.state, "action": fr.action, "task": ep.instruction,
+                          "rmuscle.call": np.array([fr.call], np.int64), "rmuscle.region": np.array([ep.region], np.int64),
+                          "rmuscle.episode_seed": np.array([ep.seed], np.int64),
+                          "rmuscle.success": np.array([ep.success])})
+            ds.add_frame(frame)
+        _quiet()  # LeRobot's loaders turn datasets' progress bars back on
+        ds.save_episode()
+    finally:
+        ds.finalize()
+
+
+def make_actor(policy: str, s: RecordSettings) -> Actor:
+    if policy == "expert":
+        return ExpertActor()
+    if policy.startswith(("ws://", "wss://")):
+        from runtime.client import WebsocketPolicy
+
+        return PolicyActor(WebsocketPolicy(policy), name="remote")
+    from runtime.policy import DensePolicy, load_bundle
+
+    bundle = load_bundle(policy)
+    return PolicyActor(DensePolicy(bundle, seed=s.seed), name="embedded" if policy == "embedded" else "checkpoint")
+
+
+def settings_for_policy(policy: str, **kw) -> RecordSettings:
+    """Cameras and image size follow the policy's model (the expert records for the embedded one)."""
+    if policy not in ("expert", "embedded") and not policy.startswith(("ws://", "wss://")):
+        from runtime.policy import load_bundle
+
+        b = load_bundle(policy)
+        kw.setdefault("cameras", b.spec.cameras)
+        kw.setdefault("image_size", b.cfg.vision.image_size)
+        kw.setdefault("n_action_steps", b.cfg.chunk_size)
+    return RecordSettings(policy=policy, **kw)
+
+
+@dataclass
+class RecordSummary:
+    out: str
+    task: str
+    policy: str
+    episodes: int  # in the dataset after this run
+    recorded: int  # by this run
+    skipped: int  # already there (resume)
+    successes: int  # of this run's episodes
+    frames: int
+    calls: int
+    per_region: dict[int, int]
+
+    def as_dict(self) -> dict:
+        d = asdict(self)
+        d["success_rate"] = self.successes / self.recorded if self.recorded else None
+        return d
+
+
+def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool = False, append: bool = False,
+           on_episode_start: Callable[[int, int, int], None] | None = None,
+           on_step: Callable[[int], None] | None = None) -> RecordSummary:
+    """Record `s.plan()` into `out`. `append` adds the plan after what is there (cluster --fill)."""
+    out = Path(out)
+    _quiet()
+    if out.is_dir() and not any(out.iterdir()):
+        out.rmdir()  # an empty directory holds nothing to protect
+    existing = out.exists()
+    if existing and not (resume or overwrite or append):
+        raise BadInputError(f"{out} already exists; pass --resume to continue it or --overwrite to replace it")
+    if existing and overwrite:
+        shutil.rmtree(out) if out.is_dir() else out.unlink()
+        existing = False
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".{out.name}.write-test"
+        probe.touch()
+        probe.unlink()
+    except OSError as exc:
+        raise BadInputError(f"cannot write to {out} ({exc.strerror}); choose a writable --out") from exc
+
+    done = 0
+    if existing:
+        if not (out / "meta" / "info.json").is_file():
+            raise BadInputError(f"{out} exists but is not a LeRobotDataset; choose another --out or pass --overwrite")
+        meta = read_meta(out)
+        diff = s.same_recipe(meta["settings"])
+        if diff:
+            raise BadInputError(f"{out} was recorded with other settings ({', '.join(diff)} differ); "
+                                "use the same options, or --overwrite")
+        drop_unfinished_files(out)
+        done = finished_episodes(out)
+    plan = s.plan()
+    skip = 0 if append else min(done, len(plan))
+    actor = make_actor(s.policy, s)
+    summary = RecordSummary(str(out), s.task, s.policy, done, 0, skip, 0, 0, 0, {})
+    for i, (region, seed) in enumerate(plan[skip:], start=skip):
+        if on_episode_start:
+            on_episode_start(i, len(plan), region)
+        ep = run_episode(s.station(), actor, seed, region, s.n_action_steps, on_step=on_step)
+        _write_episode(out, s, ep, create=not (out / "meta" / "info.json").is_file())
+        summary.episodes += 1
+        summary.recorded += 1
+        summary.successes += ep.success
+        summary.frames += ep.steps
+        summary.calls += ep.calls
+        summary.per_region[region] = summary.per_region.get(region, 0) + 1
+    return summary
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}

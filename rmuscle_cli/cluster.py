@@ -1,0 +1,62 @@
+"""`rmuscle cluster`: cluster recorded policy calls, report under-represented clusters, fill them.
+
+    rmuscle cluster data/bottle --out report.json --plot clusters.png
+    rmuscle cluster data/bottle --k 4 --fill --json
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rmuscle_cli.output import console, emit_json
+
+app = typer.Typer()
+
+
+@app.command()
+def cluster(
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset written by `rmuscle record`.")],
+    model: Annotated[str, typer.Option(help="Model whose ViT features to cluster ('embedded' or a checkpoint).")] = "embedded",
+    features: Annotated[str, typer.Option(help="'model' (ViT features at the retrieval layer) or 'image' (8x8 pooled RGB).")] = "model",
+    k: Annotated[Optional[int], typer.Option(help="Number of clusters (default: best silhouette in 2..8).")] = None,
+    min_size: Annotated[Optional[int], typer.Option(help="Clusters smaller than this are under-represented (default: half the mean size).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="Write the JSON report here.")] = None,
+    plot: Annotated[Optional[Path], typer.Option(help="Write a PNG of the 2-D projection here.")] = None,
+    fill: Annotated[bool, typer.Option("--fill", help="Record more episodes aimed at under-represented clusters.")] = False,
+    fill_episodes: Annotated[Optional[int], typer.Option(help="Episodes per targeted region and round (default: as recorded).")] = None,
+    seed: Annotated[int, typer.Option(help="Seed for PCA/k-means.")] = 0,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+) -> None:
+    """Cluster policy calls by visual features; report sizes per region and task."""
+    from builders import cluster as lib
+
+    out_console = console(json_out)
+    with out_console.status("clustering policy calls"):
+        report, calls, x, labels = lib.analyse(dataset, k, features, model, seed, min_size)
+    if fill and report.under_represented:
+        with out_console.status("recording episodes for under-represented clusters") as status:
+            report, calls, x, labels = lib.fill(dataset, report, calls, labels, fill_episodes, features, model, seed,
+                                                on_round=lambda r, regions: status.update(
+                                                    f"fill round {r + 1}: recording in regions {regions}"))
+    if out:
+        lib.write_report(report, out)
+    if plot:
+        lib.plot(x, labels, report, plot)
+    d = report.as_dict()
+    if json_out:
+        emit_json(d)
+        return
+    from rich.table import Table
+
+    t = Table(title=f"{d['calls']} policy calls in {d['k']} clusters (threshold {d['threshold']})")
+    for col in ("cluster", "size", "regions", "tasks", ""):
+        t.add_column(col)
+    for c in report.clusters:
+        t.add_row(str(c.cluster), str(c.size), ", ".join(f"{r}:{n}" for r, n in c.regions.items()),
+                  ", ".join(f"{k}:{n}" for k, n in c.tasks.items()), "[red]under-represented[/]" if c.under_represented else "")
+    out_console.print(t)
+    for f in report.fill:
+        out_console.print(f"fill round {f['round'] + 1}: {f['episodes']} episodes in regions {f['regions']}")

@@ -1,0 +1,73 @@
+"""`rmuscle record`: run episodes on the synthetic workstation into a LeRobotDataset.
+
+    rmuscle record --list-tasks
+    rmuscle record --task bottle_to_pad --out data/bottle --episodes-per-region 4
+    rmuscle record --task handover --out data/ho --policy embedded --resume --json
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rmuscle_cli.output import console, emit_json
+from runtime.errors import BadInputError
+
+app = typer.Typer()
+
+
+@app.command()
+def record(
+    task: Annotated[Optional[str], typer.Option(help="Task family (see --list-tasks).")] = None,
+    out: Annotated[Optional[Path], typer.Option(help="Output LeRobotDataset directory.")] = None,
+    episodes_per_region: Annotated[int, typer.Option(help="Episodes per workspace region.")] = 2,
+    regions: Annotated[int, typer.Option(help="Workspace regions (quadrants) to use, 1-4.")] = 4,
+    policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
+    seed: Annotated[int, typer.Option(help="Base seed; episode seeds derive from it.")] = 0,
+    arms: Annotated[int, typer.Option(help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
+    resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted recording.")] = False,
+    overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
+    list_tasks: Annotated[bool, typer.Option("--list-tasks", help="List the task families and exit.")] = False,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+) -> None:
+    """Record scripted-expert or policy episodes over regions x episodes-per-region."""
+    from builders.workstation import TASKS
+
+    out_console = console(json_out)
+    if list_tasks:
+        rows = [{"name": t.name, "instruction": t.instruction, "arms": t.arms_needed, "description": t.description}
+                for t in TASKS.values()]
+        if json_out:
+            emit_json({"tasks": rows})
+        else:
+            for r in rows:
+                out_console.print(f"[bold]{r['name']}[/]  “{r['instruction']}”  ({r['arms']} arm) — {r['description']}")
+        return
+    if task is None or out is None:
+        raise BadInputError("--task and --out are required (or pass --list-tasks)")
+    if resume and overwrite:
+        raise BadInputError("--resume and --overwrite exclude each other; pick one")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from builders.record import record as run_record, settings_for_policy
+
+    settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
+                                   seed=seed, arms=arms)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=out_console,
+                  transient=True) as progress:
+        bar = progress.add_task("episode", total=settings.max_steps)
+
+        def start(i: int, n: int, region: int) -> None:
+            progress.reset(bar, total=settings.max_steps, description=f"episode {i + 1}/{n} (region {region})")
+
+        summary = run_record(out, settings, resume=resume, overwrite=overwrite, on_episode_start=start,
+                             on_step=lambda t: progress.advance(bar))
+    d = summary.as_dict()
+    if json_out:
+        emit_json(d)
+        return
+    rate = "n/a" if d["success_rate"] is None else f"{100 * d['success_rate']:.0f} %"
+    out_console.print(f"recorded [bold]{d['recorded']}[/] episodes ({d['skipped']} already there) of "
+                      f"{task} with {policy} → {d['out']}: success {rate}, {d['frames']} frames, {d['calls']} policy calls")

@@ -1,0 +1,80 @@
+"""The synthetic workstation: determinism, expert success, and images that show the scene move."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from builders.rollout import ExpertActor, run_episode
+from builders.workstation import TASKS, StationConfig, Workstation, inverse_kinematics, forward_kinematics, arm_bases
+from runtime.errors import BadInputError
+
+ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "test_frames"
+
+
+def test_same_seed_gives_identical_episodes_and_images():
+    cfg = StationConfig(task="bottle_to_pad", image_size=32)
+    a = run_episode(cfg, ExpertActor(), seed=5, region=2, n_action_steps=10)
+    b = run_episode(cfg, ExpertActor(), seed=5, region=2, n_action_steps=10)
+    c = run_episode(cfg, ExpertActor(), seed=6, region=2, n_action_steps=10)
+    assert a.steps == b.steps and len(a.frames) == len(b.frames)
+    for fa, fb in zip(a.frames, b.frames):
+        assert np.array_equal(fa.state, fb.state) and np.array_equal(fa.action, fb.action)
+        assert all(np.array_equal(fa.images[k], fb.images[k]) for k in fa.images)
+    assert not np.array_equal(a.frames[0].images["cam_high"], c.frames[0].images["cam_high"])
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_expert_succeeds_on_every_task_family(name):
+    cfg = StationConfig(task=name, image_size=16, cameras=("cam_high",))
+    results = [run_episode(cfg, ExpertActor(), seed=s, region=s % 4, n_action_steps=10, keep_frames=False).success
+               for s in range(24)]
+    assert sum(results) / len(results) >= 0.95, results
+
+
+def test_single_arm_station_has_7d_state():
+    cfg = StationConfig(task="stack_blocks", arms=1, image_size=32)
+    ep = run_episode(cfg, ExpertActor(), seed=1, region=0, n_action_steps=10)
+    assert ep.success and ep.frames[0].state.shape == (7,)
+    with pytest.raises(BadInputError, match=r"task 'handover' needs 2 arms"):
+        StationConfig(task="handover", arms=1)
+
+
+def test_images_show_arms_and_objects_moving():
+    """Saves frames as PNGs under artifacts/test_frames/ for a person to look at."""
+    from PIL import Image
+
+    cfg = StationConfig(task="handover", image_size=224)
+    ep = run_episode(cfg, ExpertActor(), seed=3, region=1, n_action_steps=10)
+    assert ep.success
+    picks = [0, len(ep.frames) // 3, 2 * len(ep.frames) // 3, len(ep.frames) - 1]
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    rows = [np.concatenate([ep.frames[i].images[c] for c in cfg.cameras], axis=1) for i in picks]
+    Image.fromarray(np.concatenate(rows, axis=0)).save(ARTIFACTS / "handover.png")
+    for cam in cfg.cameras:
+        first, last = ep.frames[picks[0]].images[cam], ep.frames[picks[-1]].images[cam]
+        assert first.shape == (224, 224, 3) and first.dtype == np.uint8
+        assert np.mean(np.any(first != last, axis=-1)) > 0.005, cam  # the scene changed in every view
+        assert len(np.unique(first.reshape(-1, 3), axis=0)) > 50  # not a flat image
+
+
+def test_inverse_kinematics_reaches_every_region():
+    bases = arm_bases(2)
+    for arm in range(2):
+        for target in ((0.22, 0.78), (0.78, 0.78), (0.22, 0.26), (0.78, 0.26)):
+            q0, q1 = inverse_kinematics(bases[arm], np.array(target), 1.0)
+            _, ee = forward_kinematics(bases[arm], np.array([q0, q1]))
+            assert np.allclose(ee, target, atol=1e-4)
+
+
+def test_bad_station_input():
+    with pytest.raises(BadInputError, match=r"unknown task 'pour'"):
+        StationConfig(task="pour")
+    st = Workstation(StationConfig(image_size=16))
+    with pytest.raises(BadInputError, match=r"region must be in 0..3"):
+        st.reset(0, 7)
+    st.reset(0, 0)
+    with pytest.raises(BadInputError, match=r"action must be 14 finite joint targets"):
+        st.step(np.full(14, np.nan))
