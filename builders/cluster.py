@@ -22,12 +22,14 @@ from runtime.errors import BadInputError
 
 
 def image_embedding(calls: Calls) -> np.ndarray:
-    """Cheap embedding: per camera, 8x8 average-pooled RGB in [0, 1], concatenated → [N, cams·192]."""
+    """Cheap embedding: per camera, standardised RGB average-pooled to 8x8, concatenated → [N, cams·192]."""
     rows = []
     for c in calls.calls:
         parts = []
         for cam in calls.cameras:
             img = c.images[cam].astype(np.float32) / 255.0
+            # per-image, per-channel standardisation: lighting changes drop out, objects stay
+            img = (img - img.mean(axis=(0, 1))) / (img.std(axis=(0, 1)) + 1e-3)
             s = img.shape[0] // 8
             parts.append(img[: s * 8, : s * 8].reshape(8, s, 8, s, 3).mean(axis=(1, 3)).ravel())
         rows.append(np.concatenate(parts))

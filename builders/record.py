@@ -101,27 +101,54 @@ def read_meta(root: Path) -> dict:
     return json.loads(f.read_text())
 
 
-def drop_unfinished_files(root: Path) -> list[Path]:
-    """Remove parquet files a killed run left without a footer (they would break every reader)."""
-    import pyarrow.parquet as pq
+JOURNAL = "meta/rmuscle_journal"
+_SNAPSHOT = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
 
-    dropped = []
-    for f in sorted((root / "data").glob("*/*.parquet")) + sorted((root / "meta" / "episodes").glob("*/*.parquet")):
-        try:
-            pq.read_metadata(f)
-        except Exception:  # noqa: BLE001 - any unreadable file is unfinished
-            f.unlink()
-            dropped.append(f)
-    shutil.rmtree(root / "images", ignore_errors=True)  # per-frame PNGs of an unsaved episode
-    return dropped
+
+def _parquet_files(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for d in ("data", "meta/episodes") for p in (root / d).glob("*/*.parquet"))
+
+
+def _journal_begin(root: Path) -> None:
+    """Snapshot LeRobot's small metadata files and the list of parquet files before an episode
+    is written: LeRobot updates info.json before it finalises the parquet files, so a kill in
+    between leaves metadata that promises an episode the files do not hold."""
+    j = root / JOURNAL
+    shutil.rmtree(j, ignore_errors=True)
+    j.mkdir(parents=True)
+    for rel in _SNAPSHOT:
+        if (root / rel).is_file():
+            shutil.copy2(root / rel, j / Path(rel).name)
+    (j / "files.json").write_text(json.dumps(_parquet_files(root)))
+
+
+def _journal_commit(root: Path) -> None:
+    shutil.rmtree(root / JOURNAL)
+
+
+def recover_interrupted(root: Path) -> bool:
+    """Undo an episode write that did not finish (see `_journal_begin`); True if there was one."""
+    j = root / JOURNAL
+    if not j.is_dir():
+        return False
+    keep = set(json.loads((j / "files.json").read_text()))
+    for rel in _parquet_files(root):
+        if rel not in keep:
+            (root / rel).unlink()
+    for rel in _SNAPSHOT:
+        if (j / Path(rel).name).is_file():
+            shutil.copy2(j / Path(rel).name, root / rel)
+    shutil.rmtree(root / "images", ignore_errors=True)  # per-frame PNGs of the unsaved episode
+    shutil.rmtree(j)
+    return True
 
 
 def finished_episodes(root: Path) -> int:
-    from lerobot.datasets.lerobot_dataset import LeRobotDatasetMetadata
-
-    if not (root / "meta" / "info.json").is_file():
+    """Episodes LeRobot has saved (from meta/info.json; 0 when there is no readable one)."""
+    try:
+        return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
+    except (FileNotFoundError, json.JSONDecodeError, KeyError):
         return 0
-    return LeRobotDatasetMetadata("local/rmuscle", root=root).total_episodes
 
 
 def _write_episode(root: Path, s: RecordSettings, ep: Episode, create: bool) -> None:
@@ -134,6 +161,7 @@ def _write_episode(root: Path, s: RecordSettings, ep: Episode, create: bool) -> 
                                                   "settings": _jsonable(asdict(s))}, indent=2))
     else:
         ds = LeRobotDataset("local/rmuscle", root=root)
+    _journal_begin(root)
     try:
         for fr in ep.frames:
             frame = {f"observation.images.{c}": fr.images[c] for c in s.cameras}
@@ -146,6 +174,7 @@ def _write_episode(root: Path, s: RecordSettings, ep: Episode, create: bool) -> 
         ds.save_episode()
     finally:
         ds.finalize()
+    _journal_commit(root)
 
 
 def make_actor(policy: str, s: RecordSettings) -> Actor:
@@ -223,7 +252,7 @@ def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool =
         if diff:
             raise BadInputError(f"{out} was recorded with other settings ({', '.join(diff)} differ); "
                                 "use the same options, or --overwrite")
-        drop_unfinished_files(out)
+        recover_interrupted(out)
         done = finished_episodes(out)
     plan = s.plan()
     skip = 0 if append else min(done, len(plan))

@@ -11,7 +11,7 @@ import importlib
 import json
 import sys
 
-BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache"}
+BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env"}
 
 
 def main(argv: list[str] | None = None) -> int:
