@@ -57,9 +57,9 @@ def root(
 
 
 def _register() -> None:
-    from rmuscle_cli import cluster, demo, record
+    from rmuscle_cli import build_pack, cluster, demo, inspect, record, validate
 
-    for module in (record, cluster, demo):
+    for module in (record, cluster, build_pack, inspect, validate, demo):
         app.add_typer(module.app)
 
 

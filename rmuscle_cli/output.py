@@ -31,3 +31,15 @@ def _default(o: Any):
     except ImportError:  # pragma: no cover
         pass
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def storage_options(url: str) -> dict | None:
+    """fsspec options from the environment for object-store URLs (e.g. a local S3 endpoint).
+
+    RMUSCLE_S3_ENDPOINT points s3:// URLs at another server (moto, MinIO); credentials come from
+    the usual AWS variables, as s3fs reads them."""
+    import os
+
+    if str(url).startswith("s3://") and os.environ.get("RMUSCLE_S3_ENDPOINT"):
+        return {"client_kwargs": {"endpoint_url": os.environ["RMUSCLE_S3_ENDPOINT"]}}
+    return None

@@ -17,7 +17,6 @@ hold the original as `.inner` and pass through to it when no call state is set.
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
@@ -26,53 +25,14 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from runtime.config import Pi05Config
+from runtime.ratios import PRESETS, Ratios, entry_nbytes, groups_for, live_vlm_layers, top_count  # noqa: F401
 from runtime.errors import CacheEntryError
 from runtime.model import FlowState, GemmaFFN, Pi05, capture_ffn
 
 EPS = 1e-6
 
 
-# ----------------------------------------------------------------------------- ratios
-@dataclass(frozen=True)
-class Ratios:
-    rho_p: float  # fraction of visual rows recomputed per VLM layer
-    rho_n: float  # fraction of expert FFN neurons evaluated at non-anchor steps
-
-    def __post_init__(self) -> None:
-        for name in ("rho_p", "rho_n"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or not 0.0 < v <= 1.0 or math.isnan(v):
-                raise CacheEntryError(f"{name} must be in (0, 1], got {v!r}")
-
-
-PRESETS = {"fast": Ratios(0.2, 0.25), "default": Ratios(0.4, 0.5), "slow": Ratios(0.6, 0.75)}
-
-
-def top_count(rho: float, n: int) -> int:
-    """⌈ρ·n⌉, guarding against float noise such as 0.6·5 = 3.0000000000000004."""
-    return min(n, max(1, math.ceil(round(rho * n, 9))))
-
-
-def groups_for(num_steps: int, num_groups: int = 2) -> list[list[int]]:
-    """Consecutive step groups; each group's first step is its dense anchor ({0–4}, {5–9})."""
-    bounds = [round(g * num_steps / num_groups) for g in range(num_groups + 1)]
-    return [list(range(bounds[g], bounds[g + 1])) for g in range(num_groups) if bounds[g] < bounds[g + 1]]
-
-
 # ----------------------------------------------------------------------------- entries
-def live_vlm_layers(cfg: Pi05Config) -> int:
-    """VLM layers whose FFN runs in a prefill: all but the last (whose output nothing reads)."""
-    return cfg.vlm.depth - 1
-
-
-def entry_nbytes(cfg: Pi05Config, bytes_per_value: int = 2, rho_n: float = 0.5, num_groups: int = 2) -> int:
-    """M_entry: x̄ and ȳ of the visual rows per live VLM layer, plus int32 masks per expert layer/group."""
-    states = 2 * live_vlm_layers(cfg) * cfg.num_visual_tokens * cfg.vlm.width * bytes_per_value
-    masks = cfg.expert.depth * num_groups * top_count(rho_n, cfg.expert.mlp_dim) * 4
-    return states + masks
-
-
-
 @dataclass
 class CompactInputs:
     """What a pack stores per policy call: enough to rebuild the full entry by a dense prefill."""
@@ -355,8 +315,10 @@ class CachedPi05:
 
     @torch.no_grad()
     def run(self, inputs, entry: ReferenceEntry | None, ratios: Ratios, noise: Tensor,
-            use_context: bool = True, use_action: bool = True) -> tuple[Tensor, CallStats]:
-        """One policy call. inputs: (images, img_masks, tokens, masks) with batch 1."""
+            use_context: bool = True, use_action: bool = True, features: list[Tensor] | None = None,
+            ) -> tuple[Tensor, CallStats]:
+        """One policy call. inputs: (images, img_masks, tokens, masks) with batch 1; `features`
+        (per camera [1, N, Dv] SigLIP features at the retrieval layer) may stand in for images."""
         cfg = self.model.cfg
         images, img_masks, tokens, masks = inputs
         if tokens.shape[0] != 1:
@@ -377,7 +339,7 @@ class CachedPi05:
                 gather_ms = self.prepare(entry, ratios.rho_n)
                 self._set_action_state(entry, ratios.rho_n)
             t1 = time.perf_counter()
-            prefix = self.model.prefill(images, img_masks, tokens, masks)
+            prefix = self.model.prefill(images, img_masks, tokens, masks, features=features)
             t2 = time.perf_counter()
             actions = self.model.denoise(prefix, noise)
             t3 = time.perf_counter()

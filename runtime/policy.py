@@ -37,6 +37,14 @@ class Bundle:
     def cfg(self):
         return self.model.cfg
 
+    def fingerprint(self) -> str:
+        """Model identity for packs: architecture hash + weights content hash."""
+        if "fingerprint" not in self.meta:
+            from runtime.checkpoint import weights_hash
+
+            self.meta["fingerprint"] = f"{self.cfg.fingerprint()}-{weights_hash(self.model)}"
+        return self.meta["fingerprint"]
+
 
 @dataclass
 class ModelInputs:

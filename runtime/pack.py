@@ -1,0 +1,253 @@
+"""Task packs (zarr v3): the format's constants, the reader, and integrity checks.
+
+The layout is documented in docs/pack_format.md. A pack is valid only when its root group
+carries `format == "rmuscle-pack"`, a known `format_version` and a manifest with a content
+checksum and chunk count for every array; the writer puts those attributes in last, so a
+partial write never reads as a pack. The reader checks format, version and schema on open;
+`verify()` recomputes every checksum (a missing zarr chunk silently reads as fill values, so
+only the manifest can catch it).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from runtime.errors import BadInputError, CheckFailedError
+
+FORMAT = "rmuscle-pack"
+FORMAT_VERSION = 1
+SUPPORTED_VERSIONS = (1,)
+
+# array → (dtype, shape as attribute names / literals); N = entries
+SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
+    "entries/features": ("float16", ("N", "cameras", "tokens_per_image", "vision_width")),
+    "entries/img_masks": ("bool", ("N", "cameras")),
+    "entries/tokens": ("int32", ("N", "prompt_len")),
+    "entries/token_mask": ("bool", ("N", "prompt_len")),
+    "entries/state": ("float32", ("N", "state_dim")),
+    "entries/history": ("float32", ("N", "history_len", "state_dim")),
+    "entries/episode": ("int32", ("N",)),
+    "entries/step": ("int32", ("N",)),
+    "entries/frame": ("int32", ("N",)),
+    "entries/region": ("int32", ("N",)),
+    "entries/cluster": ("int32", ("N",)),
+    "entries/initial": ("bool", ("N",)),
+    "entries/noise_seed": ("int64", ("N",)),
+    "masks/indices": ("int32", ("N", "expert_layers", "groups", "mask_k")),
+}
+
+
+class PackError(BadInputError):
+    """The pack cannot be read as an rMuscle pack (exit 2)."""
+
+
+class PackCorrupt(CheckFailedError):
+    """The pack reads, but an integrity check failed (exit 1)."""
+
+
+class FingerprintMismatch(CheckFailedError):
+    """The pack was built for another model."""
+
+
+def content_hash(a: np.ndarray) -> str:
+    h = hashlib.sha256()
+    h.update(str(a.dtype).encode())
+    h.update(str(a.shape).encode())
+    h.update(np.ascontiguousarray(a).tobytes())
+    return h.hexdigest()
+
+
+def open_store(url: str, mode: str = "r", storage_options: dict | None = None):
+    """A zarr store for a local path or an fsspec URL (s3://…, memory://…)."""
+    from zarr.storage import FsspecStore, LocalStore
+
+    url = str(url)
+    if "://" in url and not url.startswith("file://"):
+        return FsspecStore.from_url(url, storage_options=storage_options, read_only=(mode == "r"))
+    return LocalStore(url.removeprefix("file://"), read_only=(mode == "r"))
+
+
+@dataclass
+class Pack:
+    url: str
+    group: Any  # zarr.Group
+    attrs: dict
+
+    # -- attributes --------------------------------------------------------------------------
+    @property
+    def num_entries(self) -> int:
+        return int(self.attrs["num_entries"])
+
+    @property
+    def task(self) -> str:
+        return self.attrs["task"]
+
+    @property
+    def instructions(self) -> list[str]:
+        return list(self.attrs["instructions"])
+
+    @property
+    def model_fingerprint(self) -> str:
+        return self.attrs["model_fingerprint"]
+
+    @property
+    def ratios(self) -> tuple[float, float]:
+        return float(self.attrs["rho_p"]), float(self.attrs["rho_n"])
+
+    @property
+    def history_len(self) -> int:
+        return int(self.attrs["sizes"]["history_len"])
+
+    def array(self, name: str) -> np.ndarray:
+        return self.group[name][...]
+
+    def entry(self, i: int) -> dict[str, np.ndarray]:
+        """Everything stored for entry i (one chunk read per array)."""
+        if not 0 <= i < self.num_entries:
+            raise PackError(f"entry {i} outside 0..{self.num_entries - 1} in {self.url}")
+        return {name.split("/", 1)[1] if name.startswith("entries/") else name: self.group[name][i] for name in SCHEMA}
+
+    def compact_inputs(self, i: int):
+        """Entry i's compact inputs as tensors (what reconstruction needs)."""
+        import torch
+
+        from runtime.caches import CompactInputs
+
+        e = self.entry(i)
+        return CompactInputs(torch.from_numpy(e["features"].astype(np.float32)), torch.from_numpy(e["img_masks"]),
+                             torch.from_numpy(e["tokens"].astype(np.int64)), torch.from_numpy(e["token_mask"]))
+
+    def masks(self, i: int) -> list:
+        """Entry i's ranked masks: [expert layer][group] int64 tensors."""
+        import torch
+
+        idx = self.group["masks/indices"][i]  # [layers, groups, K]
+        return [[torch.from_numpy(g.astype(np.int64)) for g in layer] for layer in idx]
+
+    def reconstruct(self, model, i: int):
+        """Entry i expanded into a full `ReferenceEntry` by a dense prefill on its compact inputs."""
+        from runtime.caches import reconstruct_entry
+
+        return reconstruct_entry(model, self.compact_inputs(i), self.masks(i), float(self.attrs["rho_n"]), entry_id=i)
+
+    def nbytes_stored(self) -> int:
+        return int(self.attrs.get("stored_bytes", 0))
+
+    # -- integrity -----------------------------------------------------------------------------
+    def verify(self) -> list[str]:
+        """Recompute every array's checksum and chunk count against the manifest → problems."""
+        problems = []
+        manifest = self.attrs["manifest"]
+        for name in SCHEMA:
+            entry = manifest.get(name)
+            if entry is None:
+                problems.append(f"{name}: not in the manifest")
+                continue
+            try:
+                arr = self.group[name]
+                data = arr[...]
+            except KeyError:
+                problems.append(f"{name}: array is missing")
+                continue
+            except Exception as exc:  # noqa: BLE001 - zarr raises codec-specific errors for damaged chunks
+                problems.append(f"{name}: a chunk is damaged ({type(exc).__name__}: {str(exc).splitlines()[0]})")
+                continue
+            stored = _stored_chunks(arr)
+            if stored is not None and stored < entry["chunks"]:
+                problems.append(f"{name}: {entry['chunks'] - stored} of {entry['chunks']} chunks are missing")
+            elif content_hash(data) != entry["sha256"]:
+                problems.append(f"{name}: content checksum does not match the manifest")
+        return problems
+
+
+def _stored_chunks(arr) -> int | None:
+    """Chunks (or shards) actually present in the store; None when the store cannot list."""
+    try:
+        return int(arr.nchunks_initialized)
+    except Exception:  # noqa: BLE001
+        return None
+
+
+def _check_schema(url: str, group, attrs: dict) -> None:
+    sizes = attrs.get("sizes") or {}
+    missing = [n for n in SCHEMA if n not in _keys(group)]
+    if missing:
+        raise PackError(f"{url} is missing arrays {missing}; rebuild it with `rmuscle build-pack`")
+    n = int(attrs.get("num_entries", -1))
+    for name, (dtype, dims) in SCHEMA.items():
+        arr = group[name]
+        want = tuple(n if d == "N" else int(sizes[d]) for d in dims)
+        if str(arr.dtype) != dtype or tuple(arr.shape) != want:
+            raise PackError(f"{url}: {name} is {arr.dtype} {tuple(arr.shape)}, expected {dtype} {want}")
+
+
+def _keys(group) -> set[str]:
+    out = set()
+    for sub in ("entries", "masks"):
+        try:
+            out |= {f"{sub}/{k}" for k in group[sub].array_keys()}
+        except KeyError:
+            pass
+    return out
+
+
+def open_pack(url, storage_options: dict | None = None) -> Pack:
+    """Open and check format, version and schema; raise `PackError` naming the problem."""
+    import zarr
+
+    url = str(url)
+    try:
+        group = zarr.open_group(open_store(url, "r", storage_options), mode="r")
+    except (FileNotFoundError, KeyError, ValueError, TypeError) as exc:
+        raise PackError(f"{url} is not a zarr store ({type(exc).__name__}); pass a pack built by `rmuscle build-pack`") from exc
+    except Exception as exc:  # noqa: BLE001 - zarr's own error classes differ by version
+        if type(exc).__name__ in ("GroupNotFoundError", "NodeNotFoundError", "ContainsArrayError", "NodeTypeValidationError"):
+            raise PackError(f"{url} is not a zarr group; pass a pack built by `rmuscle build-pack`") from exc
+        raise
+    attrs = group.attrs.asdict()
+    if attrs.get("format") != FORMAT:
+        raise PackError(f"{url} is a zarr store but not an rMuscle pack (no format={FORMAT!r} attribute, "
+                        "or the build did not finish); rebuild it with `rmuscle build-pack`")
+    version = attrs.get("format_version")
+    if version not in SUPPORTED_VERSIONS:
+        raise PackError(f"{url} has pack format_version {version!r}; this rMuscle reads {list(SUPPORTED_VERSIONS)} "
+                        "— upgrade rMuscle or rebuild the pack")
+    if int(attrs.get("num_entries", 0)) <= 0:
+        raise PackError(f"{url} holds no entries; build it from episodes with at least one policy call")
+    _check_schema(url, group, attrs)
+    return Pack(url, group, attrs)
+
+
+def check_fingerprint(pack: Pack, fingerprint: str) -> None:
+    if pack.model_fingerprint != fingerprint:
+        raise FingerprintMismatch(f"{pack.url} was built for model {pack.model_fingerprint}, the model given is "
+                                  f"{fingerprint}; rebuild the pack with this model (`rmuscle build-pack --model`)")
+
+
+def pack_summary(pack: Pack, window: int = 20) -> dict:
+    """What `rmuscle inspect` shows: identity, contents, ratios, and memory estimates."""
+    from runtime.ratios import entry_nbytes
+    from runtime.config import Pi05Config
+
+    a = pack.attrs
+    regions = np.bincount(pack.array("entries/region"), minlength=max(a["regions"]) + 1 if a["regions"] else 0)
+    clusters = pack.array("entries/cluster")
+    cfg = Pi05Config.from_dict(a["model_config"])
+    m_fp32, m_bf16 = entry_nbytes(cfg, 4, a["rho_n"]), entry_nbytes(cfg, 2, a["rho_n"])
+    return {
+        "pack": pack.url, "format": a["format"], "format_version": a["format_version"], "task": a["task"],
+        "instructions": a["instructions"], "entries": pack.num_entries, "episodes": a["num_episodes"],
+        "initial_entries": int(pack.array("entries/initial").sum()),
+        "regions": {int(r): int(c) for r, c in enumerate(regions) if c},
+        "clusters": {int(c): int((clusters == c).sum()) for c in np.unique(clusters)},
+        "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a["feature_layer"],
+        "model_fingerprint": a["model_fingerprint"], "model_config": cfg.name, "cameras": a["cameras"],
+        "bytes": pack.nbytes_stored(), "bytes_per_entry": pack.nbytes_stored() / pack.num_entries,
+        "entry_bytes_reconstructed_fp32": m_fp32, "entry_bytes_reconstructed_bf16": m_bf16,
+        "window_entries": window, "window_bytes_fp32": window * m_fp32, "window_bytes_bf16": window * m_bf16,
+        "created": a["created"], "tool_version": a["tool_version"],
+    }

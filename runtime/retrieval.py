@@ -1,0 +1,70 @@
+"""Reference retrieval (paper §4.2, §5): visual cosine on flattened intermediate ViT features,
+top-T candidates, reranked by RMS joint-angle distance over the last L steps.
+
+Joint distance: RMS over aligned history steps and each arm's joints (the gripper excluded);
+dual-arm states use the larger of the two arms' distances.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+JOINTS_PER_ARM = 7  # 6 joints + gripper per arm, as ALOHA
+GRIPPER = 6
+
+
+def normalise_rows(x: np.ndarray) -> np.ndarray:
+    """[N, F] → unit rows (float32), for cosine by dot product."""
+    x = np.asarray(x, dtype=np.float32).reshape(len(x), -1)
+    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+
+
+def cosine_topk(query: np.ndarray, keys_unit: np.ndarray, k: int, allowed: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """query [F] vs unit keys [N, F] → (indices, cosines) of the k best, best first."""
+    q = np.asarray(query, dtype=np.float32).ravel()
+    q = q / max(float(np.linalg.norm(q)), 1e-12)
+    cos = keys_unit @ q  # [N]
+    if allowed is not None:
+        cos = np.where(allowed, cos, -np.inf)
+    k = min(k, int(np.isfinite(cos).sum()))
+    if k <= 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)
+    idx = np.argpartition(-cos, k - 1)[:k]
+    idx = idx[np.argsort(-cos[idx], kind="stable")]
+    return idx, cos[idx]
+
+
+def joint_distance(query: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """query [L, D], candidates [T, L, D] → [T] RMS joint distance (max over arms)."""
+    q = np.asarray(query, dtype=np.float32)
+    c = np.asarray(candidates, dtype=np.float32)
+    D = q.shape[-1]
+    arms = max(1, D // JOINTS_PER_ARM)
+    per_arm = []
+    for a in range(arms):
+        cols = [j for j in range(a * JOINTS_PER_ARM, min(D, (a + 1) * JOINTS_PER_ARM)) if j % JOINTS_PER_ARM != GRIPPER]
+        diff = c[:, :, cols] - q[None, :, cols]
+        per_arm.append(np.sqrt(np.mean(diff**2, axis=(1, 2))))
+    return np.max(np.stack(per_arm), axis=0)
+
+
+@dataclass
+class Match:
+    index: int  # entry index in the pack
+    cosine: float
+    joint_distance: float
+    candidates: np.ndarray  # the top-T entries considered
+
+
+def retrieve(query_feature: np.ndarray, query_history: np.ndarray, keys_unit: np.ndarray, histories: np.ndarray,
+             top_t: int = 4, allowed: np.ndarray | None = None) -> Match | None:
+    """Top-T by cosine, then the smallest joint distance among them; None when nothing is allowed."""
+    idx, cos = cosine_topk(query_feature, keys_unit, top_t, allowed)
+    if len(idx) == 0:
+        return None
+    dist = joint_distance(query_history, histories[idx])
+    best = int(np.argmin(dist))
+    return Match(int(idx[best]), float(cos[best]), float(dist[best]), idx)
