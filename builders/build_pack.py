@@ -70,7 +70,7 @@ class BuildSummary:
         return d
 
 
-def build_pack(dataset: Path, out: str, model: str = "embedded", profile: Path | None = None, preset: str | None = None,
+def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None = None, preset: str | None = None,
                task: str | None = None, storage_options: dict | None = None, history_len: int = HISTORY_LEN,
                on_entry: Callable[[int, int], None] | None = None) -> BuildSummary:
     import torch
@@ -87,7 +87,7 @@ def build_pack(dataset: Path, out: str, model: str = "embedded", profile: Path |
     selected = [i for i, c in enumerate(calls.calls) if c.task == instruction]
     if not selected:
         raise BadInputError(f"{dataset} has no policy calls for task {instruction!r}; its tasks are {tasks}")
-    bundle = load_bundle(model)
+    bundle = load_bundle(model) if isinstance(model, (str, Path)) else model  # a path or a ready Bundle
     cfg = bundle.cfg
     missing = set(bundle.spec.cameras) - set(calls.cameras)
     if missing:

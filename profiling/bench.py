@@ -11,7 +11,8 @@ import importlib
 import json
 import sys
 
-BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env"}
+BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
+              "pack": "profiling.bench_pack"}
 
 
 def main(argv: list[str] | None = None) -> int:

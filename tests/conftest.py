@@ -41,3 +41,28 @@ def make_inputs(cfg, batch: int = 2, seed: int = 1, masked_camera: bool = True):
 @pytest.fixture
 def rng():
     return np.random.default_rng(0)
+
+
+@pytest.fixture(scope="session")
+def s3_server():
+    """A real S3 API (moto's server) on loopback, with a bucket; yields fsspec storage options."""
+    import os
+    import socket
+
+    from moto.server import ThreadedMotoServer
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    server = ThreadedMotoServer(ip_address="127.0.0.1", port=port, verbose=False)
+    server.start()
+    for k, v in {"AWS_ACCESS_KEY_ID": "test", "AWS_SECRET_ACCESS_KEY": "test", "AWS_DEFAULT_REGION": "us-east-1"}.items():
+        os.environ.setdefault(k, v)
+    endpoint = f"http://127.0.0.1:{port}"
+    import boto3
+
+    boto3.client("s3", endpoint_url=endpoint, region_name="us-east-1").create_bucket(Bucket="packs")
+    os.environ["RMUSCLE_S3_ENDPOINT"] = endpoint
+    yield {"client_kwargs": {"endpoint_url": endpoint}}
+    os.environ.pop("RMUSCLE_S3_ENDPOINT", None)
+    server.stop()

@@ -1,0 +1,178 @@
+"""Pack sizes and speeds: chunking/compression choices, build time per entry on the `bench`
+config, and `inspect` on an 800-entry pack.
+
+The chunking study writes the ViT-feature array (the pack's bulk: [N, 3, 256, 1152] fp16 on
+`bench`/`pi05`) under several layouts and measures bytes per entry, the time to load every
+entry's features (scaled to 800 entries) and the time to read one entry.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from profiling.timing import machine
+
+
+def _bench_features(n: int) -> np.ndarray:
+    """Real SigLIP features of the bench model on workstation images, varied per entry."""
+    import torch
+
+    from builders.workstation import StationConfig, Workstation
+    from runtime.config import from_name
+    from runtime.model import Pi05
+
+    cfg = from_name("bench")
+    model = Pi05.from_config(cfg, seed=0)
+    st = Workstation(StationConfig(task="bottle_to_pad", image_size=224))
+    base = []
+    with torch.inference_mode():
+        for seed in range(4):
+            obs = st.reset(seed, seed % 4)
+            imgs = torch.stack([torch.from_numpy(obs["images"][c]) for c in st.config.cameras]).permute(0, 3, 1, 2)
+            base.append(model.vision.features(imgs.float() / 127.5 - 1, cfg.feature_layer).numpy())
+    rng = np.random.default_rng(0)
+    return np.stack([base[i % 4] + rng.normal(0, 0.02, base[0].shape) for i in range(n)]).astype(np.float16)
+
+
+def chunking_study(n: int) -> dict:
+    import zarr
+    from zarr.codecs import Crc32cCodec, ZstdCodec
+
+    feats = _bench_features(n)
+    shape = feats.shape
+    layouts = {
+        "entry chunks, shards of 64, zstd-3 + crc32c (chosen)": dict(chunks=(1, *shape[1:]), shards=(min(64, n), *shape[1:]),
+                                                                     compressors=[ZstdCodec(level=3), Crc32cCodec()]),
+        "entry chunks, no shards, zstd-3 + crc32c": dict(chunks=(1, *shape[1:]), compressors=[ZstdCodec(level=3), Crc32cCodec()]),
+        "entry chunks, shards of 64, crc32c only": dict(chunks=(1, *shape[1:]), shards=(min(64, n), *shape[1:]),
+                                                        compressors=[Crc32cCodec()]),
+        "16-entry chunks, zstd-3 + crc32c": dict(chunks=(16, *shape[1:]), compressors=[ZstdCodec(level=3), Crc32cCodec()]),
+    }
+    out = {}
+    for name, kw in layouts.items():
+        d = Path(tempfile.mkdtemp(prefix="rmuscle-chunks-"))
+        try:
+            arr = zarr.open_group(str(d), mode="w").create_array("f", shape=shape, dtype="float16", **kw)
+            arr[...] = feats
+            files = [p for p in d.rglob("*") if p.is_file()]
+            size = sum(p.stat().st_size for p in files)
+            a = zarr.open_group(str(d), mode="r")["f"]
+            t = time.perf_counter()
+            a[...]
+            load = time.perf_counter() - t
+            t = time.perf_counter()
+            for i in range(0, n, max(1, n // 8)):
+                a[i]
+            one = (time.perf_counter() - t) / len(range(0, n, max(1, n // 8)))
+            out[name] = {"bytes_per_entry": size / n, "objects": len(files), "load_800_s": load / n * 800,
+                         "read_one_ms": 1e3 * one}
+        finally:
+            shutil.rmtree(d, ignore_errors=True)
+    return out
+
+
+def build_on_bench(entries: int) -> dict:
+    from builders.build_pack import build_pack
+    from builders.record import RecordSettings, record
+    from runtime.config import from_name
+    from runtime.model import Pi05
+    from runtime.observation import ObservationSpec
+    from runtime.policy import Bundle
+    from runtime.preprocess import Normalizer, load_tokenizer
+
+    cfg = from_name("bench")
+    cams = ("cam_high", "cam_front", "cam_wrist")
+    bundle = Bundle(Pi05.from_config(cfg, seed=0), load_tokenizer(None), Normalizer.identity(),
+                    ObservationSpec.for_model(cfg, 14, cams), 14, source="bench (random weights)")
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-packbench-"))
+    try:
+        n_action = max(1, 80 // entries)  # an expert episode of ~80 steps → about `entries` calls
+        record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=1, image_size=224,
+                                         cameras=cams, n_action_steps=n_action))
+        t = time.perf_counter()
+        bundle.fingerprint()  # hashing the weights is once per model, not per entry
+        fp_s = time.perf_counter() - t
+        t = time.perf_counter()
+        s = build_pack(d / "eps", str(d / "pack.zarr"), bundle)
+        secs = time.perf_counter() - t
+        return {"entries": s.entries, "build_s_per_entry": secs / s.entries, "bytes_per_entry": s.bytes / s.entries,
+                "fingerprint_s": fp_s}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def inspect_800() -> dict:
+    """An 800-entry pack (tiny sizes; inspect reads attributes and small columns only)."""
+    from builders import pack_writer
+    from runtime.config import from_name
+    from runtime.pack import SCHEMA
+
+    cfg = from_name("tiny")
+    n = 800
+    sizes = {"cameras": 2, "tokens_per_image": 16, "vision_width": 32, "prompt_len": 48, "state_dim": 14,
+             "history_len": 4, "expert_layers": 2, "groups": 2, "mask_k": 32, "N": n}
+    rng = np.random.default_rng(0)
+    arrays = {}
+    for name, (dtype, dims) in SCHEMA.items():
+        shape = tuple(sizes[d] for d in dims)
+        arrays[name] = (rng.integers(0, 4, shape) if dtype.startswith("int") else rng.random(shape) > 0.5
+                        if dtype == "bool" else rng.normal(size=shape)).astype(dtype)
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-inspect-"))
+    try:
+        url = str(d / "p800.zarr")
+        manifest = pack_writer.write_arrays(url, arrays)
+        pack_writer.finish(url, {"task": "bottle_to_pad", "instructions": ["move the bottle to the pad"],
+                                 "model_fingerprint": "synthetic", "model_config": cfg.to_dict(), "feature_layer": 1,
+                                 "rho_p": 0.4, "rho_n": 0.5, "groups": [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]],
+                                 "anchors": [0, 5], "cameras": ["cam_high", "cam_wrist"], "num_entries": n,
+                                 "num_episodes": 4, "regions": [0, 1, 2, 3], "sizes": {k: v for k, v in sizes.items() if k != "N"},
+                                 "tool_version": "bench", "created": "now", "manifest": manifest,
+                                 "stored_bytes": pack_writer.stored_bytes(url), "mask_order": "rank"})
+        t = time.perf_counter()
+        r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "inspect", url, "--json"], capture_output=True, text=True)
+        wall = time.perf_counter() - t
+        assert r.returncode == 0, r.stderr
+        from runtime.pack import open_pack, pack_summary
+
+        t = time.perf_counter()
+        pack_summary(open_pack(url))
+        inproc = time.perf_counter() - t
+        return {"inspect_s_800": wall, "inspect_in_process_s_800": inproc}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def run(quick: bool = False) -> dict:
+    from runtime.config import from_name
+    from runtime.ratios import entry_nbytes
+
+    chunks = chunking_study(32 if quick else 128)
+    build = build_on_bench(4 if quick else 8)
+    insp = inspect_800()
+    out = {"bytes_per_entry": build["bytes_per_entry"], "inspect_s_800": insp["inspect_s_800"],
+           "build_s_per_entry": build["build_s_per_entry"], "build_entries": build["entries"],
+           "fingerprint_s": build["fingerprint_s"],
+           "inspect_in_process_s_800": insp["inspect_in_process_s_800"], "chunking": chunks, "machine": machine()}
+    for name in ("bench", "pi05"):
+        cfg = from_name(name)
+        out[f"{name}_compact_bytes_per_entry_est"] = 2 * cfg.num_cameras * cfg.vision.tokens_per_image * cfg.vision.width
+        out[f"{name}_reconstructed_bytes_per_entry_bf16"] = entry_nbytes(cfg, 2)
+    out["bytes_800_entries"] = 800 * out["bytes_per_entry"]
+    return out
+
+
+def table(r: dict) -> list[tuple[str, str, str]]:
+    rows = [("pack bytes per entry (bench)", f"{r['bytes_per_entry'] / 1e6:.2f} MB", f"800: {r['bytes_800_entries'] / 1e9:.2f} GB"),
+            ("build s per entry (bench)", f"{r['build_s_per_entry']:.2f}", f"{r['build_entries']} entries"),
+            ("inspect on 800 entries (CLI, s)", f"{r['inspect_s_800']:.2f}", f"in-process {r['inspect_in_process_s_800']:.3f}")]
+    for name, c in r["chunking"].items():
+        rows.append((name, f"{c['bytes_per_entry'] / 1e6:.2f} MB/entry, {c['objects']} objects",
+                     f"load 800: {c['load_800_s']:.2f} s, one: {c['read_one_ms']:.1f} ms"))
+    return rows

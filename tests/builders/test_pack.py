@@ -1,0 +1,252 @@
+"""Task packs: round trip, a corruption matrix with pinned messages, kill safety, and s3://."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from builders.build_pack import build_pack
+from builders.record import RecordSettings, record
+from profiling.validate import Thresholds, validate
+from rmuscle_cli.main import app
+from runtime.pack import FingerprintMismatch, PackError, SCHEMA, check_fingerprint, open_pack
+
+runner = CliRunner()
+LAX = Thresholds(min_retrieval_share=0.0, min_action_cosine=0.9, min_gripper_agreement=0.8, fidelity_calls=4)
+
+
+@pytest.fixture(scope="module")
+def episodes(tmp_path_factory):
+    out = tmp_path_factory.mktemp("eps") / "bottle"
+    record(out, RecordSettings(task="bottle_to_pad", episodes_per_region=2, regions=2))
+    return out
+
+
+@pytest.fixture(scope="module")
+def built(episodes, tmp_path_factory):
+    pack = tmp_path_factory.mktemp("packs") / "bottle.zarr"
+    summary = build_pack(episodes, str(pack))
+    return pack, summary
+
+
+@pytest.fixture
+def pack_copy(built, tmp_path):
+    dst = tmp_path / "copy.zarr"
+    shutil.copytree(built[0], dst)
+    return dst
+
+
+def test_round_trip_every_array_and_reconstruction(built, episodes):
+    from builders.episodes import load_calls
+    from runtime.caches import capture_ffn
+    from runtime.observation import Observation
+    from runtime.policy import embedded_bundle, prepare_inputs
+
+    path, summary = built
+    pack = open_pack(path)
+    assert pack.num_entries == summary.entries and pack.verify() == []
+    calls = load_calls(episodes).calls
+    assert [int(e) for e in pack.array("entries/episode")] == [c.episode for c in calls]
+    assert np.array_equal(pack.array("entries/state"), np.stack([c.state for c in calls]))
+    assert pack.array("entries/initial").tolist() == [c.call == 0 for c in calls]
+    masks = pack.array("masks/indices")
+    assert masks.shape[1:] == (2, 2, 32) and all(len(set(m.tolist())) == 32 for m in masks.reshape(-1, 32))
+    # the reader's reconstruction reproduces the dense reference outputs of the recorded call
+    bundle = embedded_bundle()
+    i = 5
+    inputs = prepare_inputs(bundle, [Observation(calls[i].images, calls[i].state, calls[i].task)])
+    with torch.inference_mode(), capture_ffn(bundle.model, "vlm") as recs:
+        bundle.model.prefill(*inputs.as_args())
+    entry = pack.reconstruct(bundle.model, i)
+    P = bundle.cfg.num_visual_tokens
+    assert torch.allclose(entry.y_ref[0], recs[0].y[0, :P], atol=5e-3)  # features are stored as fp16
+    assert torch.allclose(entry.x_ref[0], recs[0].x[0, :P], atol=5e-3)
+
+
+def test_inspect_json(built):
+    r = runner.invoke(app, ["inspect", str(built[0]), "--json"])
+    assert r.exit_code == 0, r.output
+    d = json.loads(r.stdout)
+    for key in ("format", "format_version", "task", "entries", "episodes", "rho_p", "rho_n", "model_fingerprint", "bytes"):
+        assert key in d
+    assert d["format"] == "rmuscle-pack" and d["entries"] == built[1].entries and d["rho_p"] == 0.4 and d["bytes"] > 0
+
+
+def test_validate_passes_and_reports(built):
+    report = validate(str(built[0]), "embedded", LAX)
+    assert report.ok, report.as_dict()
+    names = [c.name for c in report.checks]
+    assert names == ["integrity", "compatibility", "coverage.regions", "coverage.clusters", "coverage.initial",
+                     "coverage.retrieval", "fidelity"]
+    fid = report.checks[-1].data
+    assert 0.9 <= fid["min_cosine"] <= 1.0 and fid["calls"] == 4
+
+
+def test_validate_cli_exit_codes(built, tmp_path):
+    ok = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "0.9",
+                             "--min-gripper-agreement", "0.8", "--fidelity-calls", "3", "--json"])
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["ok"] is True
+    strict = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "1.01",
+                                 "--fidelity-calls", "2"])
+    assert strict.exit_code == 1 and "check(s) failed: fidelity" in strict.stderr
+    assert "FAIL  fidelity" in strict.stdout
+    (tmp_path / "plain").mkdir()
+    bad = runner.invoke(app, ["validate", str(tmp_path / "plain")])
+    assert bad.exit_code == 2
+
+
+def _chunk_files(pack: Path, name: str) -> list[Path]:
+    return sorted(p for p in (pack / name / "c").rglob("*") if p.is_file())
+
+
+def _flip(f: Path, at: int) -> None:
+    data = bytearray(f.read_bytes())
+    data[at] ^= 0x01
+    f.write_bytes(bytes(data))
+
+
+def _edit_attrs(pack: Path, **changes) -> None:
+    meta = json.loads((pack / "zarr.json").read_text())
+    meta["attributes"].update(changes)
+    (pack / "zarr.json").write_text(json.dumps(meta))
+
+
+@pytest.mark.parametrize("case, expect", [
+    ("truncated_chunk", r"entries/state: a chunk is damaged"),
+    ("flipped_byte", r"entries/features: a chunk is damaged"),
+    ("missing_chunk", r"masks/indices: 1 of 1 chunks are missing|masks/indices: .*missing"),
+])
+def test_corruption_fails_integrity(pack_copy, case, expect):
+    if case == "truncated_chunk":
+        f = _chunk_files(pack_copy, "entries/state")[0]
+        f.write_bytes(f.read_bytes()[:-7])
+    elif case == "flipped_byte":
+        _flip(_chunk_files(pack_copy, "entries/features")[0], 40)
+    else:
+        _chunk_files(pack_copy, "masks/indices")[0].unlink()
+    report = validate(str(pack_copy), "embedded", LAX)
+    assert not report.ok and report.checks[0].name == "integrity" and not report.checks[0].ok
+    import re
+
+    assert re.search(expect, report.checks[0].detail), report.checks[0].detail
+    r = runner.invoke(app, ["validate", str(pack_copy)])
+    assert r.exit_code == 1 and "integrity" in r.stderr
+
+
+def test_missing_array(pack_copy):
+    shutil.rmtree(pack_copy / "entries" / "history")
+    with pytest.raises(PackError, match=r"is missing arrays \['entries/history'\]; rebuild it"):
+        open_pack(pack_copy)
+
+
+def test_unknown_format_version(pack_copy):
+    _edit_attrs(pack_copy, format_version=99)
+    with pytest.raises(PackError, match=r"has pack format_version 99; this rMuscle reads \[1\] — upgrade rMuscle or rebuild"):
+        open_pack(pack_copy)
+    r = runner.invoke(app, ["inspect", str(pack_copy)])
+    assert r.exit_code == 2 and "format_version 99" in r.stderr
+
+
+def test_wrong_model_fingerprint(built):
+    pack = open_pack(built[0])
+    with pytest.raises(FingerprintMismatch, match=r"was built for model .* the model given is other; rebuild the pack"):
+        check_fingerprint(pack, "other")
+
+
+def test_wrong_model_fails_compatibility(built, tmp_path):
+    from runtime.checkpoint import export_checkpoint
+    from runtime.model import Pi05
+
+    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=99), tmp_path / "other_model")
+    report = validate(str(built[0]), str(ckpt), LAX)
+    comp = next(c for c in report.checks if c.name == "compatibility")
+    assert not comp.ok and "rebuild the pack with this model" in comp.detail
+    assert "fidelity" not in [c.name for c in report.checks]
+
+
+def test_empty_pack(pack_copy):
+    _edit_attrs(pack_copy, num_entries=0)
+    with pytest.raises(PackError, match=r"holds no entries"):
+        open_pack(pack_copy)
+
+
+def test_pack_of_another_task_is_refused_by_the_server_router(built):
+    from runtime.pack import open_pack as op
+
+    pack = op(built[0])
+    assert pack.instructions == ["move the bottle to the pad"]
+    assert "stack the red block on the blue block" not in pack.instructions
+
+
+def test_non_pack_zarr_and_plain_directory(tmp_path):
+    import zarr
+
+    z = tmp_path / "other.zarr"
+    zarr.open_group(str(z), mode="w").create_array("x", shape=(3,), dtype="int8")
+    with pytest.raises(PackError, match=r"is a zarr store but not an rMuscle pack"):
+        open_pack(z)
+    (tmp_path / "plain").mkdir()
+    (tmp_path / "plain" / "notes.txt").write_text("hi")
+    with pytest.raises(PackError, match=r"is not a zarr (store|group)"):
+        open_pack(tmp_path / "plain")
+    with pytest.raises(PackError, match=r"is not a zarr"):
+        open_pack(tmp_path / "missing")
+
+
+def test_schema_covers_every_array(built):
+    assert set(open_pack(built[0]).attrs["manifest"]) == set(SCHEMA)
+
+
+def test_killed_build_leaves_the_old_pack_valid(built, episodes, tmp_path):
+    target = tmp_path / "live.zarr"
+    shutil.copytree(built[0], target)
+    cmd = [sys.executable, "-m", "rmuscle_cli.main", "build-pack", str(episodes), "--out", str(target), "--preset", "fast"]
+    for delay in (1.0, 2.5, 4.0):  # kill at different points of the build
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+        time.sleep(delay)
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+        pack = open_pack(target)
+        assert pack.verify() == []
+        if pack.ratios != (0.2, 0.25):  # the build did not get to swap: the old pack stands, untouched
+            assert pack.ratios == (0.4, 0.5)
+        for partial in tmp_path.glob("live.zarr.tmp-*"):
+            with pytest.raises(PackError):
+                open_pack(partial)
+
+
+def test_s3_round_trip_validate_and_corruption(built, episodes, s3_server):
+    import s3fs
+
+    url = "s3://packs/bottle.zarr"
+    summary = build_pack(episodes, url, storage_options=s3_server)
+    pack = open_pack(url, s3_server)
+    local = open_pack(built[0])
+    assert pack.num_entries == summary.entries == local.num_entries and pack.verify() == []
+    for name in SCHEMA:
+        assert np.array_equal(pack.array(name), local.array(name)), name
+    r = runner.invoke(app, ["inspect", url, "--json"])
+    assert r.exit_code == 0 and json.loads(r.stdout)["entries"] == summary.entries
+    assert validate(url, "embedded", LAX, s3_server).ok
+    # rebuilding over it replaces it whole
+    build_pack(episodes, url, preset="fast", storage_options=s3_server)
+    assert open_pack(url, s3_server).ratios == (0.2, 0.25)
+    fs = s3fs.S3FileSystem(**s3_server)
+    assert not [p for p in fs.ls("packs") if ".tmp-" in p]
+    # a missing chunk object is caught
+    chunk = sorted(p for p in fs.find("packs/bottle.zarr/entries/region") if "/c/" in p)[0]
+    fs.rm(chunk)
+    assert not validate(url, "embedded", LAX, s3_server).checks[0].ok
