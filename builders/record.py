@@ -192,7 +192,21 @@ def make_actor(policy: str, s: RecordSettings) -> Actor:
 
 def settings_for_policy(policy: str, **kw) -> RecordSettings:
     """Cameras and image size follow the policy's model (the expert records for the embedded one)."""
-    if policy not in ("expert", "embedded") and not policy.startswith(("ws://", "wss://")):
+    if policy.startswith(("ws://", "wss://")):
+        from runtime.client import WebsocketPolicy
+        from runtime.observation import IMAGE_PREFIX
+
+        remote = WebsocketPolicy(policy)
+        spec = remote.metadata.get("observation_spec", {})
+        remote.close()
+        cams = tuple(k.removeprefix(IMAGE_PREFIX) for k in spec if k.startswith(IMAGE_PREFIX))
+        if cams:
+            kw.setdefault("cameras", cams)
+            kw.setdefault("image_size", int(spec[IMAGE_PREFIX + cams[0]]["shape"][0]))
+        shape = remote.metadata.get("action_spec", {}).get("shape")
+        if shape:
+            kw.setdefault("n_action_steps", int(shape[0]))
+    elif policy not in ("expert", "embedded"):
         from runtime.policy import load_bundle
 
         b = load_bundle(policy)

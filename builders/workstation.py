@@ -73,6 +73,7 @@ class StationConfig:
     image_size: int = 224
     cameras: tuple[str, ...] = ("cam_high", "cam_front", "cam_wrist")
     max_steps: int = 220
+    station_seed: int = 0  # which workstation (table texture); episodes vary objects and lighting
 
     def __post_init__(self) -> None:
         t = task(self.task)
@@ -238,9 +239,12 @@ class Workstation:
         self.q = home_pose(self.config.arms, self.bases)
         self.q += rng.normal(0, 0.02, self.q.shape).astype(np.float32) * np.tile([1, 1, 1, 0, 1, 1, 0], self.config.arms)
         self.objects = self._place_objects(rng, region)
-        self._light = (1.0 + rng.normal(0, 0.06, 3)).astype(np.float32) * rng.uniform(0.85, 1.1)
-        self._bg = {c: self._background(c, rng) for c in self.config.cameras if c != "cam_wrist"}
-        self._table = self._background("cam_high", rng) if "cam_wrist" in self.config.cameras else None
+        # A fixed workstation: the table (texture) is the station's own; lighting drifts a little per episode.
+        self._light = (1.0 + rng.normal(0, 0.015, 3)).astype(np.float32) * rng.uniform(0.96, 1.04)
+        table = np.random.default_rng(self.config.station_seed)
+        self._bg = {c: self._background(c, table) for c in self.config.cameras if c != "cam_wrist"}
+        self._table = self._background("cam_high", np.random.default_rng(self.config.station_seed)) \
+            if "cam_wrist" in self.config.cameras else None
         return self.observation()
 
     def _jitter(self, rng, centre, spread=0.06):

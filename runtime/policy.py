@@ -123,7 +123,9 @@ class DensePolicy:
         cfg = self.bundle.cfg
         return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
 
-    def infer(self, obs: Observation) -> dict:
+    def infer(self, obs: Observation, episode_start: bool = False) -> dict:
+        if episode_start:
+            self.reset()
         t0 = time.perf_counter()
         inputs = prepare_inputs(self.bundle, [obs])
         with torch.inference_mode():

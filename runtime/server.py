@@ -1,0 +1,264 @@
+"""A websocket policy server speaking the openpi protocol, for rMuscle's deploy runtime.
+
+Protocol (as openpi's `WebsocketPolicyServer`, so an unmodified `openpi-client` drives it):
+on connect the server sends one binary msgpack frame of metadata; then each binary msgpack
+request is one observation and gets one reply — binary msgpack with `actions`,
+`server_timing` and `policy_timing` (plus `rmuscle`, this runtime's per-call statistics), or a
+**text** frame naming what was wrong with the request. `GET /healthz` on the same port answers
+JSON. Differences from openpi's server, on purpose: error frames are one line and never carry
+tracebacks or internals; an API key, when set, is checked (and required to bind a non-loopback
+address); frames are size-limited; inference runs in a worker thread so a slow call never
+freezes health checks or new connections. Each connection is one robot session (its own
+window and episode state); `episode_start: true` in a request starts a new episode.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import http
+import ipaddress
+import json
+import logging
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from runtime import __version__, codec
+from runtime.errors import BadInputError, ObservationError, RMuscleError
+from runtime.observation import Observation
+
+log = logging.getLogger("rmuscle.server")
+
+
+@dataclass
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    api_key: str | None = None
+    max_frame_bytes: int = 16 << 20
+
+    def __post_init__(self) -> None:
+        if not _is_loopback(self.host) and not self.api_key:
+            raise BadInputError(f"binding {self.host} exposes the policy beyond this machine; pass --api-key KEY "
+                                "(or bind 127.0.0.1)")
+
+
+def _is_loopback(host: str) -> bool:
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass
+class ServerStats:
+    connections: int = 0
+    active: int = 0
+    calls: int = 0
+    errors: int = 0
+    last_infer_ms: float | None = None
+    last_error: str | None = None
+    started: float = field(default_factory=time.time)
+
+
+class PolicyServer:
+    """`policy_factory()` makes one policy per connection (sharing a model and lock inside)."""
+
+    def __init__(self, policy_factory: Callable[[], object], metadata: dict, config: ServerConfig,
+                 health: Callable[[], dict] | None = None, on_call: Callable[[dict], None] | None = None):
+        self.factory, self.metadata, self.config = policy_factory, metadata, config
+        self.health_fn = health or (lambda: {})
+        self.on_call = on_call
+        self.stats = ServerStats()
+        self.spec = metadata["_spec"]
+        self._server = None
+        self.bound_port: int | None = None
+
+    # -- HTTP side: health and authentication --------------------------------------------------
+    def _process_request(self, connection, request):
+        if request.path == "/healthz":
+            body = {"status": "ok", "server": "rmuscle", "version": __version__, "connections": self.stats.active,
+                    "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()}
+            resp = connection.respond(http.HTTPStatus.OK, json.dumps(body, default=_json_default) + "\n")
+            resp.headers["Content-Type"] = "application/json"
+            return resp
+        if self.config.api_key:
+            got = request.headers.get("Authorization", "")
+            want = f"Api-Key {self.config.api_key}"
+            if not hmac.compare_digest(got.encode(), want.encode()):
+                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        return None
+
+    # -- websocket side ------------------------------------------------------------------------------
+    async def _handler(self, ws) -> None:
+        from websockets.exceptions import ConnectionClosed
+
+        self.stats.connections += 1
+        self.stats.active += 1
+        policy = await asyncio.to_thread(self.factory)
+        try:
+            await ws.send(codec.packb({k: v for k, v in self.metadata.items() if not k.startswith("_")}))
+            prev_total = None
+            while True:
+                frame = await ws.recv()
+                t0 = time.perf_counter()
+                reply = await self._answer(policy, frame)
+                if isinstance(reply, str):
+                    await ws.send(reply)
+                    continue
+                reply["server_timing"] = {"infer_ms": 1e3 * (time.perf_counter() - t0)}
+                if prev_total is not None:
+                    reply["server_timing"]["prev_total_ms"] = prev_total
+                await ws.send(codec.packb(reply))
+                prev_total = 1e3 * (time.perf_counter() - t0)
+        except ConnectionClosed:
+            pass  # the client went away, possibly mid-call: nothing to answer
+        finally:
+            self.stats.active -= 1
+            if hasattr(policy, "close"):
+                policy.close()
+
+    async def _answer(self, policy, frame) -> dict | str:
+        """One request → a reply dict, or a one-line error string (sent as a text frame)."""
+        try:
+            if isinstance(frame, str):
+                raise BadInputError("requests must be binary msgpack frames, got a text frame")
+            obs_dict = codec.unpackb(frame, max_bytes=self.config.max_frame_bytes)
+            obs = Observation.from_wire(_str_keys(obs_dict), self.spec)
+            start = bool(obs_dict.get("episode_start", False)) if isinstance(obs_dict, dict) else False
+            out = await asyncio.to_thread(_infer, policy, obs, start)
+            self.stats.calls += 1
+            self.stats.last_infer_ms = out.get("policy_timing", {}).get("infer_ms")
+            if self.on_call:
+                self.on_call(out)
+            out["actions"] = np.asarray(out["actions"], dtype=np.float32)
+            return out
+        except RMuscleError as exc:
+            self.stats.errors += 1
+            self.stats.last_error = str(exc)
+            return f"bad request: {exc}"
+        except Exception:  # noqa: BLE001 - a bug: log it here, tell the client only that it happened
+            self.stats.errors += 1
+            log.error("inference failed:\n%s", traceback.format_exc())
+            return "internal server error during inference (details are in the server log)"
+
+    # -- lifecycle -----------------------------------------------------------------------------------
+    async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:
+        from websockets.asyncio.server import serve
+
+        async with serve(self._handler, self.config.host, self.config.port, compression=None,
+                         max_size=2 * self.config.max_frame_bytes, process_request=self._process_request,
+                         ping_interval=None) as server:
+            self._server = server
+            self.bound_port = server.sockets[0].getsockname()[1]
+            if ready is not None:
+                ready.set()
+            if stop is None:
+                await asyncio.Future()
+            else:
+                await stop.wait()
+
+
+def _infer(policy, obs: Observation, start: bool) -> dict:
+    return policy.infer(obs, episode_start=start)
+
+
+def _str_keys(d):
+    if not isinstance(d, dict):
+        raise ObservationError(f"observation must be a map, got {type(d).__name__}")
+    out = {}
+    for k, v in d.items():
+        if isinstance(k, bytes):
+            k = k.decode("utf-8", "replace")
+        if not isinstance(k, str):
+            raise ObservationError(f"observation keys must be strings, got {type(k).__name__}")
+        out[k] = v
+    return out
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+class BackgroundServer:
+    """Runs a PolicyServer on its own event loop thread (tests, the demo, benchmarks)."""
+
+    def __init__(self, server: PolicyServer):
+        self.server = server
+        self._ready = threading.Event()
+        self._loop = asyncio.new_event_loop()
+        self._stop: asyncio.Event | None = None
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        asyncio.set_event_loop(self._loop)
+        self._stop = asyncio.Event()
+        self._loop.run_until_complete(self.server.serve(self._ready, self._stop))
+
+    def __enter__(self) -> BackgroundServer:
+        self._thread.start()
+        if not self._ready.wait(30):
+            raise RuntimeError("policy server did not start within 30 s")
+        return self
+
+    @property
+    def url(self) -> str:
+        return f"ws://{self.server.config.host}:{self.server.bound_port}"
+
+    def __exit__(self, *exc) -> None:
+        self._loop.call_soon_threadsafe(self._stop.set)
+        self._thread.join(30)
+
+
+def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
+                 on_call: Callable[[dict], None] | None = None) -> PolicyServer:
+    """A server over one model: every connection gets its own `CachedPolicy` session; they
+    share the model, its cache wrappers and one lock."""
+    from runtime.caches import CachedPi05
+    from runtime.deploy import CachedPolicy
+    from runtime.pack import check_fingerprint
+
+    for p in packs:
+        check_fingerprint(p, bundle.fingerprint())
+    lock = threading.Lock()
+    cached = CachedPi05(bundle.model)
+    sessions: list = []
+
+    def factory():
+        policy = CachedPolicy(bundle, packs, deploy, seed=seed, lock=lock, cached=cached)
+        if warm:
+            policy.warm(timeout_s=60)
+        sessions.append(policy)
+        return policy
+
+    def health() -> dict:
+        live = sessions[-8:]
+        calls = sum(p.totals["calls"] for p in live)
+        hits = sum(p.totals["hits"] for p in live)
+        return {"packs": [f"{p.task}@{p.url}" for p in packs], "hit_rate": hits / calls if calls else None,
+                "sessions": len(sessions), "cache": [p.health()["window"] for p in live]}
+
+    cfg = bundle.cfg
+    metadata = {
+        "server": "rmuscle", "version": __version__, "model": bundle.source, "model_config": cfg.name,
+        "model_fingerprint": bundle.fingerprint(),
+        "observation_spec": bundle.spec.as_dict(),
+        "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
+        "packs": [{"id": f"{p.task}@{p.url}", "task": p.task, "instructions": p.instructions, "entries": p.num_entries}
+                  for p in packs],
+        "ratios": {"rho_p": deploy.ratios.rho_p, "rho_n": deploy.ratios.rho_n}, "dense": deploy.dense,
+        "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
+        "_spec": bundle.spec,
+    }
+    return PolicyServer(factory, metadata, config, health=health, on_call=on_call)
