@@ -12,7 +12,7 @@ import json
 import sys
 
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
-              "pack": "profiling.bench_pack"}
+              "pack": "profiling.bench_pack", "serve": "profiling.bench_serve"}
 
 
 def main(argv: list[str] | None = None) -> int:

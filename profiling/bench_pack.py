@@ -78,9 +78,11 @@ def chunking_study(n: int) -> dict:
     return out
 
 
-def build_on_bench(entries: int) -> dict:
-    from builders.build_pack import build_pack
-    from builders.record import RecordSettings, record
+BENCH_CAMERAS = ("cam_high", "cam_front", "cam_wrist")
+
+
+def bench_bundle():
+    """The `bench` config with seeded random weights, seeing the workstation's three cameras."""
     from runtime.config import from_name
     from runtime.model import Pi05
     from runtime.observation import ObservationSpec
@@ -88,14 +90,26 @@ def build_on_bench(entries: int) -> dict:
     from runtime.preprocess import Normalizer, load_tokenizer
 
     cfg = from_name("bench")
-    cams = ("cam_high", "cam_front", "cam_wrist")
-    bundle = Bundle(Pi05.from_config(cfg, seed=0), load_tokenizer(None), Normalizer.identity(),
-                    ObservationSpec.for_model(cfg, 14, cams), 14, source="bench (random weights)")
+    return Bundle(Pi05.from_config(cfg, seed=0), load_tokenizer(None), Normalizer.identity(),
+                  ObservationSpec.for_model(cfg, 14, BENCH_CAMERAS), 14, source="bench (random weights)")
+
+
+def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1) -> Path:
+    from builders.record import RecordSettings, record
+
+    n_action = max(1, 80 // calls_per_episode)  # an expert episode of ~80 steps
+    record(root, RecordSettings(task="bottle_to_pad", episodes_per_region=episodes, regions=1, image_size=224,
+                                cameras=BENCH_CAMERAS, n_action_steps=n_action))
+    return root
+
+
+def build_on_bench(entries: int) -> dict:
+    from builders.build_pack import build_pack
+
+    bundle = bench_bundle()
     d = Path(tempfile.mkdtemp(prefix="rmuscle-packbench-"))
     try:
-        n_action = max(1, 80 // entries)  # an expert episode of ~80 steps → about `entries` calls
-        record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=1, image_size=224,
-                                         cameras=cams, n_action_steps=n_action))
+        record_bench_episodes(d / "eps", entries)
         t = time.perf_counter()
         bundle.fingerprint()  # hashing the weights is once per model, not per entry
         fp_s = time.perf_counter() - t

@@ -28,7 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from runtime.caches import CachedPi05, ReferenceEntry
+from runtime.caches import CachedPi05, ReferenceEntry, reconstruct_entry
 from runtime.observation import Observation
 from runtime.pack import Pack
 from runtime.policy import Bundle, finish_actions, prepare_inputs
@@ -86,11 +86,13 @@ class CacheManager:
         self.pinned: set[int] = set()  # initial-state entries: kept for every episode's first call
         self.wanted: set[int] = set()
         self.failed: set[int] = set()
-        self.queue: queue.Queue[int | None] = queue.Queue()
+        self.queue: queue.Queue[tuple[str, int] | None] = queue.Queue()
+        self.prepared: list[int] = []  # entries holding gathered expert weights, oldest first
         self.queued: set[int] = set()
         self.rec_ms: float | None = None  # T̄_rec, running mean
         self.entry_bytes: int | None = None  # M_entry, measured
         self.call_waiting = threading.Event()
+        self.max_prepared = 2
         self.reconstructed = 0
         self._cv = threading.Condition()
         self.worker = threading.Thread(target=self._work, daemon=True) if background else None
@@ -99,7 +101,7 @@ class CacheManager:
 
     # -- budget --------------------------------------------------------------------------------
     def used_bytes(self) -> int:
-        return sum(_entry_bytes(e) for e in self.ready.values())
+        return sum(_entry_bytes(e) + _gathered_bytes(e) for e in self.ready.values())
 
     def budget(self, n_cand: int) -> int:
         """N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}."""
@@ -118,12 +120,14 @@ class CacheManager:
             released = [i for i in self.ready if i not in wanted and i not in self.pinned]
             for i in released:
                 del self.ready[i]
+                if i in self.prepared:
+                    self.prepared.remove(i)
             self.wanted = wanted | self.pinned
             entering = [i for i in ids if i not in self.ready and i not in self.queued and i not in self.failed]
             n = self.budget(len(entering))
             for i in entering[:n]:
                 self.queued.add(i)
-                self.queue.put(i)
+                self.queue.put(("reconstruct", i))
         return {"retained": sorted(wanted & set(self.ready)), "released": sorted(released),
                 "entering": entering[:n], "deferred": entering[n:]}
 
@@ -155,25 +159,61 @@ class CacheManager:
                 self._cv.wait(left)
             return True
 
-    def drain(self) -> None:
-        """Reconstruct everything queued, in the caller's thread (tests and no-worker mode)."""
-        while not self.queue.empty():
-            i = self.queue.get_nowait()
+    def prefetch(self, ids: list[int]) -> None:
+        """Gather the masked expert weights of the entries likely used next (in the background).
+
+        Gathered weights are large (3·K·D floats per expert layer and group: ~100 MB per entry on
+        `bench`), so only `max_prepared` entries hold them; the rest gather on demand."""
+        for i in ids:
             if i is not None:
-                self._reconstruct(i)
+                self.queue.put(("gather", int(i)))
+
+    def drain(self) -> None:
+        """Run everything queued, in the caller's thread (tests and no-worker mode)."""
+        while not self.queue.empty():
+            job = self.queue.get_nowait()
+            if job is not None:
+                self._run(job)
 
     def close(self) -> None:
         if self.worker:
             self.queue.put(None)
+            self.worker.join(30)
 
     def _work(self) -> None:
         while True:
-            i = self.queue.get()
-            if i is None:
+            job = self.queue.get()
+            if job is None:
                 return
             while self.call_waiting.is_set():  # calls go first
                 time.sleep(0.001)
+            self._run(job)
+
+    def _run(self, job: tuple[str, int]) -> None:
+        kind, i = job
+        if kind == "reconstruct":
             self._reconstruct(i)
+        else:
+            self._gather(i)
+
+    def _gather(self, i: int) -> None:
+        entry = self.ready.get(i)
+        if entry is None or i in self.prepared:
+            return
+        with self.lock:
+            self.cached.prepare(entry, self.cfg.ratios.rho_n)
+        self.note_prepared(i)
+
+    def note_prepared(self, i: int) -> None:
+        """Entry i now holds gathered weights (here or on a call): keep at most `max_prepared`."""
+        with self._cv:
+            if i in self.prepared:
+                return
+            self.prepared.append(i)
+            while len(self.prepared) > self.max_prepared:
+                old = self.ready.get(self.prepared.pop(0))
+                if old is not None:
+                    old._gathered.clear()
 
     def _reconstruct(self, i: int) -> None:
         if i not in self.wanted:  # left the window while queued
@@ -182,9 +222,10 @@ class CacheManager:
             return
         t = time.perf_counter()
         try:
-            with self.lock:
-                entry = self.index.pack.reconstruct(self.cached.model, i)
-                self.cached.prepare(entry, self.cfg.ratios.rho_n)
+            pack = self.index.pack
+            compact, masks = pack.compact_inputs(i), pack.masks(i)  # storage reads: outside the model lock
+            with self.lock:  # compute: a waiting call waits for at most this one entry
+                entry = reconstruct_entry(self.cached.model, compact, masks, float(pack.attrs["rho_n"]), entry_id=i)
         except Exception:  # noqa: BLE001 - a bad entry must never reach a call; it is marked and skipped
             with self._cv:
                 self.failed.add(i)
@@ -203,13 +244,19 @@ class CacheManager:
 
     def state(self) -> dict:
         return {"ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
+                "prepared": len(self.prepared),
                 "pinned": len(self.pinned), "window": len(self.wanted), "bytes": self.used_bytes(),
                 "reconstruct_ms": self.rec_ms, "reconstructed": self.reconstructed}
 
 
 def _entry_bytes(e: ReferenceEntry) -> int:
-    g = sum(w.gate.numel() + w.up.numel() + w.down.numel() for w in e._gathered.values()) * 4
-    return e.nbytes() + g
+    """Reconstructed states and masks (what every window entry holds)."""
+    return e.nbytes()
+
+
+def _gathered_bytes(e: ReferenceEntry) -> int:
+    """Gathered expert weights (held by at most `max_prepared` entries)."""
+    return sum((w.gate.numel() + w.up.numel() + w.down.numel()) * w.gate.element_size() for w in e._gathered.values())
 
 
 @dataclass
@@ -307,9 +354,12 @@ class CachedPolicy:
             if entry is not None:
                 s.hits += 1
                 self.totals["hits"] += 1
+                manager.note_prepared(int(stats["reference"]))
             if manager is not None and s.fallback is None and stats["reference"] is not None:
                 tm = time.perf_counter()
-                stats["window"] = self._slide(index, manager, int(stats["reference"]))
+                ref = int(stats["reference"])
+                stats["window"] = self._slide(index, manager, ref)
+                manager.prefetch([index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
                 manage_ms = 1e3 * (time.perf_counter() - tm)
         finally:
             self._waiting(manager, False)
@@ -318,7 +368,7 @@ class CachedPolicy:
         total = 1e3 * (time.perf_counter() - t0)
         stats.update(hit=entry is not None, rows_recomputed=st.rows_recomputed, visual_rows=st.visual_rows,
                      neurons_used=[min(d.values(), default=0) for d in st.neurons_used],  # per layer, masked steps
-                     retrieval_ms=retrieval_ms, manage_ms=manage_ms, stall_resets=s.stall_resets,
+                     retrieval_ms=retrieval_ms, manage_ms=manage_ms, gather_ms=st.gather_ms, stall_resets=s.stall_resets,
                      cache=manager.state() if manager else None)
         timing = {"vit_ms": 1e3 * (t_vit - t1), "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
                   "infer_ms": total}

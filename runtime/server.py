@@ -123,7 +123,7 @@ class PolicyServer:
         finally:
             self.stats.active -= 1
             if hasattr(policy, "close"):
-                policy.close()
+                await asyncio.to_thread(policy.close)  # joins its background worker
 
     async def _answer(self, policy, frame) -> dict | str:
         """One request → a reply dict, or a one-line error string (sent as a text frame)."""

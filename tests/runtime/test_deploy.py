@@ -1,0 +1,193 @@
+"""Deploy-time runtime: retrieval, rerank, fallback, stall reset, the window, and failures."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from builders.build_pack import build_pack
+from builders.record import RecordSettings, record
+from builders.rollout import PolicyActor, run_episode
+from runtime.deploy import CachedPolicy, CacheManager, DeployConfig, PackIndex
+from runtime.caches import CachedPi05
+from runtime.observation import Observation
+from runtime.pack import open_pack
+from runtime.policy import embedded_bundle
+from runtime.ratios import PRESETS
+from runtime.retrieval import cosine_topk, joint_distance, normalise_rows, retrieve
+
+
+def test_retrieval_picks_the_planted_nearest_entry():
+    rng = np.random.default_rng(0)
+    keys = rng.normal(size=(50, 64))
+    query = keys[17] + 0.05 * rng.normal(size=64)
+    idx, cos = cosine_topk(query, normalise_rows(keys), 4)
+    assert idx[0] == 17 and cos[0] > 0.99 and list(cos) == sorted(cos, reverse=True)
+    allowed = np.ones(50, bool)
+    allowed[17] = False
+    assert 17 not in cosine_topk(query, normalise_rows(keys), 4, allowed)[0]
+
+
+def test_rerank_by_joint_history_changes_the_choice():
+    keys = normalise_rows(np.array([[1.0, 0.0], [0.99, 0.14], [0.0, 1.0]]))
+    hist = np.zeros((3, 4, 14), np.float32)
+    hist[0] += 1.0  # the visually best match moved the arm elsewhere
+    match = retrieve(np.array([1.0, 0.0]), np.zeros((4, 14)), keys, hist, top_t=2)
+    assert match.index == 1 and list(match.candidates) == [0, 1]
+    match = retrieve(np.array([1.0, 0.0]), np.ones((4, 14)), keys, hist, top_t=2)
+    assert match.index == 0
+
+
+def test_joint_distance_is_rms_per_arm_max_over_arms_without_grippers():
+    q = np.zeros((2, 14))
+    c = np.zeros((1, 2, 14))
+    c[0, :, 6] = 5.0  # a gripper: ignored
+    c[0, :, 7:13] = 0.5  # the second arm moved
+    assert joint_distance(q, c)[0] == pytest.approx(0.5)
+
+
+@pytest.fixture(scope="module")
+def pack(tmp_path_factory):
+    d = tmp_path_factory.mktemp("deploy")
+    record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=2, regions=4, n_action_steps=5))
+    build_pack(d / "eps", str(d / "pack.zarr"))
+    return open_pack(d / "pack.zarr")
+
+
+@pytest.fixture
+def bundle():
+    return embedded_bundle()
+
+
+def _obs_of_entry(pack, i):
+    """The observation a pack entry was recorded from, rebuilt from the recorded dataset."""
+    from builders.episodes import load_calls
+
+    calls = load_calls(pack.attrs["source_dataset"]).calls
+    c = calls[i]
+    return Observation(c.images, c.state, c.task)
+
+
+def test_first_call_uses_initial_entries_and_window_slides(pack, bundle):
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    manager = next(iter(policy.managers.values()))
+    policy.warm()
+    initial = set(np.flatnonzero(pack.array("entries/initial")).tolist())
+    assert set(manager.ready) == initial == manager.pinned
+    i0 = sorted(initial)[3]
+    out = policy.infer(_obs_of_entry(pack, i0), episode_start=True)
+    r = out["rmuscle"]
+    assert r["reference"] == i0 and r["hit"] and r["cosine"] > 0.99
+    w = r["window"]
+    ix = policy.indexes[0]
+    step0 = {(int(ix.episode[i]), int(ix.step[i])) for i in w["entering"]}
+    assert all(s in range(0, 5) for _, s in step0) and len({e for e, _ in step0}) == 4  # T episodes × L ahead
+    manager.drain()
+    assert set(w["entering"]) <= set(manager.ready)
+    # the same episode's next call (same view, same joint history): the window moves on one step
+    nxt = ix.position(int(ix.episode[i0]), 1)
+    out = policy.infer(_obs_of_entry(pack, nxt))
+    assert out["rmuscle"]["reference"] == nxt and out["rmuscle"]["hit"]
+    w2 = out["rmuscle"]["window"]
+    assert all(int(ix.step[i]) >= 1 for i in w2["retained"] if i not in manager.pinned)
+    assert {(int(ix.episode[i]), int(ix.step[i])) for i in w2["entering"]} == {(e, 5) for e, _ in step0}
+    assert w2["released"] == []  # step-0 entries are the pinned initial ones: they stay
+
+
+def test_fallback_below_threshold_runs_the_rest_dense(pack, bundle):
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], fallback_cosine=0.9999), background=False)
+    policy.warm()
+    obs = _obs_of_entry(pack, 1)
+    obs = Observation({k: 255 - v for k, v in obs.images.items()}, obs.state, obs.prompt)  # an alien scene
+    out = policy.infer(obs, episode_start=True)
+    assert not out["rmuscle"]["hit"] and "best cosine" in out["rmuscle"]["fallback"]
+    out = policy.infer(_obs_of_entry(pack, 1))  # even a perfect match later: the episode stays dense
+    assert not out["rmuscle"]["hit"] and out["rmuscle"]["fallback"]
+    out = policy.infer(_obs_of_entry(pack, 0), episode_start=True)  # the next episode retries
+    assert out["rmuscle"]["hit"]
+
+
+def test_no_pack_for_the_instruction_runs_dense_and_says_so(pack, bundle):
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    obs = _obs_of_entry(pack, 0)
+    out = policy.infer(Observation(obs.images, obs.state, "juggle three balls"), episode_start=True)
+    assert out["rmuscle"]["pack"] is None and out["rmuscle"]["fallback"] == "no pack serves this instruction"
+
+
+def test_stall_resets_the_window(pack, bundle):
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], max_calls=3), background=False)
+    policy.warm()
+    obs = _obs_of_entry(pack, 0)
+    for _ in range(5):
+        out = policy.infer(obs)
+    assert out["rmuscle"]["stall_resets"] == 1 and policy.totals["stall_resets"] == 1
+
+
+def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
+    original = pack.compact_inputs
+    bad = int(np.flatnonzero(pack.array("entries/initial"))[2])
+
+    def flaky(i):
+        if i == bad:
+            raise OSError("disk error")
+        return original(i)
+
+    monkeypatch.setattr(pack, "compact_inputs", flaky)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    policy.warm()
+    manager = next(iter(policy.managers.values()))
+    assert bad in manager.failed and bad not in manager.ready
+    out = policy.infer(_obs_of_entry(pack, bad), episode_start=True)
+    assert out["rmuscle"]["reference"] != bad  # the failed entry is never used
+    dense = CachedPolicy(bundle, [], DeployConfig(PRESETS["default"], dense=True), background=False)
+    dense_out = dense.infer(_obs_of_entry(pack, bad), episode_start=True)
+    if not out["rmuscle"]["hit"]:
+        assert np.allclose(out["actions"], dense_out["actions"])
+
+
+def test_slow_reconstruction_means_dense_within_the_wait_bound(pack, bundle, monkeypatch):
+    original = pack.compact_inputs
+
+    def slow(i):  # slow storage: the read happens outside the model lock
+        time.sleep(0.5)
+        return original(i)
+
+    monkeypatch.setattr(pack, "compact_inputs", slow)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], wait_ms=30), background=True)
+    try:
+        t = time.perf_counter()
+        out = policy.infer(_obs_of_entry(pack, 0), episode_start=True)
+        assert time.perf_counter() - t < 0.3  # the 30 ms wait bound plus the call itself
+        assert not out["rmuscle"]["hit"] and out["rmuscle"]["fallback"] == "no initial entry ready yet"
+    finally:
+        policy.close()
+
+
+def test_budget_limits_reconstruction(pack, bundle):
+    cfg = DeployConfig(PRESETS["default"], memory_cap_bytes=10_000, t_avl_ms=100)
+    ix = PackIndex(pack)
+    import threading
+
+    m = CacheManager(ix, CachedPi05(bundle.model), threading.Lock(), cfg, background=False)
+    m.entry_bytes, m.rec_ms = 4_000, 30.0
+    assert m.budget(20) == 2  # memory: ⌊10000 / 4000⌋
+    m.entry_bytes = 100
+    assert m.budget(20) == 3  # time: ⌊(100 − 0) / 30⌋
+    plan = m.set_window(list(range(10)))
+    assert len(plan["entering"]) == 3 and len(plan["deferred"]) == 7
+
+
+def test_cached_episode_runs_closed_loop(pack, bundle):
+    from builders.workstation import StationConfig
+
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))
+    try:
+        policy.warm()
+        ep = run_episode(StationConfig(task="bottle_to_pad", image_size=56, cameras=bundle.spec.cameras, max_steps=60),
+                         PolicyActor(policy), seed=123, region=0, n_action_steps=10)
+        hits = [i["rmuscle"]["hit"] for i in ep.call_info]
+        assert ep.calls == 6 and hits[0] and sum(hits) >= 3
+    finally:
+        policy.close()

@@ -1,0 +1,269 @@
+"""The policy server: an unmodified openpi-client end to end, and hostile input on loopback."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from runtime import codec
+from runtime.deploy import DeployConfig
+from runtime.observation import fake_observation
+from runtime.pack import open_pack
+from runtime.policy import embedded_bundle
+from runtime.ratios import PRESETS
+from runtime.server import BackgroundServer, PolicyServer, ServerConfig, build_server
+
+ROOT = Path(__file__).resolve().parents[2]
+CLIENT_VENV = ROOT / ".venv-client"
+
+
+@pytest.fixture(scope="module")
+def client_python() -> Path:
+    """The robot side's environment: openpi-client 0.1.2 (numpy < 2), made once if missing."""
+    py = CLIENT_VENV / "bin" / "python"
+    if not py.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(CLIENT_VENV)], check=True)
+        # openpi-client 0.1.2 imports typing_extensions without declaring it
+        subprocess.run([str(py), "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
+    return py
+
+
+@pytest.fixture(scope="module")
+def pack(tmp_path_factory):
+    from builders.build_pack import build_pack
+    from builders.record import RecordSettings, record
+
+    d = tmp_path_factory.mktemp("srv")
+    record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5))
+    build_pack(d / "eps", str(d / "pack.zarr"))
+    return open_pack(d / "pack.zarr")
+
+
+@pytest.fixture(scope="module")
+def server(pack):
+    bundle = embedded_bundle()
+    srv = build_server(bundle, [pack], DeployConfig(PRESETS["default"]), ServerConfig(port=0, max_frame_bytes=1 << 20))
+    with BackgroundServer(srv) as bg:
+        yield bg, bundle
+
+
+def _connect(url, **kw):
+    from websockets.sync.client import connect
+
+    ws = connect(url, compression=None, max_size=None, **kw)
+    meta = codec.unpackb(ws.recv())
+    return ws, meta
+
+
+def _valid(bundle, seed=0):
+    return fake_observation(bundle.spec, np.random.default_rng(seed), prompt="move the bottle to the pad").to_wire()
+
+
+def test_unmodified_openpi_client_runs_an_episode(server, client_python):
+    bg, _ = server
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    r = subprocess.run([str(client_python), str(ROOT / "examples" / "openpi_robot_client.py"), "127.0.0.1",
+                        str(bg.server.bound_port), "bottle_to_pad", "2"], capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["calls"] >= 5 and out["shapes"] == [[10, 14]]
+    assert {"observation_spec", "action_spec", "packs", "cache"} <= set(out["metadata_keys"])
+    assert "infer_ms" in out["server_timing"] and {"prefill_ms", "denoise_ms"} <= set(out["policy_timing"])
+    assert any(ref is not None for ref in out["refs"])  # the cache was used
+
+
+def test_metadata_spec_builds_a_valid_observation(server):
+    bg, bundle = server
+    ws, meta = _connect(bg.url)
+    spec = meta["observation_spec"]
+    obs = {}
+    for key, s in spec.items():
+        obs[key] = "move the bottle to the pad" if s["dtype"] == "string" else np.zeros(s["shape"], dtype=s["dtype"])
+    ws.send(codec.packb(obs))
+    reply = codec.unpackb(ws.recv())
+    assert reply["actions"].shape == tuple(meta["action_spec"]["shape"]) and reply["actions"].dtype == np.float32
+    assert {"pack", "reference", "cosine", "rows_recomputed", "neurons_used", "fallback"} <= set(reply["rmuscle"])
+    ws.close()
+
+
+def test_healthz_reports_cache_state(server):
+    bg, _ = server
+    with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=10) as r:
+        body = json.loads(r.read())
+    assert r.status == 200 and body["status"] == "ok" and body["packs"] and "hit_rate" in body and "cache" in body
+
+
+def _frame(d: dict) -> bytes:
+    return msgpack.packb(d)
+
+
+def _hostile(bundle):
+    good = _valid(bundle)
+    img_key = next(k for k in good if k.startswith("observation/images/"))
+    wrong_shape = dict(good)
+    wrong_shape[img_key] = np.zeros((10, 10, 3), np.uint8)
+    wrong_dtype = dict(good)
+    wrong_dtype[img_key] = good[img_key].astype(np.float32)
+    nan_state = dict(good)
+    nan_state["observation/state"] = np.full(14, np.nan, np.float32)
+    missing = {k: v for k, v in good.items() if k != "observation/state"}
+    arr = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "|O", b"shape": [1]}
+    lying = {b"__ndarray__": True, b"data": b"\x00" * 3, b"dtype": "<f4", b"shape": [14]}
+    return {
+        "malformed msgpack": (b"\xc1\xff\x00", "not valid msgpack"),
+        "text frame": ("hello", "binary msgpack"),
+        "missing keys": (codec.packb(missing), "missing keys ['observation/state']"),
+        "wrong image shape": (codec.packb(wrong_shape), "must be uint8 [56, 56, 3], got uint8 (10, 10, 3)"),
+        "wrong image dtype": (codec.packb(wrong_dtype), "must be uint8 [56, 56, 3], got float32"),
+        "object dtype": (_frame({"observation/state": arr}), "dtype object is not accepted"),
+        "lying size": (_frame({"observation/state": lying}), "carries 3 bytes"),
+        "NaN state": (codec.packb(nan_state), "NaN or inf"),
+        "not a map": (msgpack.packb([1, 2, 3]), "must be a map"),
+        "oversized frame": (b"\x00" * (1 << 20) + b"\x00" * 10, "exceeds the 1048576-byte limit"),
+    }
+
+
+def test_hostile_input_gets_one_line_error_frames(server):
+    bg, bundle = server
+    ws, _ = _connect(bg.url)
+    for name, (frame, expect) in _hostile(bundle).items():
+        ws.send(frame)
+        reply = ws.recv()
+        assert isinstance(reply, str), name
+        assert expect in reply and "\n" not in reply and "Traceback" not in reply, (name, reply)
+    ws.send(codec.packb(_valid(bundle)))  # the same connection still serves
+    assert codec.unpackb(ws.recv())["actions"].shape == (10, 14)
+    ws.close()
+
+
+def test_client_vanishing_mid_call_and_the_next_client(server):
+    bg, bundle = server
+    ws, _ = _connect(bg.url)
+    ws.send(codec.packb(_valid(bundle)))
+    ws.close()  # gone before the reply
+    ws2, _ = _connect(bg.url)
+    ws2.send(codec.packb(_valid(bundle, 1)))
+    assert codec.unpackb(ws2.recv())["actions"].shape == (10, 14)
+    ws2.close()
+
+
+def test_fuzz_mutated_messages_server_keeps_serving(server):
+    bg, bundle = server
+    rng = np.random.default_rng(0)
+    good = bytearray(codec.packb(_valid(bundle)))
+    ws, _ = _connect(bg.url)
+    deadline = time.time() + 120
+    answered = errors = 0
+    for i in range(1000):
+        assert time.time() < deadline, "fuzz loop over its time bound"
+        m = bytearray(good)
+        kind = i % 4
+        if kind == 0:  # flip bytes
+            for pos in rng.integers(0, len(m), 4):
+                m[pos] ^= int(rng.integers(1, 256))
+        elif kind == 1:  # truncate
+            m = m[: int(rng.integers(1, len(m)))]
+        elif kind == 2:  # splice garbage into the header region
+            pos = int(rng.integers(0, 200))
+            m[pos:pos] = rng.integers(0, 256, int(rng.integers(1, 16))).astype(np.uint8).tobytes()
+        else:  # random small frame
+            m = bytearray(rng.integers(0, 256, int(rng.integers(1, 64))).astype(np.uint8).tobytes())
+        ws.send(bytes(m))
+        reply = ws.recv(timeout=30)
+        answered += 1
+        errors += isinstance(reply, str)
+        if isinstance(reply, str):
+            assert "Traceback" not in reply and "\n" not in reply and reply.startswith("bad request: ")
+        else:  # a mutation that stayed a valid observation (e.g. flipped pixel bytes) gets actions
+            assert codec.unpackb(reply)["actions"].shape == (10, 14)
+    assert answered == 1000 and errors > 500
+    ws.send(codec.packb(_valid(bundle)))
+    assert codec.unpackb(ws.recv())["actions"].shape == (10, 14)
+    ws.close()
+
+
+def test_several_clients_at_once(server):
+    bg, bundle = server
+    results, failures = [], []
+
+    def client(k):
+        try:
+            ws, _ = _connect(bg.url)
+            for j in range(3):
+                ws.send(codec.packb(_valid(bundle, 10 * k + j)))
+                results.append(codec.unpackb(ws.recv())["actions"].shape)
+            ws.close()
+        except Exception as exc:  # noqa: BLE001
+            failures.append(repr(exc))
+
+    threads = [threading.Thread(target=client, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(120)
+    assert not failures and results == [(10, 14)] * 12
+
+
+class _Slow:
+    def infer(self, obs, episode_start=False):
+        time.sleep(2.0)
+        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 2000.0}}
+
+
+def test_slow_inference_does_not_freeze_health_or_new_connections():
+    bundle = embedded_bundle()
+    meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
+    srv = PolicyServer(lambda: _Slow(), meta, ServerConfig(port=0))
+    with BackgroundServer(srv) as bg:
+        ws, _ = _connect(bg.url)
+        ws.send(codec.packb(_valid(bundle)))
+        time.sleep(0.2)  # the call is now in flight
+        t = time.perf_counter()
+        with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=5) as r:
+            assert r.status == 200
+        ws2, meta2 = _connect(bg.url)
+        assert time.perf_counter() - t < 1.0 and "observation_spec" in meta2
+        assert codec.unpackb(ws.recv(timeout=10))["actions"].shape == (10, 14)
+        ws.close()
+        ws2.close()
+
+
+def test_api_key_is_checked_and_required_off_loopback():
+    from websockets.exceptions import InvalidStatus
+
+    from runtime.errors import BadInputError
+
+    with pytest.raises(BadInputError, match=r"pass --api-key KEY"):
+        ServerConfig(host="0.0.0.0")
+    bundle = embedded_bundle()
+    meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
+    srv = PolicyServer(lambda: _Slow(), meta, ServerConfig(port=0, api_key="s3cret"))
+    with BackgroundServer(srv) as bg:
+        with pytest.raises(InvalidStatus, match="401"):
+            _connect(bg.url)
+        with pytest.raises(InvalidStatus, match="401"):
+            _connect(bg.url, additional_headers={"Authorization": "Api-Key wrong"})
+        ws, meta = _connect(bg.url, additional_headers={"Authorization": "Api-Key s3cret"})
+        assert "observation_spec" in meta
+        ws.close()
+
+
+def test_serve_cli_bad_input():
+    from typer.testing import CliRunner
+
+    from rmuscle_cli.main import app
+
+    r = CliRunner().invoke(app, ["serve"])
+    assert r.exit_code == 2 and "give at least one --pack, or --dense" in r.stderr
+    r = CliRunner().invoke(app, ["serve", "--dense", "--host", "0.0.0.0"])
+    assert r.exit_code == 2 and "--api-key" in r.stderr
