@@ -190,11 +190,12 @@ def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
 
 
 # ----------------------------------------------------------------------------- export
-def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int) -> dict[str, Any]:
+def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int,
+                        cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
     """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our model."""
     size = cfg.vision.image_size
-    features = {f"observation.images.cam{i}": {"type": "VISUAL", "shape": [3, size, size]}
-                for i in range(cfg.num_cameras)}
+    cameras = cameras or tuple(f"cam{i}" for i in range(cfg.num_cameras))
+    features = {f"observation.images.{c}": {"type": "VISUAL", "shape": [3, size, size]} for c in cameras}
     features["observation.state"] = {"type": "STATE", "shape": [state_dim]}
     return {
         "type": "pi05", "n_obs_steps": 1, "input_features": features,
@@ -210,7 +211,8 @@ def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int) -> dic
     }
 
 
-def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim: int | None = None) -> Path:
+def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim: int | None = None,
+                      cameras: tuple[str, ...] | None = None) -> Path:
     """Write `model` in LeRobot's layout (plus `rmuscle_config.json`); LeRobot loads it as is."""
     from safetensors.torch import save_file
 
@@ -224,7 +226,7 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     tensors["model." + LANG + "embed_tokens.weight"] = ours["embed_tokens.weight"].clone()
     tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
     save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt"})
-    conf = lerobot_config_dict(cfg, action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim)
+    conf = lerobot_config_dict(cfg, action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim, cameras)
     (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
     (out / OURS_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
     return out

@@ -412,6 +412,27 @@ class Pi05(nn.Module):
             self.flow.step = -1
         return x_t
 
+    def flow_loss(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
+                  actions: Tensor, noise: Tensor, time: Tensor) -> Tensor:
+        """Flow-matching training loss (as LeRobot's `PI05Pytorch.forward`): with
+        x_t = t·noise + (1−t)·actions and u = noise − actions, the MSE of the expert's velocity
+        at (x_t, t) against u, per element [B, C, A]. actions/noise [B, C, A], time [B] in (0, 1]."""
+        prefix = self.prefill(images, img_masks, tokens, masks)
+        B, C, _ = actions.shape
+        S = prefix.pad_mask.shape[1]
+        t = time[:, None, None]
+        x_t = t * noise + (1 - t) * actions
+        cond = self.time_conditions(time)  # [B, We]
+        mods = [n.modulation(cond) for n in self.ada_norms()]  # each [B, 3We]
+        valid = torch.cat([prefix.pad_mask, prefix.pad_mask.new_ones(B, C)], dim=1)
+        mask = torch.where(valid[:, None, None, :], 0.0, MASK_VALUE).to(x_t.dtype).expand(B, 1, C, S + C)
+        positions = prefix.pad_mask.sum(-1, keepdim=True) + torch.arange(C, device=actions.device)
+        cos, sin = rope_tables(positions, self.cfg.expert.head_dim, self.cfg.rope_theta, x_t.dtype)
+        kv = [(torch.cat([k, k.new_zeros(B, k.shape[1], C, k.shape[3])], 2),
+               torch.cat([v, v.new_zeros(B, v.shape[1], C, v.shape[3])], 2)) for k, v in zip(prefix.keys, prefix.values)]
+        v_t = self.velocity(prefix, x_t, mods, kv, mask, cos, sin)
+        return F.mse_loss(v_t, noise - actions, reduction="none")
+
     @torch.no_grad()
     def sample_actions(self, images: list[Tensor], img_masks: list[Tensor], tokens: Tensor, masks: Tensor,
                        noise: Tensor | None = None, num_steps: int | None = None) -> Tensor:

@@ -1,0 +1,150 @@
+"""Training a small π0.5-architecture policy on scripted-expert demonstrations (our model code,
+flow-matching loss, the expert's real adaRMS time conditioning), and exporting it in LeRobot's
+layout with its tokenizer and normaliser statistics.
+
+Each frame of an expert episode is one sample: the observation at step t and the expert's next
+`chunk` actions (the last action repeated past the end). States and actions are normalised to
+[-1, 1] with per-dimension 1st/99th percentiles (LeRobot's QUANTILES mode).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from builders.rollout import ExpertActor, run_episode
+from builders.workstation import TASKS, StationConfig
+from runtime.policy import EMBEDDED_CAMERAS
+
+
+@dataclass
+class Demos:
+    images: dict[str, np.ndarray]  # camera → uint8 [N, H, W, 3]
+    state: np.ndarray  # [N, D]
+    actions: np.ndarray  # [N, C, D]
+    task: np.ndarray  # [N] index into `instructions`
+    instructions: list[str]
+
+
+def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_size: int = 56,
+                  cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0,
+                  on_episode: Callable[[int, int], None] | None = None) -> Demos:
+    imgs = {c: [] for c in cameras}
+    states, acts, task_ids = [], [], []
+    total = len(tasks) * episodes_per_task
+    for ti, name in enumerate(tasks):
+        cfg = StationConfig(task=name, image_size=image_size, cameras=cameras)
+        for e in range(episodes_per_task):
+            ep = run_episode(cfg, ExpertActor(), seed=seed * 1_000_003 + ti * 100_000 + e, region=e % 4,
+                             n_action_steps=chunk)
+            a = np.stack([f.action for f in ep.frames])
+            for t, f in enumerate(ep.frames):
+                for c in cameras:
+                    imgs[c].append(f.images[c])
+                states.append(f.state)
+                idx = np.minimum(np.arange(t, t + chunk), len(a) - 1)
+                acts.append(a[idx])
+                task_ids.append(ti)
+            if on_episode:
+                on_episode(ti * episodes_per_task + e + 1, total)
+    return Demos({c: np.stack(v) for c, v in imgs.items()}, np.stack(states).astype(np.float32),
+                 np.stack(acts).astype(np.float32), np.array(task_ids), [TASKS[t].instruction for t in tasks])
+
+
+def quantile_stats(x: np.ndarray) -> dict[str, np.ndarray]:
+    flat = x.reshape(-1, x.shape[-1])
+    return {"q01": np.quantile(flat, 0.01, axis=0).astype(np.float32), "q99": np.quantile(flat, 0.99, axis=0).astype(np.float32),
+            "mean": flat.mean(0).astype(np.float32), "std": flat.std(0).astype(np.float32),
+            "min": flat.min(0).astype(np.float32), "max": flat.max(0).astype(np.float32)}
+
+
+@dataclass
+class TrainResult:
+    steps: int
+    seconds: float
+    losses: list[float]
+
+
+def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 64, lr: float = 1e-3, seed: int = 0,
+          time_budget_s: float | None = None, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
+    """AdamW with warm-up and cosine decay; time ~ Beta(1.5, 1) as π0.5 trains."""
+    import torch
+
+    from runtime.preprocess import build_prompt, discretize_state, tokenize
+
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    n = len(demos.state)
+    state_n = np.clip(normalizer.normalize("observation.state", demos.state), -1, 1)
+    act_n = normalizer.normalize("action", demos.actions)
+    pad = cfg.max_action_dim - act_n.shape[-1]
+    bins = discretize_state(state_n, cfg.max_state_dim)
+    prompts = [build_prompt(demos.instructions[t], b) for t, b in zip(demos.task, bins)]
+    tokens, tmask = (torch.from_numpy(a) for a in tokenize(prompts, tokenizer, cfg.tokenizer_max_length))
+    images = {c: torch.from_numpy(v) for c, v in demos.images.items()}
+    actions = torch.from_numpy(np.pad(act_n, ((0, 0), (0, 0), (0, pad))))
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
+    warm = max(1, steps // 20)
+    sched = torch.optim.lr_scheduler.LambdaLR(
+        opt, lambda s: min(1.0, (s + 1) / warm) * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * min(1.0, s / steps)))))
+    beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
+    model.train()
+    losses, t0 = [], time.perf_counter()
+    step = 0
+    for step in range(steps):
+        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+            break
+        idx = torch.from_numpy(rng.integers(0, n, batch))
+        imgs = [images[c][idx].permute(0, 3, 1, 2).float() / 127.5 - 1.0 for c in EMBEDDED_CAMERAS]
+        img_masks = [torch.ones(batch, dtype=torch.bool) for _ in imgs]
+        a = actions[idx]
+        noise = torch.randn(a.shape, generator=g)
+        time_ = beta.sample((batch,)) * 0.999 + 0.001
+        loss = model.flow_loss(imgs, img_masks, tokens[idx], tmask[idx], a, noise, time_)[..., : act_n.shape[-1]].mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        sched.step()
+        losses.append(loss.item())
+        if on_step:
+            on_step(step, losses[-1])
+    model.eval()
+    return TrainResult(step + 1, time.perf_counter() - t0, losses)
+
+
+def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict) -> Path:
+    """LeRobot layout (config.json, model.safetensors, policy pre/post-processor files) plus our
+    sizes, the tiny tokenizer, and a training card."""
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, UnnormalizerProcessorStep
+
+    from runtime.checkpoint import export_checkpoint
+    from runtime.preprocess import TINY_TOKENIZER
+
+    out = Path(out)
+    tmp = out.with_name(out.name + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    export_checkpoint(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS)
+    features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+                "action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
+    norm_map = {FeatureType.STATE: NormalizationMode.QUANTILES, FeatureType.ACTION: NormalizationMode.QUANTILES,
+                FeatureType.VISUAL: NormalizationMode.IDENTITY}
+    PolicyProcessorPipeline(steps=[NormalizerProcessorStep(features=features, norm_map=norm_map, stats=normalizer_stats)],
+                            name="policy_preprocessor").save_pretrained(tmp)
+    PolicyProcessorPipeline(steps=[UnnormalizerProcessorStep(features={"action": features["action"]}, norm_map=norm_map,
+                                                             stats={"action": normalizer_stats["action"]})],
+                            name="policy_postprocessor").save_pretrained(tmp)
+    shutil.copy(TINY_TOKENIZER, tmp / "tokenizer.json")
+    (tmp / "training.json").write_text(json.dumps(meta, indent=2))
+    shutil.rmtree(out, ignore_errors=True)
+    tmp.rename(out)
+    return out

@@ -1,0 +1,89 @@
+"""Train the embedded policy: the `tiny` π0.5 on scripted-expert demonstrations, on the CPU.
+
+    python examples/train_embedded.py                      # ≈ 25 min on 2 cores, writes runtime/assets/embedded
+    python examples/train_embedded.py --minutes 2 --episodes 20 --out /tmp/quick
+
+Fixed seeds throughout (demonstrations, initialisation, batches, noise), so a rerun on the same
+machine and torch version reproduces the weights. After training it evaluates the dense policy
+closed-loop on every task family and records the result in training.json next to the weights.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from builders.rollout import PolicyActor, run_episode
+from builders.train import collect_demos, export_embedded, quantile_stats, train
+from builders.workstation import StationConfig
+from runtime.model import Pi05
+from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
+from runtime.preprocess import Normalizer, TinyTokenizer
+
+TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
+OUT = Path(__file__).resolve().parents[1] / "runtime" / "assets" / "embedded"
+
+
+def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
+    bundle = load_bundle(path)
+    out = {}
+    for name in TASKS:
+        cfg = StationConfig(task=name, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras)
+        wins = [run_episode(cfg, PolicyActor(DensePolicy(bundle, seed=s)), seed + s, s % 4, bundle.cfg.chunk_size,
+                            keep_frames=False).success for s in range(episodes)]
+        out[name] = sum(wins) / len(wins)
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--minutes", type=float, default=25.0, help="training time budget")
+    p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
+    p.add_argument("--episodes", type=int, default=120, help="expert episodes per task family")
+    p.add_argument("--batch", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=OUT)
+    args = p.parse_args()
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(2)
+    t0 = time.time()
+    model = Pi05.from_config("tiny", seed=args.seed)
+    demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
+                          seed=args.seed, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
+    print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
+    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
+    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    # The budget decides the schedule length: estimate steps from a short timing run.
+    budget = 60 * args.minutes
+    steps = args.steps
+
+    def log(step: int, loss: float) -> None:
+        if step % 200 == 0:
+            print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
+
+    probe = train(Pi05.from_config("tiny", seed=args.seed), demos, norm, TinyTokenizer.load(), steps=20,
+                  batch=args.batch, lr=args.lr, seed=args.seed)
+    steps = min(steps, int(budget / (probe.seconds / probe.steps)))
+    print(f"training {steps} steps", flush=True)
+    result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
+                   seed=args.seed, time_budget_s=budget, on_step=log)
+    meta = {"tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
+            "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
+            "loss_first_100": float(np.mean(result.losses[:100])), "loss_last_100": float(np.mean(result.losses[-100:])),
+            "torch": torch.__version__}
+    stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
+    export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
+    meta["dense_success"] = evaluate(args.out, args.eval_episodes)
+    (args.out / "training.json").write_text(json.dumps(meta, indent=2))
+    print(json.dumps(meta, indent=2))
+
+
+if __name__ == "__main__":
+    main()
