@@ -378,8 +378,14 @@ class Pi05(nn.Module):
         x, _ = self.expert_norm(x, mods[-1])
         return self.action_out_proj(x).float()
 
-    def denoise(self, prefix: Prefix, noise: Tensor, num_steps: int | None = None) -> Tensor:
-        """Euler integration of the flow from t=1 (noise) to t=0 (actions). noise [B, C, A]."""
+    def denoise(self, prefix: Prefix, noise: Tensor, num_steps: int | None = None, start_step: int = 0,
+                compute_steps: set[int] | None = None, trajectory: list[Tensor] | None = None) -> Tensor:
+        """Euler integration of the flow from t=1 (noise) to t=0 (actions). noise [B, C, A].
+
+        For the step-reuse baselines: `start_step` > 0 starts from `noise` taken as x at that step
+        (NIRVANA resumes a reference's partial trajectory); with `compute_steps`, other steps reuse
+        the latest computed velocity (DP-Cache); `trajectory`, when given, collects x before each step.
+        """
         T = num_steps or self.cfg.num_steps
         B, C, _ = noise.shape
         S = prefix.pad_mask.shape[1]
@@ -402,11 +408,15 @@ class Pi05(nn.Module):
             kv.append((kbuf, vbuf))
         x_t = noise.float()
         self.flow.num_steps = T
+        v_t = None
         try:
-            for s in range(T):
+            for s in range(start_step, T):
                 self.flow.step = s
-                mods = [m[s].expand(B, -1) for m in mods_per_norm]
-                v_t = self.velocity(prefix, x_t, mods, kv, mask, cos, sin)
+                if trajectory is not None:
+                    trajectory.append(x_t)
+                if v_t is None or compute_steps is None or s in compute_steps:
+                    mods = [m[s].expand(B, -1) for m in mods_per_norm]
+                    v_t = self.velocity(prefix, x_t, mods, kv, mask, cos, sin)
                 x_t = x_t + dt * v_t  # fp32 flow update
         finally:
             self.flow.step = -1

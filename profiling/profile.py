@@ -1,0 +1,179 @@
+"""`rmuscle profile`: measure coverage on recorded calls, choose ρp/ρn, optionally sweep.
+
+Writes `profile.json` (schema: `PROFILE_SCHEMA`, documented in docs/profile_format.md), which
+`build-pack --profile` consumes, and the figures as PNGs.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from profiling import coverage as cov
+from runtime import __version__
+from runtime.errors import BadInputError
+
+FORMAT = "rmuscle-profile"
+VERSION = 1
+DEFAULT_RATIOS = (0.4, 0.5)
+
+_curve = {"type": "array", "items": {"type": "number", "minimum": 0, "maximum": 1.0000001}}
+_curves = {"type": "object", "required": ["input_ranked", "optimal", "random"],
+           "properties": {k: _curve for k in ("input_ranked", "optimal", "random")}}
+PROFILE_SCHEMA = {
+    "$schema": "https://json-schema.org/draft/2020-12/schema",
+    "type": "object",
+    "required": ["format", "format_version", "model_fingerprint", "model_config", "dataset", "task", "calls", "pairs",
+                 "targets", "rho_p", "rho_n", "fractions", "token_coverage", "neuron_coverage", "overlap",
+                 "group_masks", "coverage_at_chosen", "coverage_at_default", "seconds", "tool_version"],
+    "properties": {
+        "format": {"const": FORMAT}, "format_version": {"const": VERSION},
+        "model_fingerprint": {"type": "string"}, "model_config": {"type": "string"},
+        "dataset": {"type": "string"}, "task": {"type": "string"},
+        "calls": {"type": "integer", "minimum": 1}, "pairs": {"type": "integer", "minimum": 1},
+        "targets": {"type": "object", "required": ["coverage_p", "coverage_n"]},
+        "rho_p": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "rho_n": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
+        "fractions": _curve,
+        "token_coverage": {"type": "object", "required": ["mean", "per_layer"],
+                           "properties": {"mean": _curves, "per_layer": {"type": "object", "additionalProperties": _curves}}},
+        "neuron_coverage": {"type": "object", "required": ["mean", "per_layer"],
+                            "properties": {"mean": _curve, "per_layer": {"type": "object", "additionalProperties": _curve}}},
+        "overlap": {"type": "object", "required": ["k", "same_task", "different_task"]},
+        "group_masks": {"type": "object", "required": ["step_specific", "one_shared", "two_groups"],
+                        "properties": {k: _curve for k in ("step_specific", "one_shared", "two_groups")}},
+        "coverage_at_chosen": {"type": "object", "required": ["p", "n"]},
+        "coverage_at_default": {"type": "object", "required": ["p", "n"]},
+        "sweep": {"type": ["object", "null"]},
+        "plots": {"type": "object"},
+        "seconds": {"type": "number"}, "tool_version": {"type": "string"},
+    },
+}
+
+
+def validate_profile(d: dict) -> None:
+    import jsonschema
+
+    try:
+        jsonschema.validate(d, PROFILE_SCHEMA)
+    except jsonschema.ValidationError as exc:
+        raise BadInputError(f"profile does not match its schema: {exc.message} at {list(exc.absolute_path)}") from exc
+
+
+def _lists(d):
+    if isinstance(d, dict):
+        return {str(k): _lists(v) for k, v in d.items()}
+    if isinstance(d, (list, tuple)):
+        return [_lists(v) for v in d]
+    if isinstance(d, np.ndarray):
+        return d.tolist()
+    if isinstance(d, np.generic):
+        return d.item()
+    return d
+
+
+def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
+            max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
+            on_progress: Callable[[str, int, int], None] | None = None) -> dict:
+    from builders.episodes import load_calls
+    from runtime.policy import load_bundle
+
+    t0 = time.perf_counter()
+    for name, v in (("--coverage-p", coverage_p), ("--coverage-n", coverage_n)):
+        if not 0 < v <= 1:
+            raise BadInputError(f"{name} must be in (0, 1], got {v}")
+    calls = load_calls(dataset)
+    bundle = load_bundle(model)
+    tasks = sorted({c.task for c in calls.calls})
+    if len(tasks) > 1:
+        raise BadInputError(f"{dataset} mixes tasks {tasks}; profile one task's episodes per run")
+    if set(bundle.spec.cameras) - set(calls.cameras):
+        raise BadInputError(f"{dataset} was recorded with cameras {list(calls.cameras)}, the model sees "
+                            f"{list(bundle.spec.cameras)}: record episodes for this model")
+    if len(calls.episodes()) < 2:
+        raise BadInputError(f"{dataset} holds one episode: coverage needs references from other episodes of the task "
+                            "(record at least 2)")
+    progress = (lambda i, n: on_progress("calls", i, n)) if on_progress else None
+    acts = cov.collect(calls, bundle, max_calls, on_call=progress)
+    hist = np.stack([calls.history(a.index, 4) for a in acts])
+    pairs = cov.pair_with_references(acts, hist)
+    if not pairs:
+        raise BadInputError(f"{dataset}: no call found a same-task reference in another episode")
+    tokens = cov.token_curves(acts, pairs)
+    neurons = cov.neuron_curves(acts)
+    f = cov.FRACTIONS
+    rho_p = cov.smallest_meeting(f, tokens["mean"]["input_ranked"], coverage_p)
+    rho_n = cov.smallest_meeting(f, neurons["mean"], coverage_n)
+    others = None
+    if compare is not None:
+        other_calls = load_calls(compare)
+        if sorted({c.task for c in other_calls.calls}) == tasks:
+            raise BadInputError(f"--compare {compare} holds the same task; give another task's episodes")
+        others = cov.collect(other_calls, bundle, max(1, max_calls // 2))
+    overlap = cov.overlaps(acts, pairs, rho_n, others)
+    groups = cov.group_curves(acts, pairs, rho_n)
+    out = {
+        "format": FORMAT, "format_version": VERSION, "tool_version": __version__,
+        "model_fingerprint": bundle.fingerprint(), "model_config": bundle.cfg.name, "model_source": bundle.source,
+        "dataset": str(dataset), "task": calls.meta["settings"]["task"], "instruction": tasks[0],
+        "calls": len(acts), "pairs": len(pairs), "targets": {"coverage_p": coverage_p, "coverage_n": coverage_n},
+        "rho_p": rho_p, "rho_n": rho_n, "fractions": f, "token_coverage": tokens, "neuron_coverage": neurons,
+        "overlap": overlap, "group_masks": groups,
+        "coverage_at_chosen": {"p": cov.value_at(f, tokens["mean"]["input_ranked"], rho_p), "n": cov.value_at(f, neurons["mean"], rho_n)},
+        "coverage_at_default": {"p": cov.value_at(f, tokens["mean"]["input_ranked"], DEFAULT_RATIOS[0]),
+                                "n": cov.value_at(f, neurons["mean"], DEFAULT_RATIOS[1])},
+        "sweep": None,
+    }
+    out = _lists(out)
+    if sweep_episodes:
+        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress)
+    out["seconds"] = time.perf_counter() - t0
+    if plots is not None:
+        out["plots"] = write_plots(out, Path(plots))
+    validate_profile(out)
+    return out
+
+
+def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None) -> dict:
+    """Closed-loop episodes per method, with a pack built from the dataset (masks at Slow's ρn)."""
+    import shutil
+    import tempfile
+
+    from builders.build_pack import build_pack
+    from profiling.sweep import sweep
+    from runtime.pack import open_pack
+
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-sweep-"))
+    try:
+        build_pack(dataset, str(d / "pack.zarr"), bundle, preset="slow")  # ρn 0.75 masks serve every preset
+        pack = open_pack(d / "pack.zarr")
+        cb = (lambda m, i, n: on_progress(f"sweep {m}", i, n)) if on_progress else None
+        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb)
+        return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def write_plots(prof: dict, d: Path) -> dict:
+    from profiling import plots
+
+    out = {"token_coverage": plots.token_coverage(prof, d / "token_coverage.png"),
+           "neuron_coverage": plots.neuron_coverage(prof, d / "neuron_coverage.png"),
+           "overlap": plots.overlap(prof, d / "neuron_overlap.png"),
+           "group_masks": plots.group_masks(prof, d / "group_masks.png")}
+    if prof.get("sweep"):
+        out["success_latency"] = plots.success_latency(prof["sweep"]["methods"], d / "success_latency.png")
+    return out
+
+
+def write(prof: dict, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(prof, indent=2))
+    tmp.replace(path)
+    return path

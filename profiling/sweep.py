@@ -1,0 +1,85 @@
+"""Closed-loop quality against latency: every method over the same seeded episodes."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from builders.rollout import PolicyActor, run_episode
+from builders.workstation import StationConfig
+from profiling.baselines import METHODS, make_policy
+
+
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % Wilson score interval of a success rate."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    den = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / den
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / den
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+@dataclass
+class MethodResult:
+    method: str
+    episodes: int
+    successes: int
+    avg_calls: float
+    latency_ms: float  # median per call
+    latency_p90_ms: float
+    hit_rate: float | None
+
+    def as_dict(self) -> dict:
+        lo, hi = wilson(self.successes, self.episodes)
+        return {"success_rate": self.successes / self.episodes, "success_ci95": [lo, hi], "episodes": self.episodes,
+                "avg_calls": self.avg_calls, "latency_ms": self.latency_ms, "latency_p90_ms": self.latency_p90_ms,
+                "hit_rate": self.hit_rate}
+
+
+def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int = 220,
+          on_episode: Callable[[str, int, int], None] | None = None) -> dict[str, MethodResult]:
+    from runtime.caches import CachedPi05
+
+    cached = CachedPi05(bundle.model)  # one set of cache wrappers for every method
+    cfg = StationConfig(task=task, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras, max_steps=max_steps)
+    out = {}
+    for method in methods:
+        policy = make_policy(method, bundle, pack, cached=cached)
+        actor = PolicyActor(policy, name=method)
+        wins, calls, lat, hits = 0, [], [], []
+        for e in range(episodes):
+            ep = run_episode(cfg, _Starting(actor), seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False)
+            wins += ep.success
+            calls.append(ep.calls)
+            lat += [i["policy_timing"]["infer_ms"] for i in ep.call_info]
+            hits += [bool(i.get("rmuscle", {}).get("hit")) for i in ep.call_info if "rmuscle" in i]
+            if on_episode:
+                on_episode(method, e + 1, episodes)
+        if hasattr(policy, "close"):
+            policy.close()
+        out[method] = MethodResult(method, episodes, wins, float(np.mean(calls)), float(np.median(lat)),
+                                   float(np.percentile(lat, 90)), float(np.mean(hits)) if hits else None)
+    return out
+
+
+class _Starting:
+    """Marks the first call of each episode as an episode start (a new robot episode)."""
+
+    def __init__(self, actor: PolicyActor):
+        self.actor, self.name = actor, actor.name
+
+    def start(self, station, seed):
+        self._first = True
+
+    def act(self, obs, t, n):
+        from runtime.observation import Observation
+
+        out = self.actor.policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=self._first)
+        self._first = False
+        info = {k: v for k, v in out.items() if k != "actions"}
+        return np.asarray(out["actions"], dtype=np.float32), info

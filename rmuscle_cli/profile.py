@@ -1,0 +1,75 @@
+"""`rmuscle profile DIR`: coverage curves, the chosen ρp/ρn, and optionally a quality–latency sweep.
+
+    rmuscle profile data/bottle --out profile.json --plots plots/
+    rmuscle profile data/bottle --compare data/stack --sweep --json
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rmuscle_cli.output import console, emit_json
+
+app = typer.Typer()
+
+
+@app.command()
+def profile(
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset written by `rmuscle record` (one task).")],
+    model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
+    out: Annotated[Path, typer.Option(help="Where to write profile.json.")] = Path("profile.json"),
+    plots: Annotated[Optional[Path], typer.Option(help="Directory for the PNG figures.")] = None,
+    coverage_p: Annotated[float, typer.Option(help="Target share of visual FFN output change.")] = 0.8,
+    coverage_n: Annotated[float, typer.Option(help="Target share of neuron contribution.")] = 0.84,
+    max_calls: Annotated[int, typer.Option(help="Policy calls to profile (evenly spaced).")] = 200,
+    compare: Annotated[Optional[Path], typer.Option(help="Another task's episodes, for cross-task neuron overlap.")] = None,
+    sweep: Annotated[bool, typer.Option("--sweep", help="Also run closed-loop episodes per method.")] = False,
+    sweep_episodes: Annotated[int, typer.Option(help="Episodes per method in the sweep.")] = 8,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+) -> None:
+    """Measure coverage and choose the recomputation ratios for this model and workstation."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
+
+    from profiling.profile import profile as run, write
+
+    c = console(json_out)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:
+        bars: dict[str, int] = {}
+
+        def progress(what: str, i: int, n: int) -> None:
+            if what not in bars:
+                bars[what] = p.add_task(what, total=n)
+            p.update(bars[what], completed=i, total=n)
+
+        prof = run(dataset, model, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress)
+    write(prof, out)
+    summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_chosen": prof["coverage_at_chosen"],
+               "coverage_at_default": prof["coverage_at_default"], "overlap": {k: prof["overlap"][k] for k in ("same_task", "different_task")},
+               "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
+               "sweep": prof["sweep"]["methods"] if prof["sweep"] else None}
+    if json_out:
+        emit_json(summary)
+        return
+    cc, cd = prof["coverage_at_chosen"], prof["coverage_at_default"]
+    c.print(f"profiled {prof['calls']} calls ({prof['pairs']} reference pairs) in {prof['seconds']:.0f} s → {out}")
+    c.print(f"chosen ρp = [bold]{prof['rho_p']}[/] (covers {100 * cc['p']:.1f} % of output change; target "
+            f"{100 * coverage_p:.0f} %), ρn = [bold]{prof['rho_n']}[/] (covers {100 * cc['n']:.1f} % of contribution; "
+            f"target {100 * coverage_n:.0f} %)")
+    c.print(f"at the default (0.4, 0.5): {100 * cd['p']:.1f} % / {100 * cd['n']:.1f} %   (paper: ≈80 % / 84.4 %)")
+    o = prof["overlap"]
+    if o["same_task"] is not None:
+        diff = f", different tasks {100 * o['different_task']:.0f} %" if o["different_task"] is not None else ""
+        c.print(f"neuron overlap: same task {100 * o['same_task']:.0f} %{diff}   (paper: 86 % vs 71 %)")
+    if prof["sweep"]:
+        from rich.table import Table
+
+        t = Table(title="closed-loop sweep")
+        for col in ("method", "success", "95 % CI", "avg calls", "median ms"):
+            t.add_column(col)
+        for name, r in prof["sweep"]["methods"].items():
+            t.add_row(name, f"{100 * r['success_rate']:.0f} %", f"{100 * r['success_ci95'][0]:.0f}–{100 * r['success_ci95'][1]:.0f} %",
+                      f"{r['avg_calls']:.1f}", f"{r['latency_ms']:.1f}")
+        c.print(t)
