@@ -12,7 +12,7 @@ import json
 import sys
 
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
-              "pack": "profiling.bench_pack", "serve": "profiling.bench_serve"}
+              "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -1,12 +1,17 @@
-"""`rmuscle demo`: run the embedded policy end to end and print what it did.
+"""`rmuscle demo`: the whole method on the embedded policy, end to end, on this machine.
 
-    rmuscle demo                # embedded tiny model, 5 calls on generated observations
-    rmuscle demo --calls 20 --json
+    rmuscle demo                       # report in reports/demo/
+    rmuscle demo --eval-episodes 20 --json
+
+Records reference episodes with the embedded policy, clusters them, profiles the ratios, builds
+and validates a task pack, serves it (and a dense baseline) over websocket, runs closed-loop
+episodes through both, and prints the table.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Optional
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
@@ -18,38 +23,48 @@ app = typer.Typer()
 
 @app.command()
 def demo(
-    model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
-    config: Annotated[Optional[str], typer.Option(help="Named sizes for a checkpoint (tiny, bench, pi05).")] = None,
-    calls: Annotated[int, typer.Option(help="Policy calls to time (after one warm-up).")] = 5,
-    seed: Annotated[int, typer.Option(help="Seed for observations and flow noise.")] = 0,
+    out: Annotated[Path, typer.Option(help="Report folder (episodes, pack, profile.json, plots, table).")] = Path("reports/demo"),
+    task: Annotated[str, typer.Option(help="Task family (rmuscle record --list-tasks).")] = "bottle_to_pad",
+    episodes_per_region: Annotated[int, typer.Option(help="Reference episodes per workspace region.")] = 2,
+    eval_episodes: Annotated[int, typer.Option(help="Closed-loop episodes per method.")] = 8,
+    seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
-    """Run the policy on generated observations; print the action chunk and timings."""
-    if calls < 1:
-        raise BadInputError(f"--calls must be at least 1, got {calls}")
-    from rich.progress import Progress
-    from rich.table import Table
+    """Run record → cluster → profile → build-pack → validate → serve → evaluate on the embedded policy."""
+    if eval_episodes < 1 or episodes_per_region < 1:
+        raise BadInputError("--eval-episodes and --episodes-per-region must be at least 1")
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
+    from builders.workstation import task as check_task
     from profiling.demo import run_demo
 
-    out = console(json_out)
-    with Progress(console=out, transient=True) as progress:
-        task = progress.add_task("policy calls", total=calls)
-        result = run_demo(model, config, calls, seed, on_call=lambda i: progress.advance(task))
+    check_task(task)
+    c = console(json_out)
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=c, transient=True) as p:
+        bars: dict[str, int] = {}
+
+        def progress(what: str, i: int, n: int) -> None:
+            if what not in bars:
+                bars[what] = p.add_task(what, total=n)
+            p.update(bars[what], completed=i, total=n)
+
+        result = run_demo(out, task, episodes_per_region, eval_episodes, seed, progress)
     if json_out:
-        emit_json(result.as_dict())
+        emit_json(result)
         return
-    out.print(f"[bold]model[/] {result.model} ([cyan]{result.config}[/]), {result.calls} calls")
-    chunk = Table(title="action chunk (first 5 steps, first 7 dims)")
-    for j in range(min(7, result.actions.shape[1])):
-        chunk.add_column(f"a{j}", justify="right")
-    for row in result.actions[:5]:
-        chunk.add_row(*(f"{v:+.3f}" for v in row[:7]))
-    out.print(chunk)
-    timing = Table(title="timing per call (ms)")
-    timing.add_column("phase")
-    timing.add_column("median", justify="right")
-    timing.add_column("p90", justify="right")
-    for phase, s in result.timing_ms.items():
-        timing.add_row(phase.removesuffix("_ms"), f"{s['median']:.2f}", f"{s['p90']:.2f}")
-    out.print(timing)
+    from rich.table import Table
+
+    t = Table(title=f"rMuscle demo: {task}, {eval_episodes} episodes per method through the websocket server")
+    for col in ("method", "success", "calls", "median ms", "p90 ms", "speedup", "hits", "bench ms", "bench speedup"):
+        t.add_column(col, justify="left" if col == "method" else "right")
+    for r in result["table"]:
+        t.add_row(r["method"], f"{100 * r['success_rate']:.0f} %", f"{r['avg_calls']:.1f}", f"{r['latency_median_ms']:.1f}",
+                  f"{r['latency_p90_ms']:.1f}", f"{r['speedup']:.2f}x", f"{100 * r['hit_rate']:.0f} %",
+                  f"{r['bench_latency_ms']:.0f}", f"{r['bench_speedup']:.2f}x")
+    c.print(t)
+    v = ", ".join(f"{k} {'[green]pass[/]' if ok else '[red]fail[/]'}" for k, ok in result["validation"].items())
+    c.print(f"pack: {result['pack_entries']} entries, ρp={result['profile']['rho_p']} ρn={result['profile']['rho_n']} "
+            f"(profiled); validation: {v}")
+    c.print("tiny-model latency is dominated by per-op overheads; 'bench' columns replay calls at real π0.5 layer widths")
+    c.print(f"report: {result['report']}/ (table.md, table.json, profile.json, plots/) in {result['seconds']:.0f} s")

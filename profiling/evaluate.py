@@ -1,0 +1,137 @@
+"""End-to-end evaluation: every method over the same seeded episodes of each task family with
+the embedded policy, plus per-call latency of each method on the `bench` config.
+
+The tiny embedded model is too small for its latency to mean much, so latency and speedup are
+measured again on `bench` (real per-layer widths, random weights): each method replays the calls
+of a held-out 224² three-camera episode with its own decisions (retrieval, masks, reuse) against
+a pack built from two other episodes of the task.
+"""
+
+from __future__ import annotations
+
+import shutil
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from profiling.baselines import METHODS
+from profiling.timing import machine, median
+
+TASKS = ("bottle_to_pad", "stack_blocks", "handover")
+
+
+def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = 2) -> Path:
+    """Reference executions of the policy itself → a pack (masks at Slow's ρn serve every preset)."""
+    from builders.build_pack import build_pack
+    from builders.record import RecordSettings, record
+
+    record(root / f"{task}-refs", RecordSettings(task=task, policy=str(bundle.source), episodes_per_region=episodes_per_region,
+                                                  regions=4, seed=7, image_size=bundle.cfg.vision.image_size,
+                                                  cameras=bundle.spec.cameras, n_action_steps=bundle.cfg.chunk_size))
+    build_pack(root / f"{task}-refs", str(root / f"{task}.zarr"), bundle, preset="slow")
+    return root / f"{task}.zarr"
+
+
+def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None) -> dict:
+    from profiling.sweep import sweep
+    from runtime.pack import open_pack
+    from runtime.policy import load_bundle
+
+    bundle = load_bundle("embedded")
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-eval-"))
+    out = {}
+    try:
+        for task in tasks:
+            pack = open_pack(reference_pack(task, bundle, d))
+            res = sweep(bundle, pack, task, episodes, methods,
+                        on_episode=(lambda m, i, n, task=task: on_episode(task, m, i, n)) if on_episode else None)
+            out[task] = {m: r.as_dict() for m, r in res.items()}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+    return out
+
+
+def bench_latency(calls_per_episode: int = 8, methods=METHODS) -> dict:
+    from builders.build_pack import build_pack
+    from builders.episodes import load_calls
+    from profiling.baselines import make_policy
+    from profiling.bench_pack import bench_bundle, record_bench_episodes
+    from runtime.caches import CachedPi05
+    from runtime.observation import Observation
+    from runtime.pack import open_pack
+
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
+    try:
+        bundle = bench_bundle()
+        record_bench_episodes(d / "eps", calls_per_episode, episodes=3)
+        calls = load_calls(d / "eps").calls
+        held_out = max(c.episode for c in calls)
+        build_pack(d / "eps", str(d / "pack.zarr"), bundle, preset="slow")
+        pack = open_pack(d / "pack.zarr")
+        obs = [Observation(c.images, c.state, c.task) for c in calls if c.episode == held_out]
+        cached = CachedPi05(bundle.model)
+        out = {}
+        for m in methods:
+            policy = make_policy(m, bundle, pack, cached=cached)
+            ms, hits = [], []
+            for i, o in enumerate(obs):
+                r = policy.infer(o, episode_start=(i == 0))
+                ms.append(r["policy_timing"]["infer_ms"])
+                hits.append(bool(r.get("rmuscle", {}).get("hit", False)))
+                for mgr in getattr(policy, "managers", {}).values():  # the robot executes: the window fills
+                    mgr.wait_all(set(mgr.wanted), 60_000)
+            if hasattr(policy, "close"):
+                policy.close()
+            out[m] = {"latency_ms": median(ms[1:] if len(ms) > 2 else ms), "hit_rate": float(np.mean(hits)), "calls": len(ms)}
+        base = out["vanilla"]["latency_ms"]
+        for m in out:
+            out[m]["speedup"] = base / out[m]["latency_ms"]
+        return out
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def pooled(per_task: dict) -> dict:
+    out = {}
+    for m in next(iter(per_task.values())):
+        rs = [per_task[t][m] for t in per_task]
+        n = sum(r["episodes"] for r in rs)
+        wins = sum(round(r["success_rate"] * r["episodes"]) for r in rs)
+        from profiling.sweep import wilson
+
+        out[m] = {"success_rate": wins / n, "success_ci95": list(wilson(wins, n)), "episodes": n,
+                  "avg_calls": float(np.mean([r["avg_calls"] for r in rs])),
+                  "tiny_latency_ms": float(np.mean([r["latency_ms"] for r in rs]))}
+    return out
+
+
+def run(quick: bool = False, on_episode: Callable | None = None) -> dict:
+    t0 = time.perf_counter()
+    tasks = TASKS[:1] if quick else TASKS
+    per_task = tiny_quality(tasks, 6 if quick else 50, on_episode=on_episode)
+    methods = pooled(per_task)
+    bench = bench_latency(4 if quick else 8)
+    for m, r in methods.items():
+        r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
+        r["speedup"] = bench[m]["speedup"]
+    return {"methods": methods, "per_task": per_task, "bench": bench, "quick": quick,
+            "seconds": time.perf_counter() - t0, "machine": machine()}
+
+
+def table(r: dict) -> list[tuple[str, str, str]]:
+    rows = []
+    for m, v in r["methods"].items():
+        rows.append((m, f"{100 * v['success_rate']:.1f} % [{100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}], "
+                        f"{v['avg_calls']:.1f} calls", f"bench {v['latency_ms']:.0f} ms, {v['speedup']:.2f}x"))
+    return rows
+
+
+def markdown(r: dict) -> str:
+    lines = ["| method | success (95 % CI) | avg calls | bench latency / call | speedup |", "| --- | ---: | ---: | ---: | ---: |"]
+    for m, v in r["methods"].items():
+        lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
+                     f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}× |")
+    return "\n".join(lines) + "\n"
