@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import torch
 
-from profiling.bench_model import bench_inputs
-from profiling.timing import ModuleTimer, machine, median
+from profiling.bench_model import bench_inputs, ffn_shares
+from profiling.timing import machine, median
 from runtime.caches import (PRESETS, CachedPi05, build_masks, compact_from_features, expert_contributions,
                             groups_for, reconstruct_entry, top_count)
 from runtime.config import from_name
@@ -31,20 +31,6 @@ def perturbed(images: list[torch.Tensor], seed: int) -> list[torch.Tensor]:
         img[:, :, y : y + H // 3, x : x + W // 3] = (region + 0.5 * torch.randn(region.shape, generator=g)).clamp(-1, 1)
         out.append((img + 0.03 * torch.randn(img.shape, generator=g)).clamp(-1, 1))
     return out
-
-
-def _dense_shares(model, args, noise) -> tuple[float, float]:
-    timer = ModuleTimer()
-    mods = {"vlm": [l.ffn for l in model.vlm_layers], "expert": [l.ffn for l in model.expert_layers]}
-    import time
-
-    with torch.inference_mode(), timer.track(mods):
-        t0 = time.perf_counter()
-        prefix = model.prefill(*args)
-        t1 = time.perf_counter()
-        model.denoise(prefix, noise)
-        t2 = time.perf_counter()
-    return timer.totals["vlm"] / (1e3 * (t1 - t0)), timer.totals["expert"] / (1e3 * (t2 - t1))
 
 
 def amdahl(f: float, r: float) -> float:
@@ -66,7 +52,8 @@ def run(quick: bool = False, config: str = "bench") -> dict:
         contrib = expert_contributions(model, prefix, noise)
     max_rho_n = max(r.rho_n for r in PRESETS.values())
     entry = reconstruct_entry(model, compact, build_masks(contrib, max_rho_n, groups_for(cfg.num_steps)), max_rho_n)
-    f_p, f_d = _dense_shares(model, cur_args, noise)
+    shares = ffn_shares(model, cur_args, noise)
+    f_p, f_d = shares["ffn_share_prefill"], shares["ffn_share_denoise"]
 
     cached = CachedPi05(model)
     gather_ms = {name: cached.prepare(entry, r.rho_n) for name, r in PRESETS.items()}  # off the critical path

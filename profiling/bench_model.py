@@ -10,7 +10,7 @@ import time
 
 import torch
 
-from profiling.timing import ModuleTimer, machine, measure, median
+from profiling.timing import ModuleTimer, machine, median
 from runtime.config import Pi05Config, from_name
 
 
@@ -37,7 +37,8 @@ def ours_from_lerobot(policy, cfg: Pi05Config):
     return model.eval()
 
 
-def _ffn_share_ours(model, args, noise) -> dict[str, float]:
+def ffn_shares(model, args, noise) -> dict[str, float]:
+    """Measured share of each phase spent in its FFNs (and the ViT's share of the prefill)."""
     timer = ModuleTimer()
     mods = {"vlm_ffn": [l.ffn for l in model.vlm_layers], "expert_ffn": [l.ffn for l in model.expert_layers],
             "vision": [model.vision]}
@@ -112,7 +113,7 @@ def run(quick: bool = False, config: str = "bench") -> dict:
     results["speedup_vs_lerobot"] = results["lerobot_ms"] / results["ours_ms"]
     results["speedup_prefill"] = results["lerobot_prefill_ms"] / results["ours_prefill_ms"]
     results["speedup_denoise"] = results["lerobot_denoise_ms"] / results["ours_denoise_ms"]
-    results.update(_ffn_share_ours(ours, args, noise))
+    results.update(ffn_shares(ours, args, noise))
     results["actions_max_abs_diff"] = max_abs_diff
     results["machine"] = machine()
     return results

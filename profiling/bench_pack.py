@@ -103,6 +103,22 @@ def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1)
     return root
 
 
+def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default"):
+    """`bench` bundle, a pack from two recorded 224² expert episodes, and a third episode's calls."""
+    from builders.build_pack import build_pack
+    from builders.episodes import load_calls
+    from runtime.observation import Observation
+    from runtime.pack import open_pack
+
+    bundle = bench_bundle()
+    record_bench_episodes(root / "eps", calls_per_episode, episodes=3)
+    calls = load_calls(root / "eps").calls
+    held_out = max(c.episode for c in calls)
+    build_pack(root / "eps", str(root / "pack.zarr"), bundle, preset=preset)
+    obs = [Observation(c.images, c.state, c.task) for c in calls if c.episode == held_out]
+    return bundle, open_pack(root / "pack.zarr"), obs
+
+
 def build_on_bench(entries: int) -> dict:
     from builders.build_pack import build_pack
 

@@ -15,30 +15,20 @@ from pathlib import Path
 
 import numpy as np
 
-from profiling.bench_pack import bench_bundle, record_bench_episodes
+from profiling.bench_pack import bench_replay_setup
 from profiling.timing import machine, median
 
 
 def run(quick: bool = False) -> dict:
-    from builders.build_pack import build_pack
-    from builders.episodes import load_calls
     from runtime.client import WebsocketPolicy
     from runtime.deploy import CachedPolicy, DeployConfig
-    from runtime.observation import Observation
-    from runtime.pack import open_pack
     from runtime.ratios import PRESETS, entry_nbytes
     from runtime.server import BackgroundServer, ServerConfig, build_server
 
     calls_per_ep = 4 if quick else 8
     d = Path(tempfile.mkdtemp(prefix="rmuscle-servebench-"))
     try:
-        bundle = bench_bundle()
-        record_bench_episodes(d / "eps", calls_per_ep, episodes=3)
-        calls = load_calls(d / "eps").calls
-        held_out = max(c.episode for c in calls)
-        build_pack(d / "eps", str(d / "pack.zarr"), bundle)
-        pack = open_pack(d / "pack.zarr")
-        obs = [Observation(c.images, c.state, c.task) for c in calls if c.episode == held_out]
+        bundle, pack, obs = bench_replay_setup(d, calls_per_ep)
         deploy = DeployConfig(PRESETS["default"], t_avl_ms=60_000)
 
         policy = CachedPolicy(bundle, [pack], deploy)

@@ -55,23 +55,13 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
 
 
 def bench_latency(calls_per_episode: int = 8, methods=METHODS) -> dict:
-    from builders.build_pack import build_pack
-    from builders.episodes import load_calls
     from profiling.baselines import make_policy
-    from profiling.bench_pack import bench_bundle, record_bench_episodes
+    from profiling.bench_pack import bench_replay_setup
     from runtime.caches import CachedPi05
-    from runtime.observation import Observation
-    from runtime.pack import open_pack
 
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
-        bundle = bench_bundle()
-        record_bench_episodes(d / "eps", calls_per_episode, episodes=3)
-        calls = load_calls(d / "eps").calls
-        held_out = max(c.episode for c in calls)
-        build_pack(d / "eps", str(d / "pack.zarr"), bundle, preset="slow")
-        pack = open_pack(d / "pack.zarr")
-        obs = [Observation(c.images, c.state, c.task) for c in calls if c.episode == held_out]
+        bundle, pack, obs = bench_replay_setup(d, calls_per_episode, preset="slow")
         cached = CachedPi05(bundle.model)
         out = {}
         for m in methods:

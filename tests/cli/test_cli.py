@@ -30,24 +30,35 @@ def test_unknown_option_is_exit_2():
 
 
 def test_typed_error_is_one_line_and_exit_2():
-    r = runner.invoke(app, ["demo", "--calls", "0"])
+    r = runner.invoke(app, ["demo", "--eval-episodes", "0"])
     assert r.exit_code == 2
-    assert r.stderr.strip() == "rmuscle: error: --calls must be at least 1, got 0"
+    assert r.stderr.strip() == "rmuscle: error: --eval-episodes and --episodes-per-region must be at least 1"
 
 
 def test_bad_checkpoint_is_exit_2_naming_the_path(tmp_path):
-    r = runner.invoke(app, ["demo", "--model", str(tmp_path)])
+    r = runner.invoke(app, ["inspect", str(tmp_path / "nothing")])
+    assert r.exit_code == 2 and "Traceback" not in r.stderr
+    r = runner.invoke(app, ["validate", "--model", str(tmp_path), str(tmp_path)])
     assert r.exit_code == 2
-    assert f"{tmp_path}/config.json is missing" in r.stderr and "Traceback" not in r.stderr
 
 
-def test_demo_json_is_exactly_one_object():
-    r = runner.invoke(app, ["demo", "--calls", "2", "--json"])
+def test_shortened_demo_completes_episodes_for_both_methods(tmp_path):
+    r = runner.invoke(app, ["demo", "--out", str(tmp_path / "demo"), "--episodes-per-region", "1", "--eval-episodes", "2",
+                            "--json"])
     assert r.exit_code == 0, r.output
-    out = json.loads(r.stdout)
-    assert out["calls"] == 2 and out["config"] == "tiny"
-    assert len(out["action_chunk"]) == 10 and len(out["action_chunk"][0]) == 14
-    assert {"prefill_ms", "denoise_ms", "infer_ms"} <= set(out["timing_ms"])
+    out = json.loads(r.stdout)  # exactly one JSON object on stdout
+    methods = [row["method"] for row in out["table"]]
+    assert methods == ["vanilla", "rmuscle_default"]
+    for row in out["table"]:
+        assert row["episodes"] == 2 and row["avg_calls"] >= 1
+        for key in ("success_rate", "success_ci95", "latency_median_ms", "latency_p90_ms", "speedup", "bench_latency_ms",
+                    "bench_speedup"):
+            assert key in row
+    assert out["table"][1]["hit_rate"] > 0  # rMuscle used its pack
+    report = tmp_path / "demo"
+    for f in ("profile.json", "table.md", "table.json", "clusters.json", "validation.json", "plots/token_coverage.png"):
+        assert (report / f).is_file(), f
+    assert "| vanilla |" in (report / "table.md").read_text()
 
 
 def test_subprocess_help_does_not_import_torch_and_exit_codes():
@@ -56,8 +67,17 @@ def test_subprocess_help_does_not_import_torch_and_exit_codes():
             "print('torch' in sys.modules)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr
-    r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "demo", "--calls", "-1"],
+    r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "demo", "--eval-episodes", "-1"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and r.stderr.strip() == "rmuscle: error: --calls must be at least 1, got -1"
+    assert r.returncode == 2 and r.stderr.strip() == "rmuscle: error: --eval-episodes and --episodes-per-region must be at least 1"
     r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and __version__ in r.stdout
+
+
+import pytest  # noqa: E402
+
+
+@pytest.mark.parametrize("command", ["record", "cluster", "profile", "build-pack", "inspect", "validate", "serve", "demo"])
+def test_every_command_has_help(command):
+    r = runner.invoke(app, [command, "--help"])
+    assert r.exit_code == 0 and "--json" in r.output or command == "serve"

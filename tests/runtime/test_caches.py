@@ -7,7 +7,6 @@ import math
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from runtime.caches import (PRESETS, ActionCacheFFN, CachedPi05, ContextCacheFFN, Ratios, build_masks,
                             compact_from_features, contributions, drift, entry_nbytes, expert_contributions,
