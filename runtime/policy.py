@@ -76,11 +76,19 @@ def load_bundle(source: str | Path = EMBEDDED, config: str | None = None, tokeni
                   ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path))
 
 
-def embedded_bundle() -> Bundle:
-    """The embedded default: the `tiny` config with seeded random weights and the tiny tokenizer.
+EMBEDDED_DIR = Path(__file__).parent / "assets" / "embedded"
 
-    (A trained embedded policy replaces these weights once it ships; the interface stays.)
+
+def embedded_bundle() -> Bundle:
+    """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded.
+
+    (A source tree without those weights falls back to seeded random weights, so the tools
+    still run; `training.json` there says how the shipped ones were made.)
     """
+    if (EMBEDDED_DIR / "model.safetensors").is_file():
+        bundle = load_bundle(EMBEDDED_DIR)
+        bundle.source = EMBEDDED
+        return bundle
     model = Pi05.from_config("tiny", seed=0)
     spec = ObservationSpec.for_model(model.cfg, 14, cameras=EMBEDDED_CAMERAS)
     return Bundle(model, load_tokenizer(None), Normalizer.identity(), spec, action_dim=14)

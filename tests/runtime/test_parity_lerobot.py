@@ -122,3 +122,16 @@ def test_our_export_loads_in_lerobot_with_same_actions(tmp_path, tiny_cfg, capsy
     mine = ours.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
     assert _max_diff(theirs, mine) < TOL
     assert math.isfinite(theirs.abs().max().item())
+
+
+def test_training_loss_matches_lerobot_forward(pair):
+    cfg, policy, ours = pair
+    images, img_masks, tokens, masks, noise = make_inputs(cfg)
+    g = torch.Generator().manual_seed(5)
+    actions = torch.randn(noise.shape, generator=g)
+    time = torch.tensor([0.3, 0.9])
+    with torch.no_grad():
+        theirs = policy.model.forward(images, img_masks, tokens, masks, actions, noise=noise, time=time)
+        mine = ours.flow_loss(images, img_masks, tokens, masks, actions, noise, time)
+    assert theirs.shape == mine.shape
+    assert _max_diff(theirs, mine) < TOL

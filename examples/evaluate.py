@@ -1,0 +1,35 @@
+"""The evaluation table: every method over the same seeded episodes of each task family.
+
+    python examples/evaluate.py --out reports/eval            # 50 episodes per method and task (long)
+    python examples/evaluate.py --quick --out /tmp/eval
+
+Writes eval.json, eval.md and success_latency.png. The same numbers come from
+`python -m profiling.bench e2e --json`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from profiling import evaluate, plots
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", type=Path, default=Path("reports/eval"))
+    p.add_argument("--quick", action="store_true")
+    args = p.parse_args()
+    args.out.mkdir(parents=True, exist_ok=True)
+    r = evaluate.run(quick=args.quick, on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
+    print()
+    (args.out / "eval.json").write_text(json.dumps(r, indent=2))
+    (args.out / "eval.md").write_text(evaluate.markdown(r))
+    plots.success_latency({m: {**v, "latency_ms": v["latency_ms"]} for m, v in r["methods"].items()},
+                          args.out / "success_latency.png", title="success (embedded policy) vs bench-config latency")
+    print(evaluate.markdown(r))
+
+
+if __name__ == "__main__":
+    main()
