@@ -93,13 +93,13 @@ def group_masks(profile: dict, path: Path) -> str:
 
 def success_latency(methods: dict, path: Path, title: str = "success vs latency") -> str:
     plt = _plt()
-    fig, ax = plt.subplots(figsize=(5.6, 4.0))
-    for name, r in methods.items():
-        ax.errorbar(r["latency_ms"], r["success_rate"],
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    markers = "osD^v<>P*X"
+    for i, (name, r) in enumerate(methods.items()):
+        ax.errorbar(r["latency_ms"], r["success_rate"], fmt=markers[i % len(markers)], capsize=3, ms=7,
                     yerr=[[r["success_rate"] - r["success_ci95"][0]], [r["success_ci95"][1] - r["success_rate"]]],
-                    fmt="o", capsize=3)
-        ax.annotate(f"{name}\n{r['avg_calls']:.1f} calls", (r["latency_ms"], r["success_rate"]), fontsize=7,
-                    xytext=(4, 4), textcoords="offset points")
-    ax.set(xlabel="median latency per call (ms)", ylabel="success rate", ylim=(-0.05, 1.05), title=title)
+                    label=f"{name} ({r['avg_calls']:.1f} calls)")
+    ax.set(xlabel="median latency per call (ms)", ylabel="success rate (95 % CI)", ylim=(-0.05, 1.05), title=title)
     ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
     return _save(fig, path)

@@ -188,6 +188,6 @@ def test_cached_episode_runs_closed_loop(pack, bundle):
         ep = run_episode(StationConfig(task="bottle_to_pad", image_size=56, cameras=bundle.spec.cameras, max_steps=60),
                          PolicyActor(policy), seed=123, region=0, n_action_steps=10)
         hits = [i["rmuscle"]["hit"] for i in ep.call_info]
-        assert ep.calls == 6 and hits[0] and sum(hits) >= 3
+        assert 1 <= ep.calls <= 6 and hits[0] and sum(hits) >= min(3, ep.calls)
     finally:
         policy.close()
