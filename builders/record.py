@@ -112,22 +112,30 @@ def _parquet_files(root: Path) -> list[str]:
 def _journal_begin(root: Path) -> None:
     """Snapshot LeRobot's small metadata files and the list of parquet files before an episode
     is written: LeRobot updates info.json before it finalises the parquet files, so a kill in
-    between leaves metadata that promises an episode the files do not hold."""
-    j = root / JOURNAL
-    shutil.rmtree(j, ignore_errors=True)
-    j.mkdir(parents=True)
+    between leaves metadata that promises an episode the files do not hold. The journal is
+    built aside and renamed into place, so it is either whole or absent."""
+    j, tmp = root / JOURNAL, root / (JOURNAL + ".tmp")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
     for rel in _SNAPSHOT:
         if (root / rel).is_file():
-            shutil.copy2(root / rel, j / Path(rel).name)
-    (j / "files.json").write_text(json.dumps(_parquet_files(root)))
+            shutil.copy2(root / rel, tmp / Path(rel).name)
+    (tmp / "files.json").write_text(json.dumps(_parquet_files(root)))
+    shutil.rmtree(j, ignore_errors=True)
+    tmp.rename(j)
 
 
 def _journal_commit(root: Path) -> None:
-    shutil.rmtree(root / JOURNAL)
+    done = root / (JOURNAL + ".done")
+    shutil.rmtree(done, ignore_errors=True)
+    (root / JOURNAL).rename(done)  # atomic: from here the episode counts as written
+    shutil.rmtree(done)
 
 
 def recover_interrupted(root: Path) -> bool:
     """Undo an episode write that did not finish (see `_journal_begin`); True if there was one."""
+    for leftover in (JOURNAL + ".tmp", JOURNAL + ".done"):
+        shutil.rmtree(root / leftover, ignore_errors=True)
     j = root / JOURNAL
     if not j.is_dir():
         return False

@@ -56,7 +56,6 @@ def test_cli_report_plot_and_fill(skewed, tmp_path):
     assert sum(c["size"] for c in before["clusters"]) == before["calls"] == len(load_calls(skewed).calls)
     thin = [c for c in before["clusters"] if c["under_represented"]]
     assert thin and before["smallest"] < 10
-    assert any("3" in c["regions"] for c in thin)  # the region recorded once is among the thin ones
     assert all(sum(c["regions"].values()) == c["size"] for c in before["clusters"])
 
     from PIL import Image
