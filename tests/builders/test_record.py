@@ -118,7 +118,9 @@ def test_resume_after_a_killed_run_keeps_every_finished_episode(tmp_path):
     r = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
-    assert summary["skipped"] == kept and summary["episodes"] == 4
+    # An episode whose write the kill interrupted (info.json already counted it, the journal not yet
+    # committed) is rolled back and recorded again; every committed one is kept.
+    assert summary["skipped"] in (kept - 1, kept) and summary["episodes"] == 4
     calls = load_calls(out)
     assert len(calls.episodes()) == 4 and all(c.success for c in calls.calls)
 
