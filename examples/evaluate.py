@@ -20,9 +20,12 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", type=Path, default=Path("reports/eval"))
     p.add_argument("--quick", action="store_true")
+    p.add_argument("--tasks", nargs="*", default=None, help="task families (default: all three)")
+    p.add_argument("--episodes", type=int, default=None, help="episodes per method and task (default 50)")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    r = evaluate.run(quick=args.quick, on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
+    r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes,
+                     on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))
     (args.out / "eval.md").write_text(evaluate.markdown(r))

@@ -98,16 +98,18 @@ def pooled(per_task: dict) -> dict:
     return out
 
 
-def run(quick: bool = False, on_episode: Callable | None = None) -> dict:
+def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None) -> dict:
     t0 = time.perf_counter()
-    tasks = TASKS[:1] if quick else TASKS
-    per_task = tiny_quality(tasks, 6 if quick else 50, on_episode=on_episode)
+    tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
+    episodes = episodes or (6 if quick else 50)
+    per_task = tiny_quality(tasks, episodes, on_episode=on_episode)
     methods = pooled(per_task)
     bench = bench_latency(4 if quick else 8)
     for m, r in methods.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
-    return {"methods": methods, "per_task": per_task, "bench": bench, "quick": quick,
+    return {"methods": methods, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
+            "episodes_per_method_and_task": episodes,
             "seconds": time.perf_counter() - t0, "machine": machine()}
 
 
