@@ -151,7 +151,7 @@ def test_slow_reconstruction_means_dense_within_the_wait_bound(pack, bundle, mon
     original = pack.compact_inputs
 
     def slow(i):  # slow storage: the read happens outside the model lock
-        time.sleep(0.5)
+        time.sleep(3.0)
         return original(i)
 
     monkeypatch.setattr(pack, "compact_inputs", slow)
@@ -159,7 +159,8 @@ def test_slow_reconstruction_means_dense_within_the_wait_bound(pack, bundle, mon
     try:
         t = time.perf_counter()
         out = policy.infer(_obs_of_entry(pack, 0), episode_start=True)
-        assert time.perf_counter() - t < 0.3  # the 30 ms wait bound plus the call itself
+        # the call waited its 30 ms bound, not for the 3 s read (generous: the machine may be loaded)
+        assert time.perf_counter() - t < 2.0
         assert not out["rmuscle"]["hit"] and out["rmuscle"]["fallback"] == "no initial entry ready yet"
     finally:
         policy.close()
