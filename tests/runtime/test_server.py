@@ -216,8 +216,8 @@ def test_several_clients_at_once(server):
 
 class _Slow:
     def infer(self, obs, episode_start=False):
-        time.sleep(2.0)
-        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 2000.0}}
+        time.sleep(4.0)
+        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 4000.0}}
 
 
 def test_slow_inference_does_not_freeze_health_or_new_connections():
@@ -232,7 +232,8 @@ def test_slow_inference_does_not_freeze_health_or_new_connections():
         with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=5) as r:
             assert r.status == 200
         ws2, meta2 = _connect(bg.url)
-        assert time.perf_counter() - t < 1.0 and "observation_spec" in meta2
+        # answered while the 4 s inference is still running (generous bound for a loaded machine)
+        assert time.perf_counter() - t < 2.5 and "observation_spec" in meta2
         assert codec.unpackb(ws.recv(timeout=10))["actions"].shape == (10, 14)
         ws.close()
         ws2.close()
