@@ -66,3 +66,14 @@ def s3_server():
     yield {"client_kwargs": {"endpoint_url": endpoint}}
     os.environ.pop("RMUSCLE_S3_ENDPOINT", None)
     server.stop()
+
+
+def expert_pack(root, episodes_per_region: int, task: str = "bottle_to_pad"):
+    """Record expert episodes in every region and build a pack of them with the embedded model."""
+    from builders.build_pack import build_pack
+    from builders.record import RecordSettings, record
+    from runtime.pack import open_pack
+
+    record(root / "eps", RecordSettings(task=task, episodes_per_region=episodes_per_region, regions=4, n_action_steps=5))
+    build_pack(root / "eps", str(root / "pack.zarr"))
+    return open_pack(root / "pack.zarr")

@@ -7,16 +7,14 @@ import time
 import numpy as np
 import pytest
 
-from builders.build_pack import build_pack
-from builders.record import RecordSettings, record
 from builders.rollout import PolicyActor, run_episode
 from runtime.deploy import CachedPolicy, CacheManager, DeployConfig, PackIndex
 from runtime.caches import CachedPi05
 from runtime.observation import Observation
-from runtime.pack import open_pack
 from runtime.policy import embedded_bundle
 from runtime.ratios import PRESETS
 from runtime.retrieval import cosine_topk, joint_distance, normalise_rows, retrieve
+from tests.conftest import expert_pack
 
 
 def test_retrieval_picks_the_planted_nearest_entry():
@@ -50,10 +48,7 @@ def test_joint_distance_is_rms_per_arm_max_over_arms_without_grippers():
 
 @pytest.fixture(scope="module")
 def pack(tmp_path_factory):
-    d = tmp_path_factory.mktemp("deploy")
-    record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=2, regions=4, n_action_steps=5))
-    build_pack(d / "eps", str(d / "pack.zarr"))
-    return open_pack(d / "pack.zarr")
+    return expert_pack(tmp_path_factory.mktemp("deploy"), episodes_per_region=2)
 
 
 @pytest.fixture
@@ -71,7 +66,8 @@ def _obs_of_entry(pack, i):
 
 
 def test_first_call_uses_initial_entries_and_window_slides(pack, bundle):
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    # no time budget here (it depends on measured reconstruction times); test_budget_limits_reconstruction covers it
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9), background=False)
     manager = next(iter(policy.managers.values()))
     policy.warm()
     initial = set(np.flatnonzero(pack.array("entries/initial")).tolist())

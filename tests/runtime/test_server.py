@@ -18,10 +18,10 @@ import pytest
 from runtime import codec
 from runtime.deploy import DeployConfig
 from runtime.observation import fake_observation
-from runtime.pack import open_pack
 from runtime.policy import embedded_bundle
 from runtime.ratios import PRESETS
 from runtime.server import BackgroundServer, PolicyServer, ServerConfig, build_server
+from tests.conftest import expert_pack
 
 ROOT = Path(__file__).resolve().parents[2]
 CLIENT_VENV = ROOT / ".venv-client"
@@ -40,13 +40,7 @@ def client_python() -> Path:
 
 @pytest.fixture(scope="module")
 def pack(tmp_path_factory):
-    from builders.build_pack import build_pack
-    from builders.record import RecordSettings, record
-
-    d = tmp_path_factory.mktemp("srv")
-    record(d / "eps", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5))
-    build_pack(d / "eps", str(d / "pack.zarr"))
-    return open_pack(d / "pack.zarr")
+    return expert_pack(tmp_path_factory.mktemp("srv"), episodes_per_region=1)
 
 
 @pytest.fixture(scope="module")
