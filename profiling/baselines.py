@@ -43,6 +43,13 @@ class _Base:
         cfg = self.bundle.cfg
         return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
 
+    def _begin(self, obs, episode_start: bool):
+        """Per-call prologue: new episode → reseed; → (start time, model inputs, flow noise)."""
+        if episode_start:
+            self.reset()
+        t0 = time.perf_counter()
+        return t0, prepare_inputs(self.bundle, [obs]), self._noise()
+
     def _reply(self, actions, t0: float, **extra) -> dict:
         return {"actions": finish_actions(self.bundle, actions)[0],
                 "policy_timing": {"infer_ms": 1e3 * (time.perf_counter() - t0), **extra}}
@@ -57,11 +64,7 @@ class StepReusePolicy(_Base):
         super().__init__(bundle, seed)
 
     def infer(self, obs, episode_start: bool = False) -> dict:
-        if episode_start:
-            self.reset()
-        t0 = time.perf_counter()
-        inputs = prepare_inputs(self.bundle, [obs])
-        noise = self._noise()
+        t0, inputs, noise = self._begin(obs, episode_start)
         with torch.inference_mode():
             prefix = self.bundle.model.prefill(*inputs.as_args())
             actions = self.bundle.model.denoise(prefix, noise, compute_steps=self.compute_steps)
@@ -95,12 +98,8 @@ class NirvanaPolicy(_Base):
         return self._ref_states[key]
 
     def infer(self, obs, episode_start: bool = False) -> dict:
-        if episode_start:
-            self.reset()
         cfg, model = self.bundle.cfg, self.bundle.model
-        t0 = time.perf_counter()
-        inputs = prepare_inputs(self.bundle, [obs])
-        noise = self._noise()
+        t0, inputs, noise = self._begin(obs, episode_start)
         self._states = (self._states + [obs.state])[-4:]
         hist = np.stack([self._states[0]] * (4 - len(self._states)) + self._states)
         with torch.inference_mode():
@@ -132,12 +131,8 @@ class NoRepoPolicy(_Base):
         self._entry = None
 
     def infer(self, obs, episode_start: bool = False) -> dict:
-        if episode_start:
-            self.reset()
         cfg, model = self.bundle.cfg, self.bundle.model
-        t0 = time.perf_counter()
-        inputs = prepare_inputs(self.bundle, [obs])
-        noise = self._noise()
+        t0, inputs, noise = self._begin(obs, episode_start)
         with torch.inference_mode():
             feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
         actions, stats = self.cached.run(inputs.as_args(), self._entry, self.ratios, noise, features=feats)

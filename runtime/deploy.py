@@ -33,7 +33,7 @@ from runtime.observation import Observation
 from runtime.pack import Pack
 from runtime.policy import Bundle, finish_actions, prepare_inputs
 from runtime.ratios import Ratios
-from runtime.retrieval import normalise_rows, retrieve
+from runtime.retrieval import cosine_topk, normalise_rows, retrieve
 
 
 def normalise_prompt(text: str) -> str:
@@ -327,10 +327,10 @@ class CachedPolicy:
         manager = self.managers[index.id] if index else None
         manage_ms = retrieval_ms = 0.0
         entry = None
-        self._waiting(manager, True)
+        self._waiting(True)
         try:
             with self.lock:
-                self._waiting(manager, False)
+                self._waiting(False)
                 with torch.inference_mode():
                     t1 = time.perf_counter()
                     feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
@@ -362,7 +362,7 @@ class CachedPolicy:
                 manager.prefetch([index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
                 manage_ms = 1e3 * (time.perf_counter() - tm)
         finally:
-            self._waiting(manager, False)
+            self._waiting(False)
         s.calls += 1
         self.totals["calls"] += 1
         total = 1e3 * (time.perf_counter() - t0)
@@ -375,7 +375,8 @@ class CachedPolicy:
         return {"actions": finish_actions(self.bundle, actions)[0], "policy_timing": timing, "rmuscle": stats}
 
     # -- internals -------------------------------------------------------------------------------
-    def _waiting(self, manager: CacheManager | None, on: bool) -> None:
+    def _waiting(self, on: bool) -> None:
+        """Tell this session's background workers that a call wants the model lock."""
         for m in self.managers.values():
             m.call_waiting.set() if on else m.call_waiting.clear()
 
@@ -389,10 +390,8 @@ class CachedPolicy:
                 return None
             allowed = np.zeros(len(index.keys), bool)
             allowed[list(initial & set(manager.ready))] = True
-            # candidate episodes: the T most similar initial states
-            cos = np.where(allowed, index.keys @ (query / max(np.linalg.norm(query), 1e-12)), -np.inf)
-            top = np.argsort(-cos)[: self.cfg.top_t]
-            s.candidates = [int(index.episode[i]) for i in top if np.isfinite(cos[i])]
+            top, _ = cosine_topk(query, index.keys, self.cfg.top_t, allowed)  # candidate episodes: the T most similar starts
+            s.candidates = [int(index.episode[i]) for i in top]
         else:
             ready = [i for i in manager.ready if int(index.episode[i]) in s.candidates] or list(manager.ready)
             if not ready and not manager.wait_ready(manager.wanted, self.cfg.wait_ms):
