@@ -26,15 +26,15 @@ class Actor(Protocol):
 
 
 class ExpertActor:
-    """The scripted expert: plans at episode start from the true scene (privileged)."""
+    """The scripted expert (privileged, closed-loop): its chunk is its own rollout from the current state."""
 
     name = "expert"
 
     def start(self, station: Workstation, seed: int) -> None:
-        self.expert = ScriptedExpert(station, seed)
+        self.expert = ScriptedExpert(station)
 
     def act(self, obs: dict, t: int, n: int) -> tuple[np.ndarray, dict]:
-        return self.expert.actions(t, n), {}
+        return self.expert.chunk(n), {}
 
 
 class PolicyActor:

@@ -14,6 +14,7 @@ workspace region (the table's quadrants), with small lighting, texture and pose 
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass, field
 
@@ -283,6 +284,12 @@ class Workstation:
         return forward_kinematics(self.bases[arm], q)[1], float(q[3]) * LIFT_HEIGHT
 
     def step(self, action: np.ndarray) -> tuple[dict, bool]:
+        """Physics, then every camera's image: → (observation, episode over)."""
+        done = self.advance(action)
+        return self.observation(), done
+
+    def advance(self, action: np.ndarray) -> bool:
+        """Physics only (no rendering): → whether the episode's step budget is spent."""
         action = np.asarray(action, dtype=np.float32)
         if action.shape != self.q.shape or not np.all(np.isfinite(action)):
             raise BadInputError(f"action must be {self.q.shape[0]} finite joint targets, got {action.shape}")
@@ -295,7 +302,7 @@ class Workstation:
         for arm in range(self.config.arms):
             self._gripper_physics(arm, prev_grip[arm])
         self.t += 1
-        return self.observation(), self.t >= self.config.max_steps
+        return self.t >= self.config.max_steps
 
     def _gripper_physics(self, arm: int, prev_grip: float) -> None:
         grip = self.arm_joints(arm)[6]
@@ -405,70 +412,121 @@ class Workstation:
 
 
 # ----------------------------------------------------------------------------- the expert
-def min_jerk(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
-    s = np.linspace(0, 1, n + 1)[1:, None]
-    return a + (b - a) * (10 * s**3 - 15 * s**4 + 6 * s**5)
+XY_TOL, XY_KEEP = 0.025, 0.05  # start descending within XY_TOL; keep descending while within XY_KEEP
+LIFT_TOL = 0.03
+LOW = 0.15  # lift below which a gripper may close on an object (grasps work below 0.3)
+OPEN, CLOSED = 1.0, 0.0
 
 
 class ScriptedExpert:
-    """Plans a smooth, successful joint trajectory from the reset state (privileged access)."""
+    """A closed-loop, memoryless expert (privileged access to the scene): each step it decides
+    from the current state alone what to do next — reach above the object, descend, close, carry,
+    lower, release — and commands that pose as the joint target (the joints get there under their
+    speed limits).
 
-    def __init__(self, station: Workstation, seed: int = 0):
+    Being closed-loop, it recovers from any state (a gripper that closed on nothing backs up, opens
+    and tries again), so it can label perturbed states with corrective actions (DART-style
+    demonstrations), and its action chunk is its own rollout from the current state.
+    """
+
+    def __init__(self, station: Workstation):
         self.station = station
-        self.rng = np.random.default_rng(seed)
-        self.plan = self._plan()
 
-    def _waypoints(self) -> list[tuple[int, np.ndarray | None, float, float, int]]:
-        """(arm, xy or None = stay, lift, gripper, steps) segments."""
+    # -- one decision ----------------------------------------------------------------------
+    def action(self) -> np.ndarray:
         st = self.station
+        target = self._park()
         o, g = st.target, st.goal
-        arm = st.config.arms - 1  # the right arm does single-arm tasks
-        pace = self.rng.uniform(0.9, 1.15)
-        n = lambda k: max(3, int(round(k * pace)))  # noqa: E731
-        place_lift = 0.35 if st.config.task == "stack_blocks" else 0.1
         if st.config.task != "handover":
-            return [(arm, o.pos, 1.0, 1.0, n(16)), (arm, o.pos, 0.0, 1.0, n(7)), (arm, o.pos, 0.0, 0.0, n(4)),
-                    (arm, o.pos, 1.0, 0.0, n(7)), (arm, g.pos, 1.0, 0.0, n(18)), (arm, g.pos, place_lift, 0.0, n(6)),
-                    (arm, g.pos, place_lift, 1.0, n(4)), (arm, g.pos, 1.0, 1.0, n(6))]
-        mid = np.array([0.5, 0.58], np.float32)
-        right_meet = mid + np.array([0.0, 0.0], np.float32)
-        return [(0, o.pos, 1.0, 1.0, n(14)), (0, o.pos, 0.0, 1.0, n(6)), (0, o.pos, 0.0, 0.0, n(4)), (0, o.pos, 1.0, 0.0, n(6)),
-                (0, mid, 1.0, 0.0, n(14)), (1, right_meet, 1.0, 1.0, n(14)), (1, right_meet, 1.0, 0.0, n(4)),
-                (0, mid, 1.0, 1.0, n(4)), (0, np.array([0.2, 0.3], np.float32), 1.0, 1.0, n(10)),
-                (1, g.pos, 1.0, 0.0, n(14)), (1, g.pos, 0.1, 0.0, n(6)), (1, g.pos, 0.1, 1.0, n(4)), (1, g.pos, 1.0, 1.0, n(5))]
+            arm = st.config.arms - 1  # the right arm does single-arm tasks
+            if o.held_by == arm:
+                stack = st.config.task == "stack_blocks"
+                place_tol = 0.5 * g.size * (0.8 if stack else 0.9)  # half the success radius
+                self._set(target, arm, *self._carry(arm, g.pos, 0.35 if stack else 0.1, place_tol))
+            else:
+                self._set(target, arm, *self._pick(arm, o.pos))
+            return target
+        left, right = 0, 1
+        if o.held_by is None:
+            self._set(target, left, *self._pick(left, o.pos))
+        elif o.held_by == left:  # carry it to the middle, high; the right arm meets it there and closes
+            mid = np.array([0.5, 0.58], np.float32)
+            self._set(target, left, mid, 1.0, CLOSED)
+            left_ready = self._dist(left, mid) < XY_KEEP and self._lift(left) > 0.85
+            meet = self._dist(right, o.pos)
+            ready = left_ready and self._lift(right) > 0.85 and meet < (XY_KEEP if self._grip(right) < 0.95 else XY_TOL)
+            self._set(target, right, o.pos, 1.0, self._close_or_retry(right) if ready else OPEN)
+        else:  # the right arm holds it: the left lets go and retreats, the right puts it in the bin
+            self._set(target, right, *self._carry(right, g.pos, 0.1, 0.5 * g.size * 0.9))
+        return target
 
-    def _plan(self) -> np.ndarray:
+    def _pick(self, arm: int, xy: np.ndarray) -> tuple:
+        dist, lift = self._dist(arm, xy), self._lift(arm)
+        if not (dist < XY_TOL or (lift < 1 - LIFT_TOL and dist < XY_KEEP)):
+            return xy, 1.0, OPEN  # reach above it
+        if lift > LOW:
+            return xy, 0.0, OPEN  # descend
+        return (xy, 1.0, OPEN) if self._grip(arm) < 0.35 else (xy, 0.0, CLOSED)
+
+    def _close_or_retry(self, arm: int) -> float:
+        """A grasp happens when the gripper passes 0.35 closing; below that, holding nothing, it
+        closed on nothing: open and try again."""
+        return OPEN if self._grip(arm) < 0.35 else CLOSED
+
+    def _carry(self, arm: int, xy: np.ndarray, place_lift: float, tol: float) -> tuple:
+        dist, lift = self._dist(arm, xy), self._lift(arm)
+        if not (dist < tol or (lift < 1 - LIFT_TOL and dist < XY_KEEP)):
+            return xy, 1.0, CLOSED  # carry it high to above the goal
+        if lift > place_lift + 0.08 or dist > tol:
+            return xy, place_lift, CLOSED  # lower it
+        return xy, place_lift, OPEN  # release
+
+    # -- poses -----------------------------------------------------------------------------
+    def _park(self) -> np.ndarray:
+        """Every arm's home pose, open: where an arm with nothing to do waits."""
         st = self.station
-        q = st.q.copy()
-        out = []
-        for arm, xy, lift, grip, steps in self._waypoints():
-            target = q.copy()
-            j = slice(arm * JOINTS_PER_ARM, (arm + 1) * JOINTS_PER_ARM)
-            qa = target[j]
-            if xy is not None:
-                sign = -1.0 if st.config.arms == 2 and arm == 0 else 1.0  # elbows point outwards
-                q0, q1 = inverse_kinematics(st.bases[arm], np.asarray(xy), sign)
-                q0 = qa[0] + ((q0 - qa[0] + math.pi) % (2 * math.pi) - math.pi)  # shortest way round
-                qa[0], qa[1] = q0, q1
-                qa[2] = -(q0 + q1) + math.pi / 2  # keep the gripper pointing away from the robot
-            qa[3], qa[6] = lift, grip
-            qa[4], qa[5] = 0.05 * math.sin(q0 if xy is not None else 0.0), 0.0
-            seg = min_jerk(q, target, steps)
-            out.extend(seg)
-            q = target
-        return np.asarray(out, dtype=np.float32)
+        return home_pose(st.config.arms, st.bases)
 
-    def actions(self, t: int, n: int) -> np.ndarray:
-        """The next n actions from step t (holding the last pose after the plan ends)."""
-        idx = np.minimum(np.arange(t, t + n), len(self.plan) - 1)
-        return self.plan[idx]
+    def _set(self, target: np.ndarray, arm: int, xy: np.ndarray, lift: float, grip: float) -> None:
+        st = self.station
+        j = arm * JOINTS_PER_ARM
+        cur = st.q[j : j + JOINTS_PER_ARM]
+        sign = -1.0 if st.config.arms == 2 and arm == 0 else 1.0  # elbows point outwards
+        q0, q1 = inverse_kinematics(st.bases[arm], np.asarray(xy), sign)
+        q0 = float(cur[0]) + ((q0 - float(cur[0]) + math.pi) % (2 * math.pi) - math.pi)  # shortest way round
+        target[j : j + JOINTS_PER_ARM] = (q0, q1, -(q0 + q1) + math.pi / 2, lift, 0.05 * math.sin(q0), 0.0, grip)
+
+    def _dist(self, arm: int, xy: np.ndarray) -> float:
+        return float(np.linalg.norm(self.station.ee(arm)[0] - xy))
+
+    def _grip(self, arm: int) -> float:
+        return float(self.station.arm_joints(arm)[6])
+
+    def _lift(self, arm: int) -> float:
+        return float(self.station.arm_joints(arm)[3])
+
+    # -- chunks ----------------------------------------------------------------------------
+    def chunk(self, n: int) -> np.ndarray:
+        """The next n actions: the expert's own rollout from the current state (physics only, on a
+        copy of the scene; the station itself is left as it is)."""
+        st = self.station
+        saved = (st.q.copy(), copy.deepcopy(st.objects), st.t)
+        out = []
+        try:
+            for _ in range(n):
+                a = self.action()
+                out.append(a)
+                st.advance(a)
+        finally:
+            st.q, st.objects, st.t = saved
+        return np.asarray(out, dtype=np.float32)
 
 
 def run_expert_episode(config: StationConfig, seed: int, region: int) -> tuple[bool, int]:
     """Roll out the scripted expert; → (success, steps)."""
     st = Workstation(config)
     st.reset(seed, region)
-    expert = ScriptedExpert(st, seed)
-    for t in range(min(config.max_steps, len(expert.plan) + 5)):
-        st.step(expert.actions(t, 1)[0])
+    expert = ScriptedExpert(st)
+    while st.t < config.max_steps and not st.success():
+        st.advance(expert.action())
     return st.success(), st.t

@@ -20,12 +20,10 @@ def run(quick: bool = False, image_size: int = 224) -> dict:
         for seed in range(episodes):
             st = Workstation(cfg)
             st.reset(seed, seed % 4)
-            expert = ScriptedExpert(st, seed)
+            expert = ScriptedExpert(st)
             t = time.perf_counter()
-            for i in range(len(expert.plan)):
-                st.step(expert.actions(i, 1)[0])
-                if st.success():
-                    break
+            while st.t < cfg.max_steps and not st.success():
+                st.step(expert.action())
             secs += time.perf_counter() - t
             steps += st.t
             ok += st.success()

@@ -78,3 +78,54 @@ def test_bad_station_input():
     st.reset(0, 0)
     with pytest.raises(BadInputError, match=r"action must be 14 finite joint targets"):
         st.step(np.full(14, np.nan))
+
+
+def test_expert_chunk_is_its_own_rollout_and_leaves_the_scene_alone():
+    from builders.workstation import ScriptedExpert
+
+    st = Workstation(StationConfig(task="stack_blocks", image_size=16, cameras=("cam_high",)))
+    st.reset(4, 1)
+    expert = ScriptedExpert(st)
+    q0, pos0 = st.q.copy(), [o.pos.copy() for o in st.objects]
+    chunk = expert.chunk(30)
+    assert np.array_equal(st.q, q0) and all(np.array_equal(o.pos, p) for o, p in zip(st.objects, pos0)) and st.t == 0
+    for planned in chunk:  # executing step by step gives the same actions
+        assert np.array_equal(expert.action(), planned)
+        st.advance(planned)
+    assert st.target.held_by is not None  # 30 steps reach the block and grasp it
+
+
+@pytest.mark.parametrize("name", sorted(TASKS))
+def test_expert_recovers_from_perturbed_joints(name):
+    """Closed loop: with joint noise on every step (DART's perturbations), it still finishes."""
+    from builders.workstation import SPEED, ScriptedExpert
+
+    cfg = StationConfig(task=name, image_size=16, cameras=("cam_high",))
+    rng = np.random.default_rng(0)
+    speed = np.tile(SPEED, 2)
+    sigma = 0.3 * speed * np.tile([1, 1, 1, 1, 1, 1, 0], 2)
+    wins = 0
+    for s in range(12):
+        st = Workstation(cfg)
+        st.reset(s, s % 4)
+        expert = ScriptedExpert(st)
+        while st.t < cfg.max_steps and not st.success():
+            st.advance(st.q + np.clip(expert.action() - st.q, -speed, speed) + rng.normal(0, 1, 14) * sigma)
+        wins += st.success()
+    assert wins >= 10
+
+
+def test_expert_recovers_after_closing_on_nothing():
+    from builders.workstation import ScriptedExpert
+
+    st = Workstation(StationConfig(task="bottle_to_pad", image_size=16, cameras=("cam_high",)))
+    st.reset(2, 3)
+    lowered_and_closed = st.q.copy()
+    lowered_and_closed[[10, 13]] = 0.0  # the right arm's lift and gripper, far from the bottle
+    for _ in range(12):
+        st.advance(lowered_and_closed)
+    assert st.target.held_by is None and st.arm_joints(1)[6] == 0.0
+    expert = ScriptedExpert(st)
+    while st.t < 220 and not st.success():
+        st.advance(expert.action())
+    assert st.success()
