@@ -19,9 +19,11 @@ from typing import Callable
 
 import numpy as np
 
-from builders.rollout import ExpertActor, run_episode
-from builders.workstation import TASKS, StationConfig
+from builders.workstation import SPEED, TASKS, ScriptedExpert, StationConfig, Workstation
 from runtime.policy import EMBEDDED_CAMERAS
+
+
+NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limit
 
 
 @dataclass
@@ -34,24 +36,35 @@ class Demos:
 
 
 def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_size: int = 56,
-                  cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0,
+                  cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0, noise: float = NOISE,
                   on_episode: Callable[[int, int], None] | None = None) -> Demos:
+    """DART-style demonstrations: the robot executes the expert's action plus joint noise (a third of
+    the episodes clean, the rest at a per-episode scale up to `noise` x the joint speed limit; the
+    gripper is never perturbed), and every frame is labelled with the clean expert's chunk from the
+    state actually reached — so the policy sees how to recover from its own small errors."""
     imgs = {c: [] for c in cameras}
     states, acts, task_ids = [], [], []
     total = len(tasks) * episodes_per_task
     for ti, name in enumerate(tasks):
         cfg = StationConfig(task=name, image_size=image_size, cameras=cameras)
         for e in range(episodes_per_task):
-            ep = run_episode(cfg, ExpertActor(), seed=seed * 1_000_003 + ti * 100_000 + e, region=e % 4,
-                             n_action_steps=chunk)
-            a = np.stack([f.action for f in ep.frames])
-            for t, f in enumerate(ep.frames):
+            ep_seed = seed * 1_000_003 + ti * 100_000 + e
+            rng = np.random.default_rng(ep_seed)
+            scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * noise
+            speed = np.tile(SPEED, cfg.arms)
+            sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
+            station = Workstation(cfg)
+            obs = station.reset(ep_seed, e % 4)
+            expert = ScriptedExpert(station)
+            while station.t < cfg.max_steps and not station.success():
+                label = expert.chunk(chunk)
                 for c in cameras:
-                    imgs[c].append(f.images[c])
-                states.append(f.state)
-                idx = np.minimum(np.arange(t, t + chunk), len(a) - 1)
-                acts.append(a[idx])
+                    imgs[c].append(obs["images"][c])
+                states.append(obs["state"])
+                acts.append(label)
                 task_ids.append(ti)
+                act = station.q + np.clip(expert.action() - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
+                obs, _ = station.step(act.astype(np.float32))
             if on_episode:
                 on_episode(ti * episodes_per_task + e + 1, total)
     return Demos({c: np.stack(v) for c, v in imgs.items()}, np.stack(states).astype(np.float32),

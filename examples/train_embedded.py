@@ -49,12 +49,14 @@ def main() -> None:
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--config", default="tiny", help="named model config (runtime/config.py)")
+    p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args()
     torch.manual_seed(args.seed)
-    torch.set_num_threads(2)
+    torch.set_num_threads(args.threads)
     t0 = time.time()
-    model = Pi05.from_config("tiny", seed=args.seed)
+    model = Pi05.from_config(args.config, seed=args.seed)
     demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
                           seed=args.seed, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
@@ -68,7 +70,7 @@ def main() -> None:
         if step % 200 == 0:
             print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
 
-    probe = train(Pi05.from_config("tiny", seed=args.seed), demos, norm, TinyTokenizer.load(), steps=20,
+    probe = train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=20,
                   batch=args.batch, lr=args.lr, seed=args.seed)
     steps = min(steps, int(budget / (probe.seconds / probe.steps)))
     print(f"training {steps} steps", flush=True)
@@ -80,8 +82,10 @@ def main() -> None:
             "torch": torch.__version__}
     stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
     export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
-    meta["dense_success"] = evaluate(args.out, args.eval_episodes)
-    (args.out / "training.json").write_text(json.dumps(meta, indent=2))
+    if args.eval_episodes > 0:
+        meta["dense_success"] = evaluate(args.out, args.eval_episodes)
+        meta["eval_episodes_per_task"] = args.eval_episodes
+        (args.out / "training.json").write_text(json.dumps(meta, indent=2))
     print(json.dumps(meta, indent=2))
 
 

@@ -1,0 +1,54 @@
+"""Training the embedded policy: DART demonstrations, the flow-matching loop, the export."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from builders.rollout import ExpertActor, run_episode
+from builders.train import collect_demos, export_embedded, quantile_stats, train
+from builders.workstation import StationConfig
+from runtime.model import Pi05
+from runtime.observation import Observation
+from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
+from runtime.preprocess import Normalizer, TinyTokenizer
+
+
+def test_clean_demos_are_the_expert_episode_labelled_with_its_own_chunks():
+    demos = collect_demos(["bottle_to_pad"], 1, chunk=10, image_size=16, noise=0.0)
+    ep = run_episode(StationConfig(task="bottle_to_pad", image_size=16, cameras=EMBEDDED_CAMERAS), ExpertActor(),
+                     seed=0, region=0, n_action_steps=1)
+    assert len(demos.state) == len(ep.frames)
+    assert np.array_equal(demos.state, np.stack([f.state for f in ep.frames]))
+    assert np.array_equal(demos.actions[:, 0], np.stack([f.action for f in ep.frames]))
+    assert np.array_equal(demos.actions[:-1, 1:], demos.actions[1:, :-1])  # each chunk is the rollout ahead
+
+
+def test_noisy_demos_leave_the_clean_path_and_are_labelled_from_where_the_robot_is():
+    clean = collect_demos(["stack_blocks"], 2, chunk=10, image_size=16, noise=0.0)
+    noisy = collect_demos(["stack_blocks"], 2, chunk=10, image_size=16, noise=0.35)
+    n0 = int(np.sum(clean.task == 0)) // 2  # episode 0 is always clean, episode 1 is perturbed
+    e1c, e1n = clean.state[-20:], noisy.state[-20:]
+    assert np.array_equal(clean.state[:n0], noisy.state[:n0])
+    assert not np.allclose(e1c, e1n)
+    grip = noisy.actions[..., 13]  # the gripper is never perturbed: its targets stay fully open or closed
+    assert set(np.unique(grip)) <= {0.0, 1.0}
+
+
+def test_training_lowers_the_flow_loss_and_the_export_loads_as_a_policy(tmp_path):
+    torch.manual_seed(0)
+    model = Pi05.from_config("tiny", seed=0)
+    demos = collect_demos(["bottle_to_pad"], 2, model.cfg.chunk_size, model.cfg.vision.image_size)
+    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
+    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    result = train(model, demos, norm, TinyTokenizer.load(), steps=60, batch=16, lr=2e-3)
+    assert np.mean(result.losses[-10:]) < 0.5 * np.mean(result.losses[:10])
+    stats_t = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
+    out = export_embedded(model, stats_t, tmp_path / "policy", action_dim=14, state_dim=14, meta={"steps": 60})
+    bundle = load_bundle(out)
+    i = len(demos.state) // 2
+    obs = Observation({c: demos.images[c][i] for c in EMBEDDED_CAMERAS}, demos.state[i], demos.instructions[0])
+    actions = DensePolicy(bundle).infer(obs)["actions"]
+    assert actions.shape == (10, 14) and np.all(np.isfinite(actions))
+    lo, hi = stats["action"]["min"] - 0.5, stats["action"]["max"] + 0.5  # unnormalised back to joint targets
+    assert np.all((actions >= lo) & (actions <= hi))
