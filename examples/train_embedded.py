@@ -70,9 +70,11 @@ def main() -> None:
         if step % 200 == 0:
             print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
 
-    probe = train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=20,
-                  batch=args.batch, lr=args.lr, seed=args.seed)
-    steps = min(steps, int(budget / (probe.seconds / probe.steps)))
+    stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
+    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
+          lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
+    per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
+    steps = min(steps, int(budget / per_step))
     print(f"training {steps} steps", flush=True)
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
                    seed=args.seed, time_budget_s=budget, on_step=log)

@@ -126,4 +126,11 @@ def markdown(r: dict) -> str:
     for m, v in r["methods"].items():
         lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
                      f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}× |")
+    tasks = list(r.get("per_task", {}))
+    if tasks:  # success per task family: the same seeded episodes for every method
+        lines += ["", "| method | " + " | ".join(f"{t} (95 % CI)" for t in tasks) + " |", "| --- |" + " ---: |" * len(tasks)]
+        for m in r["methods"]:
+            cells = [r["per_task"][t][m] for t in tasks]
+            lines.append(f"| {m} | " + " | ".join(f"{100 * c['success_rate']:.0f} % ({100 * c['success_ci95'][0]:.0f}–"
+                                                   f"{100 * c['success_ci95'][1]:.0f}), {c['avg_calls']:.1f} calls" for c in cells) + " |")
     return "\n".join(lines) + "\n"

@@ -7,7 +7,7 @@ import torch
 
 from builders.rollout import ExpertActor, run_episode
 from builders.train import collect_demos, export_embedded, quantile_stats, train
-from builders.workstation import StationConfig
+from builders.workstation import StationConfig, run_expert_episode
 from runtime.model import Pi05
 from runtime.observation import Observation
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
@@ -27,10 +27,10 @@ def test_clean_demos_are_the_expert_episode_labelled_with_its_own_chunks():
 def test_noisy_demos_leave_the_clean_path_and_are_labelled_from_where_the_robot_is():
     clean = collect_demos(["stack_blocks"], 2, chunk=10, image_size=16, noise=0.0)
     noisy = collect_demos(["stack_blocks"], 2, chunk=10, image_size=16, noise=0.35)
-    n0 = int(np.sum(clean.task == 0)) // 2  # episode 0 is always clean, episode 1 is perturbed
-    e1c, e1n = clean.state[-20:], noisy.state[-20:]
+    ok, n0 = run_expert_episode(StationConfig(task="stack_blocks", image_size=16, cameras=EMBEDDED_CAMERAS), seed=0, region=0)
+    assert ok  # episode 0 is always clean, episode 1 is perturbed
     assert np.array_equal(clean.state[:n0], noisy.state[:n0])
-    assert not np.allclose(e1c, e1n)
+    assert not np.allclose(clean.state[n0 : n0 + 20], noisy.state[n0 : n0 + 20])
     grip = noisy.actions[..., 13]  # the gripper is never perturbed: its targets stay fully open or closed
     assert set(np.unique(grip)) <= {0.0, 1.0}
 
