@@ -23,6 +23,7 @@ from builders.episodes import load_calls
 from runtime import __version__
 from runtime.caches import build_masks, expert_contributions
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
+from runtime.retrieval import calibrate_fallback_cosine
 from runtime.errors import BadInputError
 
 HISTORY_LEN = 4
@@ -142,7 +143,10 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         labels, _, _ = cluster_features(arrays["entries/features"].reshape(n, -1).astype(np.float32), seed=0)
         arrays["entries/cluster"][:] = labels
 
+    retrieval = calibrate_fallback_cosine(arrays["entries/features"].reshape(n, -1), arrays["entries/episode"],
+                                          arrays["entries/initial"])
     attrs = {
+        "retrieval": retrieval,
         "task": calls.meta["settings"].get("task", instruction), "instructions": [instruction],
         "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
         "feature_layer": cfg.feature_layer, "rho_p": ratios.rho_p, "rho_n": ratios.rho_n,

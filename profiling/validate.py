@@ -21,7 +21,7 @@ from runtime.pack import FingerprintMismatch, Pack, open_pack
 @dataclass
 class Thresholds:
     min_entries: int = 2  # per region and per cluster
-    fallback_cosine: float = 0.8
+    fallback_cosine: float | None = None  # None: the pack's calibrated threshold, as deploy uses it
     min_retrieval_share: float = 0.9
     min_action_cosine: float = 0.98
     min_gripper_agreement: float = 0.95
@@ -81,13 +81,17 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
         rows, others = episode == e, episode != e
         if others.any():
             best[rows] = sims[np.ix_(rows, others)].max(axis=1)
-    share = float((best >= th.fallback_cosine).mean())
+    threshold = th.fallback_cosine
+    if threshold is None:
+        threshold = float((pack.attrs.get("retrieval") or {}).get("fallback_cosine", 0.8))
+    share = float((best >= threshold).mean())
     single = len(np.unique(episode)) < 2
     out.append(Check("coverage.retrieval", not single and share >= th.min_retrieval_share,
                      "one episode only: nothing to retrieve from held out" if single else
-                     f"{100 * share:.1f} % of held-out calls find a reference with cosine ≥ {th.fallback_cosine} "
+                     f"{100 * share:.1f} % of held-out calls find a reference with cosine ≥ {threshold:.3f} "
                      f"(need {100 * th.min_retrieval_share:.0f} %)",
-                     {"share": share, "median_best_cosine": float(np.median(best))}))
+                     {"share": share, "threshold": threshold, "share_at_0.8": float((best >= 0.8).mean()),
+                      "median_best_cosine": float(np.median(best))}))
     return out
 
 

@@ -32,7 +32,8 @@ def serve(
     host: Annotated[str, typer.Option(help="Address to bind; non-loopback needs --api-key.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port (0 picks a free one).")] = 8000,
     api_key: Annotated[Optional[str], typer.Option(help="Require 'Authorization: Api-Key KEY' from clients.")] = None,
-    fallback_cosine: Annotated[float, typer.Option(help="Below this reference cosine an episode runs dense.")] = 0.8,
+    fallback_cosine: Annotated[Optional[float], typer.Option(
+        help="Below this reference cosine an episode runs dense (default: each pack's calibrated threshold).")] = None,
     max_frame_mb: Annotated[float, typer.Option(help="Largest request frame accepted.")] = 16.0,
     seed: Annotated[int, typer.Option(help="Seed of the flow noise per session.")] = 0,
 ) -> None:

@@ -8,7 +8,7 @@ Exit 0 when every check passes, 1 with a report of each failure, 2 when the pack
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Optional
 
 import typer
 
@@ -23,7 +23,8 @@ def validate(
     pack: Annotated[str, typer.Argument(help="Pack path or fsspec URL.")],
     model: Annotated[str, typer.Option(help="Model the pack must match ('embedded' or a checkpoint).")] = "embedded",
     min_entries: Annotated[int, typer.Option(help="Entries needed per region and per cluster.")] = 2,
-    fallback_cosine: Annotated[float, typer.Option(help="Cosine below which deploy falls back to dense.")] = 0.8,
+    fallback_cosine: Annotated[Optional[float], typer.Option(
+        help="Cosine below which deploy falls back to dense (default: the pack's calibrated threshold).")] = None,
     min_retrieval_share: Annotated[float, typer.Option(help="Share of held-out calls that must find a reference.")] = 0.9,
     min_action_cosine: Annotated[float, typer.Option(help="Lowest cached-vs-dense action cosine allowed.")] = 0.98,
     min_gripper_agreement: Annotated[float, typer.Option(help="Lowest gripper open/close agreement allowed.")] = 0.95,

@@ -33,7 +33,7 @@ from runtime.observation import Observation
 from runtime.pack import Pack
 from runtime.policy import Bundle, finish_actions, prepare_inputs
 from runtime.ratios import Ratios
-from runtime.retrieval import cosine_topk, normalise_rows, retrieve
+from runtime.retrieval import PAPER_FALLBACK_COSINE, cosine_topk, normalise_rows, retrieve
 
 
 def normalise_prompt(text: str) -> str:
@@ -46,7 +46,7 @@ class DeployConfig:
     top_t: int = 4  # T: candidate episodes / retrieval candidates
     lookahead: int = 4  # L: positions ahead kept per candidate episode (window T(L+1))
     history_len: int = 4  # joint history length for the rerank
-    fallback_cosine: float = 0.8
+    fallback_cosine: float | None = None  # None: each pack's calibrated threshold (0.8 for packs without one)
     max_calls: int | None = None  # stall: same reference more often than this in a row (default: longest episode)
     wait_ms: float = 50.0  # the most a call waits for a reconstruction in flight
     memory_cap_bytes: int = 2 << 30  # M_free is this cap minus the window's bytes
@@ -67,6 +67,7 @@ class PackIndex:
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
         self.max_calls = int(max(np.bincount(self.episode))) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
+        self.fallback_cosine = float((pack.attrs.get("retrieval") or {}).get("fallback_cosine", PAPER_FALLBACK_COSINE))
 
     @property
     def id(self) -> str:
@@ -342,8 +343,9 @@ class CachedPolicy:
                     if match is not None:
                         stats.update(reference=match.index, cosine=match.cosine, joint_distance=match.joint_distance,
                                      episode=int(index.episode[match.index]), step=int(index.step[match.index]))
-                        if match.cosine < self.cfg.fallback_cosine:
-                            s.fallback = f"best cosine {match.cosine:.3f} < {self.cfg.fallback_cosine}"
+                        threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
+                        if match.cosine < threshold:
+                            s.fallback = f"best cosine {match.cosine:.3f} < {threshold:.3f}"
                             self.totals["fallbacks"] += 1
                         else:
                             entry = manager.ready.get(match.index)

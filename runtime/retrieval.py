@@ -37,6 +37,40 @@ def cosine_topk(query: np.ndarray, keys_unit: np.ndarray, k: int, allowed: np.nd
     return idx, cos[idx]
 
 
+PAPER_FALLBACK_COSINE = 0.8
+
+
+def calibrate_fallback_cosine(features: np.ndarray, episode: np.ndarray, initial: np.ndarray, quantile: float = 0.05,
+                              ceiling: float = PAPER_FALLBACK_COSINE, max_queries: int = 256) -> dict:
+    """The cosine below which a scene counts as unlike every reference, calibrated on the pack itself.
+
+    The paper's 0.8 is a property of π0.5's SigLIP features; another model's features spread
+    differently (a small trained ViT separates object positions sharply, so two episodes of the same
+    task can score 0.6). What a new episode of the same scenes scores is what each recorded entry
+    scores against the *other* episodes: a first call against their first calls (deploy's first
+    retrieval), a later call against all their entries. The threshold is a low quantile of both,
+    capped at 0.8, so in-distribution scenes use the pack and outliers still run dense.
+    features [N, ...], episode [N], initial [N] bool → {"fallback_cosine", "quantile", medians, "queries"}.
+    """
+    keys = normalise_rows(features)
+    episode, initial = np.asarray(episode), np.asarray(initial, bool)
+    out = {"fallback_cosine": ceiling, "quantile": quantile, "first_call_median": None, "later_call_median": None,
+           "queries": 0}
+    if len(np.unique(episode)) < 2:
+        return out
+    queries = np.linspace(0, len(keys) - 1, min(max_queries, len(keys))).round().astype(int)
+    queries = np.union1d(queries, np.flatnonzero(initial))
+    cos = keys[queries] @ keys.T  # [Q, N]
+    cos[episode[queries][:, None] == episode[None, :]] = -np.inf
+    later = cos.max(axis=1)
+    first = np.where(initial[None, :], cos, -np.inf)[initial[queries]].max(axis=1)
+    first = first[np.isfinite(first)]
+    pool = [np.quantile(later, quantile)] + ([np.quantile(first, quantile)] if len(first) else [])
+    out.update(fallback_cosine=float(min(ceiling, *pool)), later_call_median=float(np.median(later)),
+               first_call_median=float(np.median(first)) if len(first) else None, queries=int(len(queries)))
+    return out
+
+
 def joint_distance(query: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """query [L, D], candidates [T, L, D] → [T] RMS joint distance (max over arms)."""
     q = np.asarray(query, dtype=np.float32)

@@ -183,10 +183,29 @@ def test_cached_episode_runs_closed_loop(pack, bundle):
     try:
         policy.warm()
         ep = run_episode(StationConfig(task="bottle_to_pad", image_size=56, cameras=bundle.spec.cameras, max_steps=60),
-                         PolicyActor(policy), seed=123, region=0, n_action_steps=10)
+                         PolicyActor(policy), seed=123, region=1, n_action_steps=10)
         hits = [i["rmuscle"]["hit"] for i in ep.call_info]
         assert 1 <= ep.calls <= 6 and hits[0]
         # every call either used a reference or says why it ran dense (the policy may leave the references' states)
         assert all(i["rmuscle"]["hit"] or i["rmuscle"]["fallback"] for i in ep.call_info)
     finally:
         policy.close()
+
+
+def test_pack_carries_a_fallback_threshold_calibrated_on_its_own_episodes(pack):
+    """Two episodes of the same scenes score what the pack's entries score against each other's, so
+    the threshold sits below those scores (capped at the paper's 0.8) and deploy uses it by default."""
+    from runtime.deploy import PackIndex
+    from runtime.retrieval import calibrate_fallback_cosine
+
+    cal = pack.attrs["retrieval"]
+    assert 0 < cal["fallback_cosine"] <= 0.8 and cal["fallback_cosine"] <= cal["first_call_median"]
+    assert PackIndex(pack).fallback_cosine == cal["fallback_cosine"]
+    rng = np.random.default_rng(0)
+    centre = rng.normal(size=64)
+    near = centre + 0.3 * rng.normal(size=(40, 64))  # 8 episodes of 5 calls around one scene
+    episode, initial = np.repeat(np.arange(8), 5), np.tile([True, False, False, False, False], 8)
+    tight = calibrate_fallback_cosine(near, episode, initial)["fallback_cosine"]
+    spread = calibrate_fallback_cosine(centre + 3.0 * rng.normal(size=(40, 64)), episode, initial)["fallback_cosine"]
+    assert tight == 0.8 and spread < 0.5  # similar scenes keep the paper's threshold; spread-out ones lower it
+    assert calibrate_fallback_cosine(near[:5], episode[:5], initial[:5])["fallback_cosine"] == 0.8  # one episode
