@@ -97,7 +97,7 @@ def bench_bundle():
 def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1) -> Path:
     from builders.record import RecordSettings, record
 
-    n_action = max(1, 80 // calls_per_episode)  # an expert episode of ~80 steps
+    n_action = max(1, 40 // calls_per_episode)  # the closed-loop expert's bottle_to_pad episodes take ~40 steps
     record(root, RecordSettings(task="bottle_to_pad", episodes_per_region=episodes, regions=1, image_size=224,
                                 cameras=BENCH_CAMERAS, n_action_steps=n_action))
     return root

@@ -70,7 +70,8 @@ def test_unmodified_openpi_client_runs_an_episode(server, client_python):
                         str(bg.server.bound_port), "bottle_to_pad", "2"], capture_output=True, text=True, timeout=300, env=env)
     assert r.returncode == 0, r.stderr[-2000:]
     out = json.loads(r.stdout.strip().splitlines()[-1])
-    assert out["calls"] >= 5 and out["shapes"] == [[10, 14]]
+    assert out["calls"] >= 2 and out["shapes"] == [[10, 14]]  # a successful episode may end after a few calls
+    assert out["steps"] > (out["calls"] - 1) * 10  # each call's chunk was executed
     assert {"observation_spec", "action_spec", "packs", "cache"} <= set(out["metadata_keys"])
     assert "infer_ms" in out["server_timing"] and {"prefill_ms", "denoise_ms"} <= set(out["policy_timing"])
     assert any(ref is not None for ref in out["refs"])  # the cache was used
