@@ -21,10 +21,11 @@ def run(quick: bool = False, image_size: int = 224) -> dict:
             st = Workstation(cfg)
             st.reset(seed, seed % 4)
             expert = ScriptedExpert(st)
-            t = time.perf_counter()
             while st.t < cfg.max_steps and not st.success():
-                st.step(expert.action())
-            secs += time.perf_counter() - t
+                action = expert.action()  # the expert's decision is not the station's cost
+                t = time.perf_counter()
+                st.step(action)
+                secs += time.perf_counter() - t
             steps += st.t
             ok += st.success()
         out["tasks"][name] = {"steps_per_s": steps / secs, "expert_success": ok / episodes, "steps": steps}
