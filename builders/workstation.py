@@ -466,7 +466,8 @@ class ScriptedExpert:
             return xy, 1.0, OPEN  # reach above it
         if lift > LOW:
             return xy, 0.0, OPEN  # descend
-        return (xy, 1.0, OPEN) if self._grip(arm) < 0.35 else (xy, 0.0, CLOSED)
+        grip = self._close_or_retry(arm)
+        return xy, (1.0 if grip == OPEN else 0.0), grip  # a retry backs up while it opens
 
     def _close_or_retry(self, arm: int) -> float:
         """A grasp happens when the gripper passes 0.35 closing; below that, holding nothing, it

@@ -59,7 +59,7 @@ def integrity(pack: Pack) -> Check:
 
 
 def coverage(pack: Pack, th: Thresholds) -> list[Check]:
-    from runtime.retrieval import normalise_rows
+    from runtime.retrieval import best_other_episode_cosine, normalise_rows
 
     region = pack.array("entries/region")
     cluster = pack.array("entries/cluster")
@@ -75,15 +75,8 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
                      "no initial-state entries: the first call of an episode has no reference"))
     episode = pack.array("entries/episode")
     keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
-    best = np.full(len(keys), -1.0, np.float32)
-    sims = keys @ keys.T
-    for e in np.unique(episode):
-        rows, others = episode == e, episode != e
-        if others.any():
-            best[rows] = sims[np.ix_(rows, others)].max(axis=1)
-    threshold = th.fallback_cosine
-    if threshold is None:
-        threshold = float((pack.attrs.get("retrieval") or {}).get("fallback_cosine", 0.8))
+    best = np.maximum(best_other_episode_cosine(keys, episode, np.arange(len(keys))), -1.0)  # -1: no other episode
+    threshold = pack.fallback_cosine if th.fallback_cosine is None else th.fallback_cosine
     share = float((best >= threshold).mean())
     single = len(np.unique(episode)) < 2
     out.append(Check("coverage.retrieval", not single and share >= th.min_retrieval_share,

@@ -33,7 +33,7 @@ from runtime.observation import Observation
 from runtime.pack import Pack
 from runtime.policy import Bundle, finish_actions, prepare_inputs
 from runtime.ratios import Ratios
-from runtime.retrieval import PAPER_FALLBACK_COSINE, cosine_topk, normalise_rows, retrieve
+from runtime.retrieval import cosine_topk, normalise_rows, retrieve
 
 
 def normalise_prompt(text: str) -> str:
@@ -67,7 +67,7 @@ class PackIndex:
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
         self.max_calls = int(max(np.bincount(self.episode))) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
-        self.fallback_cosine = float((pack.attrs.get("retrieval") or {}).get("fallback_cosine", PAPER_FALLBACK_COSINE))
+        self.fallback_cosine = pack.fallback_cosine
 
     @property
     def id(self) -> str:

@@ -99,6 +99,13 @@ class Pack:
         return float(self.attrs["rho_p"]), float(self.attrs["rho_n"])
 
     @property
+    def fallback_cosine(self) -> float:
+        """The pack's calibrated retrieval threshold (`retrieval` attrs); the paper's 0.8 for packs without one."""
+        from runtime.retrieval import PAPER_FALLBACK_COSINE
+
+        return float((self.attrs.get("retrieval") or {}).get("fallback_cosine", PAPER_FALLBACK_COSINE))
+
+    @property
     def history_len(self) -> int:
         return int(self.attrs["sizes"]["history_len"])
 

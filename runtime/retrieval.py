@@ -40,6 +40,18 @@ def cosine_topk(query: np.ndarray, keys_unit: np.ndarray, k: int, allowed: np.nd
 PAPER_FALLBACK_COSINE = 0.8
 
 
+def best_other_episode_cosine(keys_unit: np.ndarray, episode: np.ndarray, queries: np.ndarray,
+                              allowed: np.ndarray | None = None) -> np.ndarray:
+    """For each query entry, its best cosine against the entries of *other* episodes (those in
+    `allowed`, if given): what a new episode of the same scenes would score. → [Q]; -inf where
+    no other episode has an allowed entry."""
+    cos = keys_unit[queries] @ keys_unit.T  # [Q, N]
+    cos[episode[queries][:, None] == episode[None, :]] = -np.inf
+    if allowed is not None:
+        cos[:, ~allowed] = -np.inf
+    return cos.max(axis=1)
+
+
 def calibrate_fallback_cosine(features: np.ndarray, episode: np.ndarray, initial: np.ndarray, quantile: float = 0.05,
                               ceiling: float = PAPER_FALLBACK_COSINE, max_queries: int = 256) -> dict:
     """The cosine below which a scene counts as unlike every reference, calibrated on the pack itself.
@@ -60,10 +72,8 @@ def calibrate_fallback_cosine(features: np.ndarray, episode: np.ndarray, initial
         return out
     queries = np.linspace(0, len(keys) - 1, min(max_queries, len(keys))).round().astype(int)
     queries = np.union1d(queries, np.flatnonzero(initial))
-    cos = keys[queries] @ keys.T  # [Q, N]
-    cos[episode[queries][:, None] == episode[None, :]] = -np.inf
-    later = cos.max(axis=1)
-    first = np.where(initial[None, :], cos, -np.inf)[initial[queries]].max(axis=1)
+    later = best_other_episode_cosine(keys, episode, queries)
+    first = best_other_episode_cosine(keys, episode, np.flatnonzero(initial), allowed=initial)
     first = first[np.isfinite(first)]
     pool = [np.quantile(later, quantile)] + ([np.quantile(first, quantile)] if len(first) else [])
     out.update(fallback_cosine=float(min(ceiling, *pool)), later_call_median=float(np.median(later)),

@@ -256,8 +256,8 @@ def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 
         "observation_spec": bundle.spec.as_dict(),
         "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
         "packs": [{"id": f"{p.task}@{p.url}", "task": p.task, "instructions": p.instructions, "entries": p.num_entries,
-                   "fallback_cosine": deploy.fallback_cosine if deploy.fallback_cosine is not None
-                   else float((p.attrs.get("retrieval") or {}).get("fallback_cosine", 0.8))} for p in packs],
+                   "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine}
+                  for p in packs],
         "ratios": {"rho_p": deploy.ratios.rho_p, "rho_n": deploy.ratios.rho_n}, "dense": deploy.dense,
         "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
         "_spec": bundle.spec,
