@@ -148,9 +148,12 @@ class Canvas:
         self.xs, self.ys = Canvas._grids[self.size]
 
     def _box(self, cx, cy, r):
+        return self._rect(cx - r, cx + r, cy - r, cy + r)
+
+    def _rect(self, left, right, top, bottom):
         s = self.size
-        x0, x1 = max(0, int(cx - r - 1)), min(s, int(cx + r + 2))
-        y0, y1 = max(0, int(cy - r - 1)), min(s, int(cy + r + 2))
+        x0, x1 = max(0, int(left - 1)), min(s, int(right + 2))
+        y0, y1 = max(0, int(top - 1)), min(s, int(bottom + 2))
         if x0 >= x1 or y0 >= y1:
             return None
         sl = (slice(y0, y1), slice(x0, x1))
@@ -175,9 +178,8 @@ class Canvas:
         self._paint(sl, m, color, alpha)
 
     def capsule(self, p, q, r, color):
-        cx, cy = (p[0] + q[0]) / 2, (p[1] + q[1]) / 2
-        half = math.hypot(q[0] - p[0], q[1] - p[1]) / 2 + r
-        b = self._box(cx, cy, half)
+        # the segment's own bounds grown by r: a square around its centre would be up to twice the area
+        b = self._rect(min(p[0], q[0]) - r, max(p[0], q[0]) + r, min(p[1], q[1]) - r, max(p[1], q[1]) + r)
         if b is None:
             return
         sl, xs, ys = b

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from builders.rollout import ExpertActor, run_episode
-from builders.workstation import TASKS, StationConfig, Workstation, inverse_kinematics, forward_kinematics, arm_bases
+from builders.workstation import TASKS, Canvas, StationConfig, Workstation, inverse_kinematics, forward_kinematics, arm_bases
 from runtime.errors import BadInputError
 
 ARTIFACTS = Path(__file__).resolve().parents[2] / "artifacts" / "test_frames"
@@ -40,6 +40,21 @@ def test_single_arm_station_has_7d_state():
     assert ep.success and ep.frames[0].state.shape == (7,)
     with pytest.raises(BadInputError, match=r"task 'handover' needs 2 arms"):
         StationConfig(task="handover", arms=1)
+
+
+def test_capsule_paints_exactly_the_pixels_within_its_radius_of_the_segment():
+    rng = np.random.default_rng(0)
+    size = 48
+    ys, xs = np.mgrid[0:size, 0:size].astype(np.float32)
+    for _ in range(50):  # any direction, partly off the image too
+        p, q = rng.uniform(-10, size + 10, 2), rng.uniform(-10, size + 10, 2)
+        r = float(rng.uniform(0.5, 6))
+        img = np.zeros((size, size, 3), np.float32)
+        Canvas(img).capsule(p, q, r, (1.0, 1.0, 1.0))
+        d = q - p
+        t = np.clip(((xs - p[0]) * d[0] + (ys - p[1]) * d[1]) / max(float(d @ d), 1e-9), 0, 1)
+        inside = (xs - p[0] - t * d[0]) ** 2 + (ys - p[1] - t * d[1]) ** 2 <= r * r
+        assert np.array_equal(img[..., 0] == 1.0, inside)
 
 
 def test_images_show_arms_and_objects_moving():
