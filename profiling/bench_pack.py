@@ -94,29 +94,31 @@ def bench_bundle():
                   ObservationSpec.for_model(cfg, 14, BENCH_CAMERAS), 14, source="bench (random weights)")
 
 
-def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1) -> Path:
+def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1, seed: int = 0) -> Path:
     from builders.record import RecordSettings, record
 
     n_action = max(1, 40 // calls_per_episode)  # the closed-loop expert's bottle_to_pad episodes take ~40 steps
     record(root, RecordSettings(task="bottle_to_pad", episodes_per_region=episodes, regions=1, image_size=224,
-                                cameras=BENCH_CAMERAS, n_action_steps=n_action))
+                                cameras=BENCH_CAMERAS, n_action_steps=n_action, seed=seed))
     return root
 
 
-def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default"):
-    """`bench` bundle, a pack from two recorded 224² expert episodes, and a third episode's calls."""
+def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1):
+    """`bench` bundle, a pack from two recorded 224² expert episodes, and the calls of `held_out`
+    other episodes (other seeds, same region: never in the pack) → (bundle, pack, [[Observation]])."""
     from builders.build_pack import build_pack
     from builders.episodes import load_calls
     from runtime.observation import Observation
     from runtime.pack import open_pack
 
     bundle = bench_bundle()
-    record_bench_episodes(root / "eps", calls_per_episode, episodes=3)
-    calls = load_calls(root / "eps").calls
-    held_out = max(c.episode for c in calls)
-    build_pack(root / "eps", str(root / "pack.zarr"), bundle, preset=preset)
-    obs = [Observation(c.images, c.state, c.task) for c in calls if c.episode == held_out]
-    return bundle, open_pack(root / "pack.zarr"), obs
+    record_bench_episodes(root / "refs", calls_per_episode, episodes=2, seed=0)
+    record_bench_episodes(root / "held", calls_per_episode, episodes=held_out, seed=1)
+    build_pack(root / "refs", str(root / "pack.zarr"), bundle, preset=preset)
+    calls = load_calls(root / "held").calls
+    episodes = [[Observation(c.images, c.state, c.task) for c in calls if c.episode == e]
+                for e in sorted({c.episode for c in calls})]
+    return bundle, open_pack(root / "pack.zarr"), episodes
 
 
 def build_on_bench(entries: int) -> dict:

@@ -28,7 +28,7 @@ def run(quick: bool = False) -> dict:
     calls_per_ep = 4 if quick else 8
     d = Path(tempfile.mkdtemp(prefix="rmuscle-servebench-"))
     try:
-        bundle, pack, obs = bench_replay_setup(d, calls_per_ep)
+        bundle, pack, (obs,) = bench_replay_setup(d, calls_per_ep)
         deploy = DeployConfig(PRESETS["default"], t_avl_ms=60_000)
 
         policy = CachedPolicy(bundle, [pack], deploy)

@@ -3,8 +3,9 @@ the embedded policy, plus per-call latency of each method on the `bench` config.
 
 The tiny embedded model is too small for its latency to mean much, so latency and speedup are
 measured again on `bench` (real per-layer widths, random weights): each method replays the calls
-of a held-out 224² three-camera episode with its own decisions (retrieval, masks, reuse) against
-a pack built from two other episodes of the task.
+of held-out 224² three-camera episodes with its own decisions (retrieval, masks, reuse) against
+a pack built from two other episodes of the task. Besides the seven methods, two ablations of
+Default (only the Context Cache, only the Action Cache) show which cache costs what.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from profiling.baselines import METHODS
+from profiling.baselines import ABLATIONS, METHODS
 from profiling.timing import machine, median
 
 TASKS = ("bottle_to_pad", "stack_blocks", "handover")
@@ -54,28 +55,37 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     return out
 
 
-def bench_latency(calls_per_episode: int = 8, methods=METHODS) -> dict:
+def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3) -> dict:
+    """Per-call latency of each method on `bench`, replaying `episodes` held-out episodes.
+
+    Rounds interleave the methods (episode 1 for every method, then episode 2, ...), so the load of a
+    shared machine falls on all of them alike; each round builds its policies afresh (warm-up and
+    NIRVANA's offline reference states untimed) and closes them, so no method's background work
+    runs beside another's calls. The median is over every call of every round."""
     from profiling.baselines import make_policy
     from profiling.bench_pack import bench_replay_setup
     from runtime.caches import CachedPi05
 
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
-        bundle, pack, obs = bench_replay_setup(d, calls_per_episode, preset="slow")
+        bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes)
         cached = CachedPi05(bundle.model)
-        out = {}
-        for m in methods:
-            policy = make_policy(m, bundle, pack, cached=cached)
-            ms, hits = [], []
-            for i, o in enumerate(obs):
-                r = policy.infer(o, episode_start=(i == 0))
-                ms.append(r["policy_timing"]["infer_ms"])
-                hits.append(bool(r.get("rmuscle", {}).get("hit", False)))
-                for mgr in getattr(policy, "managers", {}).values():  # the robot executes: the window fills
-                    mgr.wait_all(set(mgr.wanted), 60_000)
-            if hasattr(policy, "close"):
-                policy.close()
-            out[m] = {"latency_ms": median(ms[1:] if len(ms) > 2 else ms), "hit_rate": float(np.mean(hits)), "calls": len(ms)}
+        make_policy("vanilla", bundle).infer(held[0][0], episode_start=True)  # the process's first call warms torch
+        ms: dict[str, list[float]] = {m: [] for m in methods}
+        hits: dict[str, list[bool]] = {m: [] for m in methods}
+        for obs in held:
+            for m in methods:
+                policy = make_policy(m, bundle, pack, cached=cached)
+                for i, o in enumerate(obs):
+                    r = policy.infer(o, episode_start=(i == 0))
+                    ms[m].append(r["policy_timing"]["infer_ms"])
+                    hits[m].append(bool(r.get("rmuscle", {}).get("hit", False)))
+                    for mgr in getattr(policy, "managers", {}).values():  # the robot executes: the window fills
+                        mgr.wait_all(set(mgr.wanted), 60_000)
+                if hasattr(policy, "close"):
+                    policy.close()
+        out = {m: {"latency_ms": median(ms[m]), "latency_p90_ms": float(np.percentile(ms[m], 90)),
+                   "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held)} for m in methods}
         base = out["vanilla"]["latency_ms"]
         for m in out:
             out[m]["speedup"] = base / out[m]["latency_ms"]
@@ -98,17 +108,18 @@ def pooled(per_task: dict) -> dict:
     return out
 
 
-def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None) -> dict:
+def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
+        methods=METHODS + tuple(ABLATIONS)) -> dict:
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    per_task = tiny_quality(tasks, episodes, on_episode=on_episode)
-    methods = pooled(per_task)
-    bench = bench_latency(4 if quick else 8)
-    for m, r in methods.items():
+    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode)
+    by_method = pooled(per_task)
+    bench = bench_latency(4 if quick else 10, methods, episodes=1 if quick else 3)
+    for m, r in by_method.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
-    return {"methods": methods, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
+    return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes,
             "seconds": time.perf_counter() - t0, "machine": machine()}
 
@@ -132,5 +143,7 @@ def markdown(r: dict) -> str:
         for m in r["methods"]:
             cells = [r["per_task"][t][m] for t in tasks]
             lines.append(f"| {m} | " + " | ".join(f"{100 * c['success_rate']:.0f} % ({100 * c['success_ci95'][0]:.0f}–"
-                                                   f"{100 * c['success_ci95'][1]:.0f}), {c['avg_calls']:.1f} calls" for c in cells) + " |")
+                                                   f"{100 * c['success_ci95'][1]:.0f}), {c['avg_calls']:.1f} calls"
+                                                   + (f" [hits {100 * c['hit_rate']:.0f} %]" if c.get("hit_rate") is not None else "")
+                                                   for c in cells) + " |")
     return "\n".join(lines) + "\n"
