@@ -14,6 +14,7 @@ import json
 from pathlib import Path
 
 from profiling import evaluate, plots
+from profiling.baselines import ABLATIONS, METHODS
 
 
 def main() -> None:
@@ -22,9 +23,12 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--tasks", nargs="*", default=None, help="task families (default: all three)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per method and task (default 50)")
+    p.add_argument("--methods", nargs="*", default=None,
+                   help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}; vanilla is always run)")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
-    r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes,
+    methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
+    r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))

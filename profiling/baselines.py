@@ -8,6 +8,7 @@
 * `rmuscle_fast|default|slow` — the deploy runtime (`CachedPolicy`) at each preset.
 * `rmuscle_no_repo` — rMuscle without the cache repository: the reference of each call is the
   previous call of the same episode (its prefill states and its own masks); the first call is dense.
+* `rmuscle_context_only|action_only` (ablations, not in `METHODS`) — Default with only one cache on hits.
 
 All return `{"actions", "policy_timing", ...}` from `infer(obs, episode_start)`. Work a real
 deployment would have done offline or between calls (NIRVANA's reference trajectories, no-repo's
@@ -28,6 +29,8 @@ from runtime.ratios import PRESETS, Ratios, groups_for
 from runtime.retrieval import retrieve
 
 METHODS = ("vanilla", "dp_cache", "nirvana", "rmuscle_fast", "rmuscle_default", "rmuscle_slow", "rmuscle_no_repo")
+# Ablations of Default: the same deploy runtime with one of the two caches switched off on hits.
+ABLATIONS = {"rmuscle_context_only": {"use_action": False}, "rmuscle_action_only": {"use_context": False}}
 DP_CACHE_STEPS = frozenset({0, 1, 2, 6, 8, 9})
 
 
@@ -159,10 +162,13 @@ def make_policy(method: str, bundle: Bundle, pack=None, seed: int = 0, dp_steps=
         return NirvanaPolicy(bundle, pack, seed=seed)
     if method == "rmuscle_no_repo":
         return NoRepoPolicy(bundle, seed=seed, cached=cached)
+    if method in ABLATIONS:
+        return make_policy("rmuscle_default", bundle, pack, seed, dp_steps, {**ABLATIONS[method], **(deploy_overrides or {})},
+                           cached)
     if method.startswith("rmuscle_"):
         preset = method.removeprefix("rmuscle_")
         policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS[preset], **(deploy_overrides or {})), seed=seed,
                               cached=cached)
         policy.warm()
         return policy
-    raise ValueError(f"unknown method {method!r}; choose from {METHODS}")
+    raise ValueError(f"unknown method {method!r}; choose from {METHODS + tuple(ABLATIONS)}")

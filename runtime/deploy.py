@@ -53,6 +53,8 @@ class DeployConfig:
     t_avl_ms: float = 1000.0  # time the robot executes a chunk (reconstruction interval)
     t_trans_ms: float = 0.0  # input transfer time (0 on CPU: compact inputs are already in host memory)
     dense: bool = False  # baseline: never use a pack
+    use_context: bool = True  # Context Cache on hits (off: dense prefill; an ablation)
+    use_action: bool = True  # Action Cache on hits (off: dense denoise; an ablation)
 
 
 class PackIndex:
@@ -352,7 +354,8 @@ class CachedPolicy:
                     elif s.calls == 0:
                         stats["fallback"] = "no initial entry ready yet"
                 stats["fallback"] = stats["fallback"] or s.fallback
-                actions, st = self.cached.run(inputs.as_args(), entry, self.cfg.ratios, noise, features=feats)
+                actions, st = self.cached.run(inputs.as_args(), entry, self.cfg.ratios, noise, self.cfg.use_context,
+                                              self.cfg.use_action, features=feats)
             if entry is not None:
                 s.hits += 1
                 self.totals["hits"] += 1

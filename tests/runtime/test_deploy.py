@@ -92,6 +92,22 @@ def test_first_call_uses_initial_entries_and_window_slides(pack, bundle):
     assert w2["released"] == []  # step-0 entries are the pinned initial ones: they stay
 
 
+def test_ablation_switches_turn_each_cache_off_on_hits(pack, bundle):
+    obs = _obs_of_entry(pack, int(np.flatnonzero(pack.array("entries/initial"))[0]))  # retrieves itself
+
+    def first_call(**switches):
+        policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], **switches), background=False)
+        policy.warm()
+        return policy.infer(obs, episode_start=True)
+
+    dense = first_call(dense=True)["actions"]
+    both, ctx, neither = first_call(), first_call(use_action=False), first_call(use_context=False, use_action=False)
+    assert both["rmuscle"]["hit"] and ctx["rmuscle"]["hit"] and neither["rmuscle"]["hit"]
+    assert np.allclose(neither["actions"], dense, atol=1e-6)  # a hit with both caches off is the dense call
+    assert np.allclose(ctx["actions"], dense, atol=1e-4)  # reusing its own rows: the Context Cache is exact
+    assert np.abs(both["actions"] - dense).max() > 1e-3  # half the expert's neurons: the Action Cache is not
+
+
 def test_fallback_below_threshold_runs_the_rest_dense(pack, bundle):
     policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], fallback_cosine=0.9999), background=False)
     policy.warm()
