@@ -103,21 +103,29 @@ def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1,
     return root
 
 
-def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1):
-    """`bench` bundle, a pack from two recorded 224² expert episodes, and the calls of `held_out`
-    other episodes (other seeds, same region: never in the pack) → (bundle, pack, [[Observation]])."""
-    from builders.build_pack import build_pack
+def record_replay_episodes(root: Path, calls_per_episode: int, held_out: int = 1):
+    """Two reference episodes (for the pack) and `held_out` others (other seeds, same region),
+    recorded apart so that no replayed call is in the pack → (reference dataset, [[Observation]])."""
     from builders.episodes import load_calls
     from runtime.observation import Observation
-    from runtime.pack import open_pack
 
-    bundle = bench_bundle()
-    record_bench_episodes(root / "refs", calls_per_episode, episodes=2, seed=0)
+    refs = record_bench_episodes(root / "refs", calls_per_episode, episodes=2, seed=0)
     record_bench_episodes(root / "held", calls_per_episode, episodes=held_out, seed=1)
-    build_pack(root / "refs", str(root / "pack.zarr"), bundle, preset=preset)
     calls = load_calls(root / "held").calls
     episodes = [[Observation(c.images, c.state, c.task) for c in calls if c.episode == e]
                 for e in sorted({c.episode for c in calls})]
+    return refs, episodes
+
+
+def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1):
+    """`bench` bundle, a pack from two recorded 224² expert episodes, and the calls of `held_out`
+    other episodes → (bundle, pack, [[Observation]])."""
+    from builders.build_pack import build_pack
+    from runtime.pack import open_pack
+
+    bundle = bench_bundle()
+    refs, episodes = record_replay_episodes(root, calls_per_episode, held_out)
+    build_pack(refs, str(root / "pack.zarr"), bundle, preset=preset)
     return bundle, open_pack(root / "pack.zarr"), episodes
 
 
