@@ -24,6 +24,10 @@ from runtime.policy import EMBEDDED_CAMERAS
 
 
 NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limit
+# The largest chunk offset (rad, or lift units): a policy predicts a whole chunk at once, so its errors
+# are offsets of the chunk's targets that last the chunk (a cached call's error looks the same).
+CHUNK_OFFSET = 0.1
+OFFSET_JOINTS = np.array([1, 1, 1, 1, 0, 0, 0], np.float32)  # base, shoulder, wrist, lift; never the gripper
 
 
 @dataclass
@@ -37,11 +41,13 @@ class Demos:
 
 def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_size: int = 56,
                   cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0, noise: float = NOISE,
-                  on_episode: Callable[[int, int], None] | None = None) -> Demos:
+                  chunk_offset: float = CHUNK_OFFSET, on_episode: Callable[[int, int], None] | None = None) -> Demos:
     """DART-style demonstrations: the robot executes the expert's action plus joint noise (a third of
     the episodes clean, the rest at a per-episode scale up to `noise` x the joint speed limit; the
     gripper is never perturbed), and every frame is labelled with the clean expert's chunk from the
-    state actually reached — so the policy sees how to recover from its own small errors."""
+    state actually reached — so the policy sees how to recover from its own small errors. Noisy
+    episodes also offset the expert's targets for half of their chunks (a Gaussian offset per chunk,
+    up to `chunk_offset`), the way a wrong predicted chunk displaces the arm."""
     imgs = {c: [] for c in cameras}
     states, acts, task_ids = [], [], []
     total = len(tasks) * episodes_per_task
@@ -53,6 +59,8 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
             scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * noise
             speed = np.tile(SPEED, cfg.arms)
             sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
+            offset_sigma = (scale / noise if noise else 0.0) * chunk_offset * np.tile(OFFSET_JOINTS, cfg.arms)
+            offset = np.zeros_like(speed)
             station = Workstation(cfg)
             obs = station.reset(ep_seed, e % 4)
             expert = ScriptedExpert(station)
@@ -63,7 +71,9 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
                 states.append(obs["state"])
                 acts.append(label)
                 task_ids.append(ti)
-                act = station.q + np.clip(expert.action() - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
+                if scale and station.t % chunk == 0:
+                    offset = rng.normal(0, 1, speed.shape) * offset_sigma * (rng.random() < 0.5)
+                act = station.q + np.clip(expert.action() + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
                 obs, _ = station.step(act.astype(np.float32))
             if on_episode:
                 on_episode(ti * episodes_per_task + e + 1, total)

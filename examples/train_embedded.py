@@ -19,7 +19,7 @@ import numpy as np
 import torch
 
 from builders.rollout import PolicyActor, run_episode
-from builders.train import collect_demos, export_embedded, quantile_stats, train
+from builders.train import CHUNK_OFFSET, NOISE, collect_demos, export_embedded, quantile_stats, train
 from builders.workstation import StationConfig
 from runtime.model import Pi05
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
@@ -44,7 +44,7 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=25.0, help="training time budget")
     p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
-    p.add_argument("--episodes", type=int, default=120, help="expert episodes per task family")
+    p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--eval-episodes", type=int, default=20)
@@ -79,7 +79,7 @@ def main() -> None:
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
                    seed=args.seed, time_budget_s=budget, on_step=log)
     meta = {"tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
-            "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
+            "dart_noise": NOISE, "chunk_offset": CHUNK_OFFSET, "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
             "loss_first_100": float(np.mean(result.losses[:100])), "loss_last_100": float(np.mean(result.losses[-100:])),
             "torch": torch.__version__}
     stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}

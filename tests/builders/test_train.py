@@ -52,3 +52,16 @@ def test_training_lowers_the_flow_loss_and_the_export_loads_as_a_policy(tmp_path
     assert actions.shape == (10, 14) and np.all(np.isfinite(actions))
     lo, hi = stats["action"]["min"] - 0.5, stats["action"]["max"] + 0.5  # unnormalised back to joint targets
     assert np.all((actions >= lo) & (actions <= hi))
+
+
+def test_chunk_offsets_displace_the_arm_and_the_gripper_stays_unperturbed():
+    # Step noise near zero: what moves the arm off the clean path is the per-chunk target offset alone.
+    clean = collect_demos(["bottle_to_pad"], 2, chunk=10, image_size=16, noise=0.0)
+    still = collect_demos(["bottle_to_pad"], 2, chunk=10, image_size=16, noise=1e-9, chunk_offset=0.0)
+    moved = collect_demos(["bottle_to_pad"], 2, chunk=10, image_size=16, noise=1e-9, chunk_offset=0.2)
+    ok, n0 = run_expert_episode(StationConfig(task="bottle_to_pad", image_size=16, cameras=EMBEDDED_CAMERAS), seed=0, region=0)
+    n = min(len(clean.state), len(still.state)) - n0
+    assert np.abs(still.state[n0 : n0 + n] - clean.state[n0 : n0 + n]).max() < 1e-6
+    m = min(len(clean.state), len(moved.state)) - n0
+    assert np.abs(moved.state[n0 : n0 + m, 7:11] - clean.state[n0 : n0 + m, 7:11]).max() > 0.05
+    assert set(np.unique(moved.actions[..., 13])) <= {0.0, 1.0}  # gripper targets stay fully open or closed
