@@ -10,7 +10,7 @@ from builders.train import collect_demos, export_embedded, quantile_stats, train
 from builders.workstation import StationConfig, run_expert_episode
 from runtime.model import Pi05
 from runtime.observation import Observation
-from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
+from runtime.policy import EMBEDDED_CAMERAS, Bundle, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer, TinyTokenizer
 
 
@@ -50,8 +50,9 @@ def test_training_lowers_the_flow_loss_and_the_export_loads_as_a_policy(tmp_path
     obs = Observation({c: demos.images[c][i] for c in EMBEDDED_CAMERAS}, demos.state[i], demos.instructions[0])
     actions = DensePolicy(bundle).infer(obs)["actions"]
     assert actions.shape == (10, 14) and np.all(np.isfinite(actions))
-    lo, hi = stats["action"]["min"] - 0.5, stats["action"]["max"] + 0.5  # unnormalised back to joint targets
-    assert np.all((actions >= lo) & (actions <= hi))
+    # the exported files are the trained policy: weights, tokenizer and normaliser statistics
+    in_memory = Bundle(model, TinyTokenizer.load(), norm, bundle.spec, action_dim=14)
+    assert np.allclose(DensePolicy(in_memory).infer(obs)["actions"], actions, atol=1e-5)
 
 
 def test_chunk_offsets_displace_the_arm_and_the_gripper_stays_unperturbed():
