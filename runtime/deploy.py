@@ -15,7 +15,9 @@ reconstructed entries prepared in the background while the robot executes.
   model. Without a pack for the prompt it runs dense and says so.
 
 The model is shared: a lock serialises calls and reconstructions, and a waiting call makes
-the worker pause after the entry in hand, so a call waits at most one reconstruction.
+the worker pause after the entry in hand, so a call waits at most one reconstruction. Each job
+runs in a thread of its own that ends with it (`in_passing_thread`): a long-lived second thread
+running torch slows every call on a small CPU.
 """
 
 from __future__ import annotations
@@ -190,7 +192,7 @@ class CacheManager:
                 return
             while self.call_waiting.is_set():  # calls go first
                 time.sleep(0.001)
-            self._run(job)
+            in_passing_thread(self._run, job)
 
     def _run(self, job: tuple[str, int]) -> None:
         kind, i = job
@@ -250,6 +252,18 @@ class CacheManager:
                 "prepared": len(self.prepared),
                 "pinned": len(self.pinned), "window": len(self.wanted), "bytes": self.used_bytes(),
                 "reconstruct_ms": self.rec_ms, "reconstructed": self.reconstructed}
+
+
+def in_passing_thread(fn, *args) -> None:
+    """Run fn(*args) in a thread that ends with it.
+
+    A thread that has run torch ops keeps its OpenMP team until it exits. With a second team on the
+    cores the calls use, libgomp stops its threads spinning between parallel regions, and each of a
+    call's many small ops pays a wake-up: on 2 cores the cached `bench` denoise went from 225 to
+    280 ms beside an idle worker, and back to 225 ms once the worker's thread had ended."""
+    t = threading.Thread(target=fn, args=args, daemon=True, name="rmuscle-reconstruct")
+    t.start()
+    t.join()
 
 
 def _entry_bytes(e: ReferenceEntry) -> int:

@@ -7,14 +7,16 @@ request is one observation and gets one reply — binary msgpack with `actions`,
 **text** frame naming what was wrong with the request. `GET /healthz` on the same port answers
 JSON. Differences from openpi's server, on purpose: error frames are one line and never carry
 tracebacks or internals; an API key, when set, is checked (and required to bind a non-loopback
-address); frames are size-limited; inference runs in a worker thread so a slow call never
-freezes health checks or new connections. Each connection is one robot session (its own
+address); frames are size-limited; inference runs on one worker thread (shared by all
+sessions, which share the model anyway) so a slow call never freezes health checks or new
+connections. Each connection is one robot session (its own
 window and episode state); `episode_start: true` in a request starts a new episode.
 """
 
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import hmac
 import http
 import ipaddress
@@ -80,6 +82,9 @@ class PolicyServer:
         self.spec = metadata["_spec"]
         self._server = None
         self.bound_port: int | None = None
+        # Every call of every session on one thread: each thread that runs torch keeps an OpenMP team,
+        # and several teams on a few cores slow each other's small ops (see runtime.deploy.in_passing_thread).
+        self._infer_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
 
     # -- HTTP side: health and authentication --------------------------------------------------
     def _process_request(self, connection, request):
@@ -133,7 +138,7 @@ class PolicyServer:
             obs_dict = codec.unpackb(frame, max_bytes=self.config.max_frame_bytes)
             obs = Observation.from_wire(_str_keys(obs_dict), self.spec)
             start = bool(obs_dict.get("episode_start", False)) if isinstance(obs_dict, dict) else False
-            out = await asyncio.to_thread(_infer, policy, obs, start)
+            out = await asyncio.get_running_loop().run_in_executor(self._infer_thread, _infer, policy, obs, start)
             self.stats.calls += 1
             self.stats.last_infer_ms = out.get("policy_timing", {}).get("infer_ms")
             if self.on_call:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -135,6 +136,25 @@ def test_stall_resets_the_window(pack, bundle):
     for _ in range(5):
         out = policy.infer(obs)
     assert out["rmuscle"]["stall_resets"] == 1 and policy.totals["stall_resets"] == 1
+
+
+def test_background_reconstructions_run_in_threads_that_end_with_them(pack, bundle, monkeypatch):
+    import runtime.deploy as deploy
+
+    ran_in = []
+    original = deploy.reconstruct_entry
+
+    def recording(*args, **kwargs):
+        ran_in.append(threading.current_thread())
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(deploy, "reconstruct_entry", recording)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))  # with its background worker
+    assert policy.warm(timeout_s=60)
+    workers = {m.worker for m in policy.managers.values()}
+    assert ran_in and not any(t in workers or t is threading.main_thread() for t in ran_in)
+    policy.close()  # the worker finishes the job in hand (joining its thread), then ends
+    assert not any(t.is_alive() for t in ran_in)
 
 
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):

@@ -209,6 +209,30 @@ def test_several_clients_at_once(server):
     assert not failures and results == [(10, 14)] * 12
 
 
+class _WhereCalled:
+    threads: set = set()
+
+    def infer(self, obs, episode_start=False):
+        _WhereCalled.threads.add(threading.get_ident())
+        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 0.0}}
+
+
+def test_every_call_of_every_session_runs_on_one_thread():
+    # one thread running torch, not one per executor thread (their OpenMP teams slow each other)
+    bundle = embedded_bundle()
+    meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
+    srv = PolicyServer(lambda: _WhereCalled(), meta, ServerConfig(port=0))
+    with BackgroundServer(srv) as bg:
+        clients = [_connect(bg.url)[0] for _ in range(3)]
+        for _ in range(3):
+            for ws in clients:  # each reply read before the next request: calls never overlap
+                ws.send(codec.packb(_valid(bundle)))
+                assert codec.unpackb(ws.recv(timeout=10))["actions"].shape == (10, 14)
+        for ws in clients:
+            ws.close()
+    assert len(_WhereCalled.threads) == 1 and threading.get_ident() not in _WhereCalled.threads
+
+
 class _Slow:
     def infer(self, obs, episode_start=False):
         time.sleep(4.0)
