@@ -82,9 +82,7 @@ class PolicyServer:
         self.spec = metadata["_spec"]
         self._server = None
         self.bound_port: int | None = None
-        # Every call of every session on one thread: each thread that runs torch keeps an OpenMP team,
-        # and several teams on a few cores slow each other's small ops (see runtime.deploy.in_passing_thread).
-        self._infer_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
+        self._infer_thread: concurrent.futures.ThreadPoolExecutor | None = None  # while serving
 
     # -- HTTP side: health and authentication --------------------------------------------------
     def _process_request(self, connection, request):
@@ -158,17 +156,23 @@ class PolicyServer:
     async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:
         from websockets.asyncio.server import serve
 
-        async with serve(self._handler, self.config.host, self.config.port, compression=None,
-                         max_size=2 * self.config.max_frame_bytes, process_request=self._process_request,
-                         ping_interval=None) as server:
-            self._server = server
-            self.bound_port = server.sockets[0].getsockname()[1]
-            if ready is not None:
-                ready.set()
-            if stop is None:
-                await asyncio.Future()
-            else:
-                await stop.wait()
+        # Every call of every session on one thread: each thread that runs torch keeps an OpenMP team,
+        # and several teams on a few cores slow each other's small ops (see runtime.deploy.in_passing_thread).
+        self._infer_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
+        try:
+            async with serve(self._handler, self.config.host, self.config.port, compression=None,
+                             max_size=2 * self.config.max_frame_bytes, process_request=self._process_request,
+                             ping_interval=None) as server:
+                self._server = server
+                self.bound_port = server.sockets[0].getsockname()[1]
+                if ready is not None:
+                    ready.set()
+                if stop is None:
+                    await asyncio.Future()
+                else:
+                    await stop.wait()
+        finally:
+            self._infer_thread.shutdown(wait=False)  # the idle thread and its OpenMP team end with the server
 
 
 def _infer(policy, obs: Observation, start: bool) -> dict:
