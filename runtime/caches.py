@@ -17,6 +17,7 @@ hold the original as `.inner` and pass through to it when no call state is set.
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -293,12 +294,17 @@ class CallStats:
 
 
 class CachedPi05:
-    """Runs policy calls of one `Pi05` with a reference entry and ratios; dense without one."""
+    """Runs policy calls of one `Pi05` with a reference entry and ratios; dense without one.
+
+    `lock` serialises everything that sets the wrappers' state or captures FFNs (calls,
+    reconstructions, gathers): sessions sharing this object share the lock, so one session's
+    background reconstruction can never run inside another session's call."""
 
     def __init__(self, model: Pi05, num_groups: int = 2):
         self.model = model
         self.num_groups = num_groups
         self.wrappers = install_caches(model)
+        self.lock = threading.Lock()
 
     def prepare(self, entry: ReferenceEntry, rho_n: float) -> float:
         """Gather the masked expert weights for `entry` (idempotent); returns ms spent.

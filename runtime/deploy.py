@@ -296,8 +296,8 @@ class CachedPolicy:
     def __init__(self, bundle: Bundle, packs: list[Pack], cfg: DeployConfig, seed: int = 0, background: bool = True,
                  lock: threading.Lock | None = None, cached: CachedPi05 | None = None):
         self.bundle, self.cfg, self.seed = bundle, cfg, seed
-        self.lock = lock or threading.Lock()
         self.cached = cached or CachedPi05(bundle.model)
+        self.lock = lock or self.cached.lock  # sessions over one model share its lock
         self.indexes = [PackIndex(p) for p in packs]
         self.managers = {ix.id: CacheManager(ix, self.cached, self.lock, cfg, background) for ix in self.indexes}
         for ix in self.indexes:  # initial-position entries, ready before an episode starts

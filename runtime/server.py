@@ -233,19 +233,18 @@ class BackgroundServer:
 def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
                  on_call: Callable[[dict], None] | None = None) -> PolicyServer:
     """A server over one model: every connection gets its own `CachedPolicy` session; they
-    share the model, its cache wrappers and one lock."""
+    share the model, its cache wrappers and their lock."""
     from runtime.caches import CachedPi05
     from runtime.deploy import CachedPolicy
     from runtime.pack import check_fingerprint
 
     for p in packs:
         check_fingerprint(p, bundle.fingerprint())
-    lock = threading.Lock()
     cached = CachedPi05(bundle.model)
     sessions: list = []
 
     def factory():
-        policy = CachedPolicy(bundle, packs, deploy, seed=seed, lock=lock, cached=cached)
+        policy = CachedPolicy(bundle, packs, deploy, seed=seed, cached=cached)
         if warm:
             policy.warm(timeout_s=60)
         sessions.append(policy)

@@ -157,6 +157,36 @@ def test_background_reconstructions_run_in_threads_that_end_with_them(pack, bund
     assert not any(t.is_alive() for t in ran_in)
 
 
+def test_sessions_over_one_model_share_its_lock(pack, bundle, monkeypatch):
+    """One session's background reconstruction must not run inside another session's call: both
+    set and capture the same FFN wrappers (before the fix each session had a lock of its own)."""
+    import runtime.deploy as deploy
+
+    inside, release = threading.Event(), threading.Event()
+    original = deploy.reconstruct_entry
+
+    def blocking(*args, **kwargs):  # runs under the model lock
+        inside.set()
+        release.wait(30)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(deploy, "reconstruct_entry", blocking)
+    cached = CachedPi05(bundle.model)
+    reconstructing = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), cached=cached)
+    calling = CachedPolicy(bundle, [], DeployConfig(PRESETS["default"], dense=True), cached=cached, background=False)
+    try:
+        assert inside.wait(30)
+        done = threading.Event()
+        threading.Thread(target=lambda: (calling.infer(_obs_of_entry(pack, 0), episode_start=True), done.set()),
+                         daemon=True).start()
+        assert not done.wait(0.5)  # the call waits for the reconstruction in hand
+        release.set()
+        assert done.wait(60)
+    finally:
+        release.set()
+        reconstructing.close()
+
+
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
     original = pack.compact_inputs
     bad = int(np.flatnonzero(pack.array("entries/initial"))[2])
