@@ -50,8 +50,7 @@ def run(quick: bool = False) -> dict:
             in_proc.append(out["policy_timing"]["infer_ms"])
             overhead_frac.append((r["retrieval_ms"] + r["manage_ms"]) / out["policy_timing"]["infer_ms"])
             hits += bool(r["hit"])
-            for m in policy.managers.values():  # the robot executes the chunk: let the window fill
-                m.wait_all(set(m.wanted), 30_000)
+            policy.settle(30_000)  # the robot executes the chunk: let the window fill
         policy.close()
         # Protocol overhead: the same dense calls, in-process and through the websocket server,
         # interleaved so machine load hits both alike; plus the bare round trip of a trivial policy.

@@ -68,7 +68,9 @@ def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 2
 
 
 class _Starting:
-    """Marks the first call of each episode as an episode start (a new robot episode)."""
+    """Marks the first call of each episode as an episode start (a new robot episode), and gives
+    a policy's background work the time the robot would spend executing the chunk: the simulated
+    robot executes instantly, so without it the window would fill less than on a real one."""
 
     def __init__(self, actor: PolicyActor):
         self.actor, self.name = actor, actor.name
@@ -81,5 +83,7 @@ class _Starting:
 
         out = self.actor.policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=self._first)
         self._first = False
+        if hasattr(self.actor.policy, "settle"):
+            self.actor.policy.settle()
         info = {k: v for k, v in out.items() if k != "actions"}
         return np.asarray(out["actions"], dtype=np.float32), info

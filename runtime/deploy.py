@@ -99,6 +99,7 @@ class CacheManager:
         self.call_waiting = threading.Event()
         self.max_prepared = 2
         self.reconstructed = 0
+        self.pending = 0  # jobs submitted and not yet finished
         self._cv = threading.Condition()
         self.worker = threading.Thread(target=self._work, daemon=True) if background else None
         if self.worker:
@@ -132,7 +133,7 @@ class CacheManager:
             n = self.budget(len(entering))
             for i in entering[:n]:
                 self.queued.add(i)
-                self.queue.put(("reconstruct", i))
+                self._submit(("reconstruct", i))
         return {"retained": sorted(wanted & set(self.ready)), "released": sorted(released),
                 "entering": entering[:n], "deferred": entering[n:]}
 
@@ -171,14 +172,43 @@ class CacheManager:
         `bench`), so only `max_prepared` entries hold them; the rest gather on demand."""
         for i in ids:
             if i is not None:
-                self.queue.put(("gather", int(i)))
+                self._submit(("gather", int(i)))
+
+    def _submit(self, job: tuple[str, int]) -> None:
+        with self._cv:
+            self.pending += 1
+        self.queue.put(job)
+
+    def _done(self) -> None:
+        with self._cv:
+            self.pending -= 1
+            self._cv.notify_all()
+
+    def settle(self, timeout_ms: float | None) -> bool:
+        """Wait until no job is queued or running (None: no time limit) → whether it settled.
+
+        What the window gets done while the robot executes a chunk: an evaluation whose robot
+        executes instantly calls this with the chunk's execution time."""
+        if self.worker is None:
+            self.drain()
+        deadline = None if timeout_ms is None else time.perf_counter() + timeout_ms / 1e3
+        with self._cv:
+            while self.pending:
+                left = None if deadline is None else deadline - time.perf_counter()
+                if left is not None and left <= 0:
+                    return False
+                self._cv.wait(left)
+            return True
 
     def drain(self) -> None:
         """Run everything queued, in the caller's thread (tests and no-worker mode)."""
         while not self.queue.empty():
             job = self.queue.get_nowait()
             if job is not None:
-                self._run(job)
+                try:
+                    self._run(job)
+                finally:
+                    self._done()
 
     def close(self) -> None:
         if self.worker:
@@ -192,7 +222,10 @@ class CacheManager:
                 return
             while self.call_waiting.is_set():  # calls go first
                 time.sleep(0.001)
-            in_passing_thread(self._run, job)
+            try:
+                in_passing_thread(self._run, job)
+            finally:
+                self._done()
 
     def _run(self, job: tuple[str, int]) -> None:
         kind, i = job
@@ -322,6 +355,12 @@ class CachedPolicy:
     def close(self) -> None:
         for m in self.managers.values():
             m.close()
+
+    def settle(self, timeout_ms: float | None = None) -> bool:
+        """Let the background work queued by the last call finish, for at most `timeout_ms`
+        (None: the chunk's execution time, `t_avl_ms`): the robot executing the chunk."""
+        bound = self.cfg.t_avl_ms if timeout_ms is None else timeout_ms
+        return all([m.settle(bound) for m in self.managers.values()])
 
     def route(self, prompt: str) -> PackIndex | None:
         p = normalise_prompt(prompt)

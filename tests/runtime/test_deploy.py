@@ -275,3 +275,20 @@ def test_pack_carries_a_fallback_threshold_calibrated_on_its_own_episodes(pack):
     spread = calibrate_fallback_cosine(centre + 3.0 * rng.normal(size=(40, 64)), episode, initial)["fallback_cosine"]
     assert tight == 0.8 and spread < 0.5  # similar scenes keep the paper's threshold; spread-out ones lower it
     assert calibrate_fallback_cosine(near[:5], episode[:5], initial[:5])["fallback_cosine"] == 0.8  # one episode
+
+
+def test_settle_waits_for_queued_reconstructions_and_gathers(pack, bundle):
+    """An evaluation's robot executes instantly; `settle` gives the window the chunk's execution time."""
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9))
+    try:
+        assert policy.warm(timeout_s=60)
+        i0 = int(np.flatnonzero(pack.array("entries/initial"))[0])
+        out = policy.infer(_obs_of_entry(pack, i0), episode_start=True)
+        assert out["rmuscle"]["hit"] and out["rmuscle"]["window"]["entering"]
+        assert policy.settle(60_000)
+        manager = next(iter(policy.managers.values()))
+        assert manager.pending == 0 and manager.queue.empty() and not manager.queued
+        assert set(out["rmuscle"]["window"]["entering"]) <= set(manager.ready)
+        assert manager.prepared  # the prefetched gather ran too
+    finally:
+        policy.close()
