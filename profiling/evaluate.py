@@ -58,14 +58,17 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
 def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3) -> dict:
     """Per-call latency of each method on `bench`, replaying `episodes` held-out episodes.
 
-    Rounds interleave the methods (episode 1 for every method, then episode 2, ...), so the load of a
-    shared machine falls on all of them alike; each round builds its policies afresh (warm-up and
-    NIRVANA's offline reference states untimed) and closes them, so no method's background work
-    runs beside another's calls. The median is over every call of every round."""
+    Every method replays each call before the next call is replayed (the order rotates per call),
+    so a shared machine's load falls on all methods alike and each call is a paired comparison.
+    Each episode builds its policies afresh (warm-up and NIRVANA's offline reference states
+    untimed); after each call the method's background work finishes (the robot executes the
+    chunk) before another method runs, so no method's work runs beside another's calls.
+    Speedup: ratio of medians over every call, with a 95 % interval from resampling calls."""
     from profiling.baselines import make_policy
     from profiling.bench_pack import bench_replay_setup
     from runtime.caches import CachedPi05
 
+    methods = list(methods)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
         bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes)
@@ -74,21 +77,30 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
         ms: dict[str, list[float]] = {m: [] for m in methods}
         hits: dict[str, list[bool]] = {m: [] for m in methods}
         for obs in held:
-            for m in methods:
-                policy = make_policy(m, bundle, pack, cached=cached)
+            policies = {m: make_policy(m, bundle, pack, cached=cached) for m in methods}
+            try:
                 for i, o in enumerate(obs):
-                    r = policy.infer(o, episode_start=(i == 0))
-                    ms[m].append(r["policy_timing"]["infer_ms"])
-                    hits[m].append(bool(r.get("rmuscle", {}).get("hit", False)))
-                    for mgr in getattr(policy, "managers", {}).values():  # the robot executes: the window fills
-                        mgr.wait_all(set(mgr.wanted), 60_000)
-                if hasattr(policy, "close"):
-                    policy.close()
+                    for m in methods[i % len(methods):] + methods[: i % len(methods)]:
+                        policy = policies[m]
+                        r = policy.infer(o, episode_start=(i == 0))
+                        ms[m].append(r["policy_timing"]["infer_ms"])
+                        hits[m].append(bool(r.get("rmuscle", {}).get("hit", False)))
+                        if hasattr(policy, "settle"):  # the robot executes: queued reconstructions and gathers finish
+                            policy.settle(60_000)
+            finally:
+                for policy in policies.values():
+                    if hasattr(policy, "close"):
+                        policy.close()
         out = {m: {"latency_ms": median(ms[m]), "latency_p90_ms": float(np.percentile(ms[m], 90)),
                    "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held)} for m in methods}
-        base = out["vanilla"]["latency_ms"]
+        base = np.asarray(ms["vanilla"])
+        rng = np.random.default_rng(0)
+        resamples = rng.integers(0, len(base), size=(1000, len(base)))  # the same calls for every method: paired
         for m in out:
-            out[m]["speedup"] = base / out[m]["latency_ms"]
+            out[m]["speedup"] = out["vanilla"]["latency_ms"] / out[m]["latency_ms"]
+            mine = np.asarray(ms[m])
+            boot = np.median(base[resamples], 1) / np.median(mine[resamples], 1)
+            out[m]["speedup_ci95"] = [float(np.percentile(boot, 2.5)), float(np.percentile(boot, 97.5))]
         return out
     finally:
         shutil.rmtree(d, ignore_errors=True)
