@@ -25,10 +25,13 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=None, help="episodes per method and task (default 50)")
     p.add_argument("--methods", nargs="*", default=None,
                    help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}; vanilla is always run)")
+    p.add_argument("--bench-episodes", type=int, default=None,
+                   help="held-out episodes the bench-config latency replay runs (default 3; more narrow its interval)")
     args = p.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
     r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
+                     bench_episodes=args.bench_episodes,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))

@@ -69,9 +69,11 @@ class StepReusePolicy(_Base):
     def infer(self, obs, episode_start: bool = False) -> dict:
         t0, inputs, noise = self._begin(obs, episode_start)
         with torch.inference_mode():
+            t1 = time.perf_counter()
             prefix = self.bundle.model.prefill(*inputs.as_args())
+            t2 = time.perf_counter()
             actions = self.bundle.model.denoise(prefix, noise, compute_steps=self.compute_steps)
-        return self._reply(actions, t0)
+        return self._reply(actions, t0, prefill_ms=1e3 * (t2 - t1), denoise_ms=1e3 * (time.perf_counter() - t2))
 
 
 class NirvanaPolicy(_Base):
@@ -105,17 +107,21 @@ class NirvanaPolicy(_Base):
         t0, inputs, noise = self._begin(obs, episode_start)
         self._states = (self._states + [obs.state])[-4:]
         hist = np.stack([self._states[0]] * (4 - len(self._states)) + self._states)
+        tv = time.perf_counter()
         with torch.inference_mode():
             feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
+        vit_ms = 1e3 * (time.perf_counter() - tv)
         query = torch.cat([f.flatten(1) for f in feats], 1)[0].numpy()
         match = retrieve(query, hist, self.index.keys, self.index.history, self.top_t)
         t_off = time.perf_counter()
         x_ref = self._reference_state(match.index, noise)  # offline work in a deployment: not timed
         t0 += time.perf_counter() - t_off
         with torch.inference_mode():
+            t1 = time.perf_counter()
             prefix = model.prefill(None, inputs.img_masks, inputs.tokens, inputs.masks, features=feats)
+            t2 = time.perf_counter()
             actions = model.denoise(prefix, x_ref.clone(), start_step=self.skip)
-        return self._reply(actions, t0)
+        return self._reply(actions, t0, vit_ms=vit_ms, prefill_ms=1e3 * (t2 - t1), denoise_ms=1e3 * (time.perf_counter() - t2))
 
 
 class NoRepoPolicy(_Base):
@@ -136,10 +142,12 @@ class NoRepoPolicy(_Base):
     def infer(self, obs, episode_start: bool = False) -> dict:
         cfg, model = self.bundle.cfg, self.bundle.model
         t0, inputs, noise = self._begin(obs, episode_start)
+        t1 = time.perf_counter()
         with torch.inference_mode():
             feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
+        vit_ms = 1e3 * (time.perf_counter() - t1)
         actions, stats = self.cached.run(inputs.as_args(), self._entry, self.ratios, noise, features=feats)
-        reply = self._reply(actions, t0, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
+        reply = self._reply(actions, t0, vit_ms=vit_ms, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
         reply["rmuscle"] = {"hit": self._entry is not None, "rows_recomputed": stats.rows_recomputed}
         # Between calls (not timed): this call becomes the next call's reference.
         with torch.inference_mode():

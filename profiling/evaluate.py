@@ -75,6 +75,7 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
         cached = CachedPi05(bundle.model)
         make_policy("vanilla", bundle).infer(held[0][0], episode_start=True)  # the process's first call warms torch
         ms: dict[str, list[float]] = {m: [] for m in methods}
+        phases: dict[str, dict[str, list[float]]] = {m: {"prefill_ms": [], "denoise_ms": []} for m in methods}
         hits: dict[str, list[bool]] = {m: [] for m in methods}
         for obs in held:
             policies = {m: make_policy(m, bundle, pack, cached=cached) for m in methods}
@@ -84,6 +85,10 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
                         policy = policies[m]
                         r = policy.infer(o, episode_start=(i == 0))
                         ms[m].append(r["policy_timing"]["infer_ms"])
+                        timing = r["policy_timing"]
+                        if "prefill_ms" in timing:  # every method's prefill: the whole ViT and the VLM
+                            phases[m]["prefill_ms"].append(timing.get("vit_ms", 0.0) + timing["prefill_ms"])
+                            phases[m]["denoise_ms"].append(timing["denoise_ms"])
                         hits[m].append(bool(r.get("rmuscle", {}).get("hit", False)))
                         if hasattr(policy, "settle"):  # the robot executes: queued reconstructions and gathers finish
                             policy.settle(60_000)
@@ -92,7 +97,8 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
                     if hasattr(policy, "close"):
                         policy.close()
         out = {m: {"latency_ms": median(ms[m]), "latency_p90_ms": float(np.percentile(ms[m], 90)),
-                   "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held)} for m in methods}
+                   "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held),
+                   **{k: median(v) for k, v in phases[m].items() if v}} for m in methods}
         base = np.asarray(ms["vanilla"])
         rng = np.random.default_rng(0)
         resamples = rng.integers(0, len(base), size=(1000, len(base)))  # the same calls for every method: paired
@@ -121,16 +127,17 @@ def pooled(per_task: dict) -> dict:
 
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
-        methods=METHODS + tuple(ABLATIONS)) -> dict:
+        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None) -> dict:
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
     per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode)
     by_method = pooled(per_task)
-    bench = bench_latency(4 if quick else 10, methods, episodes=1 if quick else 3)
+    bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3))
     for m, r in by_method.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
+        r["speedup_ci95"] = bench[m]["speedup_ci95"]
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes,
             "seconds": time.perf_counter() - t0, "machine": machine()}
@@ -145,10 +152,13 @@ def table(r: dict) -> list[tuple[str, str, str]]:
 
 
 def markdown(r: dict) -> str:
-    lines = ["| method | success (95 % CI) | avg calls | bench latency / call | speedup |", "| --- | ---: | ---: | ---: | ---: |"]
+    lines = ["| method | success (95 % CI) | avg calls | bench latency / call | speedup (95 % CI) |",
+             "| --- | ---: | ---: | ---: | ---: |"]
     for m, v in r["methods"].items():
+        ci = v.get("speedup_ci95")
         lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
-                     f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}× |")
+                     f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
+                     + (f" ({ci[0]:.2f}–{ci[1]:.2f})" if ci and m != "vanilla" else "") + " |")
     tasks = list(r.get("per_task", {}))
     if tasks:  # success per task family: the same seeded episodes for every method
         lines += ["", "| method | " + " | ".join(f"{t} (95 % CI)" for t in tasks) + " |", "| --- |" + " ---: |" * len(tasks)]
