@@ -113,16 +113,20 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
 
 
 def pooled(per_task: dict) -> dict:
+    """Every family's episodes together; with Vanilla run, each method's paired comparison to it."""
+    from profiling.sweep import mcnemar, wilson
+
     out = {}
     for m in next(iter(per_task.values())):
         rs = [per_task[t][m] for t in per_task]
         n = sum(r["episodes"] for r in rs)
         wins = sum(round(r["success_rate"] * r["episodes"]) for r in rs)
-        from profiling.sweep import wilson
-
         out[m] = {"success_rate": wins / n, "success_ci95": list(wilson(wins, n)), "episodes": n,
                   "avg_calls": float(np.mean([r["avg_calls"] for r in rs])),
                   "tiny_latency_ms": float(np.mean([r["latency_ms"] for r in rs]))}
+        if m != "vanilla" and all("vanilla" in per_task[t] and per_task[t][m].get("outcomes") for t in per_task):
+            out[m]["vs_vanilla"] = mcnemar([o for t in per_task for o in per_task[t]["vanilla"]["outcomes"]],
+                                           [o for t in per_task for o in per_task[t][m]["outcomes"]])
     return out
 
 
@@ -152,11 +156,13 @@ def table(r: dict) -> list[tuple[str, str, str]]:
 
 
 def markdown(r: dict) -> str:
-    lines = ["| method | success (95 % CI) | avg calls | bench latency / call | speedup (95 % CI) |",
-             "| --- | ---: | ---: | ---: | ---: |"]
+    lines = ["| method | success (95 % CI) | vs vanilla, same episodes: lost / gained (p) | avg calls "
+             "| bench latency / call | speedup (95 % CI) |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for m, v in r["methods"].items():
-        ci = v.get("speedup_ci95")
+        ci, vs = v.get("speedup_ci95"), v.get("vs_vanilla")
+        paired = f"{vs['lost']} / {vs['gained']} ({vs['p_value']:.2g})" if vs else ""
         lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
+                     f"| {paired} "
                      f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
                      + (f" ({ci[0]:.2f}–{ci[1]:.2f})" if ci and m != "vanilla" else "") + " |")
     tasks = list(r.get("per_task", {}))

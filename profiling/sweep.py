@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
@@ -24,6 +24,19 @@ def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
     return (max(0.0, centre - half), min(1.0, centre + half))
 
 
+def mcnemar(reference: list[bool], method: list[bool]) -> dict:
+    """Paired comparison on the same seeded episodes: episodes only the reference solved ("lost"),
+    only the method solved ("gained"), and the exact two-sided McNemar p-value (binomial on the
+    discordant pairs)."""
+    if len(reference) != len(method):
+        raise ValueError(f"paired outcomes need the same episodes: {len(reference)} vs {len(method)}")
+    lost = sum(r and not m for r, m in zip(reference, method))
+    gained = sum(m and not r for r, m in zip(reference, method))
+    n, k = lost + gained, min(lost, gained)
+    p = min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n) if n else 1.0
+    return {"lost": lost, "gained": gained, "both": sum(r and m for r, m in zip(reference, method)), "p_value": p}
+
+
 @dataclass
 class MethodResult:
     method: str
@@ -33,12 +46,13 @@ class MethodResult:
     latency_ms: float  # median per call
     latency_p90_ms: float
     hit_rate: float | None
+    outcomes: list[bool] = field(default_factory=list)  # per episode, in seed order
 
     def as_dict(self) -> dict:
         lo, hi = wilson(self.successes, self.episodes)
         return {"success_rate": self.successes / self.episodes, "success_ci95": [lo, hi], "episodes": self.episodes,
                 "avg_calls": self.avg_calls, "latency_ms": self.latency_ms, "latency_p90_ms": self.latency_p90_ms,
-                "hit_rate": self.hit_rate}
+                "hit_rate": self.hit_rate, "outcomes": list(self.outcomes)}
 
 
 def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int = 220,
@@ -51,10 +65,10 @@ def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 2
     for method in methods:
         policy = make_policy(method, bundle, pack, cached=cached)
         actor = PolicyActor(policy, name=method)
-        wins, calls, lat, hits = 0, [], [], []
+        outcomes, calls, lat, hits = [], [], [], []
         for e in range(episodes):
             ep = run_episode(cfg, _Starting(actor), seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False)
-            wins += ep.success
+            outcomes.append(bool(ep.success))
             calls.append(ep.calls)
             lat += [i["policy_timing"]["infer_ms"] for i in ep.call_info]
             hits += [bool(i.get("rmuscle", {}).get("hit")) for i in ep.call_info if "rmuscle" in i]
@@ -62,8 +76,8 @@ def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 2
                 on_episode(method, e + 1, episodes)
         if hasattr(policy, "close"):
             policy.close()
-        out[method] = MethodResult(method, episodes, wins, float(np.mean(calls)), float(np.median(lat)),
-                                   float(np.percentile(lat, 90)), float(np.mean(hits)) if hits else None)
+        out[method] = MethodResult(method, episodes, sum(outcomes), float(np.mean(calls)), float(np.median(lat)),
+                                   float(np.percentile(lat, 90)), float(np.mean(hits)) if hits else None, outcomes)
     return out
 
 

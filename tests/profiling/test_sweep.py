@@ -1,0 +1,40 @@
+"""The evaluation's statistics: the paired comparison on the same seeded episodes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.stats import binomtest
+
+from profiling.evaluate import pooled
+from profiling.sweep import mcnemar
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_mcnemar_counts_discordant_pairs_and_matches_the_exact_binomial_test(seed):
+    rng = np.random.default_rng(seed)
+    ref, mine = list(rng.random(60) < 0.8), list(rng.random(60) < 0.65)
+    r = mcnemar(ref, mine)
+    assert r["lost"] == sum(a and not b for a, b in zip(ref, mine))
+    assert r["gained"] == sum(b and not a for a, b in zip(ref, mine))
+    n = r["lost"] + r["gained"]
+    assert r["p_value"] == pytest.approx(binomtest(r["lost"], n, 0.5).pvalue)
+
+
+def test_mcnemar_without_discordant_pairs_and_on_unequal_episodes():
+    assert mcnemar([True, False], [True, False]) == {"lost": 0, "gained": 0, "both": 1, "p_value": 1.0}
+    with pytest.raises(ValueError, match="same episodes"):
+        mcnemar([True], [True, False])
+
+
+def test_pooled_pairs_each_method_with_vanilla_over_every_family():
+    def res(outcomes):
+        return {"episodes": len(outcomes), "success_rate": float(np.mean(outcomes)), "avg_calls": 5.0,
+                "latency_ms": 1.0, "outcomes": outcomes}
+
+    per_task = {"a": {"vanilla": res([True, True, False]), "m": res([False, True, True])},
+                "b": {"vanilla": res([True, True]), "m": res([True, False])}}
+    out = pooled(per_task)
+    assert out["m"]["vs_vanilla"]["lost"] == 2 and out["m"]["vs_vanilla"]["gained"] == 1
+    assert "vs_vanilla" not in out["vanilla"]
+    assert out["m"]["success_rate"] == pytest.approx(3 / 5)
