@@ -17,17 +17,22 @@ import numpy as np
 Progress = Callable[[str, int, int], None]
 
 
-def _episodes_through(url: str, task: str, bundle, episodes: int, seed: int, progress: Progress | None, label: str):
+def _episodes_through(url: str, task: str, bundle, episodes: int, seed: int, progress: Progress | None, label: str,
+                      chunk_seconds: float):
     from builders.rollout import PolicyActor, run_episode
     from builders.workstation import StationConfig
     from runtime.client import WebsocketPolicy
 
     client = WebsocketPolicy(url)
     actor = PolicyActor(client, name=label)
+    # The simulated robot executes instantly; a real one takes chunk/fps seconds per chunk, in which
+    # the server's background work fills its window. This one takes chunk_seconds (not in call_ms).
+    step_seconds = chunk_seconds / bundle.cfg.chunk_size
     cfg = StationConfig(task=task, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras)
     results = []
     for e in range(episodes):
-        results.append(run_episode(cfg, actor, seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False))
+        results.append(run_episode(cfg, actor, seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False,
+                                   on_step=lambda t: time.sleep(step_seconds)))
         if progress:
             progress(f"episodes via {label}", e + 1, episodes)
     client.close()
@@ -46,7 +51,7 @@ def _row(name: str, eps) -> dict:
 
 
 def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 2, eval_episodes: int = 8,
-             seed: int = 0, progress: Progress | None = None) -> dict:
+             seed: int = 0, progress: Progress | None = None, chunk_seconds: float = 0.2) -> dict:
     from builders import cluster as clustering
     from builders.build_pack import build_pack
     from builders.record import RecordSettings, record
@@ -99,7 +104,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
                                 ("rmuscle_default", DeployConfig(PRESETS["default"]), [pack])):
         srv = build_server(bundle, packs, deploy, ServerConfig(port=0))
         with BackgroundServer(srv) as bg:
-            eps = _episodes_through(bg.url, task, bundle, eval_episodes, 90_000 + seed, progress, name)
+            eps = _episodes_through(bg.url, task, bundle, eval_episodes, 90_000 + seed, progress, name, chunk_seconds)
         rows.append(_row(name, eps))
     timed("serve_and_evaluate")
     base = rows[0]["latency_median_ms"]
@@ -119,7 +124,8 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
               "pack_entries": pack_summary.entries, "clusters": report.k, "under_represented": report.under_represented,
               "profile": {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_default": prof["coverage_at_default"]},
               "validation": {c.name: c.ok for c in val.checks}, "table": rows, "seconds": time.perf_counter() - t0,
-              "stage_seconds": timings, "latency_note": "client-side round trip through the websocket server, tiny model"}
+              "stage_seconds": timings, "latency_note": "client-side round trip through the websocket server, tiny model",
+              "chunk_seconds": chunk_seconds}
     (out / "table.json").write_text(json.dumps(result, indent=2))
     (out / "table.md").write_text(markdown(result))
     return result

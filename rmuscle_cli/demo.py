@@ -28,11 +28,16 @@ def demo(
     episodes_per_region: Annotated[int, typer.Option(help="Reference episodes per workspace region.")] = 2,
     eval_episodes: Annotated[int, typer.Option(help="Closed-loop episodes per method.")] = 8,
     seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
+    chunk_seconds: Annotated[float, typer.Option(
+        help="Seconds the simulated robot takes to execute each chunk (a real one: chunk/fps), in which the "
+             "server's background work fills its window.")] = 0.2,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Run record → cluster → profile → build-pack → validate → serve → evaluate on the embedded policy."""
     if eval_episodes < 1 or episodes_per_region < 1:
         raise BadInputError("--eval-episodes and --episodes-per-region must be at least 1")
+    if chunk_seconds < 0:
+        raise BadInputError(f"--chunk-seconds must be 0 or more, got {chunk_seconds}")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from builders.workstation import task as check_task
@@ -49,7 +54,7 @@ def demo(
                 bars[what] = p.add_task(what, total=n)
             p.update(bars[what], completed=i, total=n)
 
-        result = run_demo(out, task, episodes_per_region, eval_episodes, seed, progress)
+        result = run_demo(out, task, episodes_per_region, eval_episodes, seed, progress, chunk_seconds)
     if json_out:
         emit_json(result)
         return
