@@ -6,7 +6,9 @@
   entries exist, and a leave-one-episode-out retrieval self-test: the share of calls whose
   best reference from another episode reaches the fallback cosine threshold;
 * fidelity — held-out calls replayed cached (with a reference retrieved from other episodes,
-  at the pack's ratios) against dense: action cosine, max error, gripper agreement.
+  at the pack's ratios) against dense: action cosine, max error, gripper agreement, and how far
+  the caches move a chunk compared with resampling the flow noise (the policy's own spread).
+  Raw-action cosine alone is forgiving: joint angles are large, so a 0.1 rad error barely moves it.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ class Thresholds:
     min_gripper_agreement: float = 0.95
     fidelity_calls: int = 12
     top_t: int = 4
+    max_error_vs_noise: float = 0.5  # median RMS(cached − dense) / RMS(dense with other noise − dense)
 
 
 @dataclass
@@ -88,6 +91,13 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
     return out
 
 
+def error_vs_noise(dense: np.ndarray, resampled: np.ndarray, cached: np.ndarray) -> float:
+    """RMS(cached − dense) / RMS(resampled − dense), all in normalised action units: 1 means the
+    caches move a chunk as far as drawing another flow noise does."""
+    spread = float(np.sqrt(np.mean((resampled - dense) ** 2)))
+    return float(np.sqrt(np.mean((cached - dense) ** 2))) / max(spread, 1e-9)
+
+
 def fidelity(pack: Pack, bundle, th: Thresholds) -> Check:
     import torch
 
@@ -105,7 +115,7 @@ def fidelity(pack: Pack, bundle, th: Thresholds) -> Check:
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     cached = CachedPi05(model)
     rho_p, rho_n = pack.ratios
-    cosines, errors, grip = [], [], []
+    cosines, errors, grip, vs_noise = [], [], [], []
     gripper_cols = [c for c in range(6, bundle.action_dim, 7)]
     for i in picks:
         match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i])
@@ -113,22 +123,31 @@ def fidelity(pack: Pack, bundle, th: Thresholds) -> Check:
         cur = pack.compact_inputs(int(i))
         feats = [f[None] for f in cur.features]
         args = (None, [m.view(1) for m in cur.img_masks], cur.tokens[None], cur.token_mask[None])
-        noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(int(seeds[i])))
+        gen = torch.Generator().manual_seed(int(seeds[i]))
+        noise, other = (torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=gen) for _ in range(2))
         with torch.inference_mode():
-            dense = model.denoise(model.prefill(*args, features=feats), noise)
+            prefix = model.prefill(*args, features=feats)
+            dense, resampled = model.denoise(prefix, noise), model.denoise(prefix, other)
         approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
+        d = bundle.action_dim
+        vs_noise.append(error_vs_noise(dense[0, :, :d].numpy(), resampled[0, :, :d].numpy(), approx[0, :, :d].numpy()))
         a, b = finish_actions(bundle, dense)[0], finish_actions(bundle, approx)[0]
         cosines.append(float(np.dot(a.ravel(), b.ravel()) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)))
         errors.append(float(np.abs(a - b).max()))
         if gripper_cols:
             grip.append(float(np.mean((a[:, gripper_cols] > 0.5) == (b[:, gripper_cols] > 0.5))))
     c, g = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0
-    ok = c >= th.min_action_cosine and g >= th.min_gripper_agreement
-    return Check("fidelity", ok,
-                 f"{len(picks)} held-out calls: min action cosine {c:.4f} (need {th.min_action_cosine}), "
-                 f"max error {max(errors):.4f}, gripper agreement {100 * g:.1f} % (need {100 * th.min_gripper_agreement:.0f} %)",
+    r = float(np.median(vs_noise))
+    ok = c >= th.min_action_cosine and g >= th.min_gripper_agreement and r <= th.max_error_vs_noise
+    detail = (f"{len(picks)} held-out calls: min action cosine {c:.4f} (need {th.min_action_cosine}), "
+              f"max error {max(errors):.4f}, gripper agreement {100 * g:.1f} % (need {100 * th.min_gripper_agreement:.0f} %), "
+              f"caches move a chunk {r:.2f}x as far as resampling the noise (median; allowed {th.max_error_vs_noise})")
+    if r > th.max_error_vs_noise:
+        detail += f"; at ρp={rho_p}, ρn={rho_n} expect lost success: rebuild the pack at a slower preset"
+    return Check("fidelity", ok, detail,
                  {"calls": len(picks), "min_cosine": c, "mean_cosine": float(np.mean(cosines)),
-                  "max_error": float(max(errors)), "gripper_agreement": g})
+                  "max_error": float(max(errors)), "gripper_agreement": g, "error_vs_noise": r,
+                  "error_vs_noise_per_call": [float(x) for x in vs_noise]})
 
 
 def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | None = None,

@@ -29,12 +29,15 @@ def validate(
     min_action_cosine: Annotated[float, typer.Option(help="Lowest cached-vs-dense action cosine allowed.")] = 0.98,
     min_gripper_agreement: Annotated[float, typer.Option(help="Lowest gripper open/close agreement allowed.")] = 0.95,
     fidelity_calls: Annotated[int, typer.Option(help="Held-out calls replayed for fidelity.")] = 12,
+    max_error_vs_noise: Annotated[float, typer.Option(
+        help="Largest median cached-vs-dense action error allowed, in units of the change a new flow noise makes.")] = 0.5,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Check a pack; exit 1 listing each failed check."""
     from profiling.validate import Thresholds, validate as run
 
-    th = Thresholds(min_entries, fallback_cosine, min_retrieval_share, min_action_cosine, min_gripper_agreement, fidelity_calls)
+    th = Thresholds(min_entries, fallback_cosine, min_retrieval_share, min_action_cosine, min_gripper_agreement, fidelity_calls,
+                    max_error_vs_noise=max_error_vs_noise)
     out = console(json_out)
     with out.status("validating pack"):
         report = run(pack, model, th, storage_options(pack))

@@ -23,7 +23,8 @@ from rmuscle_cli.main import app
 from runtime.pack import FingerprintMismatch, PackError, SCHEMA, check_fingerprint, open_pack
 
 runner = CliRunner()
-LAX = Thresholds(min_retrieval_share=0.0, min_action_cosine=0.9, min_gripper_agreement=0.8, fidelity_calls=4)
+LAX = Thresholds(min_retrieval_share=0.0, min_action_cosine=0.9, min_gripper_agreement=0.8, fidelity_calls=4,
+                 max_error_vs_noise=10.0)
 
 
 @pytest.fixture(scope="module")
@@ -91,11 +92,27 @@ def test_validate_passes_and_reports(built):
                      "coverage.retrieval", "fidelity"]
     fid = report.checks[-1].data
     assert 0.9 <= fid["min_cosine"] <= 1.0 and fid["calls"] == 4
+    assert fid["error_vs_noise"] > 0 and len(fid["error_vs_noise_per_call"]) == 4
+
+
+def test_fidelity_compares_the_caches_error_with_the_policys_own_noise_spread(built):
+    """Raw-action cosine passes a lossy pack (large joint angles hide 0.1 rad errors); the error
+    in units of a resampled flow noise is what flags it."""
+    import dataclasses
+
+    from profiling.validate import error_vs_noise
+
+    dense = np.zeros((4, 3))
+    assert error_vs_noise(dense, dense + 0.2, dense + 0.1) == pytest.approx(0.5)
+    strict = validate(str(built[0]), "embedded", dataclasses.replace(LAX, max_error_vs_noise=0.0))
+    fid = strict.checks[-1]
+    assert not fid.ok and "rebuild the pack at a slower preset" in fid.detail
 
 
 def test_validate_cli_exit_codes(built, tmp_path):
     ok = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "0.9",
-                             "--min-gripper-agreement", "0.8", "--fidelity-calls", "3", "--json"])
+                             "--min-gripper-agreement", "0.8", "--fidelity-calls", "3", "--max-error-vs-noise", "10",
+                             "--json"])
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["ok"] is True
     strict = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "1.01",
