@@ -98,7 +98,8 @@ def error_vs_noise(dense: np.ndarray, resampled: np.ndarray, cached: np.ndarray)
     return float(np.sqrt(np.mean((cached - dense) ** 2))) / max(spread, 1e-9)
 
 
-def fidelity(pack: Pack, bundle, th: Thresholds) -> Check:
+def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | None = None) -> Check:
+    """Held-out calls cached (at `ratios`, default the pack's) against dense; see the module doc."""
     import torch
 
     from runtime.caches import CachedPi05, Ratios
@@ -114,7 +115,7 @@ def fidelity(pack: Pack, bundle, th: Thresholds) -> Check:
     seeds = pack.array("entries/noise_seed")
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     cached = CachedPi05(model)
-    rho_p, rho_n = pack.ratios
+    rho_p, rho_n = ratios or pack.ratios
     cosines, errors, grip, vs_noise = [], [], [], []
     gripper_cols = [c for c in range(6, bundle.action_dim, 7)]
     for i in picks:

@@ -28,6 +28,10 @@ def profile(
     compare: Annotated[Optional[Path], typer.Option(help="Another task's episodes, for cross-task neuron overlap.")] = None,
     sweep: Annotated[bool, typer.Option("--sweep", help="Also run closed-loop episodes per method.")] = False,
     sweep_episodes: Annotated[int, typer.Option(help="Episodes per method in the sweep.")] = 8,
+    fidelity_calls: Annotated[int, typer.Option(
+        help="Held-out calls replayed cached at the chosen ratios and each preset (0: skip).")] = 12,
+    max_error_vs_noise: Annotated[float, typer.Option(
+        help="Largest median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Measure coverage and choose the recomputation ratios for this model and workstation."""
@@ -44,12 +48,13 @@ def profile(
                 bars[what] = p.add_task(what, total=n)
             p.update(bars[what], completed=i, total=n)
 
-        prof = run(dataset, model, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress)
+        prof = run(dataset, model, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress,
+                   fidelity_calls, max_error_vs_noise)
     write(prof, out)
     summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_chosen": prof["coverage_at_chosen"],
                "coverage_at_default": prof["coverage_at_default"], "overlap": {k: prof["overlap"][k] for k in ("same_task", "different_task")},
                "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
-               "sweep": prof["sweep"]["methods"] if prof["sweep"] else None}
+               "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity")}
     if json_out:
         emit_json(summary)
         return
@@ -63,6 +68,17 @@ def profile(
     if o["same_task"] is not None:
         diff = f", different tasks {100 * o['different_task']:.0f} %" if o["different_task"] is not None else ""
         c.print(f"neuron overlap: same task {100 * o['same_task']:.0f} %{diff}   (paper: 86 % vs 71 %)")
+    fid = prof.get("fidelity")
+    if fid:
+        rows = ", ".join(f"{r['name']} ({r['rho_p']}, {r['rho_n']}) {r['error_vs_noise']:.2f}x"
+                         + ("" if r["ok"] else " [red]fail[/]") for r in fid["ratios"])
+        c.print(f"cached-vs-dense action error / noise spread on {fid['calls']} held-out calls "
+                f"(allowed {fid['max_error_vs_noise']}): {rows}")
+        chosen = next(r for r in fid["ratios"] if r["name"] == "chosen")
+        if not chosen["ok"]:
+            c.print(f"[yellow]warning:[/] at the chosen ratios the caches move actions more than "
+                    f"{fid['max_error_vs_noise']}x as far as resampling the flow noise does; expect lost success "
+                    "(build the pack at a passing preset, or measure with --sweep)")
     if prof["sweep"]:
         from rich.table import Table
 

@@ -81,6 +81,12 @@ def test_profile_cli_writes_a_valid_profile_and_plots(datasets, tmp_path):
     jsonschema.validate(prof, PROFILE_SCHEMA)
     assert prof["coverage_at_chosen"]["p"] >= 0.8 - 1e-9 and prof["coverage_at_chosen"]["n"] >= 0.84 - 1e-9
     assert prof["overlap"]["different_task"] is not None
+    fid = prof["fidelity"]  # the chosen ratios and each preset, against the policy's own noise spread
+    assert [r["name"] for r in fid["ratios"]] == ["chosen", "fast", "default", "slow"]
+    assert (fid["ratios"][0]["rho_p"], fid["ratios"][0]["rho_n"]) == (prof["rho_p"], prof["rho_n"])
+    for r in fid["ratios"]:
+        assert r["error_vs_noise"] > 0 and r["ok"] == (r["error_vs_noise"] <= fid["max_error_vs_noise"])
+    assert summary["fidelity"] == fid
     from PIL import Image
 
     for name in ("token_coverage", "neuron_coverage", "overlap", "group_masks"):
