@@ -311,11 +311,12 @@ class CachedPi05:
 
         Call it off the critical path (e.g. when the entry enters the deploy window)."""
         t = time.perf_counter()
+        k = top_count(rho_n, self.model.cfg.expert.mlp_dim)
         for li, ffn in enumerate(self.wrappers["expert"]):
-            for g, ranked in enumerate(entry.masks or []):
-                key = (li, g, top_count(rho_n, self.model.cfg.expert.mlp_dim))
+            for g, ranked in enumerate(entry.masks[li] if entry.masks else []):  # this layer's masks, one per group
+                key = (li, g, k)
                 if key not in entry._gathered:
-                    idx = entry.masks[li][g][: key[2]].sort().values
+                    idx = ranked[:k].sort().values
                     entry._gathered[key] = GatheredWeights.gather(ffn.inner, idx)
         return 1e3 * (time.perf_counter() - t)
 

@@ -63,6 +63,25 @@ def test_ratio_one_and_all_neurons_equals_dense(setup):
     assert stats.rows_recomputed == [stats.visual_rows + 24]  # all P visual rows + the 24 valid text rows
 
 
+@pytest.mark.parametrize("depth", [1, 3, 4])
+def test_caches_run_on_any_depth_not_only_as_many_layers_as_groups(depth):
+    """π0.5 has 18 expert layers and 2 mask groups; the gather once looped over layers where it
+    meant groups, which only worked while depth == 2 (an IndexError on any other depth)."""
+    import dataclasses
+
+    cfg = from_name("tiny")
+    cfg = cfg.replace(name=f"tiny_depth{depth}", vlm=dataclasses.replace(cfg.vlm, depth=depth),
+                      expert=dataclasses.replace(cfg.expert, depth=depth))
+    model = Pi05.from_config(cfg, seed=0)
+    inputs, noise = _batch1(cfg)
+    entry = _entry(model, inputs, noise)
+    assert len(entry.masks) == depth and all(len(m) == 2 for m in entry.masks)
+    actions, stats = CachedPi05(model).run(inputs, entry, Ratios(1.0, 1.0), noise)
+    assert (actions - model.sample_actions(*inputs, noise=noise)).abs().max() <= ATOL
+    _, half = CachedPi05(model).run(inputs, entry, Ratios(0.5, 0.5), noise)
+    assert all(set(n.values()) == {cfg.expert.mlp_dim, top_count(0.5, cfg.expert.mlp_dim)} for n in half.neurons_used)
+
+
 def test_identical_input_context_cache_equals_dense_at_every_rho_p(setup):
     model, cached, inputs, noise, entry = setup
     dense = model.sample_actions(*inputs, noise=noise)
