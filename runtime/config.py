@@ -169,6 +169,16 @@ CONFIGS: dict[str, Pi05Config] = {
         vocab_size=1024, num_cameras=2, tokenizer_max_length=48, chunk_size=10,
         max_action_dim=16, max_state_dim=16, feature_layer=1,
     ),
+    # The embedded policy's candidate successor: twice the depth and a 4x wider expert. The caches
+    # move its actions less than resampling the flow noise does, unlike tiny's (BENCHMARKS: embedded).
+    "tiny_deep": Pi05Config(
+        name="tiny_deep",
+        vision=VisionConfig(width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=14, image_size=56),
+        vlm=GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+        expert=GemmaConfig(width=32, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=16),
+        vocab_size=1024, num_cameras=2, tokenizer_max_length=48, chunk_size=10,
+        max_action_dim=16, max_state_dim=16, feature_layer=1,
+    ),
 }
 
 
