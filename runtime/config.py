@@ -145,6 +145,15 @@ _PI05_VISION = VisionConfig(width=1152, depth=27, num_heads=16, mlp_dim=4304, pa
 _GEMMA_2B = GemmaConfig(width=2048, depth=18, mlp_dim=16_384, num_heads=8, num_kv_heads=1, head_dim=256)
 _GEMMA_300M = GemmaConfig(width=1024, depth=18, mlp_dim=4096, num_heads=8, num_kv_heads=1, head_dim=256)
 
+_TINY = Pi05Config(
+    name="tiny",
+    vision=VisionConfig(width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=14, image_size=56),
+    vlm=GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
+    expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=16),
+    vocab_size=1024, num_cameras=2, tokenizer_max_length=48, chunk_size=10,
+    max_action_dim=16, max_state_dim=16, feature_layer=1,
+)
+
 CONFIGS: dict[str, Pi05Config] = {
     "pi05": Pi05Config(
         name="pi05", vision=_PI05_VISION, vlm=_GEMMA_2B, expert=_GEMMA_300M, vocab_size=257_152,
@@ -161,24 +170,11 @@ CONFIGS: dict[str, Pi05Config] = {
         max_action_dim=32, max_state_dim=32, feature_layer=1,
     ),
     # Tests: seconds on CPU, structurally faithful (8 query heads, 1 KV head, head_dim != width/heads).
-    "tiny": Pi05Config(
-        name="tiny",
-        vision=VisionConfig(width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=14, image_size=56),
-        vlm=GemmaConfig(width=64, depth=2, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
-        expert=GemmaConfig(width=32, depth=2, mlp_dim=64, num_heads=8, num_kv_heads=1, head_dim=16),
-        vocab_size=1024, num_cameras=2, tokenizer_max_length=48, chunk_size=10,
-        max_action_dim=16, max_state_dim=16, feature_layer=1,
-    ),
+    "tiny": _TINY,
     # The embedded policy's candidate successor: twice the depth and a 4x wider expert. The caches
     # move its actions less than resampling the flow noise does, unlike tiny's (BENCHMARKS: embedded).
-    "tiny_deep": Pi05Config(
-        name="tiny_deep",
-        vision=VisionConfig(width=32, depth=2, num_heads=2, mlp_dim=64, patch_size=14, image_size=56),
-        vlm=GemmaConfig(width=64, depth=4, mlp_dim=128, num_heads=8, num_kv_heads=1, head_dim=16),
-        expert=GemmaConfig(width=32, depth=4, mlp_dim=256, num_heads=8, num_kv_heads=1, head_dim=16),
-        vocab_size=1024, num_cameras=2, tokenizer_max_length=48, chunk_size=10,
-        max_action_dim=16, max_state_dim=16, feature_layer=1,
-    ),
+    "tiny_deep": _TINY.replace(name="tiny_deep", vlm=dataclasses.replace(_TINY.vlm, depth=4),
+                               expert=dataclasses.replace(_TINY.expert, depth=4, mlp_dim=256)),
 }
 
 
