@@ -84,9 +84,9 @@ class PackIndex:
 class CacheManager:
     """The window of reconstructed entries for one session, filled by a background worker."""
 
-    def __init__(self, index: PackIndex, cached: CachedPi05, lock: threading.Lock, cfg: DeployConfig,
-                 background: bool = True):
-        self.index, self.cached, self.lock, self.cfg = index, cached, lock, cfg
+    def __init__(self, index: PackIndex, cached: CachedPi05, cfg: DeployConfig, background: bool = True):
+        self.index, self.cached, self.cfg = index, cached, cfg
+        self.lock = cached.lock  # the model's: calls and every session's reconstructions take turns
         self.ready: dict[int, ReferenceEntry] = {}
         self.pinned: set[int] = set()  # initial-state entries: kept for every episode's first call
         self.wanted: set[int] = set()
@@ -327,12 +327,12 @@ class CachedPolicy:
     name = "rmuscle"
 
     def __init__(self, bundle: Bundle, packs: list[Pack], cfg: DeployConfig, seed: int = 0, background: bool = True,
-                 lock: threading.Lock | None = None, cached: CachedPi05 | None = None):
+                 cached: CachedPi05 | None = None):
         self.bundle, self.cfg, self.seed = bundle, cfg, seed
         self.cached = cached or CachedPi05(bundle.model)
-        self.lock = lock or self.cached.lock  # sessions over one model share its lock
+        self.lock = self.cached.lock  # sessions over one model share its lock
         self.indexes = [PackIndex(p) for p in packs]
-        self.managers = {ix.id: CacheManager(ix, self.cached, self.lock, cfg, background) for ix in self.indexes}
+        self.managers = {ix.id: CacheManager(ix, self.cached, cfg, background) for ix in self.indexes}
         for ix in self.indexes:  # initial-position entries, ready before an episode starts
             self.managers[ix.id].pin([int(i) for i in np.flatnonzero(ix.initial)])
         self.totals = {"calls": 0, "hits": 0, "fallbacks": 0, "no_pack": 0, "stall_resets": 0}

@@ -233,7 +233,7 @@ def test_budget_limits_reconstruction(pack, bundle):
     ix = PackIndex(pack)
     import threading
 
-    m = CacheManager(ix, CachedPi05(bundle.model), threading.Lock(), cfg, background=False)
+    m = CacheManager(ix, CachedPi05(bundle.model), cfg, background=False)
     m.entry_bytes, m.rec_ms = 4_000, 30.0
     assert m.budget(20) == 2  # memory: ⌊10000 / 4000⌋
     m.entry_bytes = 100
