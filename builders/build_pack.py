@@ -73,7 +73,8 @@ class BuildSummary:
 
 def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None = None, preset: str | None = None,
                task: str | None = None, storage_options: dict | None = None, history_len: int = HISTORY_LEN,
-               on_entry: Callable[[int, int], None] | None = None) -> BuildSummary:
+               on_entry: Callable[[int, int], None] | None = None, ratios: Ratios | None = None) -> BuildSummary:
+    """`ratios` (library callers) stand in for a profile or preset."""
     import torch
 
     from runtime.observation import Observation
@@ -97,7 +98,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     if state_dim != bundle.spec.state_dim:
         raise BadInputError(f"{dataset} has {state_dim}-D states, the model expects {bundle.spec.state_dim}")
     fingerprint = bundle.fingerprint()
-    ratios, prof = ratios_from(profile, preset, fingerprint)
+    ratios, prof = (ratios, None) if ratios is not None else ratios_from(profile, preset, fingerprint)
     groups = groups_for(cfg.num_steps)
     n = len(selected)
     k = top_count(ratios.rho_n, cfg.expert.mlp_dim)

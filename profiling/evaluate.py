@@ -84,8 +84,8 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
                     for m in methods[i % len(methods):] + methods[: i % len(methods)]:
                         policy = policies[m]
                         r = policy.infer(o, episode_start=(i == 0))
-                        ms[m].append(r["policy_timing"]["infer_ms"])
                         timing = r["policy_timing"]
+                        ms[m].append(timing["infer_ms"])
                         if "prefill_ms" in timing:  # every method's prefill: the whole ViT and the VLM
                             phases[m]["prefill_ms"].append(timing.get("vit_ms", 0.0) + timing["prefill_ms"])
                             phases[m]["denoise_ms"].append(timing["denoise_ms"])

@@ -82,7 +82,8 @@ def _lists(d):
 def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
             max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
             on_progress: Callable[[str, int, int], None] | None = None, fidelity_calls: int = 12,
-            max_error_vs_noise: float = 0.5) -> dict:
+            max_error_vs_noise: float | None = None) -> dict:
+    """`max_error_vs_noise` None: validate's default threshold."""
     from builders.episodes import load_calls
     from runtime.policy import load_bundle
 
@@ -134,12 +135,16 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     }
     out = _lists(out)
     if fidelity_calls:
+        from profiling.validate import Thresholds
         from runtime.ratios import PRESETS
 
+        th = Thresholds(fidelity_calls=fidelity_calls)
+        if max_error_vs_noise is not None:
+            th.max_error_vs_noise = max_error_vs_noise
         candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
         if on_progress:
             on_progress("fidelity", 0, 1)
-        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, fidelity_calls, max_error_vs_noise)
+        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th)
         if on_progress:
             on_progress("fidelity", 1, 1)
     if sweep_episodes:
@@ -151,31 +156,28 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     return out
 
 
-def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], calls: int = 12,
-                       max_error_vs_noise: float = 0.5) -> dict:
+def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th) -> dict:
     """How far each candidate (ρp, ρn) moves held-out chunks, against resampling the flow noise:
     `validate`'s fidelity check on a scratch pack built from the dataset (masks at the largest ρn)."""
     import shutil
     import tempfile
 
     from builders.build_pack import build_pack
-    from profiling.validate import Thresholds, fidelity
+    from profiling.validate import fidelity
     from runtime.pack import open_pack
+    from runtime.ratios import Ratios
 
-    th = Thresholds(fidelity_calls=calls, max_error_vs_noise=max_error_vs_noise)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-fidelity-"))
     try:
-        top = {"rho_p": max(p for p, _ in candidates.values()), "rho_n": max(n for _, n in candidates.values()),
-               "model_fingerprint": bundle.fingerprint()}
-        (d / "ratios.json").write_text(json.dumps(top))
-        build_pack(dataset, str(d / "pack.zarr"), bundle, profile=d / "ratios.json")
+        top = Ratios(max(p for p, _ in candidates.values()), max(n for _, n in candidates.values()))
+        build_pack(dataset, str(d / "pack.zarr"), bundle, ratios=top)
         pack = open_pack(d / "pack.zarr")
         out = []
         for name, (p, n) in candidates.items():
             check = fidelity(pack, bundle, th, ratios=(p, n))
             out.append({"name": name, "rho_p": p, "rho_n": n, "ok": check.ok,
                         "error_vs_noise": check.data.get("error_vs_noise"), "min_cosine": check.data.get("min_cosine")})
-        return {"calls": calls, "max_error_vs_noise": max_error_vs_noise, "ratios": out}
+        return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": out}
     finally:
         shutil.rmtree(d, ignore_errors=True)
 
