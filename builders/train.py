@@ -96,8 +96,12 @@ class TrainResult:
 
 
 def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 64, lr: float = 1e-3, seed: int = 0,
-          time_budget_s: float | None = None, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
-    """AdamW with warm-up and cosine decay; time ~ Beta(1.5, 1) as π0.5 trains."""
+          time_budget_s: float | None = None, on_step: Callable[[int, float], None] | None = None,
+          stop_after: int | None = None) -> TrainResult:
+    """AdamW with warm-up and cosine decay over `steps`; time ~ Beta(1.5, 1) as π0.5 trains.
+
+    Training ends at `steps`, at `stop_after` steps, or when `time_budget_s` runs out, whichever
+    comes first: `stop_after` repeats a run that a time budget cut short, on any machine."""
     import torch
 
     from runtime.preprocess import build_prompt, discretize_state, tokenize
@@ -123,7 +127,7 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
     losses, t0 = [], time.perf_counter()
     step = 0
     for step in range(steps):
-        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s:
+        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s or step == stop_after:
             break
         idx = torch.from_numpy(rng.integers(0, n, batch))
         imgs = [images[c][idx].permute(0, 3, 1, 2).float() / 127.5 - 1.0 for c in EMBEDDED_CAMERAS]
@@ -141,7 +145,7 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
         if on_step:
             on_step(step, losses[-1])
     model.eval()
-    return TrainResult(step + 1, time.perf_counter() - t0, losses)
+    return TrainResult(len(losses), time.perf_counter() - t0, losses)
 
 
 def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict) -> Path:

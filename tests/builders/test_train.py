@@ -66,3 +66,21 @@ def test_chunk_offsets_displace_the_arm_and_the_gripper_stays_unperturbed():
     m = min(len(clean.state), len(moved.state)) - n0
     assert np.abs(moved.state[n0 : n0 + m, 7:11] - clean.state[n0 : n0 + m, 7:11]).max() > 0.05
     assert set(np.unique(moved.actions[..., 13])) <= {0.0, 1.0}  # gripper targets stay fully open or closed
+
+
+def _short_run(steps: int, **kw):
+    torch.manual_seed(0)
+    model = Pi05.from_config("tiny", seed=0)
+    demos = collect_demos(["bottle_to_pad"], 1, model.cfg.chunk_size, model.cfg.vision.image_size)
+    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
+    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    return train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=4, **kw)
+
+
+def test_a_cut_run_is_the_start_of_the_uncut_one_and_counts_the_steps_it_ran():
+    # stop_after repeats a run a time budget cut short: same schedule, same batches, same noise.
+    full, cut = _short_run(8), _short_run(8, stop_after=5)
+    assert cut.steps == len(cut.losses) == 5
+    assert cut.losses == full.losses[:5]
+    # A budget that runs out before the first step ran none (it used to report one).
+    assert _short_run(8, time_budget_s=0.0).steps == 0
