@@ -1,10 +1,12 @@
 """Train the embedded policy: the `tiny` π0.5 on scripted-expert demonstrations, on the CPU.
 
-    python examples/train_embedded.py                      # ≈ 25 min on 2 cores, writes runtime/assets/embedded
+    python examples/train_embedded.py                      # ≈ 27 min on 2 cores, writes runtime/assets/embedded
     python examples/train_embedded.py --minutes 2 --episodes 20 --out /tmp/quick
 
-Fixed seeds throughout (demonstrations, initialisation, batches, noise), so a rerun on the same
-machine and torch version reproduces the weights. After training it evaluates the dense policy
+Fixed seeds throughout (demonstrations, initialisation, batches, noise). The time budget sets the
+schedule's length from a timing run and may cut it short, so the step counts depend on the machine;
+training.json records both, and `--steps SCHEDULE --stop-after STEPS` repeats that run on any machine
+(same torch version). After training it evaluates the dense policy
 closed-loop on every task family and records the result in training.json next to the weights.
 """
 
@@ -42,11 +44,13 @@ def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=25.0, help="training time budget")
+    p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
     p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
     p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--stop-after", type=int, default=None,
+                   help="stop after this many steps, with --steps as the schedule and no time budget")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", default="tiny", help="named model config (runtime/config.py)")
@@ -74,11 +78,14 @@ def main() -> None:
     train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
           lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
     per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
-    steps = min(steps, int(budget / per_step))
-    print(f"training {steps} steps", flush=True)
+    if args.stop_after is None:
+        steps = min(steps, int(budget / per_step))
+    print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if args.stop_after else ""), flush=True)
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
-                   seed=args.seed, time_budget_s=budget, on_step=log)
-    meta = {"tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
+                   seed=args.seed, time_budget_s=None if args.stop_after else budget, on_step=log,
+                   stop_after=args.stop_after)
+    meta = {"config": args.config, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
+            "schedule_steps": steps,
             "dart_noise": NOISE, "chunk_offset": CHUNK_OFFSET, "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
             "loss_first_100": float(np.mean(result.losses[:100])), "loss_last_100": float(np.mean(result.losses[-100:])),
             "torch": torch.__version__}
