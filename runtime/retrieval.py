@@ -23,12 +23,17 @@ def normalise_rows(x: np.ndarray) -> np.ndarray:
 
 def cosine_topk(query: np.ndarray, keys_unit: np.ndarray, k: int, allowed: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray]:
-    """query [F] vs unit keys [N, F] → (indices, cosines) of the k best, best first."""
+    """query [F] vs unit keys [N, F] → (indices, cosines) of the k best, best first; with
+    `allowed`, only those rows are read (the deploy window's ~20, not the whole pack).
+
+    Row by row, on purpose: numpy's matrix-vector product wakes OpenBLAS's thread pool, whose
+    threads then spin beside torch's through the call's prefill (a `bench` prefill measured 63 ms
+    slower after a 40-key product; the same rows as dot products cost it 11 ms)."""
     q = np.asarray(query, dtype=np.float32).ravel()
     q = q / max(float(np.linalg.norm(q)), 1e-12)
-    cos = keys_unit @ q  # [N]
-    if allowed is not None:
-        cos = np.where(allowed, cos, -np.inf)
+    cos = np.full(len(keys_unit), -np.inf, dtype=np.float32)  # [N]
+    for i in np.flatnonzero(allowed) if allowed is not None else range(len(keys_unit)):
+        cos[i] = keys_unit[i] @ q
     k = min(k, int(np.isfinite(cos).sum()))
     if k <= 0:
         return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.float32)

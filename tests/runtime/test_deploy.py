@@ -29,6 +29,34 @@ def test_retrieval_picks_the_planted_nearest_entry():
     assert 17 not in cosine_topk(query, normalise_rows(keys), 4, allowed)[0]
 
 
+class _RowReads:
+    """Unit keys that log which rows are read and cannot be scanned whole (no `@`)."""
+
+    def __init__(self, keys):
+        self.keys, self.read = keys, []
+
+    def __len__(self):
+        return len(self.keys)
+
+    def __getitem__(self, i):
+        self.read.append(int(i))
+        return self.keys[i]
+
+
+def test_retrieval_reads_only_the_allowed_keys():
+    # A pack's keys are whole feature maps: a call must cost the window's rows, not the pack's.
+    rng = np.random.default_rng(1)
+    keys = normalise_rows(rng.normal(size=(200, 64)))
+    allowed = np.zeros(200, bool)
+    allowed[[3, 17, 150]] = True
+    logged = _RowReads(keys)
+    query = keys[17] + 0.05 * rng.normal(size=64)
+    idx, cos = cosine_topk(query, logged, 2, allowed)
+    assert sorted(logged.read) == [3, 17, 150]
+    want_idx, want_cos = cosine_topk(query, keys[allowed], 2)
+    assert list(idx) == [[3, 17, 150][j] for j in want_idx] and np.allclose(cos, want_cos)
+
+
 def test_rerank_by_joint_history_changes_the_choice():
     keys = normalise_rows(np.array([[1.0, 0.0], [0.99, 0.14], [0.0, 1.0]]))
     hist = np.zeros((3, 4, 14), np.float32)
