@@ -125,9 +125,8 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
     beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
     model.train()
     losses, t0 = [], time.perf_counter()
-    step = 0
     for step in range(steps):
-        if time_budget_s is not None and time.perf_counter() - t0 > time_budget_s or step == stop_after:
+        if step == stop_after or (time_budget_s is not None and time.perf_counter() - t0 > time_budget_s):
             break
         idx = torch.from_numpy(rng.integers(0, n, batch))
         imgs = [images[c][idx].permute(0, 3, 1, 2).float() / 127.5 - 1.0 for c in EMBEDDED_CAMERAS]

@@ -74,15 +74,17 @@ def main() -> None:
         if step % 200 == 0:
             print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
 
+    # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
     stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
     train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
           lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
     per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
-    if args.stop_after is None:
+    cut = args.stop_after is not None
+    if not cut:
         steps = min(steps, int(budget / per_step))
-    print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if args.stop_after else ""), flush=True)
+    print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
-                   seed=args.seed, time_budget_s=None if args.stop_after else budget, on_step=log,
+                   seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
                    stop_after=args.stop_after)
     meta = {"config": args.config, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
             "schedule_steps": steps,

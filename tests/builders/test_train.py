@@ -35,12 +35,17 @@ def test_noisy_demos_leave_the_clean_path_and_are_labelled_from_where_the_robot_
     assert set(np.unique(grip)) <= {0.0, 1.0}
 
 
-def test_training_lowers_the_flow_loss_and_the_export_loads_as_a_policy(tmp_path):
+def _tiny_setup(episodes: int):
+    """A seeded tiny model, `episodes` bottle_to_pad demonstrations, their statistics and normaliser."""
     torch.manual_seed(0)
     model = Pi05.from_config("tiny", seed=0)
-    demos = collect_demos(["bottle_to_pad"], 2, model.cfg.chunk_size, model.cfg.vision.image_size)
+    demos = collect_demos(["bottle_to_pad"], episodes, model.cfg.chunk_size, model.cfg.vision.image_size)
     stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
-    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    return model, demos, stats, Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+
+
+def test_training_lowers_the_flow_loss_and_the_export_loads_as_a_policy(tmp_path):
+    model, demos, stats, norm = _tiny_setup(2)
     result = train(model, demos, norm, TinyTokenizer.load(), steps=60, batch=16, lr=2e-3)
     assert np.mean(result.losses[-10:]) < 0.5 * np.mean(result.losses[:10])
     stats_t = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
@@ -69,11 +74,7 @@ def test_chunk_offsets_displace_the_arm_and_the_gripper_stays_unperturbed():
 
 
 def _short_run(steps: int, **kw):
-    torch.manual_seed(0)
-    model = Pi05.from_config("tiny", seed=0)
-    demos = collect_demos(["bottle_to_pad"], 1, model.cfg.chunk_size, model.cfg.vision.image_size)
-    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
-    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    model, demos, _, norm = _tiny_setup(1)
     return train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=4, **kw)
 
 
