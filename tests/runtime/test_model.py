@@ -17,6 +17,8 @@ def test_named_configs_hold_the_documented_sizes():
     assert tiny.vision.tokens_per_image == 16
     assert (tiny.vlm.width, tiny.vlm.num_heads, tiny.vlm.num_kv_heads, tiny.vlm.head_dim, tiny.vlm.mlp_dim) == (64, 8, 1, 16, 128)
     assert (tiny.expert.width, tiny.expert.mlp_dim, tiny.vocab_size, tiny.chunk_size) == (32, 64, 1024, 10)
+    wide = from_name("tiny_wide")  # tiny with a 4x wider expert FFN, and nothing else changed
+    assert wide.expert.mlp_dim == 256 and wide.replace(name="tiny", expert=tiny.expert) == tiny
     pi05 = from_name("pi05")
     assert (pi05.vision.depth, pi05.vlm.depth, pi05.vlm.mlp_dim, pi05.expert.width, pi05.num_visual_tokens) == (27, 18, 16384, 1024, 768)
     bench = from_name("bench")
