@@ -27,11 +27,15 @@ def main() -> None:
                    help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}; vanilla is always run)")
     p.add_argument("--bench-episodes", type=int, default=None,
                    help="held-out episodes the bench-config latency replay runs (default 3; more narrow its interval)")
+    p.add_argument("--refs-per-region", type=int, default=2,
+                   help="reference episodes per workspace region in each family's pack (4 regions; default 2)")
     args = p.parse_args()
+    if args.refs_per_region < 1:
+        p.error("--refs-per-region must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
     r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
-                     bench_episodes=args.bench_episodes,
+                     bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))

@@ -36,7 +36,8 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = 2) 
     return root / f"{task}.zarr"
 
 
-def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None) -> dict:
+def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
+                 refs_per_region: int = 2) -> dict:
     from profiling.sweep import sweep
     from runtime.pack import open_pack
     from runtime.policy import load_bundle
@@ -46,7 +47,7 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     out = {}
     try:
         for task in tasks:
-            pack = open_pack(reference_pack(task, bundle, d))
+            pack = open_pack(reference_pack(task, bundle, d, episodes_per_region=refs_per_region))
             res = sweep(bundle, pack, task, episodes, methods,
                         on_episode=(lambda m, i, n, task=task: on_episode(task, m, i, n)) if on_episode else None)
             out[task] = {m: r.as_dict() for m, r in res.items()}
@@ -131,11 +132,11 @@ def pooled(per_task: dict) -> dict:
 
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
-        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None) -> dict:
+        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None, refs_per_region: int = 2) -> dict:
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode)
+    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region)
     by_method = pooled(per_task)
     bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3))
     for m, r in by_method.items():
@@ -143,7 +144,7 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
         r["speedup"] = bench[m]["speedup"]
         r["speedup_ci95"] = bench[m]["speedup_ci95"]
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
-            "episodes_per_method_and_task": episodes,
+            "episodes_per_method_and_task": episodes, "reference_episodes_per_region": refs_per_region,
             "seconds": time.perf_counter() - t0, "machine": machine()}
 
 

@@ -38,3 +38,14 @@ def test_pooled_pairs_each_method_with_vanilla_over_every_family():
     assert out["m"]["vs_vanilla"]["lost"] == 2 and out["m"]["vs_vanilla"]["gained"] == 1
     assert "vs_vanilla" not in out["vanilla"]
     assert out["m"]["success_rate"] == pytest.approx(3 / 5)
+
+
+def test_reference_pack_records_the_asked_episodes_per_region(tmp_path):
+    """`evaluate.py --refs-per-region`: the sixth session's larger packs (6 per region) changed nothing."""
+    from profiling.evaluate import reference_pack
+    from runtime.pack import open_pack
+    from runtime.policy import load_bundle
+
+    pack = open_pack(reference_pack("stack_blocks", load_bundle("embedded"), tmp_path, episodes_per_region=1))
+    assert len(np.unique(pack.array("entries/episode"))) == 4
+    assert sorted(np.unique(pack.array("entries/region"))) == [0, 1, 2, 3]
