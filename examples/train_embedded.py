@@ -54,6 +54,8 @@ def main() -> None:
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--config", default="tiny", help="named model config (runtime/config.py)")
+    p.add_argument("--chunk-offset", type=float, default=CHUNK_OFFSET,
+                   help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args()
@@ -62,7 +64,7 @@ def main() -> None:
     t0 = time.time()
     model = Pi05.from_config(args.config, seed=args.seed)
     demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
-                          seed=args.seed, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
+                          seed=args.seed, chunk_offset=args.chunk_offset, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
     stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
     norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
@@ -88,7 +90,7 @@ def main() -> None:
                    stop_after=args.stop_after)
     meta = {"config": args.config, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
             "schedule_steps": steps,
-            "dart_noise": NOISE, "chunk_offset": CHUNK_OFFSET, "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
+            "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
             "loss_first_100": float(np.mean(result.losses[:100])), "loss_last_100": float(np.mean(result.losses[-100:])),
             "torch": torch.__version__}
     stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
