@@ -27,8 +27,8 @@ def main() -> None:
                    help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}; vanilla is always run)")
     p.add_argument("--bench-episodes", type=int, default=None,
                    help="held-out episodes the bench-config latency replay runs (default 3; more narrow its interval)")
-    p.add_argument("--refs-per-region", type=int, default=2,
-                   help="reference episodes per workspace region in each family's pack (4 regions; default 2)")
+    p.add_argument("--refs-per-region", type=int, default=evaluate.REFS_PER_REGION,
+                   help=f"reference episodes per workspace region in each family's pack (4 regions; default {evaluate.REFS_PER_REGION})")
     args = p.parse_args()
     if args.refs_per_region < 1:
         p.error("--refs-per-region must be at least 1")

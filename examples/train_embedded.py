@@ -59,6 +59,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args()
+    if args.chunk_offset < 0:
+        p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()

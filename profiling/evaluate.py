@@ -22,9 +22,10 @@ from profiling.baselines import ABLATIONS, METHODS
 from profiling.timing import machine, median
 
 TASKS = ("bottle_to_pad", "stack_blocks", "handover")
+REFS_PER_REGION = 2  # reference episodes per workspace region (4 regions) in each family's pack
 
 
-def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = 2) -> Path:
+def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REFS_PER_REGION) -> Path:
     """Reference executions of the policy itself → a pack (masks at Slow's ρn serve every preset)."""
     from builders.build_pack import build_pack
     from builders.record import RecordSettings, record
@@ -37,7 +38,7 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = 2) 
 
 
 def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
-                 refs_per_region: int = 2) -> dict:
+                 refs_per_region: int = REFS_PER_REGION) -> dict:
     from profiling.sweep import sweep
     from runtime.pack import open_pack
     from runtime.policy import load_bundle
@@ -132,7 +133,8 @@ def pooled(per_task: dict) -> dict:
 
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
-        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None, refs_per_region: int = 2) -> dict:
+        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
+        refs_per_region: int = REFS_PER_REGION) -> dict:
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)

@@ -175,8 +175,8 @@ CONFIGS: dict[str, Pi05Config] = {
     # move its actions less than resampling the flow noise does, unlike tiny's (BENCHMARKS: embedded).
     "tiny_deep": _TINY.replace(name="tiny_deep", vlm=dataclasses.replace(_TINY.vlm, depth=4),
                                expert=dataclasses.replace(_TINY.expert, depth=4, mlp_dim=256)),
-    # tiny with a 4x wider expert FFN (64 -> 256 neurons): the Action Cache's masks leave out half of
-    # the neurons, which on 64 moves a chunk further than resampling the flow noise does.
+    # tiny with a 4x wider expert FFN (64 -> 256 neurons), to test whether a wider expert alone makes
+    # the Action Cache cost nothing: its dense policy came out weaker (BENCHMARKS: embedded, sixth session).
     "tiny_wide": _TINY.replace(name="tiny_wide", expert=dataclasses.replace(_TINY.expert, mlp_dim=256)),
 }
 
