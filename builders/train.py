@@ -48,13 +48,66 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
     state actually reached — so the policy sees how to recover from its own small errors. Noisy
     episodes also offset the expert's targets for half of their chunks (a Gaussian offset per chunk,
     up to `chunk_offset`), the way a wrong predicted chunk displaces the arm."""
+    return _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
+                    lambda ti, e: seed * 1_000_003 + ti * 100_000 + e, lambda name, ep_seed: None)
+
+
+def collect_on_policy(policy_for: Callable[[str], object], tasks: list[str], episodes_per_task: int, chunk: int,
+                      image_size: int = 56, cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0,
+                      noise: float = NOISE, chunk_offset: float = CHUNK_OFFSET, expert_share: float = 0.25,
+                      on_episode: Callable[[int, int], None] | None = None) -> Demos:
+    """DAgger: a policy drives (`policy_for(task)` → anything with `infer(Observation,
+    episode_start=)`), executing each predicted chunk whole, with `collect_demos`' noise and chunk
+    offsets; every frame is labelled with the expert's chunk from the state reached. A share of the
+    chunks is the expert's own (DAgger's β), so episodes reach the task's later phases even where the
+    policy stalls. The policy's chunks put the arm in the states its own errors lead to — those a
+    cached policy's approximations reach too — and the labels say how to recover from them.
+
+    Seeds are disjoint from `collect_demos`' and from the evaluation's."""
+    from runtime.observation import Observation
+
+    policies: dict[str, object] = {}  # one per task family, made when its first episode starts
+
+    def driver(name: str, ep_seed: int):
+        if name not in policies:
+            policies[name] = policy_for(name)
+        policy = policies[name]
+        pick = np.random.default_rng(ep_seed + 7)
+        state = {"chunk": None, "first": True}
+
+        def drive(station: Workstation, obs: dict, expert: ScriptedExpert) -> np.ndarray:
+            if station.t % chunk == 0:
+                if pick.random() < expert_share:
+                    state["chunk"] = expert.chunk(chunk)
+                else:
+                    out = policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=state["first"])
+                    state["chunk"] = np.asarray(out["actions"], np.float32)
+                    state["first"] = False  # the policy's first call of the episode starts it
+                    if hasattr(policy, "settle"):  # its background work gets the chunk's execution time
+                        policy.settle()
+            return state["chunk"][station.t % chunk]
+        return drive
+
+    try:
+        return _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
+                        lambda ti, e: 5_000_000 + seed * 1_000_003 + ti * 100_000 + e, driver)
+    finally:
+        for policy in policies.values():
+            if hasattr(policy, "close"):
+                policy.close()
+
+
+def _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
+             episode_seed: Callable[[int, int], int], driver: Callable[[str, int], Callable | None]) -> Demos:
+    """The episode loop both collectors share: `driver(task, seed)` → a `drive(station, obs,
+    expert)` giving each step's joint target (None: the expert's own closed-loop action)."""
     imgs = {c: [] for c in cameras}
     states, acts, task_ids = [], [], []
     total = len(tasks) * episodes_per_task
     for ti, name in enumerate(tasks):
         cfg = StationConfig(task=name, image_size=image_size, cameras=cameras)
         for e in range(episodes_per_task):
-            ep_seed = seed * 1_000_003 + ti * 100_000 + e
+            ep_seed = episode_seed(ti, e)
             rng = np.random.default_rng(ep_seed)
             scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * noise
             speed = np.tile(SPEED, cfg.arms)
@@ -64,6 +117,7 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
             station = Workstation(cfg)
             obs = station.reset(ep_seed, e % 4)
             expert = ScriptedExpert(station)
+            drive = driver(name, ep_seed)
             while station.t < cfg.max_steps and not station.success():
                 label = expert.chunk(chunk)
                 for c in cameras:
@@ -73,12 +127,21 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
                 task_ids.append(ti)
                 if scale and station.t % chunk == 0:
                     offset = rng.normal(0, 1, speed.shape) * offset_sigma * (rng.random() < 0.5)
-                act = station.q + np.clip(expert.action() + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
+                target = expert.action() if drive is None else drive(station, obs, expert)
+                act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
                 obs, _ = station.step(act.astype(np.float32))
             if on_episode:
                 on_episode(ti * episodes_per_task + e + 1, total)
     return Demos({c: np.stack(v) for c, v in imgs.items()}, np.stack(states).astype(np.float32),
                  np.stack(acts).astype(np.float32), np.array(task_ids), [TASKS[t].instruction for t in tasks])
+
+
+def concat_demos(*parts: Demos) -> Demos:
+    if any(p.instructions != parts[0].instructions for p in parts):
+        raise ValueError("demonstrations to join must share their task list")
+    return Demos({c: np.concatenate([p.images[c] for p in parts]) for c in parts[0].images},
+                 np.concatenate([p.state for p in parts]), np.concatenate([p.actions for p in parts]),
+                 np.concatenate([p.task for p in parts]), parts[0].instructions)
 
 
 def quantile_stats(x: np.ndarray) -> dict[str, np.ndarray]:

@@ -8,12 +8,22 @@ schedule's length from a timing run and may cut it short, so the step counts dep
 training.json records both, and `--steps SCHEDULE --stop-after STEPS` repeats that run on any machine
 (same torch version). After training it evaluates the dense policy
 closed-loop on every task family and records the result in training.json next to the weights.
+
+`--dagger-rounds N` then fine-tunes it on its own closed-loop states (DAgger): each round the
+current policy — by default the cached Default over packs of its own reference executions, the
+policy rMuscle deploys — drives fresh episodes, the scripted expert labels every state reached,
+and training continues on all demonstrations so far. `--init DIR` starts from a trained checkpoint
+instead of training one (it still collects the base demonstrations, to train on them too):
+
+    python examples/train_embedded.py --chunk-offset 0.25 --steps 21475 --stop-after 21475 --out /tmp/base
+    python examples/train_embedded.py --chunk-offset 0.25 --init /tmp/base --dagger-rounds 1
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import tempfile
 import time
 from pathlib import Path
 
@@ -21,7 +31,8 @@ import numpy as np
 import torch
 
 from builders.rollout import PolicyActor, run_episode
-from builders.train import CHUNK_OFFSET, NOISE, collect_demos, export_embedded, quantile_stats, train
+from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_policy, concat_demos, export_embedded,
+                            quantile_stats, train)
 from builders.workstation import StationConfig
 from runtime.model import Pi05
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
@@ -42,6 +53,64 @@ def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
     return out
 
 
+def base_training(args, model, demos, norm, log) -> dict:
+    """Train `model` from scratch on the expert demonstrations → the training card's entries."""
+    # The budget decides the schedule length: estimate steps from a short timing run.
+    budget = 60 * args.minutes
+    steps = args.steps
+    # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
+    stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
+    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
+          lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
+    per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
+    cut = args.stop_after is not None
+    if not cut:
+        steps = min(steps, int(budget / per_step))
+    print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
+    result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
+                   seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
+                   stop_after=args.stop_after)
+    return {"steps": result.steps, "schedule_steps": steps, "batch": args.batch, "lr": args.lr,
+            "train_seconds": result.seconds, "loss_first_100": float(np.mean(result.losses[:100])),
+            "loss_last_100": float(np.mean(result.losses[-100:]))}
+
+
+def dagger(args, model, demos, norm, stats_lerobot, log) -> dict:
+    """Rounds of DAgger: the current policy drives, the expert labels, training goes on over all the
+    demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr)."""
+    from profiling.baselines import make_policy
+    from profiling.evaluate import reference_pack
+    from runtime.pack import open_pack
+
+    rounds = []
+    for r in range(args.dagger_rounds):
+        t0 = time.time()
+        with tempfile.TemporaryDirectory(prefix="rmuscle-dagger-") as tmp:
+            # The driving policy is its own copy: cache wrappers must not touch the model in training.
+            export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
+            bundle = load_bundle(Path(tmp) / "policy")
+            packs = {}
+            if args.dagger_policy not in ("vanilla", "dp_cache", "rmuscle_no_repo"):
+                packs = {t: open_pack(reference_pack(t, bundle, Path(tmp))) for t in TASKS}
+
+            def policy_for(task: str):
+                return make_policy(args.dagger_policy, bundle, packs.get(task), seed=r)
+
+            fresh = collect_on_policy(policy_for, TASKS, args.dagger_episodes, model.cfg.chunk_size,
+                                      model.cfg.vision.image_size, EMBEDDED_CAMERAS, seed=args.seed + r,
+                                      chunk_offset=args.chunk_offset, expert_share=args.expert_share,
+                                      on_episode=lambda i, n: print(f"\rdagger round {r + 1}: episodes {i}/{n}", end="", flush=True))
+        demos = concat_demos(demos, fresh)
+        print(f"\n{len(fresh.state)} new frames, {len(demos.state)} in all ({time.time() - t0:.0f} s)", flush=True)
+        result = train(model, demos, norm, TinyTokenizer.load(), steps=args.dagger_steps, batch=args.batch,
+                       lr=args.dagger_lr, seed=args.seed + 1 + r, on_step=log)
+        rounds.append({"policy": args.dagger_policy, "episodes_per_task": args.dagger_episodes, "new_frames": int(len(fresh.state)),
+                       "frames": int(len(demos.state)), "steps": result.steps, "lr": args.dagger_lr,
+                       "expert_share": args.expert_share, "collect_seconds": time.time() - t0 - result.seconds,
+                       "train_seconds": result.seconds, "loss_last_100": float(np.mean(result.losses[-100:]))})
+    return {"rounds": rounds}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
@@ -56,46 +125,51 @@ def main() -> None:
     p.add_argument("--config", default="tiny", help="named model config (runtime/config.py)")
     p.add_argument("--chunk-offset", type=float, default=CHUNK_OFFSET,
                    help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
+    p.add_argument("--init", type=Path, default=None,
+                   help="start from this trained checkpoint (LeRobot layout) instead of training one")
+    p.add_argument("--dagger-rounds", type=int, default=0, help="rounds of fine-tuning on the policy's own states")
+    p.add_argument("--dagger-episodes", type=int, default=400, help="policy-driven episodes per task family per round")
+    p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
+    p.add_argument("--dagger-lr", type=float, default=3e-4)
+    p.add_argument("--dagger-policy", default="rmuscle_default",
+                   help="the method that drives the DAgger episodes (profiling/baselines.py METHODS)")
+    p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args()
     if args.chunk_offset < 0:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
+    if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:
+        p.error("--dagger-rounds must be 0 or more and --expert-share in [0, 1]")
+    if args.init is not None and not (args.init / "model.safetensors").is_file():
+        p.error(f"--init {args.init}: no model.safetensors there (train one first, or leave --init out)")
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()
-    model = Pi05.from_config(args.config, seed=args.seed)
+    model = Pi05.from_checkpoint(args.init) if args.init else Pi05.from_config(args.config, seed=args.seed)
     demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
                           seed=args.seed, chunk_offset=args.chunk_offset, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
-    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
-    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
-    # The budget decides the schedule length: estimate steps from a short timing run.
-    budget = 60 * args.minutes
-    steps = args.steps
+    if args.init:  # keep the checkpoint's normaliser: its weights were trained in those units
+        norm = load_bundle(args.init).normalizer
+        stats = {k: norm.stats[k] for k in ("observation.state", "action")}
+    else:
+        stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
+        norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
 
     def log(step: int, loss: float) -> None:
         if step % 200 == 0:
             print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
 
-    # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
-    stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
-    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
-          lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
-    per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
-    cut = args.stop_after is not None
-    if not cut:
-        steps = min(steps, int(budget / per_step))
-    print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
-    result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
-                   seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
-                   stop_after=args.stop_after)
-    meta = {"config": args.config, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)), "steps": result.steps,
-            "schedule_steps": steps,
-            "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "batch": args.batch, "lr": args.lr, "seed": args.seed, "train_seconds": result.seconds,
-            "loss_first_100": float(np.mean(result.losses[:100])), "loss_last_100": float(np.mean(result.losses[-100:])),
-            "torch": torch.__version__}
     stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
+    if args.init:
+        meta = {"init": str(args.init), "base": json.loads((args.init / "training.json").read_text())}
+    else:
+        meta = base_training(args, model, demos, norm, log)
+    meta.update({"config": meta.get("base", {}).get("config", args.config), "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
+                 "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
+    if args.dagger_rounds:
+        meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log)
     export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
     if args.eval_episodes > 0:
         meta["dense_success"] = evaluate(args.out, args.eval_episodes)

@@ -6,7 +6,7 @@ import numpy as np
 import torch
 
 from builders.rollout import ExpertActor, run_episode
-from builders.train import collect_demos, export_embedded, quantile_stats, train
+from builders.train import collect_demos, collect_on_policy, concat_demos, export_embedded, quantile_stats, train
 from builders.workstation import StationConfig, run_expert_episode
 from runtime.model import Pi05
 from runtime.observation import Observation
@@ -33,6 +33,49 @@ def test_noisy_demos_leave_the_clean_path_and_are_labelled_from_where_the_robot_
     assert not np.allclose(clean.state[n0 : n0 + 20], noisy.state[n0 : n0 + 20])
     grip = noisy.actions[..., 13]  # the gripper is never perturbed: its targets stay fully open or closed
     assert set(np.unique(grip)) <= {0.0, 1.0}
+
+
+class HoldStill:
+    """A policy that commands the pose it sees: the robot never moves unless something else drives it."""
+
+    def __init__(self):
+        self.starts, self.calls, self.closed = 0, 0, False
+
+    def infer(self, obs: Observation, episode_start: bool = False) -> dict:
+        self.starts += episode_start
+        self.calls += 1
+        return {"actions": np.tile(obs.state, (10, 1))}
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_on_policy_episodes_go_where_the_policy_drives_and_carry_the_experts_labels():
+    policy = HoldStill()
+    demos = collect_on_policy(lambda task: policy, ["bottle_to_pad"], 2, chunk=10, image_size=16, noise=0.0,
+                              expert_share=0.0)
+    max_steps = StationConfig(task="bottle_to_pad").max_steps
+    assert len(demos.state) == 2 * max_steps  # holding still never succeeds
+    assert policy.starts == 2 and policy.calls == 2 * max_steps // 10 and policy.closed
+    first = demos.state[:max_steps]
+    assert np.allclose(first, first[0], atol=1e-6)  # the robot went where the policy said: nowhere
+    # ...and every frame is labelled with how the expert would go on from there
+    assert np.abs(demos.actions[:max_steps, -1] - first[:, None]).max() > 0.1
+
+
+def test_an_expert_share_of_one_is_the_expert_driving_its_own_chunks():
+    policy = HoldStill()
+    demos = collect_on_policy(lambda task: policy, ["bottle_to_pad"], 1, chunk=10, image_size=16, noise=0.0,
+                              expert_share=1.0)
+    assert policy.calls == 0
+    # its chunks are its own rollouts, so running them open-loop is its closed-loop episode (on-policy seeds
+    # are their own: 5,000,000 onwards, away from the demonstrations' and the evaluation's)
+    ok, steps = run_expert_episode(StationConfig(task="bottle_to_pad", image_size=16, cameras=EMBEDDED_CAMERAS),
+                                   seed=5_000_000, region=0)
+    assert ok and len(demos.state) == steps
+    assert np.array_equal(demos.actions[:-1, 1:], demos.actions[1:, :-1])
+    both = concat_demos(collect_demos(["bottle_to_pad"], 1, chunk=10, image_size=16, noise=0.0), demos)
+    assert len(both.state) == len(both.actions) == len(both.task) == len(both.images["cam_wrist"]) > len(demos.state)
 
 
 def _tiny_setup(episodes: int):
@@ -85,3 +128,32 @@ def test_a_cut_run_is_the_start_of_the_uncut_one_and_counts_the_steps_it_ran():
     assert cut.losses == full.losses[:5]
     # A budget that runs out before the first step ran none (it used to report one).
     assert _short_run(8, time_budget_s=0.0).steps == 0
+
+
+def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
+    # The whole script, shrunk: a base run, then one DAgger round from it (--init), both exported and loadable.
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "examples" / "train_embedded.py"
+    small = ["--episodes", "1", "--batch", "4", "--eval-episodes", "0", "--threads", "1"]
+    env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
+    subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--out", str(tmp_path / "base")],
+                   check=True, env=env, capture_output=True)
+    subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "1",
+                    "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla", "--out", str(tmp_path / "tuned")],
+                   check=True, env=env, capture_output=True)
+    card = json.loads((tmp_path / "tuned" / "training.json").read_text())
+    assert card["base"]["steps"] == 6 and card["init"] == str(tmp_path / "base")
+    (round_,) = card["dagger"]["rounds"]
+    assert round_["policy"] == "vanilla" and round_["steps"] == 3 and round_["frames"] == card["frames"] + round_["new_frames"]
+    base, tuned = load_bundle(tmp_path / "base"), load_bundle(tmp_path / "tuned")
+    moved = [not torch.equal(a, b) for a, b in zip(base.model.parameters(), tuned.model.parameters())]
+    assert any(moved)
+    for key in ("observation.state", "action"):  # fine-tuning keeps the units the weights were trained in
+        assert all(np.array_equal(base.normalizer.stats[key][s], tuned.normalizer.stats[key][s]) for s in ("q01", "q99"))
+    bad = subprocess.run([sys.executable, str(script), "--init", str(tmp_path / "nowhere")], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "no model.safetensors" in bad.stderr
