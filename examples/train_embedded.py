@@ -75,9 +75,10 @@ def base_training(args, model, demos, norm, log) -> dict:
             "loss_last_100": float(np.mean(result.losses[-100:]))}
 
 
-def dagger(args, model, demos, norm, stats_lerobot, log) -> dict:
+def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
     """Rounds of DAgger: the current policy drives, the expert labels, training goes on over all the
-    demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr)."""
+    demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr). Every
+    round but the last is kept too, as OUT-roundN, to compare rounds closed-loop."""
     from profiling.baselines import make_policy
     from profiling.evaluate import reference_pack
     from runtime.pack import open_pack
@@ -108,6 +109,9 @@ def dagger(args, model, demos, norm, stats_lerobot, log) -> dict:
                        "frames": int(len(demos.state)), "steps": result.steps, "lr": args.dagger_lr,
                        "expert_share": args.expert_share, "collect_seconds": time.time() - t0 - result.seconds,
                        "train_seconds": result.seconds, "loss_last_100": float(np.mean(result.losses[-100:]))})
+        if r + 1 < args.dagger_rounds:
+            export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round{r + 1}"), action_dim=14,
+                            state_dim=14, meta={**meta, "dagger": {"rounds": list(rounds)}})
     return {"rounds": rounds}
 
 
@@ -169,7 +173,7 @@ def main() -> None:
     meta.update({"config": meta.get("base", {}).get("config", args.config), "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
     if args.dagger_rounds:
-        meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log)
+        meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)
     export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
     if args.eval_episodes > 0:
         meta["dense_success"] = evaluate(args.out, args.eval_episodes)

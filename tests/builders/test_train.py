@@ -131,7 +131,7 @@ def test_a_cut_run_is_the_start_of_the_uncut_one_and_counts_the_steps_it_ran():
 
 
 def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
-    # The whole script, shrunk: a base run, then one DAgger round from it (--init), both exported and loadable.
+    # The whole script, shrunk: a base run, then two DAgger rounds from it (--init), all exported and loadable.
     import json
     import os
     import subprocess
@@ -143,13 +143,16 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
     env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
     subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--out", str(tmp_path / "base")],
                    check=True, env=env, capture_output=True)
-    subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "1",
+    subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "2",
                     "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla", "--out", str(tmp_path / "tuned")],
                    check=True, env=env, capture_output=True)
     card = json.loads((tmp_path / "tuned" / "training.json").read_text())
     assert card["base"]["steps"] == 6 and card["init"] == str(tmp_path / "base")
-    (round_,) = card["dagger"]["rounds"]
-    assert round_["policy"] == "vanilla" and round_["steps"] == 3 and round_["frames"] == card["frames"] + round_["new_frames"]
+    first, second = card["dagger"]["rounds"]
+    assert first["policy"] == "vanilla" and first["steps"] == 3 and first["frames"] == card["frames"] + first["new_frames"]
+    assert second["frames"] == first["frames"] + second["new_frames"]  # each round trains on all the data so far
+    kept = json.loads((tmp_path / "tuned-round1" / "training.json").read_text())
+    assert kept["dagger"]["rounds"] == [first]
     base, tuned = load_bundle(tmp_path / "base"), load_bundle(tmp_path / "tuned")
     moved = [not torch.equal(a, b) for a, b in zip(base.model.parameters(), tuned.model.parameters())]
     assert any(moved)
