@@ -1,22 +1,26 @@
 """Train the embedded policy: the `tiny` π0.5 on scripted-expert demonstrations, on the CPU.
 
-    python examples/train_embedded.py                      # ≈ 27 min on 2 cores, writes runtime/assets/embedded
-    python examples/train_embedded.py --minutes 2 --episodes 20 --out /tmp/quick
+    python examples/train_embedded.py                      # ≈ 85 min on 2 cores, writes runtime/assets/embedded
+    python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
 
-Fixed seeds throughout (demonstrations, initialisation, batches, noise). The time budget sets the
-schedule's length from a timing run and may cut it short, so the step counts depend on the machine;
-training.json records both, and `--steps SCHEDULE --stop-after STEPS` repeats that run on any machine
-(same torch version). After training it evaluates the dense policy
-closed-loop on every task family and records the result in training.json next to the weights.
+First it trains the policy from scratch on DART demonstrations (≈ 30 min). Fixed seeds throughout
+(demonstrations, initialisation, batches, noise). The time budget sets the schedule's length from a
+timing run and may cut it short, so the step counts depend on the machine; training.json records
+both, and `--steps SCHEDULE --stop-after STEPS` repeats that run on any machine (same torch version).
 
-`--dagger-rounds N` then fine-tunes it on its own closed-loop states (DAgger): each round the
-current policy — by default the cached Default over packs of its own reference executions, the
-policy rMuscle deploys — drives fresh episodes, the scripted expert labels every state reached,
-and training continues on all demonstrations so far. `--init DIR` starts from a trained checkpoint
-instead of training one (it still collects the base demonstrations, to train on them too):
+Then `--dagger-rounds` (default 2) fine-tune it on its own closed-loop states (DAgger, ≈ 27 min a
+round): each round the current policy — by default the cached Default over packs of its own
+reference executions, the policy rMuscle deploys — drives fresh episodes, the scripted expert
+labels every state reached, and training continues on all demonstrations so far. `--init DIR`
+starts from a trained checkpoint instead of training one (it still collects the base
+demonstrations, to train on them too). The shipped weights are these two commands:
 
-    python examples/train_embedded.py --chunk-offset 0.25 --steps 21475 --stop-after 21475 --out /tmp/base
-    python examples/train_embedded.py --chunk-offset 0.25 --init /tmp/base --dagger-rounds 1
+    python examples/train_embedded.py --steps 21475 --stop-after 21475 --eval-episodes 0 --dagger-rounds 0 --out BASE
+    python examples/train_embedded.py --init BASE
+
+(one command gives the same recipe, but not the same bits: the runs draw from torch's global RNG).
+After training it evaluates the dense policy closed-loop on every task family and records the
+result in training.json next to the weights.
 """
 
 from __future__ import annotations
@@ -131,8 +135,8 @@ def main() -> None:
                    help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this trained checkpoint (LeRobot layout) instead of training one")
-    p.add_argument("--dagger-rounds", type=int, default=0, help="rounds of fine-tuning on the policy's own states")
-    p.add_argument("--dagger-episodes", type=int, default=400, help="policy-driven episodes per task family per round")
+    p.add_argument("--dagger-rounds", type=int, default=2, help="rounds of fine-tuning on the policy's own states")
+    p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
     p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
     p.add_argument("--dagger-lr", type=float, default=3e-4)
     p.add_argument("--dagger-policy", default="rmuscle_default",

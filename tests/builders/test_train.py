@@ -141,7 +141,7 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
     script = Path(__file__).resolve().parents[2] / "examples" / "train_embedded.py"
     small = ["--episodes", "1", "--batch", "4", "--eval-episodes", "0", "--threads", "1"]
     env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
-    subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--out", str(tmp_path / "base")],
+    subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--dagger-rounds", "0", "--out", str(tmp_path / "base")],
                    check=True, env=env, capture_output=True)
     subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "2",
                     "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla", "--out", str(tmp_path / "tuned")],
