@@ -34,7 +34,8 @@ def token_coverage(drift: np.ndarray, out_change: np.ndarray, fractions=FRACTION
     if total <= 0:
         ones = np.ones(len(ks))
         return {"input_ranked": ones, "optimal": ones, "random": np.array([k / P for k in ks])}
-    cum_in, cum_opt = np.cumsum(by_input) / total, np.cumsum(by_output) / total
+    # A running float32 sum can end an ulp above the total: a share is at most 1 (profile.json's schema says so).
+    cum_in, cum_opt = (np.minimum(np.cumsum(v) / total, 1.0) for v in (by_input, by_output))
     return {"input_ranked": np.array([cum_in[k - 1] for k in ks]), "optimal": np.array([cum_opt[k - 1] for k in ks]),
             "random": np.array([k / P for k in ks])}
 
@@ -43,7 +44,7 @@ def neuron_coverage(c: np.ndarray, fractions=FRACTIONS) -> np.ndarray:
     """c [..., F] contribution scores → coverage of the top fraction, [..., len(fractions)]."""
     F = c.shape[-1]
     s = np.sort(c, axis=-1)[..., ::-1]
-    cum = np.cumsum(s, axis=-1) / np.maximum(s.sum(-1, keepdims=True), 1e-30)
+    cum = np.minimum(np.cumsum(s, axis=-1) / np.maximum(s.sum(-1, keepdims=True), 1e-30), 1.0)  # as above
     return np.stack([cum[..., top_count(f, F) - 1] for f in fractions], axis=-1)
 
 

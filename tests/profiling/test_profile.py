@@ -36,6 +36,16 @@ def test_planted_structure_orders_the_curves_at_every_fraction():
         assert np.all(c["input_ranked"] >= c["random"] - 1e-12)
 
 
+def test_coverage_never_exceeds_one_in_float32():
+    # A float32 running sum ended an ulp above the total on the DAgger policy's demo: profile.json
+    # then failed its own schema (maximum 1.0000001) and `rmuscle demo` exited 2.
+    x = np.random.default_rng(0).random(32, dtype=np.float32) ** 4
+    assert (np.cumsum(x) / x.sum()).max() > 1  # the input that used to overshoot
+    c = cov.token_coverage(x, x)
+    assert max(c["input_ranked"].max(), c["optimal"].max()) <= 1.0 and c["optimal"][-1] == 1.0
+    assert cov.neuron_coverage(x[None]).max() <= 1.0
+
+
 def test_neuron_coverage_exact():
     c = np.array([[8.0, 1.0, 1.0, 0.0], [1.0, 1.0, 1.0, 1.0]])
     assert np.allclose(cov.neuron_coverage(c, fractions=[0.25, 0.5, 1.0]), [[0.8, 0.9, 1.0], [0.25, 0.5, 1.0]])
