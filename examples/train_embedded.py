@@ -1,6 +1,6 @@
 """Train the embedded policy: the `tiny` π0.5 on scripted-expert demonstrations, on the CPU.
 
-    python examples/train_embedded.py                      # ≈ 85 min on 2 cores, writes runtime/assets/embedded
+    python examples/train_embedded.py                      # ≈ 90 min on 2 cores, writes runtime/assets/embedded
     python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
 
 First it trains the policy from scratch on DART demonstrations (≈ 30 min). Fixed seeds throughout
