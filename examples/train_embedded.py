@@ -38,6 +38,7 @@ from builders.rollout import PolicyActor, run_episode
 from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_policy, concat_demos, export_embedded,
                             quantile_stats, train)
 from builders.workstation import StationConfig
+from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, make_policy
 from runtime.model import Pi05
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer, TinyTokenizer
@@ -83,7 +84,6 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
     """Rounds of DAgger: the current policy drives, the expert labels, training goes on over all the
     demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr). Every
     round but the last is kept too, as OUT-roundN, to compare rounds closed-loop."""
-    from profiling.baselines import make_policy
     from profiling.evaluate import reference_pack
     from runtime.pack import open_pack
 
@@ -95,7 +95,7 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
             export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
             bundle = load_bundle(Path(tmp) / "policy")
             packs = {}
-            if args.dagger_policy not in ("vanilla", "dp_cache", "rmuscle_no_repo"):
+            if args.dagger_policy not in PACK_FREE:
                 packs = {t: open_pack(reference_pack(t, bundle, Path(tmp))) for t in TASKS}
 
             def policy_for(task: str):
@@ -139,8 +139,8 @@ def main() -> None:
     p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
     p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
     p.add_argument("--dagger-lr", type=float, default=3e-4)
-    p.add_argument("--dagger-policy", default="rmuscle_default",
-                   help="the method that drives the DAgger episodes (profiling/baselines.py METHODS)")
+    p.add_argument("--dagger-policy", default="rmuscle_default", choices=METHODS + tuple(ABLATIONS),
+                   help="the method that drives the DAgger episodes")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--out", type=Path, default=OUT)
@@ -154,12 +154,13 @@ def main() -> None:
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()
-    model = Pi05.from_checkpoint(args.init) if args.init else Pi05.from_config(args.config, seed=args.seed)
+    init = load_bundle(args.init) if args.init else None
+    model = init.model if init else Pi05.from_config(args.config, seed=args.seed)
     demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
                           seed=args.seed, chunk_offset=args.chunk_offset, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
-    if args.init:  # keep the checkpoint's normaliser: its weights were trained in those units
-        norm = load_bundle(args.init).normalizer
+    if init:  # keep the checkpoint's normaliser: its weights were trained in those units
+        norm = init.normalizer
         stats = {k: norm.stats[k] for k in ("observation.state", "action")}
     else:
         stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
@@ -170,11 +171,12 @@ def main() -> None:
             print(f"step {step} loss {loss:.4f} ({time.time() - t0:.0f} s)", flush=True)
 
     stats_lerobot = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
-    if args.init:
-        meta = {"init": str(args.init), "base": json.loads((args.init / "training.json").read_text())}
+    if init:
+        card = args.init / "training.json"  # a checkpoint trained elsewhere may have none
+        meta = {"init": str(args.init), "base": json.loads(card.read_text()) if card.is_file() else None}
     else:
         meta = base_training(args, model, demos, norm, log)
-    meta.update({"config": meta.get("base", {}).get("config", args.config), "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
+    meta.update({"config": model.cfg.name, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
     if args.dagger_rounds:
         meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)

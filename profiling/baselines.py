@@ -31,6 +31,7 @@ from runtime.retrieval import retrieve
 METHODS = ("vanilla", "dp_cache", "nirvana", "rmuscle_fast", "rmuscle_default", "rmuscle_slow", "rmuscle_no_repo")
 # Ablations of Default: the same deploy runtime with one of the two caches switched off on hits.
 ABLATIONS = {"rmuscle_context_only": {"use_action": False}, "rmuscle_action_only": {"use_context": False}}
+PACK_FREE = ("vanilla", "dp_cache", "rmuscle_no_repo")  # the methods `make_policy` builds without a pack
 DP_CACHE_STEPS = frozenset({0, 1, 2, 6, 8, 9})
 
 

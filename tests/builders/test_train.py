@@ -160,3 +160,11 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
         assert all(np.array_equal(base.normalizer.stats[key][s], tuned.normalizer.stats[key][s]) for s in ("q01", "q99"))
     bad = subprocess.run([sys.executable, str(script), "--init", str(tmp_path / "nowhere")], env=env, capture_output=True, text=True)
     assert bad.returncode == 2 and "no model.safetensors" in bad.stderr
+    # an unknown driving method is refused before any training, not after the base run
+    bad = subprocess.run([sys.executable, str(script), "--dagger-policy", "rmuscle_fastest"], env=env, capture_output=True, text=True)
+    assert bad.returncode == 2 and "rmuscle_fastest" in bad.stderr
+    # a checkpoint trained elsewhere has no training card: it still starts a run (it used to raise)
+    (tmp_path / "base" / "training.json").unlink()
+    subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "0",
+                    "--out", str(tmp_path / "bare")], check=True, env=env, capture_output=True)
+    assert json.loads((tmp_path / "bare" / "training.json").read_text())["base"] is None
