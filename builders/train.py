@@ -42,21 +42,24 @@ class Demos:
 
 def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_size: int = 56,
                   cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0, noise: float = NOISE,
-                  chunk_offset: float = CHUNK_OFFSET, on_episode: Callable[[int, int], None] | None = None) -> Demos:
+                  chunk_offset: float = CHUNK_OFFSET, on_episode: Callable[[int, int], None] | None = None,
+                  workers: int = 1) -> Demos:
     """DART-style demonstrations: the robot executes the expert's action plus joint noise (a third of
     the episodes clean, the rest at a per-episode scale up to `noise` x the joint speed limit; the
     gripper is never perturbed), and every frame is labelled with the clean expert's chunk from the
     state actually reached — so the policy sees how to recover from its own small errors. Noisy
     episodes also offset the expert's targets for half of their chunks (a Gaussian offset per chunk,
-    up to `chunk_offset`), the way a wrong predicted chunk displaces the arm."""
-    return _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
-                    lambda ti, e: seed * 1_000_003 + ti * 100_000 + e, lambda name, ep_seed: None)
+    up to `chunk_offset`), the way a wrong predicted chunk displaces the arm.
+
+    `workers` > 1 runs episodes in that many processes; the result is the same, bit for bit."""
+    return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset, seed * 1_000_003),
+                    episodes_per_task, on_episode, workers)
 
 
 def collect_on_policy(policy_for: Callable[[str], object], tasks: list[str], episodes_per_task: int, chunk: int,
                       image_size: int = 56, cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0,
                       noise: float = NOISE, chunk_offset: float = CHUNK_OFFSET, expert_share: float = 0.25,
-                      on_episode: Callable[[int, int], None] | None = None) -> Demos:
+                      on_episode: Callable[[int, int], None] | None = None, workers: int = 1) -> Demos:
     """DAgger: a policy drives (`policy_for(task)` → anything with `infer(Observation,
     episode_start=)`), executing each predicted chunk whole, with `collect_demos`' noise and chunk
     offsets; every frame is labelled with the expert's chunk from the state reached. A share of the
@@ -64,77 +67,146 @@ def collect_on_policy(policy_for: Callable[[str], object], tasks: list[str], epi
     policy stalls. The policy's chunks put the arm in the states its own errors lead to — those a
     cached policy's approximations reach too — and the labels say how to recover from them.
 
-    Seeds are disjoint from `collect_demos`' and from the evaluation's."""
-    from runtime.observation import Observation
+    Seeds are disjoint from `collect_demos`' and from the evaluation's. With `workers` > 1,
+    `policy_for` must pickle (e.g. `profiling.baselines.PolicyFactory`): each worker process makes
+    its own policies, one per task family, and keeps them for all its episodes."""
+    return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset,
+                              5_000_000 + seed * 1_000_003, policy_for, expert_share),
+                    episodes_per_task, on_episode, workers)
 
-    policies: dict[str, object] = {}  # one per task family, made when its first episode starts
 
-    def driver(name: str, ep_seed: int):
-        if name not in policies:
-            policies[name] = policy_for(name)
-        policy = policies[name]
+@dataclass
+class _Episodes:
+    """One collection's settings → `run(ti, e)`: episode e of task family ti, as per-frame arrays.
+    Without `policy_for` the expert drives closed-loop; with it, the policy does (DAgger)."""
+    tasks: tuple[str, ...]
+    chunk: int
+    image_size: int
+    cameras: tuple[str, ...]
+    noise: float
+    chunk_offset: float
+    seed_base: int
+    policy_for: Callable[[str], object] | None = None
+    expert_share: float = 0.25
+
+    def __post_init__(self):
+        self.policies: dict[str, object] = {}  # one per task family, made when its first episode starts
+
+    def run(self, ti: int, e: int) -> dict:
+        name, chunk = self.tasks[ti], self.chunk
+        ep_seed = self.seed_base + ti * 100_000 + e
+        cfg = StationConfig(task=name, image_size=self.image_size, cameras=self.cameras)
+        rng = np.random.default_rng(ep_seed)
+        scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * self.noise
+        speed = np.tile(SPEED, cfg.arms)
+        sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
+        offset_sigma = (scale / self.noise if self.noise else 0.0) * self.chunk_offset * np.tile(OFFSET_JOINTS, cfg.arms)
+        offset = np.zeros_like(speed)
+        station = Workstation(cfg)
+        obs = station.reset(ep_seed, e % 4)
+        expert = ScriptedExpert(station)
+        drive = self._driver(name, ep_seed) if self.policy_for else None
+        frames = {"images": {c: [] for c in self.cameras}, "state": [], "actions": []}
+        while station.t < cfg.max_steps and not station.success():
+            for c in self.cameras:
+                frames["images"][c].append(obs["images"][c])
+            frames["state"].append(obs["state"])
+            frames["actions"].append(expert.chunk(chunk))
+            if scale and station.t % chunk == 0:
+                offset = rng.normal(0, 1, speed.shape) * offset_sigma * (rng.random() < 0.5)
+            target = expert.action() if drive is None else drive(station, obs, expert)
+            act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
+            obs, _ = station.step(act.astype(np.float32))
+        n = len(frames["state"])  # 0 where the scene starts solved
+        blank = (0, cfg.image_size, cfg.image_size, 3)
+        return {"images": {c: np.stack(v) if n else np.zeros(blank, np.uint8) for c, v in frames["images"].items()},
+                "state": np.stack(frames["state"]) if n else np.zeros((0, len(station.q)), np.float32),
+                "actions": np.stack(frames["actions"]) if n else np.zeros((0, chunk, len(station.q)), np.float32),
+                "task": np.full(n, ti)}
+
+    def _driver(self, name: str, ep_seed: int) -> Callable:
+        from runtime.observation import Observation
+
+        if name not in self.policies:
+            self.policies[name] = self.policy_for(name)
+        policy, chunk, share = self.policies[name], self.chunk, self.expert_share
         pick = np.random.default_rng(ep_seed + 7)
         state = {"chunk": None, "first": True}
 
         def drive(station: Workstation, obs: dict, expert: ScriptedExpert) -> np.ndarray:
             if station.t % chunk == 0:
-                if pick.random() < expert_share:
+                if pick.random() < share:
                     state["chunk"] = expert.chunk(chunk)
                 else:
+                    # Background work queued by the last call gets the chunk's execution time (as in
+                    # deployment); waiting for it here, not right after that call, lets it overlap the
+                    # expert's labelling and the physics of the steps between (the same cache state at
+                    # this call, unless the work ran past the bound either way).
+                    if hasattr(policy, "settle"):
+                        policy.settle()
                     out = policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=state["first"])
                     state["chunk"] = np.asarray(out["actions"], np.float32)
                     state["first"] = False  # the policy's first call of the episode starts it
-                    if hasattr(policy, "settle"):  # its background work gets the chunk's execution time
-                        policy.settle()
             return state["chunk"][station.t % chunk]
         return drive
 
-    try:
-        return _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
-                        lambda ti, e: 5_000_000 + seed * 1_000_003 + ti * 100_000 + e, driver)
-    finally:
-        for policy in policies.values():
+    def close(self) -> None:
+        for policy in self.policies.values():
             if hasattr(policy, "close"):
                 policy.close()
+        self.policies.clear()
 
 
-def _collect(tasks, episodes_per_task, chunk, image_size, cameras, noise, chunk_offset, on_episode,
-             episode_seed: Callable[[int, int], int], driver: Callable[[str, int], Callable | None]) -> Demos:
-    """The episode loop both collectors share: `driver(task, seed)` → a `drive(station, obs,
-    expert)` giving each step's joint target (None: the expert's own closed-loop action)."""
-    imgs = {c: [] for c in cameras}
-    states, acts, task_ids = [], [], []
-    total = len(tasks) * episodes_per_task
-    for ti, name in enumerate(tasks):
-        cfg = StationConfig(task=name, image_size=image_size, cameras=cameras)
-        for e in range(episodes_per_task):
-            ep_seed = episode_seed(ti, e)
-            rng = np.random.default_rng(ep_seed)
-            scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * noise
-            speed = np.tile(SPEED, cfg.arms)
-            sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
-            offset_sigma = (scale / noise if noise else 0.0) * chunk_offset * np.tile(OFFSET_JOINTS, cfg.arms)
-            offset = np.zeros_like(speed)
-            station = Workstation(cfg)
-            obs = station.reset(ep_seed, e % 4)
-            expert = ScriptedExpert(station)
-            drive = driver(name, ep_seed)
-            while station.t < cfg.max_steps and not station.success():
-                label = expert.chunk(chunk)
-                for c in cameras:
-                    imgs[c].append(obs["images"][c])
-                states.append(obs["state"])
-                acts.append(label)
-                task_ids.append(ti)
-                if scale and station.t % chunk == 0:
-                    offset = rng.normal(0, 1, speed.shape) * offset_sigma * (rng.random() < 0.5)
-                target = expert.action() if drive is None else drive(station, obs, expert)
-                act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
-                obs, _ = station.step(act.astype(np.float32))
-            if on_episode:
-                on_episode(ti * episodes_per_task + e + 1, total)
-    return Demos({c: np.stack(v) for c, v in imgs.items()}, np.stack(states).astype(np.float32),
-                 np.stack(acts).astype(np.float32), np.array(task_ids), [TASKS[t].instruction for t in tasks])
+_BATCH = 5  # episodes per job sent to a worker process: progress stays live, transfers stay small
+_worker_episodes: dict = {}  # in a worker process: its _Episodes per collection, kept between jobs
+
+
+def _worker_start() -> None:
+    import torch
+
+    torch.set_num_threads(1)  # the workers share the cores: one thread each, the same numerics in each
+
+
+def _run_batch(episodes: _Episodes, jobs: list[tuple[int, int]]) -> list[dict]:
+    key = (episodes.seed_base, episodes.tasks, episodes.policy_for)  # the same collection as an earlier job
+    episodes = _worker_episodes.setdefault(key, episodes)
+    return [episodes.run(ti, e) for ti, e in jobs]
+
+
+def _collect(episodes: _Episodes, episodes_per_task: int, on_episode: Callable[[int, int], None] | None,
+             workers: int) -> Demos:
+    """Every task family's episodes, in order, in this process or in `workers` processes."""
+    jobs = [(ti, e) for ti in range(len(episodes.tasks)) for e in range(episodes_per_task)]
+    results: list[dict] = []
+    if workers <= 1:
+        try:
+            for k, (ti, e) in enumerate(jobs):
+                results.append(episodes.run(ti, e))
+                if on_episode:
+                    on_episode(k + 1, len(jobs))
+        finally:
+            episodes.close()
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+
+        batches = [jobs[i: i + _BATCH] for i in range(0, len(jobs), _BATCH)]
+        parts: list[list[dict] | None] = [None] * len(batches)
+        # spawn: a forked child of a process that has run torch can deadlock in its thread pools
+        with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start) as pool:
+            futures = {pool.submit(_run_batch, episodes, b): k for k, b in enumerate(batches)}
+            done = 0
+            for f in as_completed(futures):
+                parts[futures[f]] = f.result()
+                done += len(batches[futures[f]])
+                if on_episode:
+                    on_episode(done, len(jobs))
+        results = [r for part in parts for r in part]
+    cams = episodes.cameras
+    return Demos({c: np.concatenate([r["images"][c] for r in results]) for c in cams},
+                 np.concatenate([r["state"] for r in results]).astype(np.float32),
+                 np.concatenate([r["actions"] for r in results]).astype(np.float32),
+                 np.concatenate([r["task"] for r in results]), [TASKS[t].instruction for t in episodes.tasks])
 
 
 def concat_demos(*parts: Demos) -> Demos:

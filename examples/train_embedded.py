@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -38,7 +39,7 @@ from builders.rollout import PolicyActor, run_episode
 from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_policy, concat_demos, export_embedded,
                             quantile_stats, train)
 from builders.workstation import StationConfig
-from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, make_policy
+from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, PolicyFactory
 from runtime.model import Pi05
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer, TinyTokenizer
@@ -60,21 +61,19 @@ def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
 
 def base_training(args, model, demos, norm, log) -> dict:
     """Train `model` from scratch on the expert demonstrations → the training card's entries."""
-    # The budget decides the schedule length: estimate steps from a short timing run.
-    budget = 60 * args.minutes
     steps = args.steps
-    # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
-    stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
-    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
-          lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
-    per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
+    if args.minutes is not None and args.stop_after is None:
+        # A time budget sets the schedule's length: estimate steps from a short timing run (it draws
+        # from the global torch RNG, which the real run then continues).
+        stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
+        train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
+              lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
+        steps = min(steps, int(60 * args.minutes / ((stamps[-1] - stamps[19]) / (len(stamps) - 20))))
     cut = args.stop_after is not None
-    if not cut:
-        steps = min(steps, int(budget / per_step))
     print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
+    budget = None if cut or args.minutes is None else 60 * args.minutes
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
-                   seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
-                   stop_after=args.stop_after)
+                   seed=args.seed, time_budget_s=budget, on_step=log, stop_after=args.stop_after)
     return {"steps": result.steps, "schedule_steps": steps, "batch": args.batch, "lr": args.lr,
             "train_seconds": result.seconds, "loss_first_100": float(np.mean(result.losses[:100])),
             "loss_last_100": float(np.mean(result.losses[-100:]))}
@@ -85,25 +84,20 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
     demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr). Every
     round but the last is kept too, as OUT-roundN, to compare rounds closed-loop."""
     from profiling.evaluate import reference_pack
-    from runtime.pack import open_pack
 
     rounds = []
     for r in range(args.dagger_rounds):
         t0 = time.time()
         with tempfile.TemporaryDirectory(prefix="rmuscle-dagger-") as tmp:
             # The driving policy is its own copy: cache wrappers must not touch the model in training.
-            export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
-            bundle = load_bundle(Path(tmp) / "policy")
-            packs = {}
+            ckpt = export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
+            packs = ()
             if args.dagger_policy not in PACK_FREE:
-                packs = {t: open_pack(reference_pack(t, bundle, Path(tmp))) for t in TASKS}
-
-            def policy_for(task: str):
-                return make_policy(args.dagger_policy, bundle, packs.get(task), seed=r)
-
-            fresh = collect_on_policy(policy_for, TASKS, args.dagger_episodes, model.cfg.chunk_size,
-                                      model.cfg.vision.image_size, EMBEDDED_CAMERAS, seed=args.seed + r,
-                                      chunk_offset=args.chunk_offset, expert_share=args.expert_share,
+                bundle = load_bundle(ckpt)
+                packs = tuple((t, str(reference_pack(t, bundle, Path(tmp)))) for t in TASKS)
+            fresh = collect_on_policy(PolicyFactory(args.dagger_policy, str(ckpt), packs, seed=r), TASKS, args.dagger_episodes,
+                                      model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS, seed=args.seed + r,
+                                      chunk_offset=args.chunk_offset, expert_share=args.expert_share, workers=args.workers,
                                       on_episode=lambda i, n: print(f"\rdagger round {r + 1}: episodes {i}/{n}", end="", flush=True))
         demos = concat_demos(demos, fresh)
         print(f"\n{len(fresh.state)} new frames, {len(demos.state)} in all ({time.time() - t0:.0f} s)", flush=True)
@@ -121,8 +115,9 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
-    p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
+    p.add_argument("--minutes", type=float, default=None,
+                   help="time budget for the base training: sets the schedule's length on this machine (default: --steps)")
+    p.add_argument("--steps", type=int, default=8000, help="base training steps (the cosine schedule spans them)")
     p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -136,13 +131,15 @@ def main() -> None:
     p.add_argument("--init", type=Path, default=None,
                    help="start from this trained checkpoint (LeRobot layout) instead of training one")
     p.add_argument("--dagger-rounds", type=int, default=2, help="rounds of fine-tuning on the policy's own states")
-    p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
-    p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
+    p.add_argument("--dagger-episodes", type=int, default=150, help="policy-driven episodes per task family per round")
+    p.add_argument("--dagger-steps", type=int, default=3500, help="fine-tuning steps per round")
     p.add_argument("--dagger-lr", type=float, default=3e-4)
     p.add_argument("--dagger-policy", default="rmuscle_default", choices=METHODS + tuple(ABLATIONS),
                    help="the method that drives the DAgger episodes")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
-    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                   help="processes that collect episodes (one torch thread each; the same episodes for any number)")
     p.add_argument("--out", type=Path, default=OUT)
     args = p.parse_args()
     if args.chunk_offset < 0:
@@ -157,7 +154,7 @@ def main() -> None:
     init = load_bundle(args.init) if args.init else None
     model = init.model if init else Pi05.from_config(args.config, seed=args.seed)
     demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
-                          seed=args.seed, chunk_offset=args.chunk_offset, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
+                          seed=args.seed, chunk_offset=args.chunk_offset, workers=args.workers, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
     if init:  # keep the checkpoint's normaliser: its weights were trained in those units
         norm = init.normalizer

@@ -18,6 +18,7 @@ masks of the previous call) is kept out of `infer_ms`.
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -181,3 +182,21 @@ def make_policy(method: str, bundle: Bundle, pack=None, seed: int = 0, dp_steps=
         policy.warm()
         return policy
     raise ValueError(f"unknown method {method!r}; choose from {METHODS + tuple(ABLATIONS)}")
+
+
+@dataclass(frozen=True)
+class PolicyFactory:
+    """`make_policy` from paths: `factory(task)` → the method's policy over the checkpoint and that
+    task's pack. It pickles, so a worker process can make its own (parallel DAgger collection)."""
+
+    method: str
+    checkpoint: str
+    packs: tuple[tuple[str, str], ...] = ()  # (task, pack path)
+    seed: int = 0
+
+    def __call__(self, task: str):
+        from runtime.pack import open_pack
+        from runtime.policy import load_bundle
+
+        pack = dict(self.packs).get(task)
+        return make_policy(self.method, load_bundle(self.checkpoint), open_pack(pack) if pack else None, seed=self.seed)
