@@ -16,9 +16,12 @@ starts from a trained checkpoint instead of training one (it still collects the 
 demonstrations, to train on them too). The shipped weights are these two commands:
 
     python examples/train_embedded.py --steps 21475 --stop-after 21475 --eval-episodes 0 --dagger-rounds 0 --out BASE
-    python examples/train_embedded.py --init BASE
+    python examples/train_embedded.py --init BASE --workers 1
 
 (one command gives the same recipe, but not the same bits: the runs draw from torch's global RNG).
+Episodes are collected in `--workers` processes (default: one per core), each with one torch
+thread: any number of workers collects the same episodes, ≈ 2.2× the episodes per second of one
+process on 2 cores. Training uses `--threads`.
 After training it evaluates the dense policy closed-loop on every task family and records the
 result in training.json next to the weights.
 """
@@ -61,19 +64,21 @@ def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
 
 def base_training(args, model, demos, norm, log) -> dict:
     """Train `model` from scratch on the expert demonstrations → the training card's entries."""
+    # The budget decides the schedule length: estimate steps from a short timing run.
+    budget = 60 * args.minutes
     steps = args.steps
-    if args.minutes is not None and args.stop_after is None:
-        # A time budget sets the schedule's length: estimate steps from a short timing run (it draws
-        # from the global torch RNG, which the real run then continues).
-        stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
-        train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
-              lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
-        steps = min(steps, int(60 * args.minutes / ((stamps[-1] - stamps[19]) / (len(stamps) - 20))))
+    # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
+    stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
+    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
+          lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
+    per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
     cut = args.stop_after is not None
+    if not cut:
+        steps = min(steps, int(budget / per_step))
     print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
-    budget = None if cut or args.minutes is None else 60 * args.minutes
     result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
-                   seed=args.seed, time_budget_s=budget, on_step=log, stop_after=args.stop_after)
+                   seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
+                   stop_after=args.stop_after)
     return {"steps": result.steps, "schedule_steps": steps, "batch": args.batch, "lr": args.lr,
             "train_seconds": result.seconds, "loss_first_100": float(np.mean(result.losses[:100])),
             "loss_last_100": float(np.mean(result.losses[-100:]))}
@@ -115,9 +120,8 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=None,
-                   help="time budget for the base training: sets the schedule's length on this machine (default: --steps)")
-    p.add_argument("--steps", type=int, default=8000, help="base training steps (the cosine schedule spans them)")
+    p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
+    p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
     p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
@@ -131,8 +135,8 @@ def main() -> None:
     p.add_argument("--init", type=Path, default=None,
                    help="start from this trained checkpoint (LeRobot layout) instead of training one")
     p.add_argument("--dagger-rounds", type=int, default=2, help="rounds of fine-tuning on the policy's own states")
-    p.add_argument("--dagger-episodes", type=int, default=150, help="policy-driven episodes per task family per round")
-    p.add_argument("--dagger-steps", type=int, default=3500, help="fine-tuning steps per round")
+    p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
+    p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
     p.add_argument("--dagger-lr", type=float, default=3e-4)
     p.add_argument("--dagger-policy", default="rmuscle_default", choices=METHODS + tuple(ABLATIONS),
                    help="the method that drives the DAgger episodes")
@@ -177,6 +181,7 @@ def main() -> None:
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
     if args.dagger_rounds:
         meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)
+    meta["seconds"] = time.time() - t0  # the whole training, wall clock: demonstrations, rounds, steps
     export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
     if args.eval_episodes > 0:
         meta["dense_success"] = evaluate(args.out, args.eval_episodes)

@@ -78,6 +78,31 @@ def test_an_expert_share_of_one_is_the_expert_driving_its_own_chunks():
     assert len(both.state) == len(both.actions) == len(both.task) == len(both.images["cam_wrist"]) > len(demos.state)
 
 
+def test_worker_processes_collect_the_same_episodes_bit_for_bit(tmp_path):
+    from profiling.baselines import PolicyFactory
+
+    tasks = ["bottle_to_pad", "handover"]
+    here, there = (collect_demos(tasks, 3, chunk=10, image_size=16, workers=w) for w in (1, 2))
+    _assert_same(here, there)
+    model, _, stats, _ = _tiny_setup(1)
+    stats_t = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
+    ckpt = export_embedded(model, stats_t, tmp_path / "policy", action_dim=14, state_dim=14, meta={})
+    factory = PolicyFactory("vanilla", str(ckpt))  # pickles: each worker makes its own policy per family
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # what each worker runs with: the same float sums in both
+    try:
+        here = collect_on_policy(factory, tasks, 2, chunk=10, image_size=56, expert_share=0.5)
+    finally:
+        torch.set_num_threads(threads)
+    _assert_same(here, collect_on_policy(factory, tasks, 2, chunk=10, image_size=56, expert_share=0.5, workers=2))
+
+
+def _assert_same(a, b):
+    assert a.instructions == b.instructions and a.images.keys() == b.images.keys()
+    for x, y in [(a.state, b.state), (a.actions, b.actions), (a.task, b.task)] + [(a.images[c], b.images[c]) for c in a.images]:
+        assert x.dtype == y.dtype and np.array_equal(x, y)
+
+
 def _tiny_setup(episodes: int):
     """A seeded tiny model, `episodes` bottle_to_pad demonstrations, their statistics and normaliser."""
     torch.manual_seed(0)
@@ -139,7 +164,7 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
     from pathlib import Path
 
     script = Path(__file__).resolve().parents[2] / "examples" / "train_embedded.py"
-    small = ["--episodes", "1", "--batch", "4", "--eval-episodes", "0", "--threads", "1"]
+    small = ["--episodes", "1", "--batch", "4", "--eval-episodes", "0", "--threads", "1", "--workers", "1"]
     env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
     subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--dagger-rounds", "0", "--out", str(tmp_path / "base")],
                    check=True, env=env, capture_output=True)
@@ -147,7 +172,7 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
                     "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla", "--out", str(tmp_path / "tuned")],
                    check=True, env=env, capture_output=True)
     card = json.loads((tmp_path / "tuned" / "training.json").read_text())
-    assert card["base"]["steps"] == 6 and card["init"] == str(tmp_path / "base")
+    assert card["base"]["steps"] == 6 and card["init"] == str(tmp_path / "base") and card["seconds"] > 0
     first, second = card["dagger"]["rounds"]
     assert first["policy"] == "vanilla" and first["steps"] == 3 and first["frames"] == card["frames"] + first["new_frames"]
     assert second["frames"] == first["frames"] + second["new_frames"]  # each round trains on all the data so far
