@@ -51,7 +51,8 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
     episodes also offset the expert's targets for half of their chunks (a Gaussian offset per chunk,
     up to `chunk_offset`), the way a wrong predicted chunk displaces the arm.
 
-    `workers` > 1 runs episodes in that many processes; the result is the same, bit for bit."""
+    `workers` > 1 runs episodes in that many processes (started by spawn: a calling script needs
+    the `if __name__ == "__main__":` guard); the result is the same, bit for bit."""
     return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset, seed * 1_000_003),
                     episodes_per_task, on_episode, workers)
 

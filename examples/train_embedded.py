@@ -97,10 +97,11 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
             # The driving policy is its own copy: cache wrappers must not touch the model in training.
             ckpt = export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
             packs = ()
-            if args.dagger_policy not in PACK_FREE:
+            method = args.dagger_policy[min(r, len(args.dagger_policy) - 1)]  # the last one drives later rounds
+            if method not in PACK_FREE:
                 bundle = load_bundle(ckpt)
                 packs = tuple((t, str(reference_pack(t, bundle, Path(tmp)))) for t in TASKS)
-            fresh = collect_on_policy(PolicyFactory(args.dagger_policy, str(ckpt), packs, seed=r), TASKS, args.dagger_episodes,
+            fresh = collect_on_policy(PolicyFactory(method, str(ckpt), packs, seed=r), TASKS, args.dagger_episodes,
                                       model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS, seed=args.seed + r,
                                       chunk_offset=args.chunk_offset, expert_share=args.expert_share, workers=args.workers,
                                       on_episode=lambda i, n: print(f"\rdagger round {r + 1}: episodes {i}/{n}", end="", flush=True))
@@ -108,7 +109,7 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
         print(f"\n{len(fresh.state)} new frames, {len(demos.state)} in all ({time.time() - t0:.0f} s)", flush=True)
         result = train(model, demos, norm, TinyTokenizer.load(), steps=args.dagger_steps, batch=args.batch,
                        lr=args.dagger_lr, seed=args.seed + 1 + r, on_step=log)
-        rounds.append({"policy": args.dagger_policy, "episodes_per_task": args.dagger_episodes, "new_frames": int(len(fresh.state)),
+        rounds.append({"policy": method, "episodes_per_task": args.dagger_episodes, "new_frames": int(len(fresh.state)),
                        "frames": int(len(demos.state)), "steps": result.steps, "lr": args.dagger_lr,
                        "expert_share": args.expert_share, "collect_seconds": time.time() - t0 - result.seconds,
                        "train_seconds": result.seconds, "loss_last_100": float(np.mean(result.losses[-100:]))})
@@ -116,6 +117,14 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
             export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round{r + 1}"), action_dim=14,
                             state_dim=14, meta={**meta, "dagger": {"rounds": list(rounds)}})
     return {"rounds": rounds}
+
+
+def _methods(text: str) -> list[str]:
+    names = [m.strip() for m in text.split(",")]
+    bad = [m for m in names if m not in METHODS + tuple(ABLATIONS)]
+    if bad or not names:
+        raise argparse.ArgumentTypeError(f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(METHODS + tuple(ABLATIONS))}")
+    return names
 
 
 def main() -> None:
@@ -138,8 +147,8 @@ def main() -> None:
     p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
     p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
     p.add_argument("--dagger-lr", type=float, default=3e-4)
-    p.add_argument("--dagger-policy", default="rmuscle_default", choices=METHODS + tuple(ABLATIONS),
-                   help="the method that drives the DAgger episodes")
+    p.add_argument("--dagger-policy", default=["rmuscle_default"], type=_methods, metavar="METHOD[,METHOD...]",
+                   help="the method that drives the DAgger episodes; a list gives one per round (the last repeats)")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,

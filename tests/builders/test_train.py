@@ -169,12 +169,13 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
     subprocess.run([sys.executable, str(script), *small, "--steps", "6", "--stop-after", "6", "--dagger-rounds", "0", "--out", str(tmp_path / "base")],
                    check=True, env=env, capture_output=True)
     subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "2",
-                    "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla", "--out", str(tmp_path / "tuned")],
+                    "--dagger-episodes", "1", "--dagger-steps", "3", "--dagger-policy", "vanilla,dp_cache", "--out", str(tmp_path / "tuned")],
                    check=True, env=env, capture_output=True)
     card = json.loads((tmp_path / "tuned" / "training.json").read_text())
     assert card["base"]["steps"] == 6 and card["init"] == str(tmp_path / "base") and card["seconds"] > 0
     first, second = card["dagger"]["rounds"]
-    assert first["policy"] == "vanilla" and first["steps"] == 3 and first["frames"] == card["frames"] + first["new_frames"]
+    assert first["policy"] == "vanilla" and second["policy"] == "dp_cache"  # one driving method per round
+    assert first["steps"] == 3 and first["frames"] == card["frames"] + first["new_frames"]
     assert second["frames"] == first["frames"] + second["new_frames"]  # each round trains on all the data so far
     kept = json.loads((tmp_path / "tuned-round1" / "training.json").read_text())
     assert kept["dagger"]["rounds"] == [first]
