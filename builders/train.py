@@ -93,7 +93,7 @@ class _Episodes:
     def __post_init__(self):
         self.policies: dict[str, object] = {}  # one per task family, made when its first episode starts
 
-    def run(self, ti: int, e: int) -> dict:
+    def run(self, ti: int, e: int) -> dict | None:
         name, chunk = self.tasks[ti], self.chunk
         ep_seed = self.seed_base + ti * 100_000 + e
         cfg = StationConfig(task=name, image_size=self.image_size, cameras=self.cameras)
@@ -118,12 +118,10 @@ class _Episodes:
             target = expert.action() if drive is None else drive(station, obs, expert)
             act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
             obs, _ = station.step(act.astype(np.float32))
-        n = len(frames["state"])  # 0 where the scene starts solved
-        blank = (0, cfg.image_size, cfg.image_size, 3)
-        return {"images": {c: np.stack(v) if n else np.zeros(blank, np.uint8) for c, v in frames["images"].items()},
-                "state": np.stack(frames["state"]) if n else np.zeros((0, len(station.q)), np.float32),
-                "actions": np.stack(frames["actions"]) if n else np.zeros((0, chunk, len(station.q)), np.float32),
-                "task": np.full(n, ti)}
+        if not frames["state"]:  # the scene started solved: nothing to learn from
+            return None
+        return {"images": {c: np.stack(v) for c, v in frames["images"].items()}, "state": np.stack(frames["state"]),
+                "actions": np.stack(frames["actions"]), "task": np.full(len(frames["state"]), ti)}
 
     def _driver(self, name: str, ep_seed: int) -> Callable:
         from runtime.observation import Observation
@@ -168,7 +166,7 @@ def _worker_start() -> None:
     torch.set_num_threads(1)  # the workers share the cores: one thread each, the same numerics in each
 
 
-def _run_batch(episodes: _Episodes, jobs: list[tuple[int, int]]) -> list[dict]:
+def _run_batch(episodes: _Episodes, jobs: list[tuple[int, int]]) -> list[dict | None]:
     key = (episodes.seed_base, episodes.tasks, episodes.policy_for)  # the same collection as an earlier job
     episodes = _worker_episodes.setdefault(key, episodes)
     return [episodes.run(ti, e) for ti, e in jobs]
@@ -178,7 +176,7 @@ def _collect(episodes: _Episodes, episodes_per_task: int, on_episode: Callable[[
              workers: int) -> Demos:
     """Every task family's episodes, in order, in this process or in `workers` processes."""
     jobs = [(ti, e) for ti in range(len(episodes.tasks)) for e in range(episodes_per_task)]
-    results: list[dict] = []
+    results: list[dict | None] = []
     if workers <= 1:
         try:
             for k, (ti, e) in enumerate(jobs):
@@ -192,7 +190,7 @@ def _collect(episodes: _Episodes, episodes_per_task: int, on_episode: Callable[[
         from concurrent.futures import ProcessPoolExecutor, as_completed
 
         batches = [jobs[i: i + _BATCH] for i in range(0, len(jobs), _BATCH)]
-        parts: list[list[dict] | None] = [None] * len(batches)
+        parts: list[list[dict | None] | None] = [None] * len(batches)
         # spawn: a forked child of a process that has run torch can deadlock in its thread pools
         with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_start) as pool:
             futures = {pool.submit(_run_batch, episodes, b): k for k, b in enumerate(batches)}
@@ -203,6 +201,7 @@ def _collect(episodes: _Episodes, episodes_per_task: int, on_episode: Callable[[
                 if on_episode:
                     on_episode(done, len(jobs))
         results = [r for part in parts for r in part]
+    results = [r for r in results if r is not None]
     cams = episodes.cameras
     return Demos({c: np.concatenate([r["images"][c] for r in results]) for c in cams},
                  np.concatenate([r["state"] for r in results]).astype(np.float32),

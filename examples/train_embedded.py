@@ -122,8 +122,8 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
 def _methods(text: str) -> list[str]:
     names = [m.strip() for m in text.split(",")]
     bad = [m for m in names if m not in METHODS + tuple(ABLATIONS)]
-    if bad or not names:
-        raise argparse.ArgumentTypeError(f"unknown method {bad[0] if bad else text!r}; choose from {', '.join(METHODS + tuple(ABLATIONS))}")
+    if bad:  # an empty name ("a,,b" or "") is bad too
+        raise argparse.ArgumentTypeError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS + tuple(ABLATIONS))}")
     return names
 
 
