@@ -1,24 +1,22 @@
 """Train the embedded policy: the `tiny` π0.5 on scripted-expert demonstrations, on the CPU.
 
-    python examples/train_embedded.py                      # ≈ 90 min on 2 cores, writes runtime/assets/embedded
+    python examples/train_embedded.py                      # ≈ 28 min on 2 cores, writes runtime/assets/embedded
     python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
 
-First it trains the policy from scratch on DART demonstrations (≈ 30 min). Fixed seeds throughout
-(demonstrations, initialisation, batches, noise). The time budget sets the schedule's length from a
-timing run and may cut it short, so the step counts depend on the machine; training.json records
-both, and `--steps SCHEDULE --stop-after STEPS` repeats that run on any machine (same torch version).
+First it trains the policy from scratch on DART demonstrations (12,000 steps, ≈ 14 min with the
+demonstrations). Fixed seeds throughout (demonstrations, initialisation, batches, noise). The time
+budget (`--minutes`) may cut the schedule short on a slow machine, so the step counts depend on it;
+training.json records both, and `--steps SCHEDULE --stop-after STEPS` repeats a run on any machine
+(same torch version). The shipped weights are the defaults, run as they are (27.4 min here); on a
+slower machine `--stop-after 12000` drops the budget and runs the same 12,000 steps.
 
-Then `--dagger-rounds` (default 2) fine-tune it on its own closed-loop states (DAgger, ≈ 27 min a
-round): each round the current policy — by default the cached Default over packs of its own
-reference executions, the policy rMuscle deploys — drives fresh episodes, the scripted expert
-labels every state reached, and training continues on all demonstrations so far. `--init DIR`
-starts from a trained checkpoint instead of training one (it still collects the base
-demonstrations, to train on them too). The shipped weights are these two commands:
-
-    python examples/train_embedded.py --steps 21475 --stop-after 21475 --eval-episodes 0 --dagger-rounds 0 --out BASE
-    python examples/train_embedded.py --init BASE --workers 1
-
-(one command gives the same recipe, but not the same bits: the runs draw from torch's global RNG).
+Then `--dagger-rounds` (default 2) fine-tune it on its own closed-loop states (DAgger): each round a
+policy drives fresh episodes, the scripted expert labels every state reached, and training
+continues on all demonstrations so far. `--dagger-policy` names the driver per round: by default
+the dense policy first (cheap: ≈ 1.5 min for 450 episodes), then the cached Default over packs of
+its own reference executions, the policy rMuscle deploys (≈ 4.5 min), so the last round teaches
+recovery from the states cached chunks lead to. `--init DIR` starts from a trained checkpoint
+instead of training one (it still collects the base demonstrations, to train on them too).
 Episodes are collected in `--workers` processes (default: one per core), each with one torch
 thread: any number of workers collects the same episodes, ≈ 2.2× the episodes per second of one
 process on 2 cores. Training uses `--threads`.
@@ -130,10 +128,10 @@ def _methods(text: str) -> list[str]:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
-    p.add_argument("--steps", type=int, default=40_000, help="step cap (the cosine schedule spans it)")
+    p.add_argument("--steps", type=int, default=12_000, help="step cap (the cosine schedule spans it)")
     p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--lr", type=float, default=8e-3, help="peak learning rate (5 %% warm-up, then cosine)")
     p.add_argument("--stop-after", type=int, default=None,
                    help="stop after this many steps, with --steps as the schedule and no time budget")
     p.add_argument("--eval-episodes", type=int, default=20)
@@ -144,10 +142,10 @@ def main() -> None:
     p.add_argument("--init", type=Path, default=None,
                    help="start from this trained checkpoint (LeRobot layout) instead of training one")
     p.add_argument("--dagger-rounds", type=int, default=2, help="rounds of fine-tuning on the policy's own states")
-    p.add_argument("--dagger-episodes", type=int, default=300, help="policy-driven episodes per task family per round")
-    p.add_argument("--dagger-steps", type=int, default=6000, help="fine-tuning steps per round")
-    p.add_argument("--dagger-lr", type=float, default=3e-4)
-    p.add_argument("--dagger-policy", default=["rmuscle_default"], type=_methods, metavar="METHOD[,METHOD...]",
+    p.add_argument("--dagger-episodes", type=int, default=150, help="policy-driven episodes per task family per round")
+    p.add_argument("--dagger-steps", type=int, default=3500, help="fine-tuning steps per round")
+    p.add_argument("--dagger-lr", type=float, default=2e-3)
+    p.add_argument("--dagger-policy", default=["vanilla", "rmuscle_default"], type=_methods, metavar="METHOD[,METHOD...]",
                    help="the method that drives the DAgger episodes; a list gives one per round (the last repeats)")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
