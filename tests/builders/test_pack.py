@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -23,8 +24,10 @@ from rmuscle_cli.main import app
 from runtime.pack import FingerprintMismatch, PackError, SCHEMA, check_fingerprint, open_pack
 
 runner = CliRunner()
-LAX = Thresholds(min_retrieval_share=0.0, min_action_cosine=0.9, min_gripper_agreement=0.8, fidelity_calls=4,
-                 max_error_vs_noise=10.0)
+# The fixture's four short episodes (≈ 5 calls each) cluster into up to 8 groups, some of one call:
+# coverage needs real recordings (the demo's, the evaluation's); here one entry per group is enough.
+LAX = Thresholds(min_entries=1, min_retrieval_share=0.0, min_action_cosine=0.9, min_gripper_agreement=0.8,
+                 fidelity_calls=4, max_error_vs_noise=10.0)
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +74,9 @@ def test_round_trip_every_array_and_reconstruction(built, episodes):
         bundle.model.prefill(*inputs.as_args())
     entry = pack.reconstruct(bundle.model, i)
     P = bundle.cfg.num_visual_tokens
-    assert torch.allclose(entry.y_ref[0], recs[0].y[0, :P], atol=5e-3)  # features are stored as fp16
-    assert torch.allclose(entry.x_ref[0], recs[0].x[0, :P], atol=5e-3)
+    # Features are stored as fp16: errors scale with the activations' size (the FFN outputs reach ~50).
+    for got, want in [(entry.y_ref[0], recs[0].y[0, :P]), (entry.x_ref[0], recs[0].x[0, :P])]:
+        assert torch.allclose(got, want, rtol=1e-3, atol=5e-4 * float(want.abs().max()))
 
 
 def test_inspect_json(built):
@@ -92,6 +96,10 @@ def test_validate_passes_and_reports(built):
                      "coverage.retrieval", "fidelity"]
     fid = report.checks[-1].data
     assert 0.9 <= fid["min_cosine"] <= 1.0 and fid["calls"] == 4
+    # Coverage counts entries per region and per cluster: asking for all of them in each fails both.
+    short = validate(str(built[0]), "embedded", dataclasses.replace(LAX, min_entries=built[1].entries))
+    failed = {c.name: c.detail for c in short.checks if not c.ok}
+    assert set(failed) == {"coverage.regions", "coverage.clusters"} and "clusters below" in failed["coverage.clusters"]
     assert fid["error_vs_noise"] > 0 and len(fid["error_vs_noise_per_call"]) == 4
 
 
@@ -110,12 +118,14 @@ def test_fidelity_compares_the_caches_error_with_the_policys_own_noise_spread(bu
 
 
 def test_validate_cli_exit_codes(built, tmp_path):
-    ok = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "0.9",
+    ok = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
+                             "--min-action-cosine", "0.9",
                              "--min-gripper-agreement", "0.8", "--fidelity-calls", "3", "--max-error-vs-noise", "10",
                              "--json"])
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["ok"] is True
-    strict = runner.invoke(app, ["validate", str(built[0]), "--min-retrieval-share", "0", "--min-action-cosine", "1.01",
+    strict = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
+                                 "--min-action-cosine", "1.01",
                                  "--fidelity-calls", "2"])
     assert strict.exit_code == 1 and "check(s) failed: fidelity" in strict.stderr
     assert "FAIL  fidelity" in strict.stdout
