@@ -118,16 +118,17 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
 
 
 def _methods(text: str) -> list[str]:
-    names = [m.strip() for m in text.split(",")]
-    bad = [m for m in names if m not in METHODS + tuple(ABLATIONS)]
+    names, known = [m.strip() for m in text.split(",")], METHODS + tuple(ABLATIONS)
+    bad = [m for m in names if m not in known]
     if bad:  # an empty name ("a,,b" or "") is bad too
-        raise argparse.ArgumentTypeError(f"unknown method {bad[0]!r}; choose from {', '.join(METHODS + tuple(ABLATIONS))}")
+        raise argparse.ArgumentTypeError(f"unknown method {bad[0]!r}; choose from {', '.join(known)}")
     return names
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=25.0, help="training time budget (the demonstrations take ≈ 2 min more)")
+    p.add_argument("--minutes", type=float, default=25.0,
+                   help="time budget for the base training alone: may cut --steps short on a slow machine")
     p.add_argument("--steps", type=int, default=12_000, help="step cap (the cosine schedule spans it)")
     p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
     p.add_argument("--batch", type=int, default=64)

@@ -96,11 +96,11 @@ def test_validate_passes_and_reports(built):
                      "coverage.retrieval", "fidelity"]
     fid = report.checks[-1].data
     assert 0.9 <= fid["min_cosine"] <= 1.0 and fid["calls"] == 4
+    assert fid["error_vs_noise"] > 0 and len(fid["error_vs_noise_per_call"]) == 4
     # Coverage counts entries per region and per cluster: asking for all of them in each fails both.
     short = validate(str(built[0]), "embedded", dataclasses.replace(LAX, min_entries=built[1].entries))
     failed = {c.name: c.detail for c in short.checks if not c.ok}
     assert set(failed) == {"coverage.regions", "coverage.clusters"} and "clusters below" in failed["coverage.clusters"]
-    assert fid["error_vs_noise"] > 0 and len(fid["error_vs_noise_per_call"]) == 4
 
 
 def test_fidelity_compares_the_caches_error_with_the_policys_own_noise_spread(built):
@@ -119,14 +119,12 @@ def test_fidelity_compares_the_caches_error_with_the_policys_own_noise_spread(bu
 
 def test_validate_cli_exit_codes(built, tmp_path):
     ok = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
-                             "--min-action-cosine", "0.9",
-                             "--min-gripper-agreement", "0.8", "--fidelity-calls", "3", "--max-error-vs-noise", "10",
-                             "--json"])
+                             "--min-action-cosine", "0.9", "--min-gripper-agreement", "0.8", "--fidelity-calls", "3",
+                             "--max-error-vs-noise", "10", "--json"])
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["ok"] is True
     strict = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
-                                 "--min-action-cosine", "1.01",
-                                 "--fidelity-calls", "2"])
+                                 "--min-action-cosine", "1.01", "--fidelity-calls", "2"])
     assert strict.exit_code == 1 and "check(s) failed: fidelity" in strict.stderr
     assert "FAIL  fidelity" in strict.stdout
     (tmp_path / "plain").mkdir()
