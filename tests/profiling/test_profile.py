@@ -39,8 +39,13 @@ def test_planted_structure_orders_the_curves_at_every_fraction():
 def test_coverage_never_exceeds_one_in_float32():
     # A float32 running sum ended an ulp above the total on the DAgger policy's demo: profile.json
     # then failed its own schema (maximum 1.0000001) and `rmuscle demo` exited 2.
-    x = np.random.default_rng(0).random(32, dtype=np.float32) ** 4
-    assert (np.cumsum(x) / x.sum()).max() > 1  # the input that used to overshoot
+    # Whether an input overshoots depends on how numpy sums on this CPU: use the first seed that does here.
+    def overshoot(seed):
+        x = np.random.default_rng(seed).random(32, dtype=np.float32) ** 4
+        return x if (np.cumsum(np.sort(x)[::-1]) / x.sum()).max() > 1 else None
+
+    x = next((x for x in map(overshoot, range(1000)) if x is not None), None)
+    assert x is not None, "no float32 input overshoots its total on this machine"
     c = cov.token_coverage(x, x)
     assert max(c["input_ranked"].max(), c["optimal"].max()) <= 1.0 and c["optimal"][-1] == 1.0
     assert cov.neuron_coverage(x[None]).max() <= 1.0
