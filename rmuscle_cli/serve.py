@@ -25,9 +25,10 @@ app = typer.Typer()
 def serve(
     pack: Annotated[Optional[list[str]], typer.Option("--pack", help="Task pack path or URL; repeat for several.")] = None,
     model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
-    preset: Annotated[Preset, typer.Option(help="Ratios preset.")] = Preset.default,
-    rho_p: Annotated[Optional[float], typer.Option(help="Explicit visual-row ratio (overrides the preset).")] = None,
-    rho_n: Annotated[Optional[float], typer.Option(help="Explicit neuron ratio (overrides the preset).")] = None,
+    preset: Annotated[Optional[Preset], typer.Option(
+        help="Ratios preset for every pack (default: each pack's own, those it was built with).")] = None,
+    rho_p: Annotated[Optional[float], typer.Option(help="Explicit visual-row ratio (overrides the preset or the pack's).")] = None,
+    rho_n: Annotated[Optional[float], typer.Option(help="Explicit neuron ratio (overrides the preset or the pack's).")] = None,
     dense: Annotated[bool, typer.Option("--dense", help="Serve the plain dense model (baseline).")] = False,
     host: Annotated[str, typer.Option(help="Address to bind; non-loopback needs --api-key.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(help="Port (0 picks a free one).")] = 8000,
@@ -51,17 +52,21 @@ def serve(
     from runtime.ratios import PRESETS, Ratios
     from runtime.server import ServerConfig, build_server
 
-    base = PRESETS[preset.value]
-    ratios = Ratios(rho_p if rho_p is not None else base.rho_p, rho_n if rho_n is not None else base.rho_n)
     config = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)))
     with err_console.status("loading model and packs"):
         bundle = load_bundle(model)
         packs = [open_pack(p, storage_options(p)) for p in pack or []]
-    for p in packs:
-        if ratios.rho_n > float(p.attrs["rho_n"]) + 1e-9:
-            raise BadInputError(f"rho_n {ratios.rho_n} exceeds the {p.attrs['rho_n']} {p.url} was built with; "
-                                "choose a faster preset or rebuild the pack")
-    deploy = DeployConfig(ratios, fallback_cosine=fallback_cosine, dense=dense)
+    base = PRESETS[preset.value] if preset else None
+    source = f"preset {preset.value}" if preset else "pack"
+    if rho_p is not None or rho_n is not None:
+        source = "explicit" + (f" over preset {preset.value}" if preset else "")
+
+    def served(p) -> Ratios:
+        own = base or Ratios(*p.ratios)
+        return Ratios(rho_p if rho_p is not None else own.rho_p, rho_n if rho_n is not None else own.rho_n)
+
+    deploy = DeployConfig(fallback_cosine=fallback_cosine, dense=dense, pack_ratios={p.url: served(p) for p in packs},
+                          ratios_source=source)
     live = Live(Text("waiting for clients"), console=err_console, refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 
@@ -74,9 +79,13 @@ def serve(
                          f"cos {r.get('cosine') or 0:.3f}  fallback {r.get('fallback') or '-'}"))
 
     server = build_server(bundle, packs, deploy, config, seed=seed, on_call=on_call)
-    mode = "dense" if dense else f"ρp={ratios.rho_p} ρn={ratios.rho_n}"
-    err_console.print(f"rmuscle serve: {bundle.source} ({bundle.cfg.name}), {len(packs)} pack(s), {mode}, "
-                      f"ws://{host}:{port}  (GET /healthz)")
+    if dense:
+        mode = "dense"
+    else:
+        mode = "; ".join(f"{p['task']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
+                         for p in server.metadata["packs"])
+    err_console.print(f"rmuscle serve: {bundle.source} ({bundle.cfg.name}), {len(packs)} pack(s): {mode}; "
+                      f"ws://{host}:{port}  (GET /healthz)", highlight=False)
     with live:
         try:
             asyncio.run(server.serve())

@@ -34,6 +34,7 @@ from runtime.caches import CachedPi05, ReferenceEntry, reconstruct_entry
 from runtime.observation import Observation
 from runtime.pack import Pack
 from runtime.policy import Bundle, finish_actions, prepare_inputs
+from runtime.errors import CacheEntryError
 from runtime.ratios import Ratios
 from runtime.retrieval import cosine_topk, normalise_rows, retrieve
 
@@ -44,7 +45,7 @@ def normalise_prompt(text: str) -> str:
 
 @dataclass
 class DeployConfig:
-    ratios: Ratios
+    ratios: Ratios | None = None  # one set for every pack; None: each pack's own (those it was built with)
     top_t: int = 4  # T: candidate episodes / retrieval candidates
     lookahead: int = 4  # L: positions ahead kept per candidate episode (window T(L+1))
     history_len: int = 4  # joint history length for the rerank
@@ -57,11 +58,27 @@ class DeployConfig:
     dense: bool = False  # baseline: never use a pack
     use_context: bool = True  # Context Cache on hits (off: dense prefill; an ablation)
     use_action: bool = True  # Action Cache on hits (off: dense denoise; an ablation)
+    pack_ratios: dict[str, Ratios] = field(default_factory=dict)  # per pack URL; before `ratios`
+    ratios_source: str = "given"  # where `ratios`/`pack_ratios` came from, for the startup line and metadata
+
+    def ratios_for(self, pack: Pack) -> tuple[Ratios, str]:
+        """The ratios `pack` is served at and where they come from; refuses a ρn above the pack's own
+        (its masks hold only that many neurons)."""
+        ratios, source = self.pack_ratios.get(pack.url) or self.ratios, self.ratios_source
+        if ratios is None:
+            ratios, source = Ratios(*pack.ratios), "pack"
+        own_p, own_n = pack.ratios
+        if ratios.rho_n > own_n + 1e-9:
+            raise CacheEntryError(f"rho_n {ratios.rho_n} ({source}) exceeds the {own_n} {pack.url} was built with "
+                                  f"(its ratios: rho_p {own_p}, rho_n {own_n}); serve it at its own ratios (no --preset), "
+                                  "choose a faster preset, or rebuild the pack")
+        return ratios, source
 
 
 class PackIndex:
-    def __init__(self, pack: Pack):
+    def __init__(self, pack: Pack, ratios: Ratios | None = None):
         self.pack = pack
+        self.ratios = ratios or Ratios(*pack.ratios)  # what this pack is served at
         n = pack.num_entries
         self.keys = normalise_rows(pack.array("entries/features").reshape(n, -1))
         self.history = pack.array("entries/history")
@@ -239,7 +256,7 @@ class CacheManager:
         if entry is None or i in self.prepared:
             return
         with self.lock:
-            self.cached.prepare(entry, self.cfg.ratios.rho_n)
+            self.cached.prepare(entry, self.index.ratios.rho_n)
         self.note_prepared(i)
 
     def note_prepared(self, i: int) -> None:
@@ -331,7 +348,7 @@ class CachedPolicy:
         self.bundle, self.cfg, self.seed = bundle, cfg, seed
         self.cached = cached or CachedPi05(bundle.model)
         self.lock = self.cached.lock  # sessions over one model share its lock
-        self.indexes = [PackIndex(p) for p in packs]
+        self.indexes = [PackIndex(p, cfg.ratios_for(p)[0]) for p in packs]
         self.managers = {ix.id: CacheManager(ix, self.cached, cfg, background) for ix in self.indexes}
         for ix in self.indexes:  # initial-position entries, ready before an episode starts
             self.managers[ix.id].pin([int(i) for i in np.flatnonzero(ix.initial)])
@@ -374,7 +391,8 @@ class CachedPolicy:
         inputs = prepare_inputs(self.bundle, [obs])
         noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
         index = None if self.cfg.dense else self.route(obs.prompt)
-        stats: dict = {"pack": index.id if index else None, "reference": None, "cosine": None, "fallback": None}
+        stats: dict = {"pack": index.id if index else None, "reference": None, "cosine": None, "fallback": None,
+                       "ratios": {"rho_p": index.ratios.rho_p, "rho_n": index.ratios.rho_n} if index else None}
         if index is None:
             stats["fallback"] = "dense baseline" if self.cfg.dense else "no pack serves this instruction"
             self.totals["no_pack"] += not self.cfg.dense
@@ -407,8 +425,8 @@ class CachedPolicy:
                     elif s.calls == 0:
                         stats["fallback"] = "no initial entry ready yet"
                 stats["fallback"] = stats["fallback"] or s.fallback
-                actions, st = self.cached.run(inputs.as_args(), entry, self.cfg.ratios, noise, self.cfg.use_context,
-                                              self.cfg.use_action, features=feats)
+                actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
+                                              self.cfg.use_context, self.cfg.use_action, features=feats)
             if entry is not None:
                 s.hits += 1
                 self.totals["hits"] += 1

@@ -230,6 +230,14 @@ class BackgroundServer:
         self._thread.join(30)
 
 
+def _common_ratios(served: list, deploy) -> dict | None:
+    ratios = {(r.rho_p, r.rho_n) for r, _ in served} or ({(deploy.ratios.rho_p, deploy.ratios.rho_n)} if deploy.ratios else set())
+    if len(ratios) != 1:
+        return None
+    (p, n), = ratios
+    return {"rho_p": p, "rho_n": n}
+
+
 def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
                  on_call: Callable[[dict], None] | None = None) -> PolicyServer:
     """A server over one model: every connection gets its own `CachedPolicy` session; they
@@ -240,6 +248,7 @@ def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 
 
     for p in packs:
         check_fingerprint(p, bundle.fingerprint())
+    served = [deploy.ratios_for(p) for p in packs]  # refuses a ρn above a pack's own before anything serves
     cached = CachedPi05(bundle.model)
     sessions: list = []
 
@@ -264,9 +273,11 @@ def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 
         "observation_spec": bundle.spec.as_dict(),
         "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
         "packs": [{"id": f"{p.task}@{p.url}", "task": p.task, "instructions": p.instructions, "entries": p.num_entries,
-                   "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine}
-                  for p in packs],
-        "ratios": {"rho_p": deploy.ratios.rho_p, "rho_n": deploy.ratios.rho_n}, "dense": deploy.dense,
+                   "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
+                   "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source}
+                  for p, (r, source) in zip(packs, served)],
+        # One set for every pack when they agree (null when they differ); each pack's entry says its own.
+        "ratios": _common_ratios(served, deploy), "dense": deploy.dense,
         "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
         "_spec": bundle.spec,
     }

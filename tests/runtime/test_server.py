@@ -287,3 +287,51 @@ def test_serve_cli_bad_input():
     assert r.exit_code == 2 and "give at least one --pack, or --dense" in r.stderr
     r = CliRunner().invoke(app, ["serve", "--dense", "--host", "0.0.0.0"])
     assert r.exit_code == 2 and "--api-key" in r.stderr
+
+
+@pytest.fixture(scope="module")
+def fast_stack_pack(tmp_path_factory):
+    from builders.build_pack import build_pack
+    from builders.record import RecordSettings, record
+    from runtime.pack import open_pack
+
+    root = tmp_path_factory.mktemp("stack")
+    record(root / "eps", RecordSettings(task="stack_blocks", episodes_per_region=1, regions=4, n_action_steps=5))
+    build_pack(root / "eps", str(root / "stack.zarr"), preset="fast")
+    return open_pack(root / "stack.zarr")
+
+
+def test_each_pack_is_served_at_the_ratios_it_was_built_with(pack, fast_stack_pack):
+    bundle = embedded_bundle()
+    srv = build_server(bundle, [pack, fast_stack_pack], DeployConfig(), ServerConfig(port=0))
+    default, fast = {"rho_p": 0.4, "rho_n": 0.5}, {"rho_p": 0.2, "rho_n": 0.25}
+    assert [(p["ratios"], p["ratios_source"]) for p in srv.metadata["packs"]] == [(default, "pack"), (fast, "pack")]
+    assert srv.metadata["ratios"] is None  # they differ: each pack's entry says its own
+    with BackgroundServer(srv) as bg:
+        ws, meta = _connect(bg.url)
+        assert [p["ratios"] for p in meta["packs"]] == [default, fast]
+        for prompt, want in (("move the bottle to the pad", default), ("stack the red block on the blue block", fast)):
+            obs = fake_observation(bundle.spec, np.random.default_rng(0), prompt=prompt).to_wire()
+            obs["episode_start"] = True
+            ws.send(codec.packb(obs))
+            assert codec.unpackb(ws.recv())["rmuscle"]["ratios"] == want, prompt
+        ws.close()
+
+
+def test_a_preset_above_a_packs_rho_n_is_refused_naming_its_own_ratios(pack, fast_stack_pack):
+    from typer.testing import CliRunner
+
+    from rmuscle_cli.main import app
+    from runtime.errors import CacheEntryError
+
+    bundle = embedded_bundle()
+    with pytest.raises(CacheEntryError, match=r"rho_n 0.5 \(preset default\) exceeds the 0.25 .*"
+                                              r"\(its ratios: rho_p 0.2, rho_n 0.25\)"):
+        build_server(bundle, [pack, fast_stack_pack], DeployConfig(PRESETS["default"], ratios_source="preset default"),
+                     ServerConfig(port=0))
+    r = CliRunner().invoke(app, ["serve", "--pack", fast_stack_pack.url, "--preset", "default", "--port", "0"])
+    assert r.exit_code == 2 and "(its ratios: rho_p 0.2, rho_n 0.25)" in r.stderr and "Traceback" not in r.stderr
+    srv = build_server(bundle, [pack, fast_stack_pack], DeployConfig(PRESETS["fast"], ratios_source="preset fast"),
+                       ServerConfig(port=0))
+    assert srv.metadata["ratios"] == {"rho_p": 0.2, "rho_n": 0.25}
+    assert {p["ratios_source"] for p in srv.metadata["packs"]} == {"preset fast"}
