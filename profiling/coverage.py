@@ -80,6 +80,21 @@ def group_mask_coverage(c_ref: np.ndarray, c_cur: np.ndarray, k: int, num_groups
     return {k_: np.array(v) for k_, v in out.items()}
 
 
+def mask_coverage(c: np.ndarray, masks, groups: list[list[int]], k: int) -> float:
+    """The share of a call's contribution that a reference's group masks hold, where they are used.
+
+    c [T, layers, F] the current call's contributions; masks[layer][group] ranked indices, of which
+    the first k serve; only each group's non-anchor steps count (the anchor runs dense)."""
+    held = total = 0.0
+    for layer, per_group in enumerate(masks):
+        for steps, ranked in zip(groups, per_group):
+            idx = np.asarray(ranked[:k], dtype=np.int64)
+            for t in steps[1:]:
+                held += float(c[t, layer, idx].sum())
+                total += float(c[t, layer].sum())
+    return min(held / total, 1.0) if total > 0 else 1.0
+
+
 def smallest_meeting(fractions, curve, target: float) -> float:
     for f, v in zip(fractions, curve):
         if v >= target - 1e-12:

@@ -51,7 +51,9 @@ PROFILE_SCHEMA = {
         "sweep": {"type": ["object", "null"]},
         "fidelity": {"type": "object", "required": ["calls", "max_error_vs_noise", "ratios"],
                      "properties": {"ratios": {"type": "array", "items": {
-                         "type": "object", "required": ["name", "rho_p", "rho_n", "ok", "error_vs_noise"]}}}},
+                         "type": "object", "required": ["name", "rho_p", "rho_n", "ok", "error_vs_noise", "warnings",
+                                                        "token_coverage", "neuron_coverage"]}}}},
+        "choice": {"type": "object", "required": ["rho_p", "rho_n", "by", "ok", "coverage_choice", "reason"]},
         "plots": {"type": "object"},
         "seconds": {"type": "number"}, "tool_version": {"type": "string"},
     },
@@ -147,6 +149,10 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
         out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th)
         if on_progress:
             on_progress("fidelity", 1, 1)
+        out["choice"] = _choose(out["fidelity"]["ratios"])
+        out["rho_p"], out["rho_n"] = out["choice"]["rho_p"], out["choice"]["rho_n"]
+        out["coverage_at_chosen"] = {"p": cov.value_at(f, tokens["mean"]["input_ranked"], out["rho_p"]),
+                                     "n": cov.value_at(f, neurons["mean"], out["rho_n"])}
     if sweep_episodes:
         out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress)
     out["seconds"] = time.perf_counter() - t0
@@ -157,8 +163,8 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
 
 
 def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th) -> dict:
-    """How far each candidate (ρp, ρn) moves held-out chunks, against resampling the flow noise:
-    `validate`'s fidelity check on a scratch pack built from the dataset (masks at the largest ρn)."""
+    """`validate`'s fidelity check for each candidate (ρp, ρn) on a scratch pack built from the
+    dataset (masks at the largest ρn): whether it passes what decides, and the measured figures."""
     import shutil
     import tempfile
 
@@ -175,11 +181,30 @@ def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float,
         out = []
         for name, (p, n) in candidates.items():
             check = fidelity(pack, bundle, th, ratios=(p, n))
-            out.append({"name": name, "rho_p": p, "rho_n": n, "ok": check.ok,
-                        "error_vs_noise": check.data.get("error_vs_noise"), "min_cosine": check.data.get("min_cosine")})
+            out.append({"name": name, "rho_p": p, "rho_n": n, "ok": check.ok, "detail": check.detail,
+                        "warnings": check.warnings, "error_vs_noise": check.data.get("error_vs_noise"),
+                        "min_cosine": check.data.get("min_cosine"), "token_coverage": check.data.get("token_coverage"),
+                        "neuron_coverage": check.data.get("neuron_coverage")})
         return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": out}
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+def _choose(results: list[dict]) -> dict:
+    """The coverage choice if it passes validate's fidelity check; else the passing candidate nearest
+    to it (so the profile always names ratios whose pack validates), or, if none passes, the
+    coverage choice flagged as failing."""
+    chosen = results[0]
+    choice = {"rho_p": chosen["rho_p"], "rho_n": chosen["rho_n"], "by": "coverage targets", "ok": chosen["ok"],
+              "coverage_choice": {"rho_p": chosen["rho_p"], "rho_n": chosen["rho_n"]}, "reason": None}
+    if chosen["ok"]:
+        return choice
+    passing = [r for r in results[1:] if r["ok"]]
+    if not passing:
+        return {**choice, "reason": f"no candidate passes validate's fidelity check; {chosen['detail']}"}
+    near = min(passing, key=lambda r: (abs(r["rho_p"] - chosen["rho_p"]) + abs(r["rho_n"] - chosen["rho_n"]), -r["rho_p"]))
+    return {**choice, "rho_p": near["rho_p"], "rho_n": near["rho_n"], "by": f"nearest passing candidate ({near['name']})",
+            "ok": True, "reason": f"the coverage choice fails validate's fidelity check: {chosen['detail']}"}
 
 
 def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None) -> dict:

@@ -5,10 +5,18 @@
 * coverage — every region and cluster has at least `min_entries` entries, initial-state
   entries exist, and a leave-one-episode-out retrieval self-test: the share of calls whose
   best reference from another episode reaches the fallback cosine threshold;
-* fidelity — held-out calls replayed cached (with a reference retrieved from other episodes,
-  at the pack's ratios) against dense: action cosine, max error, gripper agreement, and how far
-  the caches move a chunk compared with resampling the flow noise (the policy's own spread).
-  Raw-action cosine alone is forgiving: joint angles are large, so a 0.1 rad error barely moves it.
+* fidelity — what can be decided from a pack, and what can only be measured (the rule and its
+  evidence: docs/pack_format.md, BENCHMARKS.md "validate"):
+  - decides: *consistency*, whether the served references are what this model builds from the
+    stored inputs (masks rebuilt from an entry's compact inputs and its recorded flow-noise seed,
+    prompt tokens re-made from its state and instruction, joint histories from the states); and
+    *coverage at the pack's ratios*, on held-out calls each cached against a reference retrieved
+    from another episode: the share of the visual FFN-output change the recomputed rows hold, and
+    the share of the expert contribution the reference's masks hold at its non-anchor steps;
+  - measures and warns: how far the caches move a chunk against resampling the flow noise (the
+    policy's own spread), raw-action cosine and gripper agreement. How much of that a policy
+    tolerates closed loop is a property of the policy, not of the pack: the same figure lost 17
+    points on one embedded policy and nothing on another. `strict` makes them fail.
 """
 
 from __future__ import annotations
@@ -25,11 +33,15 @@ class Thresholds:
     min_entries: int = 2  # per region and per cluster
     fallback_cosine: float | None = None  # None: the pack's calibrated threshold, as deploy uses it
     min_retrieval_share: float = 0.9
-    min_action_cosine: float = 0.98
-    min_gripper_agreement: float = 0.95
+    min_action_cosine: float = 0.98  # measured: warns (fails when strict)
+    min_gripper_agreement: float = 0.95  # measured: warns (fails when strict)
     fidelity_calls: int = 12
     top_t: int = 4
-    max_error_vs_noise: float = 0.5  # median RMS(cached − dense) / RMS(dense with other noise − dense)
+    max_error_vs_noise: float = 0.5  # measured: median RMS(cached − dense) / RMS(dense, other noise − dense)
+    min_consistency: float = 0.98  # decides: mean overlap of stored and rebuilt masks
+    min_token_coverage: float = 0.3  # decides: share of the visual FFN-output change recomputed
+    min_neuron_coverage: float = 0.5  # decides: share of the expert contribution the masks hold
+    strict: bool = False  # the measured figures fail instead of warning
 
 
 @dataclass
@@ -38,6 +50,7 @@ class Check:
     ok: bool
     detail: str
     data: dict = field(default_factory=dict)
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -52,8 +65,12 @@ class ValidationReport:
     def failures(self) -> list[Check]:
         return [c for c in self.checks if not c.ok]
 
+    @property
+    def warnings(self) -> list[str]:
+        return [f"{c.name}: {w}" for c in self.checks for w in c.warnings]
+
     def as_dict(self) -> dict:
-        return {"pack": self.pack, "ok": self.ok, "checks": [asdict(c) for c in self.checks]}
+        return {"pack": self.pack, "ok": self.ok, "warnings": self.warnings, "checks": [asdict(c) for c in self.checks]}
 
 
 def integrity(pack: Pack) -> Check:
@@ -98,12 +115,58 @@ def error_vs_noise(dense: np.ndarray, resampled: np.ndarray, cached: np.ndarray)
     return float(np.sqrt(np.mean((cached - dense) ** 2))) / max(spread, 1e-9)
 
 
+def consistency(pack: Pack, bundle, entries) -> dict:
+    """Are these entries what this model builds from their stored inputs? Masks rebuilt from the
+    compact inputs and the recorded noise seed (mean top-k overlap with the stored ones), prompt
+    tokens re-made from the stored state and the pack's instruction, and every joint history
+    ending in its entry's state and continuing its episode's previous one."""
+    import torch
+
+    from runtime.caches import build_masks, expert_contributions
+    from runtime.policy import prompt_tokens
+
+    model, cfg = bundle.model, bundle.cfg
+    rho_n, groups, k = pack.ratios[1], pack.attrs["groups"], int(pack.attrs["sizes"]["mask_k"])
+    seeds = pack.array("entries/noise_seed")
+    overlaps = []
+    for j in entries:
+        compact = pack.compact_inputs(int(j))
+        noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(int(seeds[j])))
+        with torch.inference_mode():
+            prefix = model.prefill(None, [m.view(1) for m in compact.img_masks], compact.tokens[None],
+                                   compact.token_mask[None], features=[f[None] for f in compact.features])
+            fresh = build_masks(expert_contributions(model, prefix, noise), rho_n, groups)
+        stored = pack.masks(int(j))
+        overlaps.append(float(np.mean([len(np.intersect1d(f[:k].numpy(), m[:k].numpy())) / k
+                                       for fl, ml in zip(fresh, stored) for f, m in zip(fl, ml)])))
+    state, tokens, mask = (pack.array(f"entries/{a}") for a in ("state", "tokens", "token_mask"))
+    entries = np.asarray(entries, dtype=np.int64)
+    made, made_mask = prompt_tokens(bundle, list(state[entries]), [pack.instructions[0]] * len(entries))
+    token_ok = [bool(np.array_equal(made_mask[r], mask[j]) and np.array_equal(made[r][mask[j]], tokens[j][mask[j]]))
+                for r, j in enumerate(entries)]
+    history, episode, step = pack.array("entries/history"), pack.array("entries/episode"), pack.array("entries/step")
+    at = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode, step))}
+    history_ok = []
+    for i in range(pack.num_entries):
+        prev = at.get((int(episode[i]), int(step[i]) - 1))
+        ok = np.array_equal(history[i, -1], state[i])
+        if prev is not None and history.shape[1] > 1:
+            ok = ok and np.array_equal(history[i, -2], state[prev])
+        history_ok.append(bool(ok))
+    return {"entries": [int(j) for j in entries], "mask_overlap": float(np.mean(overlaps)) if overlaps else 1.0,
+            "mask_overlap_per_entry": overlaps, "tokens_match": float(np.mean(token_ok)) if token_ok else 1.0,
+            "histories_match": float(np.mean(history_ok))}
+
+
 def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | None = None) -> Check:
     """Held-out calls cached (at `ratios`, default the pack's) against dense; see the module doc."""
     import torch
 
-    from runtime.caches import CachedPi05, Ratios
+    from profiling.coverage import mask_coverage, token_coverage
+    from runtime.caches import CachedPi05, Ratios, dense_denoise_with_contributions, drift
+    from runtime.model import capture_ffn
     from runtime.policy import finish_actions
+    from runtime.ratios import top_count
     from runtime.retrieval import normalise_rows, retrieve
 
     model, cfg = bundle.model, bundle.cfg
@@ -116,19 +179,27 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     cached = CachedPi05(model)
     rho_p, rho_n = ratios or pack.ratios
-    cosines, errors, grip, vs_noise = [], [], [], []
+    groups, k_n, P = pack.attrs["groups"], top_count(rho_n, cfg.expert.mlp_dim), cfg.num_visual_tokens
+    tokens_cov, neurons_cov, cosines, errors, grip, vs_noise, refs = [], [], [], [], [], [], []
     gripper_cols = [c for c in range(6, bundle.action_dim, 7)]
     for i in picks:
         match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i])
         entry = pack.reconstruct(model, match.index)
+        refs.append(match.index)
         cur = pack.compact_inputs(int(i))
         feats = [f[None] for f in cur.features]
         args = (None, [m.view(1) for m in cur.img_masks], cur.tokens[None], cur.token_mask[None])
         gen = torch.Generator().manual_seed(int(seeds[i]))
         noise, other = (torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=gen) for _ in range(2))
         with torch.inference_mode():
-            prefix = model.prefill(*args, features=feats)
-            dense, resampled = model.denoise(prefix, noise), model.denoise(prefix, other)
+            with capture_ffn(model, "vlm") as recs:
+                prefix = model.prefill(*args, features=feats)
+            dense, contrib = dense_denoise_with_contributions(model, prefix, noise)
+            resampled = model.denoise(prefix, other)
+        tokens_cov.append(float(np.mean([
+            token_coverage(drift(r.x[0, :P], xr).numpy(), (r.y[0, :P] - yr).float().square().sum(-1).numpy(),
+                           [rho_p])["input_ranked"][0] for r, xr, yr in zip(recs, entry.x_ref, entry.y_ref)])))
+        neurons_cov.append(mask_coverage(contrib.numpy(), [[m.numpy() for m in ms] for ms in entry.masks], groups, k_n))
         approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
         d = bundle.action_dim
         vs_noise.append(error_vs_noise(dense[0, :, :d].numpy(), resampled[0, :, :d].numpy(), approx[0, :, :d].numpy()))
@@ -137,18 +208,54 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
         errors.append(float(np.abs(a - b).max()))
         if gripper_cols:
             grip.append(float(np.mean((a[:, gripper_cols] > 0.5) == (b[:, gripper_cols] > 0.5))))
-    c, g = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0
-    r = float(np.median(vs_noise))
-    ok = c >= th.min_action_cosine and g >= th.min_gripper_agreement and r <= th.max_error_vs_noise
-    detail = (f"{len(picks)} held-out calls: min action cosine {c:.4f} (need {th.min_action_cosine}), "
-              f"max error {max(errors):.4f}, gripper agreement {100 * g:.1f} % (need {100 * th.min_gripper_agreement:.0f} %), "
-              f"caches move a chunk {r:.2f}x as far as resampling the noise (median; allowed {th.max_error_vs_noise})")
+    cons = consistency(pack, bundle, sorted(set(refs)))
+    c, g, r = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0, float(np.median(vs_noise))
+    tok, neu = float(np.mean(tokens_cov)), float(np.mean(neurons_cov))
+    failed = []
+    if cons["mask_overlap"] < th.min_consistency:
+        failed.append(f"the stored masks are not what this model builds from the stored inputs (overlap "
+                      f"{100 * cons['mask_overlap']:.1f} %, need {100 * th.min_consistency:.0f} %): the pack was built for "
+                      "other weights, or its entries are mixed up; rebuild it with this model")
+    if cons["tokens_match"] < 1.0:
+        failed.append(f"prompt tokens of {100 * (1 - cons['tokens_match']):.0f} % of the checked entries differ from what "
+                      "this model's tokenizer and normaliser make of their state and instruction; rebuild the pack with "
+                      "this checkpoint directory")
+    if cons["histories_match"] < 1.0:
+        failed.append(f"{100 * (1 - cons['histories_match']):.0f} % of the joint histories do not follow their entries' "
+                      "states: the entries are mixed up; rebuild the pack")
+    if tok < th.min_token_coverage or neu < th.min_neuron_coverage:
+        failed.append(f"at ρp={rho_p}, ρn={rho_n} the caches recompute too little: the recomputed rows hold {100 * tok:.0f} % "
+                      f"of the visual FFN-output change (need {100 * th.min_token_coverage:.0f} %), the masks "
+                      f"{100 * neu:.0f} % of the expert contribution (need {100 * th.min_neuron_coverage:.0f} %); "
+                      "rebuild at a preset or the ratios `rmuscle profile` chooses")
+    measured = (f"caches move a chunk {r:.2f}x as far as resampling the flow noise (median), min action cosine {c:.4f}, "
+                f"max error {max(errors):.4f}, gripper agreement {100 * g:.1f} %")
+    warnings = []
     if r > th.max_error_vs_noise:
-        detail += f"; at ρp={rho_p}, ρn={rho_n} expect lost success: rebuild the pack at a slower preset"
-    return Check("fidelity", ok, detail,
-                 {"calls": len(picks), "min_cosine": c, "mean_cosine": float(np.mean(cosines)),
-                  "max_error": float(max(errors)), "gripper_agreement": g, "error_vs_noise": r,
-                  "error_vs_noise_per_call": [float(x) for x in vs_noise]})
+        warnings.append(f"the caches move a chunk {r:.2f}x as far as resampling the flow noise does (above "
+                        f"{th.max_error_vs_noise}); whether this policy tolerates that only closed-loop runs tell "
+                        "(`rmuscle profile --sweep`; BENCHMARKS.md, validate)")
+    if c < th.min_action_cosine:
+        warnings.append(f"min action cosine {c:.4f} is below {th.min_action_cosine}")
+    if g < th.min_gripper_agreement:
+        warnings.append(f"gripper agreement {100 * g:.1f} % is below {100 * th.min_gripper_agreement:.0f} %")
+    if th.strict and warnings:
+        failed += [f"(strict) {w}" for w in warnings]
+        warnings = []
+    if failed:
+        detail = "; ".join(failed) + f" [{len(picks)} held-out calls; {measured}]"
+    else:
+        detail = (f"{len(picks)} held-out calls: consistent with this model (masks {100 * cons['mask_overlap']:.0f} %, "
+                  f"prompt tokens and histories 100 %); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
+                  f"{100 * tok:.0f} % of the visual FFN-output change, the masks {100 * neu:.0f} % of the expert "
+                  f"contribution; measured: {measured}")
+    return Check("fidelity", not failed, detail,
+                 {"calls": len(picks), "rho_p": rho_p, "rho_n": rho_n, "consistency": cons,
+                  "token_coverage": tok, "neuron_coverage": neu,
+                  "token_coverage_per_call": tokens_cov, "neuron_coverage_per_call": neurons_cov,
+                  "min_cosine": c, "mean_cosine": float(np.mean(cosines)), "max_error": float(max(errors)),
+                  "gripper_agreement": g, "error_vs_noise": r, "error_vs_noise_per_call": [float(x) for x in vs_noise]},
+                 warnings)
 
 
 def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | None = None,

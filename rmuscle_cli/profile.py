@@ -31,7 +31,7 @@ def profile(
     fidelity_calls: Annotated[int, typer.Option(
         help="Held-out calls replayed cached at the chosen ratios and each preset (0: skip).")] = 12,
     max_error_vs_noise: Annotated[float, typer.Option(
-        help="Largest median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
+        help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Measure coverage and choose the recomputation ratios for this model and workstation."""
@@ -51,7 +51,8 @@ def profile(
         prof = run(dataset, model, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress,
                    fidelity_calls, max_error_vs_noise)
     write(prof, out)
-    summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_chosen": prof["coverage_at_chosen"],
+    summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "choice": prof.get("choice"),
+               "coverage_at_chosen": prof["coverage_at_chosen"],
                "coverage_at_default": prof["coverage_at_default"], "overlap": {k: prof["overlap"][k] for k in ("same_task", "different_task")},
                "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
                "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity")}
@@ -71,14 +72,18 @@ def profile(
     fid = prof.get("fidelity")
     if fid:
         rows = ", ".join(f"{r['name']} ({r['rho_p']}, {r['rho_n']}) {r['error_vs_noise']:.2f}x"
-                         + ("" if r["ok"] else " [red]fail[/]") for r in fid["ratios"])
-        c.print(f"cached-vs-dense action error / noise spread on {fid['calls']} held-out calls "
-                f"(allowed {fid['max_error_vs_noise']}): {rows}")
-        chosen = next(r for r in fid["ratios"] if r["name"] == "chosen")
-        if not chosen["ok"]:
-            c.print(f"[yellow]warning:[/] at the chosen ratios the caches move actions more than "
-                    f"{fid['max_error_vs_noise']}x as far as resampling the flow noise does; expect lost success "
-                    "(build the pack at a passing preset, or measure with --sweep)")
+                         + ("" if r["ok"] else " [red]fails[/]") for r in fid["ratios"])
+        c.print(f"cached-vs-dense action error / noise spread on {fid['calls']} held-out calls: {rows}", highlight=False)
+        choice = prof["choice"]
+        if choice["reason"]:
+            cc = choice["coverage_choice"]
+            c.print(f"[yellow]warning:[/] the ratios meeting the coverage targets ({cc['rho_p']}, {cc['rho_n']}) fail "
+                    "validate's fidelity check; " + (f"{out} holds the {choice['by']} instead: ρp = {choice['rho_p']}, "
+                                                     f"ρn = {choice['rho_n']}" if choice["ok"] else "no candidate passes")
+                    + f" ({choice['reason']})", highlight=False)
+        picked = next((r for r in fid["ratios"] if (r["rho_p"], r["rho_n"]) == (prof["rho_p"], prof["rho_n"])), None)
+        for w in picked["warnings"] if picked else []:
+            c.print(f"[yellow]warning:[/] at ρp = {prof['rho_p']}, ρn = {prof['rho_n']}: {w}", highlight=False)
     if prof["sweep"]:
         from rich.table import Table
 

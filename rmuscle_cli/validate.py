@@ -3,7 +3,8 @@
     rmuscle validate packs/bottle.zarr
     rmuscle validate packs/bottle.zarr --model path/to/ckpt --min-action-cosine 0.99 --json
 
-Exit 0 when every check passes, 1 with a report of each failure, 2 when the pack is unreadable.
+Exit 0 when every check passes (warnings name measured figures whose meaning depends on the policy),
+1 with a report of each failure, 2 when the pack is unreadable.
 """
 
 from __future__ import annotations
@@ -26,18 +27,26 @@ def validate(
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Cosine below which deploy falls back to dense (default: the pack's calibrated threshold).")] = None,
     min_retrieval_share: Annotated[float, typer.Option(help="Share of held-out calls that must find a reference.")] = 0.9,
-    min_action_cosine: Annotated[float, typer.Option(help="Lowest cached-vs-dense action cosine allowed.")] = 0.98,
-    min_gripper_agreement: Annotated[float, typer.Option(help="Lowest gripper open/close agreement allowed.")] = 0.95,
-    fidelity_calls: Annotated[int, typer.Option(help="Held-out calls replayed for fidelity.")] = 12,
+    min_action_cosine: Annotated[float, typer.Option(help="Warn below this cached-vs-dense action cosine.")] = 0.98,
+    min_gripper_agreement: Annotated[float, typer.Option(help="Warn below this gripper open/close agreement.")] = 0.95,
+    fidelity_calls: Annotated[int, typer.Option(min=1, help="Held-out calls replayed for fidelity.")] = 12,
     max_error_vs_noise: Annotated[float, typer.Option(
-        help="Largest median cached-vs-dense action error allowed, in units of the change a new flow noise makes.")] = 0.5,
+        help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
+    min_token_coverage: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Fail below this share of the visual FFN-output change recomputed at the pack's ρp.")] = 0.3,
+    min_neuron_coverage: Annotated[float, typer.Option(
+        min=0.0, max=1.0, help="Fail below this share of the expert contribution the pack's masks hold at its ρn.")] = 0.5,
+    strict: Annotated[bool, typer.Option(
+        "--strict", help="Fail (instead of warn) on the measured action figures: error vs noise, cosine, gripper.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Check a pack; exit 1 listing each failed check."""
     from profiling.validate import Thresholds, validate as run
 
-    th = Thresholds(min_entries, fallback_cosine, min_retrieval_share, min_action_cosine, min_gripper_agreement, fidelity_calls,
-                    max_error_vs_noise=max_error_vs_noise)
+    th = Thresholds(min_entries=min_entries, fallback_cosine=fallback_cosine, min_retrieval_share=min_retrieval_share,
+                    min_action_cosine=min_action_cosine, min_gripper_agreement=min_gripper_agreement,
+                    fidelity_calls=fidelity_calls, max_error_vs_noise=max_error_vs_noise,
+                    min_token_coverage=min_token_coverage, min_neuron_coverage=min_neuron_coverage, strict=strict)
     out = console(json_out)
     with out.status("validating pack"):
         report = run(pack, model, th, storage_options(pack))
@@ -45,7 +54,9 @@ def validate(
         emit_json(report.as_dict())
     else:
         for c in report.checks:
-            out.print(f"{'[green]pass[/]' if c.ok else '[red]FAIL[/]'}  {c.name:<20} {c.detail}")
+            out.print(f"{'[green]pass[/]' if c.ok else '[red]FAIL[/]'}  {c.name:<20} {c.detail}", markup=True, highlight=False)
+            for w in c.warnings:
+                out.print(f"[yellow]warn[/]  {c.name:<20} {w}", highlight=False)
     if not report.ok:
         names = ", ".join(c.name for c in report.failures())
         raise CheckFailedError(f"{pack}: {len(report.failures())} check(s) failed: {names}")

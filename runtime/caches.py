@@ -258,14 +258,20 @@ def group_mask(c: Tensor, k: int) -> Tensor:
 @torch.no_grad()
 def expert_contributions(model: Pi05, prefix, noise: Tensor) -> Tensor:
     """Dense denoise capturing every expert FFN → contributions [T, layers, F] (batch summed)."""
+    return dense_denoise_with_contributions(model, prefix, noise)[1]
+
+
+@torch.no_grad()
+def dense_denoise_with_contributions(model: Pi05, prefix, noise: Tensor) -> tuple[Tensor, Tensor]:
+    """Dense denoise → (actions [B, C, A], contributions [T, layers, F] batch summed)."""
     with _dense(model), capture_ffn(model, "expert") as records:
-        model.denoise(prefix, noise)
+        actions = model.denoise(prefix, noise)
     T, nl = model.flow.num_steps, model.cfg.expert.depth
     w_down = [_inner(l.ffn).down_proj.weight for l in model.expert_layers]
     c = torch.zeros(T, nl, model.cfg.expert.mlp_dim)
     for r in records:
         c[r.step, r.layer] = contributions(r.h.float(), w_down[r.layer].float()).sum(0)
-    return c
+    return actions, c
 
 
 def build_masks(c: Tensor, rho_n: float, groups: list[list[int]]) -> list[list[Tensor]]:
@@ -321,7 +327,7 @@ class CachedPi05:
         return 1e3 * (time.perf_counter() - t)
 
     @torch.no_grad()
-    def run(self, inputs, entry: ReferenceEntry | None, ratios: Ratios, noise: Tensor,
+    def run(self, inputs, entry: ReferenceEntry | None, ratios: Ratios | None, noise: Tensor,
             use_context: bool = True, use_action: bool = True, features: list[Tensor] | None = None,
             ) -> tuple[Tensor, CallStats]:
         """One policy call. inputs: (images, img_masks, tokens, masks) with batch 1; `features`
@@ -331,6 +337,8 @@ class CachedPi05:
         if tokens.shape[0] != 1:
             raise CacheEntryError(f"cached calls take batch 1 (one robot, one reference), got batch {tokens.shape[0]}")
         if entry is not None:
+            if ratios is None:
+                raise CacheEntryError("a cached call needs ratios with its reference entry")
             entry.check(cfg)
             if use_action and entry.masks is not None and ratios.rho_n > (entry.mask_ratio or 0) + 1e-9:
                 raise CacheEntryError(f"rho_n {ratios.rho_n} exceeds the {entry.mask_ratio} its masks were built "

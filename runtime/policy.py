@@ -96,18 +96,24 @@ def embedded_bundle() -> Bundle:
 
 def prepare_inputs(bundle: Bundle, observations: list[Observation]) -> ModelInputs:
     """Observations → model inputs: images to [-1, 1] CHW, state normalised → bins → prompt → tokens."""
-    cfg = bundle.cfg
     images, masks = [], []
     for cam in bundle.spec.cameras:
         batch = np.stack([o.images[cam] for o in observations])  # [B, H, W, 3] uint8
         img = torch.from_numpy(batch).permute(0, 3, 1, 2).float() / 255.0 * 2.0 - 1.0  # [B, 3, H, W]
         images.append(img)
         masks.append(torch.ones(len(observations), dtype=torch.bool))
-    state = np.stack([bundle.normalizer.normalize(STATE_KEY.replace("/", "."), o.state) for o in observations])
-    bins = discretize_state(np.clip(state, -1.0, 1.0), cfg.max_state_dim)
-    prompts = [build_prompt(o.prompt, b) for o, b in zip(observations, bins)]
-    tokens, tmask = tokenize(prompts, bundle.tokenizer, cfg.tokenizer_max_length)
+    tokens, tmask = prompt_tokens(bundle, [o.state for o in observations], [o.prompt for o in observations])
     return ModelInputs(images, masks, torch.from_numpy(tokens), torch.from_numpy(tmask))
+
+
+def prompt_tokens(bundle: Bundle, states: list[np.ndarray], tasks: list[str]) -> tuple[np.ndarray, np.ndarray]:
+    """Raw states + task texts → prompt tokens int64 [B, L] and mask bool [B, L] (state normalised,
+    discretised into the prompt, tokenized)."""
+    cfg = bundle.cfg
+    state = np.stack([bundle.normalizer.normalize(STATE_KEY.replace("/", "."), s) for s in states])
+    bins = discretize_state(np.clip(state, -1.0, 1.0), cfg.max_state_dim)
+    prompts = [build_prompt(t, b) for t, b in zip(tasks, bins)]
+    return tokenize(prompts, bundle.tokenizer, cfg.tokenizer_max_length)
 
 
 def finish_actions(bundle: Bundle, actions: torch.Tensor) -> np.ndarray:

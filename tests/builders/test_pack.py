@@ -103,18 +103,99 @@ def test_validate_passes_and_reports(built):
     assert set(failed) == {"coverage.regions", "coverage.clusters"} and "clusters below" in failed["coverage.clusters"]
 
 
-def test_fidelity_compares_the_caches_error_with_the_policys_own_noise_spread(built):
-    """Raw-action cosine passes a lossy pack (large joint angles hide 0.1 rad errors); the error
-    in units of a resampled flow noise is what flags it."""
-    import dataclasses
-
+def test_fidelity_measures_the_error_against_the_noise_spread_and_warns(built):
+    """The caches' error in units of a resampled flow noise is measured and warned about; whether a
+    policy tolerates it is for closed-loop runs, so only `strict` makes it fail."""
     from profiling.validate import error_vs_noise
 
     dense = np.zeros((4, 3))
     assert error_vs_noise(dense, dense + 0.2, dense + 0.1) == pytest.approx(0.5)
-    strict = validate(str(built[0]), "embedded", dataclasses.replace(LAX, max_error_vs_noise=0.0))
+    warned = validate(str(built[0]), "embedded", dataclasses.replace(LAX, max_error_vs_noise=0.0))
+    fid = warned.checks[-1]
+    assert warned.ok and fid.ok and len(fid.warnings) == 1 and "only closed-loop runs tell" in fid.warnings[0]
+    assert warned.warnings == [f"fidelity: {fid.warnings[0]}"] and warned.as_dict()["warnings"] == warned.warnings
+    strict = validate(str(built[0]), "embedded", dataclasses.replace(LAX, max_error_vs_noise=0.0, strict=True))
     fid = strict.checks[-1]
-    assert not fid.ok and "rebuild the pack at a slower preset" in fid.detail
+    assert not fid.ok and "(strict) the caches move a chunk" in fid.detail and not fid.warnings
+
+
+def _rewrite(pack: Path, changes: dict[str, np.ndarray], **attrs) -> None:
+    """Overwrite arrays and recompute their manifest entries, as a buggy writer would leave a pack:
+    integrity passes, so only fidelity can tell."""
+    import zarr
+
+    from runtime.pack import content_hash
+
+    group = zarr.open_group(str(pack), mode="r+")
+    manifest = group.attrs["manifest"]
+    for name, data in changes.items():
+        group[name][...] = data
+        manifest[name]["sha256"] = content_hash(np.asarray(data, dtype=group[name].dtype))
+    group.attrs.update({"manifest": manifest, **attrs})
+
+
+@pytest.fixture(scope="module")
+def other_task_pack(tmp_path_factory):
+    out = tmp_path_factory.mktemp("stack")
+    record(out / "eps", RecordSettings(task="stack_blocks", episodes_per_region=2, regions=2))
+    build_pack(out / "eps", str(out / "stack.zarr"))
+    return open_pack(out / "stack.zarr")
+
+
+def _broken(case: str, pack_copy: Path, episodes: Path, other_task_pack, tmp_path: Path) -> Path:
+    pack = open_pack(pack_copy)
+    n = pack.num_entries
+    perm = np.roll(np.arange(n), 3)  # every entry gets another's data
+    if case == "masks of another task's pack":
+        other = other_task_pack.array("masks/indices")
+        _rewrite(pack_copy, {"masks/indices": other[np.arange(n) % len(other)]})
+    elif case == "shuffled features":
+        _rewrite(pack_copy, {"entries/features": pack.array("entries/features")[perm]})
+    elif case == "shuffled masks":
+        _rewrite(pack_copy, {"masks/indices": pack.array("masks/indices")[perm]})
+    elif case == "shuffled states":
+        _rewrite(pack_copy, {"entries/state": pack.array("entries/state")[perm]})
+    elif case == "shuffled histories":
+        _rewrite(pack_copy, {"entries/history": pack.array("entries/history")[perm]})
+    elif case == "ratios far below any preset":
+        from runtime.ratios import Ratios
+
+        build_pack(episodes, str(pack_copy), ratios=Ratios(0.05, 0.05))
+    else:  # a pack built for other weights of the same shape, its fingerprint forged to this model's
+        from runtime.checkpoint import export_checkpoint
+        from runtime.model import Pi05
+        from runtime.policy import EMBEDDED_CAMERAS, EMBEDDED_DIR
+
+        ckpt = tmp_path / "other_weights"  # the embedded checkpoint (tokenizer, normaliser) with other weights
+        shutil.copytree(EMBEDDED_DIR, ckpt)
+        export_checkpoint(Pi05.from_config("tiny", seed=99), ckpt, action_dim=14, state_dim=14, cameras=EMBEDDED_CAMERAS)
+        build_pack(episodes, str(pack_copy), model=str(ckpt))
+        _rewrite(pack_copy, {}, model_fingerprint=pack.model_fingerprint)
+    return pack_copy
+
+
+BROKEN = ["masks of another task's pack", "shuffled features", "shuffled masks", "shuffled states", "shuffled histories",
+          "ratios far below any preset", "other weights of the same shape"]
+
+
+@pytest.mark.parametrize("case", BROKEN)
+def test_genuinely_broken_packs_fail_fidelity(case, pack_copy, episodes, other_task_pack, tmp_path):
+    broken = _broken(case, pack_copy, episodes, other_task_pack, tmp_path)
+    report = validate(str(broken), "embedded", LAX)
+    failed = [c.name for c in report.checks if not c.ok]
+    assert failed == ["fidelity"], (case, report.as_dict())
+    detail = report.checks[-1].detail
+    expect = {"masks of another task's pack": "stored masks are not what this model builds",
+              "shuffled features": "stored masks are not what this model builds",
+              "shuffled masks": "stored masks are not what this model builds",
+              "shuffled states": "prompt tokens of",
+              "shuffled histories": "joint histories do not follow",
+              "ratios far below any preset": "the caches recompute too little",
+              "other weights of the same shape": "stored masks are not what this model builds"}[case]
+    assert expect in detail, detail
+    r = runner.invoke(app, ["validate", str(broken), "--min-entries", "1", "--min-retrieval-share", "0",
+                            "--fidelity-calls", "4"])
+    assert r.exit_code == 1 and "check(s) failed: fidelity" in r.stderr
 
 
 def test_validate_cli_exit_codes(built, tmp_path):
@@ -123,8 +204,11 @@ def test_validate_cli_exit_codes(built, tmp_path):
                              "--max-error-vs-noise", "10", "--json"])
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["ok"] is True
-    strict = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
+    warned = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
                                  "--min-action-cosine", "1.01", "--fidelity-calls", "2"])
+    assert warned.exit_code == 0 and "warn  fidelity" in warned.stdout and "min action cosine" in warned.stdout
+    strict = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
+                                 "--min-action-cosine", "1.01", "--fidelity-calls", "2", "--strict"])
     assert strict.exit_code == 1 and "check(s) failed: fidelity" in strict.stderr
     assert "FAIL  fidelity" in strict.stdout
     (tmp_path / "plain").mkdir()

@@ -99,8 +99,11 @@ def test_profile_cli_writes_a_valid_profile_and_plots(datasets, tmp_path):
     fid = prof["fidelity"]  # the chosen ratios and each preset, against the policy's own noise spread
     assert [r["name"] for r in fid["ratios"]] == ["chosen", "fast", "default", "slow"]
     assert (fid["ratios"][0]["rho_p"], fid["ratios"][0]["rho_n"]) == (prof["rho_p"], prof["rho_n"])
-    for r in fid["ratios"]:
-        assert r["error_vs_noise"] > 0 and r["ok"] == (r["error_vs_noise"] <= fid["max_error_vs_noise"])
+    for r in fid["ratios"]:  # what decides passes at every preset; the error figure only warns
+        assert r["ok"] and 0 < r["token_coverage"] <= 1 and 0 < r["neuron_coverage"] <= 1, r
+        assert r["error_vs_noise"] > 0 and bool(r["warnings"]) == (r["error_vs_noise"] > fid["max_error_vs_noise"])
+    assert prof["choice"] == {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "by": "coverage targets", "ok": True,
+                              "coverage_choice": {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"]}, "reason": None}
     assert summary["fidelity"] == fid
     from PIL import Image
 
@@ -113,6 +116,27 @@ def test_profile_cli_writes_a_valid_profile_and_plots(datasets, tmp_path):
 
     build_pack(datasets / "bottle", str(tmp_path / "p.zarr"), profile=out)
     assert open_pack(tmp_path / "p.zarr").ratios == (prof["rho_p"], prof["rho_n"])
+
+
+def test_targets_below_what_validate_accepts_give_the_nearest_passing_ratios(datasets, tmp_path):
+    """Coverage targets so low that the chosen ratios recompute too little: profile says so, writes the
+    nearest candidate that passes validate's fidelity check, and the pack built from it validates."""
+    from builders.build_pack import build_pack
+    from profiling.validate import Thresholds, validate
+
+    out = tmp_path / "profile.json"
+    r = runner.invoke(app, ["profile", str(datasets / "bottle"), "--out", str(out), "--coverage-p", "0.05",
+                            "--coverage-n", "0.05", "--max-calls", "30"])
+    assert r.exit_code == 0, r.output
+    prof = json.loads(out.read_text())
+    choice = prof["choice"]
+    assert choice["coverage_choice"] == {"rho_p": 0.05, "rho_n": 0.05} and choice["ok"]
+    assert choice["by"] == "nearest passing candidate (fast)" and (prof["rho_p"], prof["rho_n"]) == (0.2, 0.25)
+    assert "the caches recompute too little" in choice["reason"]
+    assert "fail validate's fidelity check" in " ".join(r.output.split()) and "nearest passing candidate" in r.output
+    build_pack(datasets / "bottle", str(tmp_path / "p.zarr"), profile=out)
+    report = validate(str(tmp_path / "p.zarr"), "embedded", Thresholds(min_entries=1, min_retrieval_share=0.0))
+    assert next(c for c in report.checks if c.name == "fidelity").ok
 
 
 def test_profile_schema_rejects_a_broken_file():
