@@ -123,7 +123,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     result = {"task": task, "report": str(out), "reference_episodes": rec.episodes, "reference_success": rec.successes / max(rec.recorded, 1),
               "pack_entries": pack_summary.entries, "clusters": report.k, "under_represented": report.under_represented,
               "profile": {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_default": prof["coverage_at_default"]},
-              "validation": {c.name: c.ok for c in val.checks}, "table": rows, "seconds": time.perf_counter() - t0,
+              "validation": {c.name: c.ok for c in val.checks}, "validation_warnings": val.warnings, "table": rows, "seconds": time.perf_counter() - t0,
               "stage_seconds": timings, "latency_note": "client-side round trip through the websocket server, tiny model",
               "chunk_seconds": chunk_seconds}
     (out / "table.json").write_text(json.dumps(result, indent=2))
@@ -146,4 +146,5 @@ def markdown(r: dict) -> str:
               "small that the caches' bookkeeping outweighs what they save), and the same two methods replaying a held-out",
               "episode's calls on the `bench` config (real π0.5 layer widths, random weights).", "",
               "Validation: " + ", ".join(f"{k} {'pass' if v else 'FAIL'}" for k, v in r["validation"].items()), ""]
+    lines += [f"- warning, {w}" for w in r.get("validation_warnings", [])] + ([""] if r.get("validation_warnings") else [])
     return "\n".join(lines)

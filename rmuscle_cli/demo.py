@@ -69,7 +69,9 @@ def demo(
                   f"{r['bench_latency_ms']:.0f}", f"{r['bench_speedup']:.2f}x")
     c.print(t)
     v = ", ".join(f"{k} {'[green]pass[/]' if ok else '[red]fail[/]'}" for k, ok in result["validation"].items())
-    c.print(f"pack: {result['pack_entries']} entries, ρp={result['profile']['rho_p']} ρn={result['profile']['rho_n']} "
-            f"(profiled); validation: {v}")
+    c.print(f"pack: {result['pack_entries']} entries at the Default preset (the profile chose ρp={result['profile']['rho_p']} "
+            f"ρn={result['profile']['rho_n']}); validation: {v}", highlight=False)
+    for w in result["validation_warnings"]:
+        c.print(f"[yellow]validation warning[/] ({w}); the table above is the closed-loop answer", highlight=False)
     c.print("tiny-model latency is dominated by per-op overheads; 'bench' columns replay calls at real π0.5 layer widths")
     c.print(f"report: {result['report']}/ (table.md, table.json, profile.json, plots/) in {result['seconds']:.0f} s")

@@ -55,6 +55,8 @@ def test_shortened_demo_completes_episodes_for_both_methods(tmp_path):
                     "bench_speedup"):
             assert key in row
     assert out["table"][1]["hit_rate"] > 0  # rMuscle used its pack
+    assert all(out["validation"].values()), out["validation"]  # every check passes; figures may warn
+    assert all(w.startswith("fidelity: ") for w in out["validation_warnings"])
     report = tmp_path / "demo"
     for f in ("profile.json", "table.md", "table.json", "clusters.json", "validation.json", "plots/token_coverage.png"):
         assert (report / f).is_file(), f
