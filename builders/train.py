@@ -26,7 +26,7 @@ from runtime.policy import EMBEDDED_CAMERAS
 NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limit
 # The largest chunk offset (rad, or lift units): a policy predicts a whole chunk at once, so its errors
 # are offsets of the chunk's targets that last the chunk (a cached call's error looks the same). 0.25
-# rather than 0.1 narrowed Default's closed-loop gap from 31 to 13 points (BENCHMARKS.md, embedded).
+# rather than 0.1 narrowed Default's closed-loop gap (BENCHMARKS_HISTORY.md, embedded).
 CHUNK_OFFSET = 0.25
 OFFSET_JOINTS = np.array([1, 1, 1, 1, 0, 0, 0], np.float32)  # base, shoulder, wrist, lift; never the gripper
 
