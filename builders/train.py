@@ -286,26 +286,14 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
 def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict) -> Path:
     """LeRobot layout (config.json, model.safetensors, policy pre/post-processor files) plus our
     sizes, the tiny tokenizer, and a training card."""
-    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
-    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, UnnormalizerProcessorStep
-
     from runtime.checkpoint import export_checkpoint
     from runtime.preprocess import TINY_TOKENIZER
 
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    export_checkpoint(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS)
-    features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
-                "action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
-    norm_map = {FeatureType.STATE: NormalizationMode.QUANTILES, FeatureType.ACTION: NormalizationMode.QUANTILES,
-                FeatureType.VISUAL: NormalizationMode.IDENTITY}
-    PolicyProcessorPipeline(steps=[NormalizerProcessorStep(features=features, norm_map=norm_map, stats=normalizer_stats)],
-                            name="policy_preprocessor").save_pretrained(tmp)
-    PolicyProcessorPipeline(steps=[UnnormalizerProcessorStep(features={"action": features["action"]}, norm_map=norm_map,
-                                                             stats={"action": normalizer_stats["action"]})],
-                            name="policy_postprocessor").save_pretrained(tmp)
-    shutil.copy(TINY_TOKENIZER, tmp / "tokenizer.json")
+    export_checkpoint(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS,
+                      normalizer_stats=normalizer_stats, tokenizer=TINY_TOKENIZER)
     (tmp / "training.json").write_text(json.dumps(meta, indent=2))
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)

@@ -191,12 +191,13 @@ def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
 
 # ----------------------------------------------------------------------------- export
 def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int,
-                        cameras: tuple[str, ...] | None = None) -> dict[str, Any]:
+                        cameras: tuple[str, ...] | None = None, normalized: bool = True) -> dict[str, Any]:
     """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our model."""
     size = cfg.vision.image_size
     cameras = cameras or tuple(f"cam{i}" for i in range(cfg.num_cameras))
     features = {f"observation.images.{c}": {"type": "VISUAL", "shape": [3, size, size]} for c in cameras}
     features["observation.state"] = {"type": "STATE", "shape": [state_dim]}
+    mode = "QUANTILES" if normalized else "IDENTITY"
     return {
         "type": "pi05", "n_obs_steps": 1, "input_features": features,
         "output_features": {"action": {"type": "ACTION", "shape": [action_dim]}},
@@ -207,13 +208,20 @@ def lerobot_config_dict(cfg: Pi05Config, action_dim: int, state_dim: int,
         "num_inference_steps": cfg.num_steps, "image_resolution": [size, size],
         "tokenizer_max_length": cfg.tokenizer_max_length,
         "min_period": cfg.min_period, "max_period": cfg.max_period,
-        "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "QUANTILES", "ACTION": "QUANTILES"},
+        "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": mode, "ACTION": mode},
     }
 
 
 def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim: int | None = None,
-                      cameras: tuple[str, ...] | None = None) -> Path:
-    """Write `model` in LeRobot's layout (plus `rmuscle_config.json`); LeRobot loads it as is."""
+                      cameras: tuple[str, ...] | None = None, normalizer_stats: dict | None = None,
+                      tokenizer: str | Path | None = None) -> Path:
+    """Write `model` in LeRobot's layout (plus `rmuscle_config.json`); LeRobot loads it as is.
+
+    `normalizer_stats` ({"observation.state" | "action": {stat: array}}, QUANTILES) go into LeRobot's
+    pre/post-processor files; without them the config says IDENTITY, so nothing pretends to normalise.
+    `tokenizer` (a SentencePiece `.model` or our `.json`) is copied beside the weights."""
+    import shutil
+
     from safetensors.torch import save_file
 
     cfg = model.cfg
@@ -226,10 +234,31 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     tensors["model." + LANG + "embed_tokens.weight"] = ours["embed_tokens.weight"].clone()
     tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
     save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt"})
-    conf = lerobot_config_dict(cfg, action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim, cameras)
+    action_dim, state_dim = action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim
+    conf = lerobot_config_dict(cfg, action_dim, state_dim, cameras, normalized=normalizer_stats is not None)
     (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
     (out / OURS_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
+    if normalizer_stats is not None:
+        _write_processors(out, normalizer_stats, action_dim, state_dim)
+    if tokenizer is not None:
+        shutil.copy(tokenizer, out / ("tokenizer.model" if str(tokenizer).endswith(".model") else "tokenizer.json"))
     return out
+
+
+def _write_processors(out: Path, stats: dict, action_dim: int, state_dim: int) -> None:
+    """LeRobot's own processor pipelines (normaliser in, unnormaliser out), saved with its code."""
+    from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
+    from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, UnnormalizerProcessorStep
+
+    features = {"observation.state": PolicyFeature(type=FeatureType.STATE, shape=(state_dim,)),
+                "action": PolicyFeature(type=FeatureType.ACTION, shape=(action_dim,))}
+    norm_map = {FeatureType.STATE: NormalizationMode.QUANTILES, FeatureType.ACTION: NormalizationMode.QUANTILES,
+                FeatureType.VISUAL: NormalizationMode.IDENTITY}
+    PolicyProcessorPipeline(steps=[NormalizerProcessorStep(features=features, norm_map=norm_map, stats=stats)],
+                            name="policy_preprocessor").save_pretrained(out)
+    PolicyProcessorPipeline(steps=[UnnormalizerProcessorStep(features={"action": features["action"]}, norm_map=norm_map,
+                                                             stats={"action": stats["action"]})],
+                            name="policy_postprocessor").save_pretrained(out)
 
 
 def weights_hash(model: Pi05) -> str:

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
@@ -32,10 +33,16 @@ class Bundle:
     action_dim: int
     source: str = EMBEDDED
     meta: dict = field(default_factory=dict)
+    n_action_steps: int | None = None  # actions executed per call (the checkpoint's); None: the whole chunk
 
     @property
     def cfg(self):
         return self.model.cfg
+
+    @property
+    def call_every(self) -> int:
+        """Frames between policy calls when the robot executes `n_action_steps` of each chunk."""
+        return int(self.n_action_steps or self.cfg.chunk_size)
 
     def fingerprint(self) -> str:
         """Model identity for packs: architecture hash + weights content hash."""
@@ -57,9 +64,21 @@ class ModelInputs:
         return self.images, self.img_masks, self.tokens, self.masks
 
 
-def load_bundle(source: str | Path = EMBEDDED, config: str | None = None, tokenizer: str | Path | None = None) -> Bundle:
-    """`"embedded"` → the model shipped with rMuscle; else a LeRobot pi05 checkpoint directory."""
+def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = None,
+                tokenizer: str | Path | None = None) -> Bundle:
+    """`"embedded"` → the model shipped with rMuscle; else a LeRobot pi05 checkpoint directory.
+
+    Nothing falls back silently: a checkpoint without a tokenizer needs `tokenizer` (PaliGemma's
+    SentencePiece `tokenizer.model`), and one whose config normalises state or actions needs the
+    statistics LeRobot saves beside it (`policy_preprocessor*`)."""
+    if isinstance(source, Bundle):
+        return source
     if str(source) == EMBEDDED:
+        if config is not None or tokenizer is not None:
+            from runtime.errors import BadInputError
+
+            raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
+                                "or pass --model CHECKPOINT_DIR")
         return embedded_bundle()
     from runtime.checkpoint import read_lerobot_config
     from runtime.preprocess import load_normalizer
@@ -71,37 +90,71 @@ def load_bundle(source: str | Path = EMBEDDED, config: str | None = None, tokeni
                  if f.get("type") == "VISUAL") or None
     state_dim = (conf.get("input_features", {}).get("observation.state") or {}).get("shape", [model.cfg.max_state_dim])[0]
     action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [model.cfg.max_action_dim])[0]
-    tok_file = tokenizer or next((p for p in (path / "tokenizer.json", path / "tokenizer.model") if p.is_file()), None)
-    return Bundle(model, load_tokenizer(tok_file), load_normalizer(path, conf),
-                  ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path))
+    return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
+                  ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path),
+                  n_action_steps=conf.get("n_action_steps"))
+
+
+def checkpoint_tokenizer(path: Path, explicit: str | Path | None, vocab_size: int) -> Tokenizer:
+    """`explicit`, else the checkpoint's `tokenizer.model` (SentencePiece) or `tokenizer.json` (the
+    embedded family's own vocabulary); never a default. Its ids must fit the model's vocabulary."""
+    from runtime.errors import CheckpointError
+
+    found = next((p for p in (path / "tokenizer.model", path / "tokenizer.json") if p.is_file()), None)
+    if explicit is None and found is None:
+        raise CheckpointError(f"{path} holds no tokenizer (LeRobot's save_pretrained writes none); pass --tokenizer "
+                              "PATH to PaliGemma's SentencePiece tokenizer.model, or copy it into the checkpoint directory")
+    tok = load_tokenizer(explicit if explicit is not None else found)
+    if tok.vocab_size > vocab_size:
+        raise CheckpointError(f"tokenizer {explicit or found} has {tok.vocab_size} ids, the model's vocabulary {vocab_size}: "
+                              "it is not this checkpoint's tokenizer; pass the one it was trained with (--tokenizer)")
+    return tok
 
 
 EMBEDDED_DIR = Path(__file__).parent / "assets" / "embedded"
 
 
 def embedded_bundle() -> Bundle:
-    """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded.
+    """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded
+    (`training.json` there says how it was made). Missing weights are a broken install, refused."""
+    if not (EMBEDDED_DIR / "model.safetensors").is_file():
+        from runtime.errors import CheckpointError
 
-    (A source tree without those weights falls back to seeded random weights, so the tools
-    still run; `training.json` there says how the shipped ones were made.)
-    """
-    if (EMBEDDED_DIR / "model.safetensors").is_file():
-        bundle = load_bundle(EMBEDDED_DIR)
-        bundle.source = EMBEDDED
-        return bundle
-    model = Pi05.from_config("tiny", seed=0)
-    spec = ObservationSpec.for_model(model.cfg, 14, cameras=EMBEDDED_CAMERAS)
-    return Bundle(model, load_tokenizer(None), Normalizer.identity(), spec, action_dim=14)
+        raise CheckpointError(f"the embedded policy's weights are missing from {EMBEDDED_DIR}; reinstall rMuscle "
+                              "(pip install -e .) or pass --model CHECKPOINT_DIR")
+    bundle = load_bundle(EMBEDDED_DIR)
+    bundle.source = EMBEDDED
+    return bundle
+
+
+def resize_with_pad(images: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """float [B, 3, H, W] in [0, 1] → [B, 3, height, width]: bilinear, aspect kept, centred padding.
+
+    LeRobot's pi05 (`resize_with_pad_torch`, openpi's) on its float path: it pads with -1.0 while the
+    image is still in [0, 1], so padded pixels reach SigLIP as -3 after the ×2−1; kept for parity."""
+    B, C, h, w = images.shape
+    if (h, w) == (height, width):
+        return images
+    ratio = max(w / width, h / height)
+    rh, rw = int(h / ratio), int(w / ratio)
+    out = F.interpolate(images, size=(rh, rw), mode="bilinear", align_corners=False).clamp(-1.0, 1.0)  # [B, 3, rh, rw]
+    top, left = (height - rh) // 2, (width - rw) // 2
+    return F.pad(out, (left, width - rw - left, top, height - rh - top), mode="constant", value=-1.0)
+
+
+def image_batch(frames: list[np.ndarray], size: int) -> torch.Tensor:
+    """uint8 [H, W, 3] frames of one camera (any size, the same for all) → float [B, 3, size, size] in
+    [-1, 1] (padding at -3, as LeRobot's pi05)."""
+    x = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0  # [B, 3, H, W] in [0, 1]
+    return resize_with_pad(x, size, size) * 2.0 - 1.0
 
 
 def prepare_inputs(bundle: Bundle, observations: list[Observation]) -> ModelInputs:
-    """Observations → model inputs: images to [-1, 1] CHW, state normalised → bins → prompt → tokens."""
-    images, masks = [], []
-    for cam in bundle.spec.cameras:
-        batch = np.stack([o.images[cam] for o in observations])  # [B, H, W, 3] uint8
-        img = torch.from_numpy(batch).permute(0, 3, 1, 2).float() / 255.0 * 2.0 - 1.0  # [B, 3, H, W]
-        images.append(img)
-        masks.append(torch.ones(len(observations), dtype=torch.bool))
+    """Observations → model inputs: images resized with padding to [-1, 1] CHW, state normalised →
+    bins → prompt → tokens."""
+    size = bundle.cfg.vision.image_size
+    images = [image_batch([o.images[cam] for o in observations], size) for cam in bundle.spec.cameras]
+    masks = [torch.ones(len(observations), dtype=torch.bool) for _ in bundle.spec.cameras]
     tokens, tmask = prompt_tokens(bundle, [o.state for o in observations], [o.prompt for o in observations])
     return ModelInputs(images, masks, torch.from_numpy(tokens), torch.from_numpy(tmask))
 

@@ -170,21 +170,34 @@ def feature_modes(lerobot_conf: dict) -> dict[str, str]:
     return {k: by_type.get(f.get("type"), "IDENTITY") for k, f in feats.items()}
 
 
+NEEDED_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99")}
+
+
 def load_normalizer(ckpt_dir: Path, lerobot_conf: dict) -> Normalizer:
-    """Statistics from LeRobot's `policy_preprocessor.json` normaliser step, if the checkpoint has one."""
+    """Statistics from LeRobot's `policy_preprocessor.json` normaliser step. A config that normalises a
+    feature without statistics for it is refused: running un-normalised would be silently wrong."""
     from safetensors.numpy import load_file
 
+    modes = feature_modes(lerobot_conf)
     pipe = ckpt_dir / "policy_preprocessor.json"
-    if not pipe.is_file():
-        return Normalizer({}, feature_modes(lerobot_conf))
-    try:
-        steps = json.loads(pipe.read_text()).get("steps", [])
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
-    for step in steps:
-        if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
-            f = ckpt_dir / step["state_file"]
-            if not f.is_file():
-                raise CheckpointError(f"{pipe} names {f.name}, which is missing; copy the whole checkpoint directory")
-            return Normalizer.from_flat(load_file(str(f)), feature_modes(lerobot_conf))
-    return Normalizer({}, feature_modes(lerobot_conf))
+    norm = Normalizer({}, modes)
+    if pipe.is_file():
+        try:
+            steps = json.loads(pipe.read_text()).get("steps", [])
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
+        for step in steps:
+            if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
+                f = ckpt_dir / step["state_file"]
+                if not f.is_file():
+                    raise CheckpointError(f"{pipe} names {f.name}, which is missing; copy the whole checkpoint directory")
+                norm = Normalizer.from_flat(load_file(str(f)), modes)
+                break
+    lacking = [f"{key} ({mode}: {', '.join(s for s in NEEDED_STATS[mode] if s not in norm.stats.get(key, {}))})"
+               for key, mode in modes.items() if mode in NEEDED_STATS
+               and any(s not in norm.stats.get(key, {}) for s in NEEDED_STATS[mode])]
+    if lacking:
+        raise CheckpointError(f"{ckpt_dir}'s config normalises {'; '.join(lacking)} but the checkpoint holds no such "
+                              "statistics (LeRobot saves them in policy_preprocessor*.json/.safetensors beside the "
+                              "weights); copy the whole directory LeRobot saved")
+    return norm

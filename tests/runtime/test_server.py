@@ -106,7 +106,7 @@ def _hostile(bundle):
     good = _valid(bundle)
     img_key = next(k for k in good if k.startswith("observation/images/"))
     wrong_shape = dict(good)
-    wrong_shape[img_key] = np.zeros((10, 10, 3), np.uint8)
+    wrong_shape[img_key] = np.zeros((10, 10), np.uint8)  # any size is accepted, but 3 channels
     wrong_dtype = dict(good)
     wrong_dtype[img_key] = good[img_key].astype(np.float32)
     nan_state = dict(good)
@@ -118,8 +118,8 @@ def _hostile(bundle):
         "malformed msgpack": (b"\xc1\xff\x00", "not valid msgpack"),
         "text frame": ("hello", "binary msgpack"),
         "missing keys": (codec.packb(missing), "missing keys ['observation/state']"),
-        "wrong image shape": (codec.packb(wrong_shape), "must be uint8 [56, 56, 3], got uint8 (10, 10, 3)"),
-        "wrong image dtype": (codec.packb(wrong_dtype), "must be uint8 [56, 56, 3], got float32"),
+        "wrong image shape": (codec.packb(wrong_shape), "must be uint8 [H, W, 3] or [3, H, W], got uint8 (10, 10)"),
+        "wrong image dtype": (codec.packb(wrong_dtype), "must be uint8 [H, W, 3] or [3, H, W], got float32 (56, 56, 3)"),
         "object dtype": (_frame({"observation/state": arr}), "dtype object is not accepted"),
         "lying size": (_frame({"observation/state": lying}), "carries 3 bytes"),
         "NaN state": (codec.packb(nan_state), "NaN or inf"),
