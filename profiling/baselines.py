@@ -114,7 +114,7 @@ class NirvanaPolicy(_Base):
             feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
         vit_ms = 1e3 * (time.perf_counter() - tv)
         query = torch.cat([f.flatten(1) for f in feats], 1)[0].numpy()
-        match = retrieve(query, hist, self.index.keys, self.index.history, self.top_t)
+        match = retrieve(query, hist, self.index.keys, self.index.history, self.top_t, layout=self.index.layout)
         t_off = time.perf_counter()
         x_ref = self._reference_state(match.index, noise)  # offline work in a deployment: not timed
         t0 += time.perf_counter() - t_off

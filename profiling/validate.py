@@ -181,9 +181,10 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
     rho_p, rho_n = ratios or pack.ratios
     groups, k_n, P = pack.attrs["groups"], top_count(rho_n, cfg.expert.mlp_dim), cfg.num_visual_tokens
     tokens_cov, neurons_cov, cosines, errors, grip, vs_noise, refs = [], [], [], [], [], [], []
-    gripper_cols = [c for c in range(6, bundle.action_dim, 7)]
+    layout = pack.arm_layout
+    gripper_cols = layout.grippers if bundle.action_dim == int(pack.attrs["sizes"]["state_dim"]) else []
     for i in picks:
-        match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i])
+        match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i], layout=layout)
         entry = pack.reconstruct(model, match.index)
         refs.append(match.index)
         cur = pack.compact_inputs(int(i))

@@ -88,11 +88,12 @@ class PackIndex:
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
         self.max_calls = int(max(np.bincount(self.episode))) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
+        self.layout = pack.arm_layout
         self.fallback_cosine = pack.fallback_cosine
 
     @property
     def id(self) -> str:
-        return f"{self.pack.task}@{self.pack.url}"
+        return self.pack.pack_id
 
     def position(self, episode: int, step: int) -> int | None:
         return self.by_position.get((int(episode), int(step)))
@@ -349,9 +350,9 @@ class CachedPolicy:
         self.cached = cached or CachedPi05(bundle.model)
         self.lock = self.cached.lock  # sessions over one model share its lock
         self.indexes = [PackIndex(p, cfg.ratios_for(p)[0]) for p in packs]
-        self.managers = {ix.id: CacheManager(ix, self.cached, cfg, background) for ix in self.indexes}
+        self.managers = {ix.pack.url: CacheManager(ix, self.cached, cfg, background) for ix in self.indexes}
         for ix in self.indexes:  # initial-position entries, ready before an episode starts
-            self.managers[ix.id].pin([int(i) for i in np.flatnonzero(ix.initial)])
+            self.managers[ix.pack.url].pin([int(i) for i in np.flatnonzero(ix.initial)])
         self.totals = {"calls": 0, "hits": 0, "fallbacks": 0, "no_pack": 0, "stall_resets": 0}
         self.reset()
 
@@ -398,7 +399,7 @@ class CachedPolicy:
             self.totals["no_pack"] += not self.cfg.dense
         s.states = (s.states + [obs.state.astype(np.float32)])[-self.cfg.history_len:]
         history = np.stack([s.states[0]] * (self.cfg.history_len - len(s.states)) + s.states)
-        manager = self.managers[index.id] if index else None
+        manager = self.managers[index.pack.url] if index else None
         manage_ms = retrieval_ms = 0.0
         entry = None
         self._waiting(True)
@@ -474,7 +475,7 @@ class CachedPolicy:
                 return None
             allowed = np.zeros(len(index.keys), bool)
             allowed[ready or list(manager.ready)] = True
-        match = retrieve(query, history, index.keys, index.history, self.cfg.top_t, allowed)
+        match = retrieve(query, history, index.keys, index.history, self.cfg.top_t, allowed, index.layout)
         if match is None:
             return None
         s.repeats = s.repeats + 1 if match.index == s.last_ref else 1
@@ -504,4 +505,4 @@ class CachedPolicy:
         return {"packs": [ix.id for ix in self.indexes], "calls": t["calls"],
                 "hit_rate": t["hits"] / t["calls"] if t["calls"] else None, "fallbacks": t["fallbacks"],
                 "no_pack_calls": t["no_pack"], "stall_resets": t["stall_resets"],
-                "window": {mid: m.state() for mid, m in self.managers.items()}}
+                "window": {m.index.id: m.state() for m in self.managers.values()}}

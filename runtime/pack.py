@@ -91,6 +91,15 @@ class Pack:
         return list(self.attrs["instructions"])
 
     @property
+    def version(self) -> int:
+        return int(self.attrs.get("version", 1))
+
+    @property
+    def pack_id(self) -> str:
+        """Name and version, as the server and `inspect` show a pack (never a filesystem path)."""
+        return f"{self.task}@v{self.version}"
+
+    @property
     def model_fingerprint(self) -> str:
         return self.attrs["model_fingerprint"]
 
@@ -108,6 +117,15 @@ class Pack:
     @property
     def history_len(self) -> int:
         return int(self.attrs["sizes"]["history_len"])
+
+    @property
+    def arm_layout(self):
+        """Which state columns are each arm's joints and grippers, and the arms the task moves (packs
+        built before the attribute existed: the default for their state size)."""
+        from runtime.retrieval import ArmLayout
+
+        d = self.attrs.get("arm_layout")
+        return ArmLayout.from_dict(d) if d else ArmLayout.default_for(int(self.attrs["sizes"]["state_dim"]))
 
     def array(self, name: str) -> np.ndarray:
         return self.group[name][...]

@@ -1,18 +1,74 @@
 """Reference retrieval (paper §4.2, §5): visual cosine on flattened intermediate ViT features,
 top-T candidates, reranked by RMS joint-angle distance over the last L steps.
 
-Joint distance: RMS over aligned history steps and each arm's joints (the gripper excluded);
-dual-arm states use the larger of the two arms' distances.
+Joint distance: RMS over aligned history steps and each arm's joints (grippers excluded), the
+larger over the active arms. Which columns are which arm's joints and grippers is an `ArmLayout`,
+set when a pack is built (`build-pack --arms`) and stored in it.
 """
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
-JOINTS_PER_ARM = 7  # 6 joints + gripper per arm, as ALOHA
-GRIPPER = 6
+from runtime.errors import BadInputError
+
+
+@dataclass(frozen=True)
+class ArmLayout:
+    """Per arm, its joint and gripper state columns; `active`: the arms a task moves (a single-arm
+    task on a two-arm robot compares only the working arm, as the paper does)."""
+
+    arms: tuple[tuple[tuple[int, ...], tuple[int, ...]], ...]  # per arm: (joint columns, gripper columns)
+    active: tuple[int, ...] | None = None  # None: every arm
+
+    @classmethod
+    def parse(cls, spec: str, state_dim: int) -> ArmLayout:
+        """`"6+1,6+1"`: arms in column order, each `joints[+grippers]` (ALOHA: 2 × (6 joints + gripper))."""
+        arms, col = [], 0
+        for part in spec.replace(" ", "").split(","):
+            m = re.fullmatch(r"(\d+)(?:\+(\d+))?", part)
+            if not m or int(m.group(1)) < 1:
+                raise BadInputError(f"--arms {spec!r}: each arm is JOINTS[+GRIPPERS], e.g. 6+1,6+1 (ALOHA) or 7+1 (Franka)")
+            j, g = int(m.group(1)), int(m.group(2) or 0)
+            arms.append((tuple(range(col, col + j)), tuple(range(col + j, col + j + g))))
+            col += j + g
+        if col != state_dim:
+            raise BadInputError(f"--arms {spec!r} covers {col} state columns, the state has {state_dim}")
+        return cls(tuple(arms))
+
+    @classmethod
+    def default_for(cls, state_dim: int) -> ArmLayout:
+        """14 → ALOHA 2 × (6 + 1), 8 → Franka 7 + 1, 6 → SO-100/101 5 + 1, else one arm of all columns."""
+        return cls.parse({14: "6+1,6+1", 8: "7+1", 6: "5+1"}.get(state_dim, str(state_dim)), state_dim)
+
+    @property
+    def spec(self) -> str:
+        return ",".join(f"{len(j)}+{len(g)}" if g else f"{len(j)}" for j, g in self.arms)
+
+    @property
+    def grippers(self) -> list[int]:
+        return [c for _, g in self.arms for c in g]
+
+    def with_active(self, states: np.ndarray, idle_share: float = 0.05) -> ArmLayout:
+        """Mark as idle the arms whose joints move less than `idle_share` of the busiest arm's
+        range over `states` [N, D]."""
+        states = np.asarray(states, dtype=np.float32)
+        spans = [float(np.ptp(states[:, list(j)], axis=0).max()) if len(states) else 0.0 for j, _ in self.arms]
+        top = max(spans, default=0.0)
+        active = tuple(a for a, s in enumerate(spans) if top == 0.0 or s >= idle_share * top)
+        return ArmLayout(self.arms, active)
+
+    def to_dict(self) -> dict:
+        return {"spec": self.spec, "arms": [{"joints": list(j), "grippers": list(g)} for j, g in self.arms],
+                "active": list(self.active) if self.active is not None else None}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ArmLayout:
+        arms = tuple((tuple(int(c) for c in a["joints"]), tuple(int(c) for c in a["grippers"])) for a in d["arms"])
+        return cls(arms, tuple(int(a) for a in d["active"]) if d.get("active") is not None else None)
 
 
 def normalise_rows(x: np.ndarray) -> np.ndarray:
@@ -86,15 +142,15 @@ def calibrate_fallback_cosine(features: np.ndarray, episode: np.ndarray, initial
     return out
 
 
-def joint_distance(query: np.ndarray, candidates: np.ndarray) -> np.ndarray:
-    """query [L, D], candidates [T, L, D] → [T] RMS joint distance (max over arms)."""
+def joint_distance(query: np.ndarray, candidates: np.ndarray, layout: ArmLayout | None = None) -> np.ndarray:
+    """query [L, D], candidates [T, L, D] → [T] RMS joint distance (max over the active arms)."""
     q = np.asarray(query, dtype=np.float32)
     c = np.asarray(candidates, dtype=np.float32)
-    D = q.shape[-1]
-    arms = max(1, D // JOINTS_PER_ARM)
+    layout = layout or ArmLayout.default_for(q.shape[-1])
+    arms = layout.active if layout.active is not None else range(len(layout.arms))
     per_arm = []
-    for a in range(arms):
-        cols = [j for j in range(a * JOINTS_PER_ARM, min(D, (a + 1) * JOINTS_PER_ARM)) if j % JOINTS_PER_ARM != GRIPPER]
+    for a in arms:
+        cols = list(layout.arms[a][0])
         diff = c[:, :, cols] - q[None, :, cols]
         per_arm.append(np.sqrt(np.mean(diff**2, axis=(1, 2))))
     return np.max(np.stack(per_arm), axis=0)
@@ -109,11 +165,11 @@ class Match:
 
 
 def retrieve(query_feature: np.ndarray, query_history: np.ndarray, keys_unit: np.ndarray, histories: np.ndarray,
-             top_t: int = 4, allowed: np.ndarray | None = None) -> Match | None:
+             top_t: int = 4, allowed: np.ndarray | None = None, layout: ArmLayout | None = None) -> Match | None:
     """Top-T by cosine, then the smallest joint distance among them; None when nothing is allowed."""
     idx, cos = cosine_topk(query_feature, keys_unit, top_t, allowed)
     if len(idx) == 0:
         return None
-    dist = joint_distance(query_history, histories[idx])
+    dist = joint_distance(query_history, histories[idx], layout)
     best = int(np.argmin(dist))
     return Match(int(idx[best]), float(cos[best]), float(dist[best]), idx)

@@ -263,7 +263,7 @@ def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 
         live = sessions[-8:]
         calls = sum(p.totals["calls"] for p in live)
         hits = sum(p.totals["hits"] for p in live)
-        return {"packs": [f"{p.task}@{p.url}" for p in packs], "hit_rate": hits / calls if calls else None,
+        return {"packs": [p.pack_id for p in packs], "hit_rate": hits / calls if calls else None,
                 "sessions": len(sessions), "cache": [p.health()["window"] for p in live]}
 
     cfg = bundle.cfg
@@ -272,7 +272,7 @@ def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 
         "model_fingerprint": bundle.fingerprint(),
         "observation_spec": bundle.spec.as_dict(),
         "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
-        "packs": [{"id": f"{p.task}@{p.url}", "task": p.task, "instructions": p.instructions, "entries": p.num_entries,
+        "packs": [{"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions, "entries": p.num_entries,
                    "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
                    "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source}
                   for p, (r, source) in zip(packs, served)],
