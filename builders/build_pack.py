@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Callable
@@ -19,12 +19,12 @@ from typing import Callable
 import numpy as np
 
 from builders import pack_writer
-from builders.episodes import load_calls
+from builders.episodes import CallSource, load_calls
 from runtime import __version__
 from runtime.caches import build_masks, expert_contributions
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
-from runtime.retrieval import calibrate_fallback_cosine
-from runtime.errors import BadInputError
+from runtime.errors import BadInputError, CheckFailedError
+from runtime.retrieval import ArmLayout, calibrate_fallback_cosine
 
 HISTORY_LEN = 4
 
@@ -64,6 +64,10 @@ class BuildSummary:
     model_fingerprint: str
     bytes: int
     seconds: float
+    version: int = 1
+    arm_layout: str = ""
+    notes: list[str] = field(default_factory=list)
+    admitted: list[int] = field(default_factory=list)  # dataset episodes this build added
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -71,17 +75,29 @@ class BuildSummary:
         return d
 
 
+class NothingToAdmit(CheckFailedError):
+    """A new version would add no coverage: every candidate episode's scenes are well covered."""
+
+
 def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None = None, preset: str | None = None,
                task: str | None = None, storage_options: dict | None = None, history_len: int = HISTORY_LEN,
-               on_entry: Callable[[int, int], None] | None = None, ratios: Ratios | None = None) -> BuildSummary:
-    """`ratios` (library callers) stand in for a profile or preset."""
+               on_entry: Callable[[int, int], None] | None = None, ratios: Ratios | None = None,
+               source: CallSource | None = None, arms: str | None = None, base: str | None = None,
+               admit: str = "all", max_new_episodes: int | None = None) -> BuildSummary:
+    """`ratios` (library callers) stand in for a profile or preset; `source` says how to read a dataset
+    rMuscle did not record; `arms` (e.g. "6+1,6+1") the state's arm layout. With `base` (a pack of the
+    same model) the result is its next version: its entries plus those of the dataset's reference
+    episodes, at its ratios; `admit="thin"` keeps only episodes that add coverage to it (scenes it has
+    no reference for, or its thin clusters), best first, at most `max_new_episodes`."""
     import torch
 
     from runtime.observation import Observation
     from runtime.policy import load_bundle, prepare_inputs
 
     t_start = time.perf_counter()
-    calls = load_calls(dataset)
+    bundle = load_bundle(model)
+    cfg = bundle.cfg
+    calls = load_calls(dataset, spec=bundle.spec, source=source, call_every=bundle.call_every)
     tasks = sorted({c.task for c in calls.calls})
     if task is None and len(tasks) > 1:
         raise BadInputError(f"{dataset} holds several tasks {tasks}; a pack serves one: pass --task")
@@ -89,20 +105,27 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     selected = [i for i, c in enumerate(calls.calls) if c.task == instruction]
     if not selected:
         raise BadInputError(f"{dataset} has no policy calls for task {instruction!r}; its tasks are {tasks}")
-    bundle = load_bundle(model) if isinstance(model, (str, Path)) else model  # a path or a ready Bundle
-    cfg = bundle.cfg
-    missing = set(bundle.spec.cameras) - set(calls.cameras)
-    if missing:
-        raise BadInputError(f"the model sees cameras {list(bundle.spec.cameras)}, {dataset} has {list(calls.cameras)}")
     state_dim = len(calls.calls[0].state)
-    if state_dim != bundle.spec.state_dim:
-        raise BadInputError(f"{dataset} has {state_dim}-D states, the model expects {bundle.spec.state_dim}")
     fingerprint = bundle.fingerprint()
-    ratios, prof = (ratios, None) if ratios is not None else ratios_from(profile, preset, fingerprint)
+    prior = _base_pack(base, storage_options, fingerprint, history_len, state_dim) if base else None
+    if prior is not None:
+        if profile is not None or preset is not None or ratios is not None:
+            raise BadInputError("a new version keeps its base pack's ratios: drop --profile/--preset with --base")
+        ratios, prof = Ratios(*prior.ratios), None
+    else:
+        ratios, prof = (ratios, None) if ratios is not None else ratios_from(profile, preset, fingerprint)
     groups = groups_for(cfg.num_steps)
-    n = len(selected)
     k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
     cams, tok = len(bundle.spec.cameras), cfg.vision.tokens_per_image
+    notes = list(calls.notes)
+    model_ = bundle.model
+    admitted = sorted({calls.calls[i].episode for i in selected})
+    if prior is not None and admit == "thin":
+        selected, admitted = _admit_thin(bundle, calls, selected, prior, max_new_episodes, notes)
+    elif max_new_episodes is not None:
+        admitted = admitted[:max_new_episodes]
+        selected = [i for i in selected if calls.calls[i].episode in admitted]
+    n = len(selected)
     arrays = {
         "entries/features": np.zeros((n, cams, tok, cfg.vision.width), np.float16),
         "entries/img_masks": np.ones((n, cams), bool),
@@ -116,7 +139,6 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "entries/noise_seed": np.zeros(n, np.int64),
         "masks/indices": np.zeros((n, cfg.expert.depth, len(groups), k), np.int32),
     }
-    model_ = bundle.model
     with torch.inference_mode():
         for j, i in enumerate(selected):
             c = calls.calls[i]
@@ -138,28 +160,39 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
             arrays["masks/indices"][j] = torch.stack([torch.stack(g) for g in masks]).numpy()
             if on_entry:
                 on_entry(j, n)
+    if prior is not None:
+        arrays = _merge(prior, arrays, notes)
+    n = len(arrays["entries/episode"])
     if n >= 4:
         from builders.cluster import cluster_features
 
         labels, _, _ = cluster_features(arrays["entries/features"].reshape(n, -1).astype(np.float32), seed=0)
         arrays["entries/cluster"][:] = labels
-
+    layout = ArmLayout.parse(arms, state_dim) if arms else (calls.layout or ArmLayout.default_for(state_dim))
+    layout = layout.with_active(arrays["entries/state"])
+    if len(layout.arms) > 1 and layout.active is not None and len(layout.active) < len(layout.arms):
+        notes.append(f"arms: {layout.spec}, the task moves arm(s) {list(layout.active)} only; retrieval compares those")
     retrieval = calibrate_fallback_cosine(arrays["entries/features"].reshape(n, -1), arrays["entries/episode"],
                                           arrays["entries/initial"])
+    version = int(prior.attrs.get("version", 1)) + 1 if prior is not None else 1
     attrs = {
         "retrieval": retrieval,
-        "task": calls.meta["settings"].get("task", instruction), "instructions": [instruction],
+        "task": prior.task if prior is not None else (calls.task_name or instruction), "instructions": [instruction],
         "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
         "feature_layer": cfg.feature_layer, "rho_p": ratios.rho_p, "rho_n": ratios.rho_n,
         "groups": groups, "anchors": [g[0] for g in groups], "mask_order": "rank",
         "cameras": list(bundle.spec.cameras), "num_entries": n,
         "num_episodes": len({int(e) for e in arrays["entries/episode"]}),
-        "regions": sorted({int(r) for r in arrays["entries/region"]}),
+        "regions": sorted({int(r) for r in arrays["entries/region"] if r >= 0}),
+        "arm_layout": layout.to_dict(),
         "sizes": {"cameras": cams, "tokens_per_image": tok, "vision_width": cfg.vision.width,
                   "prompt_len": cfg.tokenizer_max_length, "state_dim": state_dim, "history_len": history_len,
                   "expert_layers": cfg.expert.depth, "groups": len(groups), "mask_k": k},
         "tool_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-        "source_dataset": str(dataset), "profile": _profile_summary(prof),
+        "source_dataset": str(dataset), "profile": _profile_summary(prof) if prior is None else prior.attrs.get("profile"),
+        "version": version, "parent": prior.pack_id if prior is not None else None,
+        "sources": (list(prior.attrs.get("sources", [])) if prior is not None else [])
+                   + [{"dataset": str(dataset), "episodes": admitted}],
     }
     out = str(out)
     pack_writer.remove_stale_temporaries(out, storage_options)
@@ -169,7 +202,79 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     pack_writer.finish(tmp, {**attrs, "manifest": manifest, "stored_bytes": size}, storage_options)
     pack_writer.replace(tmp, out, storage_options)
     return BuildSummary(out, attrs["task"], n, attrs["num_episodes"], ratios.rho_p, ratios.rho_n, fingerprint, size,
-                        time.perf_counter() - t_start)
+                        time.perf_counter() - t_start, version, layout.spec, notes, admitted)
+
+
+def _base_pack(url: str, storage_options, fingerprint: str, history_len: int, state_dim: int):
+    from runtime.pack import check_fingerprint, open_pack
+
+    prior = open_pack(url, storage_options)
+    try:
+        check_fingerprint(prior, fingerprint)
+    except CheckFailedError as exc:
+        raise BadInputError(f"--base {url}: {exc}") from exc
+    sizes = prior.attrs["sizes"]
+    if (int(sizes["history_len"]), int(sizes["state_dim"])) != (history_len, state_dim):
+        raise BadInputError(f"--base {url} holds {sizes['state_dim']}-D states with history {sizes['history_len']}, "
+                            f"the dataset {state_dim}-D with {history_len}; build a new pack instead")
+    return prior
+
+
+def _merge(prior, arrays: dict[str, np.ndarray], notes: list[str]) -> dict[str, np.ndarray]:
+    """The base pack's entries, then the new ones, with episode ids moved past the base's; new
+    episodes without a recorded region take the region of the base start they look most like."""
+    from runtime.pack import SCHEMA
+    from runtime.retrieval import normalise_rows
+
+    old = {name: prior.array(name) for name in SCHEMA}
+    new = dict(arrays)
+    offset = int(old["entries/episode"].max()) + 1
+    new["entries/episode"] = new["entries/episode"] + offset
+    if len(new["entries/region"]) and np.all(new["entries/region"] < 0) and old["entries/initial"].any():
+        starts = np.flatnonzero(old["entries/initial"])
+        keys = normalise_rows(old["entries/features"][starts].reshape(len(starts), -1))
+        query = normalise_rows(new["entries/features"].reshape(len(new["entries/features"]), -1))
+        for e in np.unique(new["entries/episode"]):
+            rows = np.flatnonzero(new["entries/episode"] == e)
+            first = rows[np.argmin(new["entries/step"][rows])]
+            new["entries/region"][rows] = old["entries/region"][starts[int(np.argmax(keys @ query[first]))]]
+        notes.append("regions of the new episodes: those of the base pack's most similar starts")
+    return {name: np.concatenate([old[name], new[name]]) for name in SCHEMA}
+
+
+def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, notes: list[str]):
+    """Candidate episodes scored against the base pack by the share of their calls it covers thinly:
+    no entry above its fallback cosine, or the nearest entry in a cluster under half the mean size."""
+    import math
+
+    import torch
+
+    from runtime.policy import image_batch
+    from runtime.retrieval import normalise_rows
+
+    cfg = bundle.cfg
+    keys = normalise_rows(prior.array("entries/features").reshape(prior.num_entries, -1))
+    cluster = prior.array("entries/cluster")
+    sizes = {int(c): int((cluster == c).sum()) for c in np.unique(cluster)}
+    thin_under = max(2, math.ceil(0.5 * prior.num_entries / max(1, len(sizes))))
+    score: dict[int, list[bool]] = {}
+    with torch.inference_mode():
+        for i in selected:
+            c = calls.calls[i]
+            feats = [bundle.model.vision.features(image_batch([c.images[cam]], cfg.vision.image_size), cfg.feature_layer)
+                     for cam in bundle.spec.cameras]
+            q = normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).numpy())[0]
+            cos = keys @ q
+            best = int(np.argmax(cos))
+            score.setdefault(c.episode, []).append(bool(cos[best] < prior.fallback_cosine
+                                                        or sizes.get(int(cluster[best]), 0) < thin_under))
+    ranked = sorted((e for e in score if any(score[e])), key=lambda e: (-float(np.mean(score[e])), e))
+    admitted = sorted(ranked[:max_new] if max_new is not None else ranked)
+    covered = sorted(set(score) - set(ranked))
+    if not admitted:
+        raise NothingToAdmit(f"episodes {covered} add no coverage to {prior.pack_id}: the pack covers their scenes well")
+    notes.append(f"admitted episodes {admitted} (they add coverage)" + (f"; {covered} are well covered" if covered else ""))
+    return [i for i in selected if calls.calls[i].episode in admitted], admitted
 
 
 def _profile_summary(prof: dict | None) -> dict | None:

@@ -21,26 +21,31 @@ from builders.episodes import Calls, load_calls
 from runtime.errors import BadInputError
 
 
+def pooled_embedding(frames: list[np.ndarray], grid: int = 8) -> np.ndarray:
+    """One observation's cameras (uint8 [H, W, 3], any size) → standardised RGB average-pooled to
+    grid x grid each, concatenated: [cams·grid²·3]."""
+    parts = []
+    for frame in frames:
+        img = frame.astype(np.float32) / 255.0
+        # per-image, per-channel standardisation: lighting changes drop out, objects stay
+        img = (img - img.mean(axis=(0, 1))) / (img.std(axis=(0, 1)) + 1e-3)
+        sh, sw = max(1, img.shape[0] // grid), max(1, img.shape[1] // grid)
+        img = img[: sh * grid, : sw * grid]
+        parts.append(img.reshape(grid, sh, grid, sw, 3).mean(axis=(1, 3)).ravel())
+    return np.concatenate(parts)
+
+
 def image_embedding(calls: Calls) -> np.ndarray:
-    """Cheap embedding: per camera, standardised RGB average-pooled to 8x8, concatenated → [N, cams·192]."""
-    rows = []
-    for c in calls.calls:
-        parts = []
-        for cam in calls.cameras:
-            img = c.images[cam].astype(np.float32) / 255.0
-            # per-image, per-channel standardisation: lighting changes drop out, objects stay
-            img = (img - img.mean(axis=(0, 1))) / (img.std(axis=(0, 1)) + 1e-3)
-            s = img.shape[0] // 8
-            parts.append(img[: s * 8, : s * 8].reshape(8, s, 8, s, 3).mean(axis=(1, 3)).ravel())
-        rows.append(np.concatenate(parts))
-    return np.stack(rows)
+    """Cheap embedding per call: `pooled_embedding` of its cameras → [N, cams·192]."""
+    return np.stack([pooled_embedding([c.images[cam] for cam in calls.cameras]) for c in calls.calls])
 
 
-def model_features(calls: Calls, model: str = "embedded", batch: int = 32) -> np.ndarray:
-    """Flattened intermediate ViT features at the model's retrieval layer → [N, P·Dv]."""
+def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarray:
+    """Flattened intermediate ViT features at the model's retrieval layer → [N, P·Dv] (images resized
+    with padding to the model's input, as in every call)."""
     import torch
 
-    from runtime.policy import load_bundle
+    from runtime.policy import image_batch, load_bundle
 
     bundle = load_bundle(model)
     cfg = bundle.cfg
@@ -52,13 +57,8 @@ def model_features(calls: Calls, model: str = "embedded", batch: int = 32) -> np
     with torch.inference_mode():
         for start in range(0, len(calls.calls), batch):
             chunk = calls.calls[start : start + batch]
-            feats = []
-            for cam in bundle.spec.cameras:
-                imgs = np.stack([c.images[cam] for c in chunk])
-                if imgs.shape[1] != cfg.vision.image_size:
-                    raise BadInputError(f"images are {imgs.shape[1]} px, the model takes {cfg.vision.image_size}")
-                x = torch.from_numpy(imgs).permute(0, 3, 1, 2).float() / 255.0 * 2 - 1
-                feats.append(bundle.model.vision.features(x, cfg.feature_layer).flatten(1))
+            feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size),
+                                                  cfg.feature_layer).flatten(1) for cam in bundle.spec.cameras]
             out.append(torch.cat(feats, dim=1).numpy())
     return np.concatenate(out)
 
@@ -107,6 +107,7 @@ class ClusterReport:
     threshold: int
     clusters: list[ClusterInfo]
     fill: list[dict] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)  # what was inferred from the dataset (references, regions)
 
     @property
     def under_represented(self) -> list[int]:
@@ -131,7 +132,7 @@ def summarise(calls: Calls, labels: np.ndarray, k: int, threshold: int) -> list[
     return out
 
 
-def _features(calls: Calls, kind: str, model: str) -> np.ndarray:
+def _features(calls: Calls, kind: str, model) -> np.ndarray:
     if kind == "image":
         return image_embedding(calls)
     if kind == "model":
@@ -139,23 +140,38 @@ def _features(calls: Calls, kind: str, model: str) -> np.ndarray:
     raise BadInputError(f"--features must be 'model' or 'image', got {kind!r}")
 
 
-def analyse(root: Path, k: int | None = None, features: str = "model", model: str = "embedded", seed: int = 0,
-            min_size: int | None = None) -> tuple[ClusterReport, Calls, np.ndarray, np.ndarray]:
-    calls = load_calls(root)
+def _load(root: Path, features: str, model, source):
+    from runtime.policy import load_bundle
+
+    if features == "image":
+        return load_calls(root, source=source), model
+    bundle = load_bundle(model)
+    return load_calls(root, spec=bundle.spec, source=source, call_every=bundle.call_every), bundle
+
+
+def analyse(root: Path, k: int | None = None, features: str = "model", model="embedded", seed: int = 0,
+            min_size: int | None = None, source=None) -> tuple[ClusterReport, Calls, np.ndarray, np.ndarray]:
+    """`model`: 'embedded', a checkpoint directory or a loaded `Bundle`; `source`: a `CallSource`
+    for datasets rMuscle did not record."""
+    calls, model = _load(root, features, model, source)
     x = _features(calls, features, model)
     labels, k, scores = cluster_features(x, k, seed)
     threshold = min_size if min_size is not None else max(2, math.ceil(0.5 * len(x) / k))
-    report = ClusterReport(str(root), features, len(x), k, scores, threshold, summarise(calls, labels, k, threshold))
+    report = ClusterReport(str(root), features, len(x), k, scores, threshold, summarise(calls, labels, k, threshold),
+                           notes=list(calls.notes))
     return report, calls, x, labels
 
 
 def fill(root: Path, report: ClusterReport, calls: Calls, labels: np.ndarray, episodes: int | None = None,
-         features: str = "model", model: str = "embedded", seed: int = 0, rounds: int = 3,
+         features: str = "model", model="embedded", seed: int = 0, rounds: int = 3,
          on_round: Callable[[int, list[int]], None] | None = None) -> tuple[ClusterReport, Calls, np.ndarray, np.ndarray]:
     """Record episodes in the regions of under-represented clusters until none is left (or `rounds`)."""
     from builders.record import RecordSettings, record
 
     meta = calls.meta["settings"]
+    if calls.meta.get("tool") != "rmuscle" or "episodes_per_region" not in meta:
+        raise BadInputError(f"--fill records more episodes on the synthetic workstation, and {root} was recorded "
+                            f"elsewhere: record more episodes on your robot for clusters {report.under_represented}")
     x = None
     for rnd in range(rounds):
         small = report.under_represented
@@ -169,14 +185,14 @@ def fill(root: Path, report: ClusterReport, calls: Calls, labels: np.ndarray, ep
                     seed=meta["seed"] + 1000 * (rnd + 1 + len(report.fill)))
         s = RecordSettings(**base)
         summary = record(root, s, append=True)
-        calls = load_calls(root)
+        calls, model = _load(root, features, model, None)
         x = _features(calls, features, model)
         labels, _, _ = cluster_features(x, report.k, seed)
         before = {c.cluster: c.size for c in report.clusters}
         report = ClusterReport(report.dataset, features, len(x), report.k, report.silhouette, report.threshold,
                                summarise(calls, labels, report.k, report.threshold),
                                report.fill + [{"round": rnd, "regions": regions, "episodes": summary.recorded,
-                                               "sizes_before": before}])
+                                               "sizes_before": before}], notes=report.notes)
     if x is None:
         x = _features(calls, features, model)
     return report, calls, x, labels

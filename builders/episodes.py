@@ -1,15 +1,32 @@
-"""Reading recorded episodes back: the policy calls of a LeRobotDataset written by `record`."""
+"""Reading recorded episodes back as policy calls, from any LeRobotDataset v3.
+
+* Datasets rMuscle wrote (`rmuscle record`, `rmuscle serve --record`) mark each policy call
+  (`rmuscle.call` ≥ 0) and carry the episode's outcome (`rmuscle.success`).
+* Any other LeRobotDataset (lerobot-record, LeRobot's own API): a policy call every `call_every`
+  frames (the checkpoint's `n_action_steps`), outcomes from `--success-episodes`/`--failed-episodes`
+  or a boolean `success`/`next.success` column, else every episode counts; workspace regions from
+  clustering the episodes' first frames. Image and video camera features both work (video decoded
+  with pyav).
+
+Cameras and state map to the checkpoint's `input_features` by name (`observation.images.<name>`,
+`observation.state`), or through `camera_map` (dataset name → checkpoint name). A dataset that
+does not fit is refused in one line naming the missing or mismatched keys and shapes.
+"""
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from builders.record import RMUSCLE_COLUMNS, read_meta
+from runtime.dataset import open_dataset, read_meta
 from runtime.errors import BadInputError
+from runtime.retrieval import ArmLayout
+
+IMAGE_PREFIX = "observation.images."
+STATE = "observation.state"
+OUTCOME_COLUMNS = ("rmuscle.success", "success", "next.success")
 
 
 @dataclass
@@ -19,21 +36,41 @@ class PolicyCall:
     call: int  # policy-call index within the episode
     region: int
     seed: int
-    success: bool  # the episode's outcome
+    success: bool | None  # the episode's outcome (None: not known)
     task: str
-    images: dict[str, np.ndarray]  # camera → uint8 [H, W, 3]
+    images: dict[str, np.ndarray]  # checkpoint camera → uint8 [H, W, 3], native size
     state: np.ndarray  # [D]
+
+
+@dataclass
+class CallSource:
+    """How to read policy calls out of a dataset that rMuscle did not write (and which episodes
+    become references in any dataset)."""
+
+    call_every: int | None = None  # frames between calls; None: the model's n_action_steps
+    success_episodes: tuple[int, ...] | None = None
+    failed_episodes: tuple[int, ...] | None = None
+    camera_map: dict[str, str] = field(default_factory=dict)  # dataset camera → checkpoint camera
+
+    def __post_init__(self) -> None:
+        if self.success_episodes is not None and self.failed_episodes is not None:
+            raise BadInputError("--success-episodes and --failed-episodes exclude each other; pick one")
+        if self.call_every is not None and self.call_every < 1:
+            raise BadInputError(f"--call-every must be at least 1, got {self.call_every}")
 
 
 @dataclass
 class Calls:
     root: Path
-    meta: dict
+    meta: dict  # meta/rmuscle.json (synthesised for other tools' datasets)
     calls: list[PolicyCall]
+    cameras: tuple[str, ...] = ()  # checkpoint camera names, in the model's order
+    layout: ArmLayout | None = None  # the recording's arm layout when it knows one
+    notes: list[str] = field(default_factory=list)  # what was inferred (references, regions), for the CLI
 
     @property
-    def cameras(self) -> tuple[str, ...]:
-        return tuple(self.meta["settings"]["cameras"])
+    def task_name(self) -> str | None:
+        return self.meta.get("settings", {}).get("task")
 
     def episodes(self) -> list[int]:
         return sorted({c.episode for c in self.calls})
@@ -47,50 +84,197 @@ class Calls:
         return np.stack([states[0]] * (length - len(states)) + states)
 
 
-def open_dataset(root: Path):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = Path(root)
-    if not (root / "meta" / "info.json").is_file():
-        raise BadInputError(f"{root} is not a LeRobotDataset (no meta/info.json); record one with `rmuscle record`")
-    warnings.filterwarnings("ignore", category=UserWarning, module="datasets")
+def parse_episode_list(text: str | None, option: str) -> tuple[int, ...] | None:
+    """'0,2,5' or '0-3,7' → (0, 2, 5) / (0, 1, 2, 3, 7)."""
+    if text is None:
+        return None
+    out: list[int] = []
     try:
-        return LeRobotDataset("local/rmuscle", root=root)
-    except (FileNotFoundError, ValueError, OSError) as exc:
-        raise BadInputError(f"{root} could not be opened as a LeRobotDataset ({exc}); re-record it") from exc
+        for part in text.replace(" ", "").split(","):
+            lo, _, hi = part.partition("-")
+            out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
+    except ValueError:
+        raise BadInputError(f"{option} takes episode indices like 0,2,5 or 0-3, got {text!r}") from None
+    if any(e < 0 for e in out):
+        raise BadInputError(f"{option}: episode indices are 0 or more, got {text!r}")
+    return tuple(sorted(set(out)))
 
 
-def load_calls(root: Path, with_images: bool = True) -> Calls:
+def parse_camera_map(items: list[str] | None) -> dict[str, str]:
+    """['front=cam_high', 'observation.images.wrist=observation.images.cam_wrist'] → {'front': 'cam_high', …}."""
+    out = {}
+    for item in items or []:
+        src, sep, dst = item.partition("=")
+        if not sep or not src or not dst:
+            raise BadInputError(f"--camera-map takes DATASET_CAMERA=CHECKPOINT_CAMERA, got {item!r}")
+        out[src.removeprefix(IMAGE_PREFIX)] = dst.removeprefix(IMAGE_PREFIX)
+    return out
+
+
+def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSource | None = None,
+               call_every: int | None = None) -> Calls:
+    """Every reference episode's policy calls. `spec` (the model's `ObservationSpec`) checks and maps
+    cameras and state; `call_every` is the model's default for datasets without call marks."""
     root = Path(root)
+    source = source or CallSource()
     ds = open_dataset(root)
-    hf = ds.hf_dataset
-    missing = [c for c in RMUSCLE_COLUMNS if c not in hf.column_names]
-    if missing:
-        raise BadInputError(f"{root} lacks rMuscle's columns {missing}: it was recorded by another tool; "
-                            "record it with `rmuscle record` (or add the columns)")
     meta = read_meta(root)
-    cams = list(meta["settings"]["cameras"])
-    cols = ["rmuscle.call", "rmuscle.region", "rmuscle.episode_seed", "rmuscle.success", "episode_index",
-            "frame_index", "task_index", "observation.state"]
+    features = ds.meta.features
+    marked = "rmuscle.call" in features
+    names = _camera_names(root, features, spec, source.camera_map)  # checkpoint camera → dataset camera
+    cams = list(names)
+    state_dim = int(features[STATE]["shape"][0]) if STATE in features else None
+    if state_dim is None:
+        raise BadInputError(f"{root} has no {STATE} feature; rMuscle needs the robot's joint state")
+    if spec is not None and state_dim != spec.state_dim:
+        raise BadInputError(f"{root} has {state_dim}-D {STATE}, the checkpoint expects {spec.state_dim}-D; "
+                            "record with this robot's checkpoint")
+    hf = ds.hf_dataset
+    cols = ["episode_index", "frame_index", "task_index", STATE] + [c for c in OUTCOME_COLUMNS + (
+        "rmuscle.call", "rmuscle.region", "rmuscle.episode_seed") if c in hf.column_names]
     table = hf.with_format("numpy", columns=cols)[:]
-    idx = np.flatnonzero(np.asarray(table["rmuscle.call"]).reshape(-1) >= 0)
+    col = {k: np.asarray(table[k]).reshape(len(table[k]), -1)[:, 0] for k in cols if k != STATE}
+    episode, frame = col["episode_index"].astype(int), col["frame_index"].astype(int)
+    notes: list[str] = []
+    if marked:
+        call = col["rmuscle.call"].astype(int)
+    else:
+        every = source.call_every or call_every or 1
+        call = np.where(frame % every == 0, frame // every, -1)
+        notes.append(f"policy calls every {every} frames (--call-every; the checkpoint's n_action_steps by default)")
+    outcome, references = _outcomes(root, episode, col, source, notes)
+    all_eps = sorted(set(episode.tolist()))
+    without = [e for e in all_eps if not np.any((episode == e) & (call >= 0))]
+    if without:
+        raise BadInputError(f"{root}: episode(s) {without[:10]} hold no policy call (no frame with rmuscle.call >= 0); "
+                            "re-record them or drop them from the dataset")
+    keep = np.isin(episode, sorted(references))
+    idx = np.flatnonzero((call >= 0) & keep)
     if len(idx) == 0:
-        raise BadInputError(f"{root} holds no policy calls (no frame has rmuscle.call >= 0); record episodes first")
-    images = {c: [] for c in cams}
-    if with_images:
-        sel = hf.select(idx.tolist()).with_format("numpy", columns=[f"observation.images.{c}" for c in cams])
+        raise BadInputError(f"{root} holds no policy calls of a reference episode; record successful episodes or "
+                            "pass --success-episodes")
+    images = _images(ds, hf, idx, names, features) if with_images else {c: [None] * len(idx) for c in cams}
+    tasks = {int(v): k for k, v in ds.meta.tasks["task_index"].items()}
+    region = col["rmuscle.region"].astype(int) if "rmuscle.region" in col else np.full(len(episode), -1)
+    seeds = col["rmuscle.episode_seed"].astype(int) if "rmuscle.episode_seed" in col else episode.copy()
+    states = np.asarray(table[STATE], dtype=np.float32)
+    calls = [PolicyCall(episode=int(episode[i]), frame=int(frame[i]), call=int(call[i]), region=int(region[i]),
+                        seed=int(seeds[i]), success=outcome.get(int(episode[i])), task=tasks[int(col["task_index"][i])],
+                        images={c: images[c][j] for c in cams}, state=states[i])
+             for j, i in enumerate(idx)]
+    if with_images and all(c.region < 0 for c in calls):
+        _regions_by_clustering(calls, cams, notes)
+    meta = meta or {"tool": "lerobot", "settings": {}}
+    settings = meta.setdefault("settings", {})
+    settings.setdefault("cameras", list(cams))
+    layout = ArmLayout.parse(settings["arm_layout"], state_dim) if settings.get("arm_layout") else (
+        ArmLayout.parse(",".join(["6+1"] * int(settings["arms"])), state_dim) if settings.get("arms") else None)
+    return Calls(root, meta, calls, tuple(cams), layout, notes)
+
+
+def _camera_names(root: Path, features: dict, spec, camera_map: dict[str, str]) -> dict[str, str]:
+    """Checkpoint camera → dataset camera, in the model's order; refuses missing ones."""
+    have = [k.removeprefix(IMAGE_PREFIX) for k, f in features.items()
+            if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("image", "video")]
+    unknown = sorted(set(camera_map) - set(have))
+    if unknown:
+        raise BadInputError(f"--camera-map names dataset cameras {unknown} that {root} lacks (it has {have})")
+    renamed = {camera_map.get(c, c): c for c in have}
+    if spec is None:
+        return {c: renamed[c] for c in sorted(renamed)}
+    missing = [c for c in spec.cameras if c not in renamed]
+    if missing:
+        raise BadInputError(f"{root} lacks the checkpoint's cameras {missing} (it has {have}); pass --camera-map "
+                            f"DATASET_CAMERA=CHECKPOINT_CAMERA, e.g. --camera-map {have[0] if have else 'front'}={missing[0]}")
+    return {c: renamed[c] for c in spec.cameras}
+
+
+def _outcomes(root: Path, episode: np.ndarray, col: dict, source: CallSource, notes: list[str]
+              ) -> tuple[dict[int, bool | None], set[int]]:
+    """Episode → outcome (True, False, None: not known), and the episodes that become references:
+    the chosen ones, else the successful ones once any outcome is known, else all."""
+    eps = sorted(set(episode.tolist()))
+    for option, chosen in (("--success-episodes", source.success_episodes), ("--failed-episodes", source.failed_episodes)):
+        if chosen is not None:
+            absent = [e for e in chosen if e not in eps]
+            if absent:
+                raise BadInputError(f"{option} names episode(s) {absent} that {root} does not hold (it has 0..{max(eps)})")
+    if source.success_episodes is not None:
+        notes.append(f"references: episodes {list(source.success_episodes)} (--success-episodes)")
+        return {e: e in source.success_episodes for e in eps}, set(source.success_episodes)
+    if source.failed_episodes is not None:
+        notes.append(f"references: every episode but {list(source.failed_episodes)} (--failed-episodes)")
+        return {e: e not in source.failed_episodes for e in eps}, set(eps) - set(source.failed_episodes)
+    name = next((c for c in OUTCOME_COLUMNS if c in col), None)
+    if name is None:
+        notes.append(f"references: all {len(eps)} episodes (the dataset records no outcome; choose with "
+                     "--success-episodes or --failed-episodes)")
+        return {e: None for e in eps}, set(eps)
+    values = col[name].astype(np.int64)
+    out: dict[int, bool | None] = {}
+    for e in eps:
+        known = values[(episode == e) & (values >= 0)]  # rmuscle.success is -1 where no outcome was reported
+        # rmuscle.success holds the outcome on every frame; success/next.success mark the frames it holds on
+        out[e] = None if len(known) == 0 else bool(known[-1] > 0) if name == "rmuscle.success" else bool(known.max() > 0)
+    if all(o is None for o in out.values()):
+        notes.append(f"references: all {len(eps)} episodes (no outcome was reported; set them with `rmuscle label` "
+                     "or choose with --success-episodes)")
+        return out, set(eps)
+    good = {e for e, o in out.items() if o}
+    unknown = [e for e, o in out.items() if o is None]
+    notes.append(f"references: the {len(good)} successful episode(s) of {len(eps)} ({name})"
+                 + (f"; {len(unknown)} without an outcome left out (`rmuscle label` sets them)" if unknown else ""))
+    return out, good
+
+
+def _images(ds, hf, idx: np.ndarray, names: dict[str, str], features: dict) -> dict[str, list[np.ndarray]]:
+    """uint8 [H, W, 3] frames of the selected rows: image columns read from the table, video decoded."""
+    cams = list(names)
+    images: dict[str, list] = {c: [] for c in cams}
+    keys = {c: IMAGE_PREFIX + names[c] for c in cams}
+    stills = [c for c in cams if features[keys[c]]["dtype"] == "image"]
+    if stills:
+        sel = hf.select(idx.tolist()).with_format("numpy", columns=[keys[c] for c in stills])
         for start in range(0, len(idx), 256):
             batch = sel[start : start + 256]
-            for c in cams:
-                images[c].extend(batch[f"observation.images.{c}"])
-    tasks = {int(v): k for k, v in ds.meta.tasks["task_index"].items()}
-    col = {k: np.asarray(table[k]).reshape(len(table[k]), -1)[:, 0] for k in cols if k != "observation.state"}
-    states = np.asarray(table["observation.state"], dtype=np.float32)
-    calls = []
-    for j, i in enumerate(idx):
-        calls.append(PolicyCall(
-            episode=int(col["episode_index"][i]), frame=int(col["frame_index"][i]), call=int(col["rmuscle.call"][i]),
-            region=int(col["rmuscle.region"][i]), seed=int(col["rmuscle.episode_seed"][i]),
-            success=bool(col["rmuscle.success"][i]), task=tasks[int(col["task_index"][i])],
-            images={c: images[c][j] for c in cams} if with_images else {}, state=states[i]))
-    return Calls(root, meta, calls)
+            for c in stills:
+                images[c].extend(_hwc_uint8(x) for x in batch[keys[c]])
+    videos = [c for c in cams if c not in stills]
+    if videos:
+        for i in idx:
+            item = ds[int(i)]
+            for c in videos:
+                images[c].append(_hwc_uint8(item[keys[c]].numpy()))
+    shapes = {c: {im.shape for im in images[c]} for c in cams}
+    changed = {c: sorted(s) for c, s in shapes.items() if len(s) > 1}
+    if changed:
+        raise BadInputError(f"{ds.root}: camera frames change shape mid-dataset {changed}; record each camera at one size")
+    return images
+
+
+def _hwc_uint8(x: np.ndarray) -> np.ndarray:
+    """A frame as LeRobot returns it (uint8 HWC from an image column, float [0, 1] CHW from video) → uint8 HWC."""
+    x = np.asarray(x)
+    if x.ndim == 3 and x.shape[0] == 3 and x.shape[-1] != 3:
+        x = x.transpose(1, 2, 0)
+    if x.dtype != np.uint8:
+        x = np.clip(np.round(x * 255.0), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(x)
+
+
+def _regions_by_clustering(calls: list[PolicyCall], cams: list[str], notes: list[str], max_regions: int = 4) -> None:
+    """Workspace regions for datasets that recorded none: k-means of each episode's first frame."""
+    from builders.cluster import cluster_features, pooled_embedding
+
+    eps = sorted({c.episode for c in calls})
+    first = {e: next(c for c in calls if c.episode == e) for e in eps}
+    if len(eps) < 3:
+        labels = {e: 0 for e in eps}
+        notes.append(f"regions: one ({len(eps)} episodes are too few to cluster)")
+    else:
+        x = np.stack([pooled_embedding([first[e].images[c] for c in cams]) for e in eps])
+        found, k, _ = cluster_features(x, seed=0, k_max=min(max_regions, len(eps) - 1))
+        labels = dict(zip(eps, (int(v) for v in found)))
+        notes.append(f"regions: {k}, from clustering the episodes' first frames (none were recorded)")
+    for c in calls:
+        c.region = labels[c.episode]

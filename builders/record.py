@@ -13,9 +13,7 @@ loses at most that episode, and `--resume` continues after the last finished one
 
 from __future__ import annotations
 
-import json
 import shutil
-import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Callable
@@ -24,11 +22,11 @@ import numpy as np
 
 from builders.rollout import Actor, Episode, ExpertActor, PolicyActor, run_episode
 from builders.workstation import REGIONS, StationConfig, task
-from runtime import __version__
+from runtime import __version__, dataset
+from runtime.dataset import META_FILE
 from runtime.errors import BadInputError
 from runtime.policy import EMBEDDED_CAMERAS
 
-META_FILE = "meta/rmuscle.json"
 RMUSCLE_COLUMNS = ("rmuscle.call", "rmuscle.region", "rmuscle.episode_seed", "rmuscle.success")
 
 
@@ -86,103 +84,25 @@ def features(s: RecordSettings) -> dict:
     return f
 
 
-def _quiet():
-    import datasets
-
-    datasets.disable_progress_bars()
-    warnings.filterwarnings("ignore", message="Converting input from bool", category=RuntimeWarning)
-
-
 def read_meta(root: Path) -> dict:
-    f = root / META_FILE
-    if not f.is_file():
+    meta = dataset.read_meta(root)
+    if meta is None:
         raise BadInputError(f"{root} has no {META_FILE}: it was not recorded by rmuscle record "
                             "(record episodes with `rmuscle record --task NAME --out DIR`)")
-    return json.loads(f.read_text())
+    return meta
 
 
-JOURNAL = "meta/rmuscle_journal"
-_SNAPSHOT = ("meta/info.json", "meta/stats.json", "meta/tasks.parquet")
-
-
-def _parquet_files(root: Path) -> list[str]:
-    return sorted(str(p.relative_to(root)) for d in ("data", "meta/episodes") for p in (root / d).glob("*/*.parquet"))
-
-
-def _journal_begin(root: Path) -> None:
-    """Snapshot LeRobot's small metadata files and the list of parquet files before an episode
-    is written: LeRobot updates info.json before it finalises the parquet files, so a kill in
-    between leaves metadata that promises an episode the files do not hold. The journal is
-    built aside and renamed into place, so it is either whole or absent."""
-    j, tmp = root / JOURNAL, root / (JOURNAL + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    for rel in _SNAPSHOT:
-        if (root / rel).is_file():
-            shutil.copy2(root / rel, tmp / Path(rel).name)
-    (tmp / "files.json").write_text(json.dumps(_parquet_files(root)))
-    shutil.rmtree(j, ignore_errors=True)
-    tmp.rename(j)
-
-
-def _journal_commit(root: Path) -> None:
-    done = root / (JOURNAL + ".done")
-    shutil.rmtree(done, ignore_errors=True)
-    (root / JOURNAL).rename(done)  # atomic: from here the episode counts as written
-    shutil.rmtree(done)
-
-
-def recover_interrupted(root: Path) -> bool:
-    """Undo an episode write that did not finish (see `_journal_begin`); True if there was one."""
-    for leftover in (JOURNAL + ".tmp", JOURNAL + ".done"):
-        shutil.rmtree(root / leftover, ignore_errors=True)
-    j = root / JOURNAL
-    if not j.is_dir():
-        return False
-    keep = set(json.loads((j / "files.json").read_text()))
-    for rel in _parquet_files(root):
-        if rel not in keep:
-            (root / rel).unlink()
-    for rel in _SNAPSHOT:
-        if (j / Path(rel).name).is_file():
-            shutil.copy2(j / Path(rel).name, root / rel)
-    shutil.rmtree(root / "images", ignore_errors=True)  # per-frame PNGs of the unsaved episode
-    shutil.rmtree(j)
-    return True
-
-
-def finished_episodes(root: Path) -> int:
-    """Episodes LeRobot has saved (from meta/info.json; 0 when there is no readable one)."""
-    try:
-        return int(json.loads((root / "meta" / "info.json").read_text())["total_episodes"])
-    except (FileNotFoundError, json.JSONDecodeError, KeyError):
-        return 0
-
-
-def _write_episode(root: Path, s: RecordSettings, ep: Episode, create: bool) -> None:
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    if create:
-        ds = LeRobotDataset.create("local/rmuscle", fps=s.fps, features=features(s), root=root, use_videos=False)
-        # Written with the (still empty) dataset, so even a run killed in its first episode resumes.
-        (root / META_FILE).write_text(json.dumps({"tool": "rmuscle", "version": __version__,
-                                                  "settings": _jsonable(asdict(s))}, indent=2))
-    else:
-        ds = LeRobotDataset("local/rmuscle", root=root)
-    _journal_begin(root)
-    try:
-        for fr in ep.frames:
-            frame = {f"observation.images.{c}": fr.images[c] for c in s.cameras}
-            frame.update({"observation.state": fr.state, "action": fr.action, "task": ep.instruction,
-                          "rmuscle.call": np.array([fr.call], np.int64), "rmuscle.region": np.array([ep.region], np.int64),
-                          "rmuscle.episode_seed": np.array([ep.seed], np.int64),
-                          "rmuscle.success": np.array([ep.success])})
-            ds.add_frame(frame)
-        _quiet()  # LeRobot's loaders turn datasets' progress bars back on
-        ds.save_episode()
-    finally:
-        ds.finalize()
-    _journal_commit(root)
+def _write_episode(root: Path, s: RecordSettings, ep: Episode) -> None:
+    frames = []
+    for fr in ep.frames:
+        frame = {f"observation.images.{c}": fr.images[c] for c in s.cameras}
+        frame.update({"observation.state": fr.state, "action": fr.action, "task": ep.instruction,
+                      "rmuscle.call": np.array([fr.call], np.int64), "rmuscle.region": np.array([ep.region], np.int64),
+                      "rmuscle.episode_seed": np.array([ep.seed], np.int64),
+                      "rmuscle.success": np.array([ep.success])})
+        frames.append(frame)
+    dataset.append_episode(root, features(s), s.fps, frames,
+                           {"tool": "rmuscle", "version": __version__, "settings": _jsonable(asdict(s))})
 
 
 def make_actor(policy: str, s: RecordSettings) -> Actor:
@@ -248,7 +168,6 @@ def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool =
            on_step: Callable[[int], None] | None = None) -> RecordSummary:
     """Record `s.plan()` into `out`. `append` adds the plan after what is there (cluster --fill)."""
     out = Path(out)
-    _quiet()
     if out.is_dir() and not any(out.iterdir()):
         out.rmdir()  # an empty directory holds nothing to protect
     existing = out.exists()
@@ -274,8 +193,8 @@ def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool =
         if diff:
             raise BadInputError(f"{out} was recorded with other settings ({', '.join(diff)} differ); "
                                 "use the same options, or --overwrite")
-        recover_interrupted(out)
-        done = finished_episodes(out)
+        dataset.recover_interrupted(out)
+        done = dataset.finished_episodes(out)
     plan = s.plan()
     skip = 0 if append else min(done, len(plan))
     actor = make_actor(s.policy, s)
@@ -284,7 +203,7 @@ def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool =
         if on_episode_start:
             on_episode_start(i, len(plan), region)
         ep = run_episode(s.station(), actor, seed, region, s.n_action_steps, on_step=on_step)
-        _write_episode(out, s, ep, create=not (out / "meta" / "info.json").is_file())
+        _write_episode(out, s, ep)
         summary.episodes += 1
         summary.recorded += 1
         summary.successes += ep.success

@@ -152,7 +152,8 @@ def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) ->
     return out
 
 
-def pair_with_references(acts: list[CallActivations], histories: np.ndarray, top_t: int = 4) -> list[tuple[int, int]]:
+def pair_with_references(acts: list[CallActivations], histories: np.ndarray, top_t: int = 4,
+                         layout=None) -> list[tuple[int, int]]:
     """Each call with its retrieved same-task reference from another episode (cosine + joint rerank)."""
     from runtime.retrieval import normalise_rows, retrieve
 
@@ -162,7 +163,7 @@ def pair_with_references(acts: list[CallActivations], histories: np.ndarray, top
     pairs = []
     for i, a in enumerate(acts):
         allowed = (episodes != a.episode) & (tasks == a.task)
-        m = retrieve(a.feature, histories[i], keys, histories, top_t, allowed)
+        m = retrieve(a.feature, histories[i], keys, histories, top_t, allowed, layout)
         if m is not None:
             pairs.append((i, m.index))
     return pairs

@@ -81,11 +81,12 @@ def _lists(d):
     return d
 
 
-def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
+def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
             max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
             on_progress: Callable[[str, int, int], None] | None = None, fidelity_calls: int = 12,
-            max_error_vs_noise: float | None = None) -> dict:
-    """`max_error_vs_noise` None: validate's default threshold."""
+            max_error_vs_noise: float | None = None, source=None) -> dict:
+    """`model`: 'embedded', a checkpoint directory or a `Bundle`; `source`: a `CallSource` for
+    datasets rMuscle did not record; `max_error_vs_noise` None: validate's default threshold."""
     from builders.episodes import load_calls
     from runtime.policy import load_bundle
 
@@ -93,21 +94,23 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     for name, v in (("--coverage-p", coverage_p), ("--coverage-n", coverage_n)):
         if not 0 < v <= 1:
             raise BadInputError(f"{name} must be in (0, 1], got {v}")
-    calls = load_calls(dataset)
+    if max_calls < 1:
+        raise BadInputError(f"--max-calls must be at least 1, got {max_calls}")
     bundle = load_bundle(model)
+    calls = load_calls(dataset, spec=bundle.spec, source=source, call_every=bundle.call_every)
     tasks = sorted({c.task for c in calls.calls})
     if len(tasks) > 1:
         raise BadInputError(f"{dataset} mixes tasks {tasks}; profile one task's episodes per run")
-    if set(bundle.spec.cameras) - set(calls.cameras):
-        raise BadInputError(f"{dataset} was recorded with cameras {list(calls.cameras)}, the model sees "
-                            f"{list(bundle.spec.cameras)}: record episodes for this model")
     if len(calls.episodes()) < 2:
-        raise BadInputError(f"{dataset} holds one episode: coverage needs references from other episodes of the task "
-                            "(record at least 2)")
+        raise BadInputError(f"{dataset} holds one reference episode: coverage needs references from other episodes of "
+                            "the task (record at least 2)")
+    if sweep_episodes and calls.meta.get("tool") != "rmuscle":
+        raise BadInputError("--sweep runs episodes on the synthetic workstation; on your robot, serve with --record "
+                            "and compare outcomes (`rmuscle label`)")
     progress = (lambda i, n: on_progress("calls", i, n)) if on_progress else None
     acts = cov.collect(calls, bundle, max_calls, on_call=progress)
     hist = np.stack([calls.history(a.index, 4) for a in acts])
-    pairs = cov.pair_with_references(acts, hist)
+    pairs = cov.pair_with_references(acts, hist, layout=calls.layout)
     if not pairs:
         raise BadInputError(f"{dataset}: no call found a same-task reference in another episode")
     tokens = cov.token_curves(acts, pairs)
@@ -117,7 +120,7 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     rho_n = cov.smallest_meeting(f, neurons["mean"], coverage_n)
     others = None
     if compare is not None:
-        other_calls = load_calls(compare)
+        other_calls = load_calls(compare, spec=bundle.spec, call_every=bundle.call_every)
         if sorted({c.task for c in other_calls.calls}) == tasks:
             raise BadInputError(f"--compare {compare} holds the same task; give another task's episodes")
         others = cov.collect(other_calls, bundle, max(1, max_calls // 2))
@@ -126,7 +129,7 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     out = {
         "format": FORMAT, "format_version": VERSION, "tool_version": __version__,
         "model_fingerprint": bundle.fingerprint(), "model_config": bundle.cfg.name, "model_source": bundle.source,
-        "dataset": str(dataset), "task": calls.meta["settings"]["task"], "instruction": tasks[0],
+        "dataset": str(dataset), "task": calls.task_name or tasks[0], "instruction": tasks[0], "notes": calls.notes,
         "calls": len(acts), "pairs": len(pairs), "targets": {"coverage_p": coverage_p, "coverage_n": coverage_n},
         "rho_p": rho_p, "rho_n": rho_n, "fractions": f, "token_coverage": tokens, "neuron_coverage": neurons,
         "overlap": overlap, "group_masks": groups,
@@ -146,7 +149,7 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
         candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
         if on_progress:
             on_progress("fidelity", 0, 1)
-        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th)
+        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source)
         if on_progress:
             on_progress("fidelity", 1, 1)
         out["choice"] = _choose(out["fidelity"]["ratios"])
@@ -162,7 +165,7 @@ def profile(dataset: Path, model: str = "embedded", coverage_p: float = 0.8, cov
     return out
 
 
-def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th) -> dict:
+def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th, source=None) -> dict:
     """`validate`'s fidelity check for each candidate (ρp, ρn) on a scratch pack built from the
     dataset (masks at the largest ρn): whether it passes what decides, and the measured figures."""
     import shutil
@@ -176,7 +179,7 @@ def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float,
     d = Path(tempfile.mkdtemp(prefix="rmuscle-fidelity-"))
     try:
         top = Ratios(max(p for p, _ in candidates.values()), max(n for _, n in candidates.values()))
-        build_pack(dataset, str(d / "pack.zarr"), bundle, ratios=top)
+        build_pack(dataset, str(d / "pack.zarr"), bundle, ratios=top, source=source)
         pack = open_pack(d / "pack.zarr")
         out = []
         for name, (p, n) in candidates.items():

@@ -278,7 +278,9 @@ def test_wrong_model_fails_compatibility(built, tmp_path):
     from runtime.checkpoint import export_checkpoint
     from runtime.model import Pi05
 
-    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=99), tmp_path / "other_model")
+    from runtime.preprocess import TINY_TOKENIZER
+
+    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=99), tmp_path / "other_model", tokenizer=TINY_TOKENIZER)
     report = validate(str(built[0]), str(ckpt), LAX)
     comp = next(c for c in report.checks if c.name == "compatibility")
     assert not comp.ok and "rebuild the pack with this model" in comp.detail

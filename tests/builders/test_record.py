@@ -14,9 +14,10 @@ import pytest
 from typer.testing import CliRunner
 
 from builders.episodes import load_calls
-from builders.record import RecordSettings, finished_episodes, record
+from builders.record import RecordSettings, record
 from builders.rollout import ExpertActor, run_episode
 from rmuscle_cli.main import app
+from runtime.dataset import finished_episodes
 from runtime.errors import BadInputError
 
 runner = CliRunner()
@@ -83,23 +84,6 @@ def test_cli_bad_input_exits_2(tmp_path):
     assert r.exit_code == 0 and {t["name"] for t in json.loads(r.stdout)["tasks"]} == {"bottle_to_pad", "stack_blocks", "handover"}
 
 
-def test_dataset_from_another_tool_is_rejected(tmp_path):
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-    root = tmp_path / "foreign"
-    ds = LeRobotDataset.create("x/y", fps=10, root=root, use_videos=False,
-                               features={"observation.state": {"dtype": "float32", "shape": (2,), "names": None},
-                                         "action": {"dtype": "float32", "shape": (2,), "names": None}})
-    for _ in range(3):
-        ds.add_frame({"observation.state": np.zeros(2, np.float32), "action": np.zeros(2, np.float32), "task": "t"})
-    ds.save_episode()
-    ds.finalize()
-    with pytest.raises(BadInputError, match=r"lacks rMuscle's columns \['rmuscle.call'"):
-        load_calls(root)
-    r = runner.invoke(app, ["cluster", str(root)])
-    assert r.exit_code == 2 and "recorded by another tool" in r.stderr
-
-
 def test_resume_after_a_killed_run_keeps_every_finished_episode(tmp_path):
     out = tmp_path / "killed"
     cmd = [sys.executable, "-m", "rmuscle_cli.main", "record", "--task", "bottle_to_pad", "--out", str(out),
@@ -128,7 +112,7 @@ def test_resume_after_a_killed_run_keeps_every_finished_episode(tmp_path):
 def test_a_kill_between_metadata_and_parquet_footers_is_undone(tmp_path):
     """LeRobot updates info.json before it finalises parquet files; a kill there must not leave
     a dataset that promises an episode it does not hold."""
-    from builders.record import _journal_begin
+    from runtime.dataset import _journal_begin
 
     out = tmp_path / "window"
     s = RecordSettings(task="stack_blocks", episodes_per_region=1, regions=2, image_size=16, cameras=("cam_high",))

@@ -153,9 +153,11 @@ def test_profile_bad_input(datasets, tmp_path):
     from runtime.checkpoint import export_checkpoint
     from runtime.model import Pi05
 
-    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=1), tmp_path / "ckpt")
+    from runtime.preprocess import TINY_TOKENIZER
+
+    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=1), tmp_path / "ckpt", tokenizer=TINY_TOKENIZER)
     r = runner.invoke(app, ["profile", str(datasets / "bottle"), "--model", str(ckpt)])
-    assert r.exit_code == 2 and "record episodes for this model" in r.stderr
+    assert r.exit_code == 2 and "lacks the checkpoint's cameras ['cam0', 'cam1']" in r.stderr and "--camera-map" in r.stderr
     # an empty dataset (no policy calls)
     empty = tmp_path / "empty"
     ds = LeRobotDataset.create("x/y", fps=10, root=empty, use_videos=False,
