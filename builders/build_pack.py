@@ -177,7 +177,8 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     version = int(prior.attrs.get("version", 1)) + 1 if prior is not None else 1
     attrs = {
         "retrieval": retrieval,
-        "task": prior.task if prior is not None else (calls.task_name or instruction), "instructions": [instruction],
+        "task": prior.task if prior is not None else (calls.task_name or task_slug(instruction)),
+        "instructions": [instruction],
         "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
         "feature_layer": cfg.feature_layer, "rho_p": ratios.rho_p, "rho_n": ratios.rho_n,
         "groups": groups, "anchors": [g[0] for g in groups], "mask_order": "rank",
@@ -203,6 +204,13 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     pack_writer.replace(tmp, out, storage_options)
     return BuildSummary(out, attrs["task"], n, attrs["num_episodes"], ratios.rho_p, ratios.rho_n, fingerprint, size,
                         time.perf_counter() - t_start, version, layout.spec, notes, admitted)
+
+
+def task_slug(instruction: str) -> str:
+    """A pack's task name from its instruction, for datasets that record none: 'Pick the cube!' → 'pick_the_cube'."""
+    import re
+
+    return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")[:64] or "task"
 
 
 def _base_pack(url: str, storage_options, fingerprint: str, history_len: int, state_dim: int):
@@ -244,7 +252,9 @@ def _merge(prior, arrays: dict[str, np.ndarray], notes: list[str]) -> dict[str, 
 
 def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, notes: list[str]):
     """Candidate episodes scored against the base pack by the share of their calls it covers thinly:
-    no entry above its fallback cosine, or the nearest entry in a cluster under half the mean size."""
+    the call was not served from a pack (a served recording knows), no entry reaches the pack's
+    fallback cosine, or the nearest entry sits in a cluster under half the mean size. Episodes with
+    most calls thin are admitted, the thinnest first."""
     import math
 
     import torch
@@ -257,23 +267,25 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
     cluster = prior.array("entries/cluster")
     sizes = {int(c): int((cluster == c).sum()) for c in np.unique(cluster)}
     thin_under = max(2, math.ceil(0.5 * prior.num_entries / max(1, len(sizes))))
-    score: dict[int, list[bool]] = {}
+    thin: dict[int, list[bool]] = {}
     with torch.inference_mode():
         for i in selected:
             c = calls.calls[i]
             feats = [bundle.model.vision.features(image_batch([c.images[cam]], cfg.vision.image_size), cfg.feature_layer)
                      for cam in bundle.spec.cameras]
-            q = normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).numpy())[0]
-            cos = keys @ q
+            cos = keys @ normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).numpy())[0]
             best = int(np.argmax(cos))
-            score.setdefault(c.episode, []).append(bool(cos[best] < prior.fallback_cosine
-                                                        or sizes.get(int(cluster[best]), 0) < thin_under))
-    ranked = sorted((e for e in score if any(score[e])), key=lambda e: (-float(np.mean(score[e])), e))
+            thin.setdefault(c.episode, []).append(c.hit is False or bool(cos[best] < prior.fallback_cosine)
+                                                  or sizes.get(int(cluster[best]), 0) < thin_under)
+    share = {e: float(np.mean(v)) for e, v in thin.items()}
+    ranked = sorted((e for e in share if share[e] > 0.5), key=lambda e: (-share[e], e))
     admitted = sorted(ranked[:max_new] if max_new is not None else ranked)
-    covered = sorted(set(score) - set(ranked))
+    covered = sorted(set(share) - set(ranked))
     if not admitted:
-        raise NothingToAdmit(f"episodes {covered} add no coverage to {prior.pack_id}: the pack covers their scenes well")
-    notes.append(f"admitted episodes {admitted} (they add coverage)" + (f"; {covered} are well covered" if covered else ""))
+        raise NothingToAdmit(f"episodes {covered} add no coverage to {prior.pack_id}: it served or covers most of "
+                             "their calls well")
+    notes.append(f"admitted episodes {admitted} (most of their calls thinly covered)"
+                 + (f"; {covered} are well covered" if covered else ""))
     return [i for i in selected if calls.calls[i].episode in admitted], admitted
 
 

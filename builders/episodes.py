@@ -40,6 +40,7 @@ class PolicyCall:
     task: str
     images: dict[str, np.ndarray]  # checkpoint camera → uint8 [H, W, 3], native size
     state: np.ndarray  # [D]
+    hit: bool | None = None  # a served recording: whether the call was served from a pack
 
 
 @dataclass
@@ -131,7 +132,7 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
                             "record with this robot's checkpoint")
     hf = ds.hf_dataset
     cols = ["episode_index", "frame_index", "task_index", STATE] + [c for c in OUTCOME_COLUMNS + (
-        "rmuscle.call", "rmuscle.region", "rmuscle.episode_seed") if c in hf.column_names]
+        "rmuscle.call", "rmuscle.region", "rmuscle.episode_seed", "rmuscle.hit") if c in hf.column_names]
     table = hf.with_format("numpy", columns=cols)[:]
     col = {k: np.asarray(table[k]).reshape(len(table[k]), -1)[:, 0] for k in cols if k != STATE}
     episode, frame = col["episode_index"].astype(int), col["frame_index"].astype(int)
@@ -158,9 +159,11 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     region = col["rmuscle.region"].astype(int) if "rmuscle.region" in col else np.full(len(episode), -1)
     seeds = col["rmuscle.episode_seed"].astype(int) if "rmuscle.episode_seed" in col else episode.copy()
     states = np.asarray(table[STATE], dtype=np.float32)
+    hits = col.get("rmuscle.hit")
     calls = [PolicyCall(episode=int(episode[i]), frame=int(frame[i]), call=int(call[i]), region=int(region[i]),
                         seed=int(seeds[i]), success=outcome.get(int(episode[i])), task=tasks[int(col["task_index"][i])],
-                        images={c: images[c][j] for c in cams}, state=states[i])
+                        images={c: images[c][j] for c in cams}, state=states[i],
+                        hit=bool(hits[i]) if hits is not None else None)
              for j, i in enumerate(idx)]
     if with_images and all(c.region < 0 for c in calls):
         _regions_by_clustering(calls, cams, notes)

@@ -21,7 +21,7 @@ from typing import Callable
 import numpy as np
 
 from builders.rollout import Actor, Episode, ExpertActor, PolicyActor, run_episode
-from builders.workstation import REGIONS, StationConfig, task
+from builders.workstation import JOINTS_PER_ARM, REGIONS, StationConfig, task
 from runtime import __version__, dataset
 from runtime.dataset import META_FILE
 from runtime.errors import BadInputError
@@ -44,6 +44,8 @@ class RecordSettings:
     fps: int = 10
     max_steps: int = 220
     region_list: list[int] | None = None  # explicit regions (cluster --fill); else range(regions)
+    config: str | None = None  # a checkpoint policy's named sizes and tokenizer (--config, --tokenizer)
+    tokenizer: str | None = None
     tool_version: str = __version__
     extra: dict = field(default_factory=dict)
 
@@ -114,7 +116,7 @@ def make_actor(policy: str, s: RecordSettings) -> Actor:
         return PolicyActor(WebsocketPolicy(policy), name="remote")
     from runtime.policy import DensePolicy, load_bundle
 
-    bundle = load_bundle(policy)
+    bundle = load_bundle(policy, config=s.config, tokenizer=s.tokenizer)
     return PolicyActor(DensePolicy(bundle, seed=s.seed), name="embedded" if policy == "embedded" else "checkpoint")
 
 
@@ -137,10 +139,16 @@ def settings_for_policy(policy: str, **kw) -> RecordSettings:
     elif policy not in ("expert", "embedded"):
         from runtime.policy import load_bundle
 
-        b = load_bundle(policy)
+        b = load_bundle(policy, config=kw.get("config"), tokenizer=kw.get("tokenizer"))
+        arms = {JOINTS_PER_ARM: 1, 2 * JOINTS_PER_ARM: 2}.get(b.spec.state_dim)
+        if arms is None:
+            raise BadInputError(f"{policy} takes {b.spec.state_dim}-D states; the synthetic workstation's robot has "
+                                f"{JOINTS_PER_ARM} (one arm) or {2 * JOINTS_PER_ARM} (two arms): record this checkpoint "
+                                "on its own robot (`rmuscle serve --model CKPT --record DIR`)")
+        kw["arms"] = arms
         kw.setdefault("cameras", b.spec.cameras)
         kw.setdefault("image_size", b.cfg.vision.image_size)
-        kw.setdefault("n_action_steps", b.cfg.chunk_size)
+        kw.setdefault("n_action_steps", b.call_every)
     return RecordSettings(policy=policy, **kw)
 
 

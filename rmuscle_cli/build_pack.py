@@ -6,11 +6,13 @@
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json, storage_options
 from rmuscle_cli.presets import Preset
 from runtime.errors import BadInputError
@@ -18,11 +20,30 @@ from runtime.errors import BadInputError
 app = typer.Typer()
 
 
+class Admit(str, Enum):
+    all = "all"
+    thin = "thin"
+
+
 @app.command("build-pack")
 def build_pack(
-    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset written by `rmuscle record`.")],
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3: lerobot-record's, or rMuscle's.")],
     out: Annotated[str, typer.Option(help="Pack path or fsspec URL (s3://…).")],
-    model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
+    model: opt.Model = "embedded",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
+    call_every: opt.CallEvery = None,
+    success_episodes: opt.SuccessEpisodes = None,
+    failed_episodes: opt.FailedEpisodes = None,
+    camera_map: opt.CameraMap = None,
+    arms: Annotated[Optional[str], typer.Option(
+        help="The state's arm layout, JOINTS[+GRIPPERS] per arm in column order: 6+1,6+1 (ALOHA), 7+1 (Franka), "
+             "5+1 (SO-100). Default by state size: 14, 8, 6 as those; else one arm of every column.")] = None,
+    base: Annotated[Optional[str], typer.Option(
+        help="A pack of this model to extend: the result is its next version (its entries plus the dataset's).")] = None,
+    admit: Annotated[Admit, typer.Option(
+        help="With --base: 'all' reference episodes, or 'thin': only those that add coverage to it, best first.")] = "all",
+    max_new_episodes: Annotated[Optional[int], typer.Option(min=1, help="At most this many new episodes.")] = None,
     profile: Annotated[Optional[Path], typer.Option(help="profile.json from `rmuscle profile` (sets the ratios).")] = None,
     preset: Annotated[Optional[Preset], typer.Option(help="Ratios preset when no profile is given.")] = None,
     task: Annotated[Optional[str], typer.Option(help="Instruction to pack when the dataset holds several.")] = None,
@@ -36,15 +57,20 @@ def build_pack(
     from builders.build_pack import build_pack as run
 
     out_console = console(json_out)
+    bundle = opt.bundle_from(model, config, tokenizer)
+    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("building pack"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=out_console, transient=True) as progress:
         bar = progress.add_task("entries", total=None)
-        summary = run(dataset, out, model, profile, preset.value if preset else None, task, storage_options(out),
-                      on_entry=lambda j, n: progress.update(bar, completed=j + 1, total=n))
+        summary = run(dataset, out, bundle, profile, preset.value if preset else None, task, storage_options(out),
+                      on_entry=lambda j, n: progress.update(bar, completed=j + 1, total=n), source=source, arms=arms,
+                      base=base, admit=Admit(admit).value, max_new_episodes=max_new_episodes)
     d = summary.as_dict()
     if json_out:
         emit_json(d)
         return
-    out_console.print(f"pack [bold]{d['pack']}[/]: {d['entries']} entries from {d['episodes']} episodes of "
+    for note in d["notes"]:
+        out_console.print(f"[dim]{note}[/]", highlight=False)
+    out_console.print(f"pack [bold]{d['pack']}[/] (v{d['version']}, arms {d['arm_layout']}): {d['entries']} entries from {d['episodes']} episodes of "
                       f"{d['task']}, ρp={d['rho_p']} ρn={d['rho_n']}, {d['bytes'] / 1e6:.2f} MB "
                       f"({d['s_per_entry'] * 1e3:.0f} ms per entry)")

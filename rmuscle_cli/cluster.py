@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
 
 app = typer.Typer()
@@ -18,8 +19,14 @@ app = typer.Typer()
 
 @app.command()
 def cluster(
-    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset written by `rmuscle record`.")],
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3: lerobot-record's, or rMuscle's.")],
     model: Annotated[str, typer.Option(help="Model whose ViT features to cluster ('embedded' or a checkpoint).")] = "embedded",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
+    call_every: opt.CallEvery = None,
+    success_episodes: opt.SuccessEpisodes = None,
+    failed_episodes: opt.FailedEpisodes = None,
+    camera_map: opt.CameraMap = None,
     features: Annotated[str, typer.Option(help="'model' (ViT features at the retrieval layer) or 'image' (8x8 pooled RGB).")] = "model",
     k: Annotated[Optional[int], typer.Option(help="Number of clusters (default: best silhouette in 2..8).")] = None,
     min_size: Annotated[Optional[int], typer.Option(help="Clusters smaller than this are under-represented (default: half the mean size).")] = None,
@@ -34,11 +41,13 @@ def cluster(
     from builders import cluster as lib
 
     out_console = console(json_out)
+    bundle = opt.bundle_from(model, config, tokenizer) if features == "model" else model
+    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with out_console.status("clustering policy calls"):
-        report, calls, x, labels = lib.analyse(dataset, k, features, model, seed, min_size)
+        report, calls, x, labels = lib.analyse(dataset, k, features, bundle, seed, min_size, source)
     if fill and report.under_represented:
         with out_console.status("recording episodes for under-represented clusters") as status:
-            report, calls, x, labels = lib.fill(dataset, report, calls, labels, fill_episodes, features, model, seed,
+            report, calls, x, labels = lib.fill(dataset, report, calls, labels, fill_episodes, features, bundle, seed,
                                                 on_round=lambda r, regions: status.update(
                                                     f"fill round {r + 1}: recording in regions {regions}"))
     if out:
@@ -51,6 +60,8 @@ def cluster(
         return
     from rich.table import Table
 
+    for note in report.notes:
+        out_console.print(f"[dim]{note}[/]", highlight=False)
     t = Table(title=f"{d['calls']} policy calls in {d['k']} clusters (threshold {d['threshold']})")
     for col in ("cluster", "size", "regions", "tasks", ""):
         t.add_column(col)

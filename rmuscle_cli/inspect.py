@@ -43,6 +43,9 @@ def inspect(
         ("size on disk", f"{mb(s['bytes'])} ({s['bytes_per_entry'] / 1e3:.1f} kB per entry)"),
         ("deploy window", f"{s['window_entries']} entries ≈ {mb(s['window_bytes_fp32'])} fp32 / {mb(s['window_bytes_bf16'])} bf16"),
         ("created", f"{s['created']} by rmuscle {s['tool_version']}"),
+        ("version", f"{s['id']}" + (f" (from {s['parent']})" if s["parent"] else "")),
+        ("arms", f"{s['arm_layout']['spec']}" + (f", active {s['arm_layout']['active']}" if s["arm_layout"]["active"] is not None else "")),
+        ("versions here", ", ".join(f"v{v['version']} {v['pack']} ({v['entries']} entries)" for v in s["versions"])),
     ]
     for k, v in rows:
         t.add_row(k, v)

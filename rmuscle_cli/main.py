@@ -57,9 +57,9 @@ def root(
 
 
 def _register() -> None:
-    from rmuscle_cli import build_pack, cluster, demo, inspect, profile, record, serve, validate
+    from rmuscle_cli import build_pack, cluster, demo, inspect, label, profile, record, serve, validate
 
-    for module in (record, cluster, profile, build_pack, inspect, validate, serve, demo):
+    for module in (record, cluster, profile, build_pack, inspect, validate, serve, label, demo):
         app.add_typer(module.app)
 
 

@@ -11,6 +11,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
 
 app = typer.Typer()
@@ -18,13 +19,19 @@ app = typer.Typer()
 
 @app.command()
 def profile(
-    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset written by `rmuscle record` (one task).")],
-    model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3 (one task): lerobot-record's, or rMuscle's.")],
+    model: opt.Model = "embedded",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
+    call_every: opt.CallEvery = None,
+    success_episodes: opt.SuccessEpisodes = None,
+    failed_episodes: opt.FailedEpisodes = None,
+    camera_map: opt.CameraMap = None,
     out: Annotated[Path, typer.Option(help="Where to write profile.json.")] = Path("profile.json"),
     plots: Annotated[Optional[Path], typer.Option(help="Directory for the PNG figures.")] = None,
     coverage_p: Annotated[float, typer.Option(help="Target share of visual FFN output change.")] = 0.8,
     coverage_n: Annotated[float, typer.Option(help="Target share of neuron contribution.")] = 0.84,
-    max_calls: Annotated[int, typer.Option(help="Policy calls to profile (evenly spaced).")] = 200,
+    max_calls: Annotated[int, typer.Option(min=1, help="Policy calls to profile (evenly spaced).")] = 200,
     compare: Annotated[Optional[Path], typer.Option(help="Another task's episodes, for cross-task neuron overlap.")] = None,
     sweep: Annotated[bool, typer.Option("--sweep", help="Also run closed-loop episodes per method.")] = False,
     sweep_episodes: Annotated[int, typer.Option(help="Episodes per method in the sweep.")] = 8,
@@ -40,6 +47,8 @@ def profile(
     from profiling.profile import profile as run, write
 
     c = console(json_out)
+    bundle = opt.bundle_from(model, config, tokenizer)
+    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:
         bars: dict[str, int] = {}
 
@@ -48,18 +57,21 @@ def profile(
                 bars[what] = p.add_task(what, total=n)
             p.update(bars[what], completed=i, total=n)
 
-        prof = run(dataset, model, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress,
-                   fidelity_calls, max_error_vs_noise)
+        prof = run(dataset, bundle, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress,
+                   fidelity_calls, max_error_vs_noise, source)
     write(prof, out)
     summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "choice": prof.get("choice"),
                "coverage_at_chosen": prof["coverage_at_chosen"],
                "coverage_at_default": prof["coverage_at_default"], "overlap": {k: prof["overlap"][k] for k in ("same_task", "different_task")},
                "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
-               "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity")}
+               "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity"),
+               "notes": prof.get("notes", [])}
     if json_out:
         emit_json(summary)
         return
     cc, cd = prof["coverage_at_chosen"], prof["coverage_at_default"]
+    for note in prof.get("notes", []):
+        c.print(f"[dim]{note}[/]", highlight=False)
     c.print(f"profiled {prof['calls']} calls ({prof['pairs']} reference pairs) in {prof['seconds']:.0f} s → {out}")
     c.print(f"chosen ρp = [bold]{prof['rho_p']}[/] (covers {100 * cc['p']:.1f} % of output change; target "
             f"{100 * coverage_p:.0f} %), ρn = [bold]{prof['rho_n']}[/] (covers {100 * cc['n']:.1f} % of contribution; "

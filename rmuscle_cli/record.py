@@ -12,6 +12,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
 from runtime.errors import BadInputError
 
@@ -25,6 +26,8 @@ def record(
     episodes_per_region: Annotated[int, typer.Option(help="Episodes per workspace region.")] = 2,
     regions: Annotated[int, typer.Option(help="Workspace regions (quadrants) to use, 1-4.")] = 4,
     policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
     seed: Annotated[int, typer.Option(help="Base seed; episode seeds derive from it.")] = 0,
     arms: Annotated[int, typer.Option(help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted recording.")] = False,
@@ -54,7 +57,7 @@ def record(
     from builders.record import record as run_record, settings_for_policy
 
     settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
-                                   seed=seed, arms=arms)
+                                   seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=out_console,
                   transient=True) as progress:
         bar = progress.add_task("episode", total=settings.max_steps)

@@ -3,6 +3,8 @@
     rmuscle serve --pack packs/bottle.zarr --preset default
     rmuscle serve --pack a.zarr --pack b.zarr --host 0.0.0.0 --port 8000 --api-key "$KEY"
     rmuscle serve --dense                       # the baseline, no pack
+    rmuscle serve --dense --record data/served  # every call into a LeRobotDataset
+    rmuscle serve --pack-dir packs/ --learn     # successful episodes grow the packs
 
 An unmodified openpi-client `WebsocketClientPolicy(host, port)` drives it; `GET /healthz`
 answers on the same port.
@@ -10,13 +12,14 @@ answers on the same port.
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import err_console, storage_options
 from rmuscle_cli.presets import Preset
-from runtime.errors import BadInputError
 
 app = typer.Typer()
 
@@ -24,14 +27,25 @@ app = typer.Typer()
 @app.command()
 def serve(
     pack: Annotated[Optional[list[str]], typer.Option("--pack", help="Task pack path or URL; repeat for several.")] = None,
-    model: Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")] = "embedded",
+    pack_dir: Annotated[Optional[Path], typer.Option(
+        help="Serve every pack in this directory (the newest version of each task); --learn adds versions to it.")] = None,
+    model: opt.Model = "embedded",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
     preset: Annotated[Optional[Preset], typer.Option(
         help="Ratios preset for every pack (default: each pack's own, those it was built with).")] = None,
     rho_p: Annotated[Optional[float], typer.Option(help="Explicit visual-row ratio (overrides the preset or the pack's).")] = None,
     rho_n: Annotated[Optional[float], typer.Option(help="Explicit neuron ratio (overrides the preset or the pack's).")] = None,
     dense: Annotated[bool, typer.Option("--dense", help="Serve the plain dense model (baseline).")] = False,
+    record: Annotated[Optional[Path], typer.Option(
+        help="Append every served call to a LeRobotDataset v3 here (one episode per robot episode).")] = None,
+    record_fps: Annotated[int, typer.Option(min=1, help="The recording's frame rate (policy calls per second).")] = 10,
+    learn: Annotated[bool, typer.Option(
+        "--learn", help="Successful recorded episodes become new versions of their task's pack in --pack-dir.")] = False,
+    learn_min_episodes: Annotated[int, typer.Option(min=1, help="Successes before a task's first pack is built.")] = 2,
+    learn_batch: Annotated[int, typer.Option(min=1, help="At most this many new episodes per later version.")] = 4,
     host: Annotated[str, typer.Option(help="Address to bind; non-loopback needs --api-key.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(help="Port (0 picks a free one).")] = 8000,
+    port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0 picks a free one).")] = 8000,
     api_key: Annotated[Optional[str], typer.Option(help="Require 'Authorization: Api-Key KEY' from clients.")] = None,
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Below this reference cosine an episode runs dense (default: each pack's calibrated threshold).")] = None,
@@ -39,34 +53,20 @@ def serve(
     seed: Annotated[int, typer.Option(help="Seed of the flow noise per session.")] = 0,
 ) -> None:
     """Serve a policy over websocket (openpi protocol), reusing task packs."""
-    if not pack and not dense:
-        raise BadInputError("give at least one --pack, or --dense for the baseline")
     import asyncio
+    import logging
 
     from rich.live import Live
+    from rich.logging import RichHandler
     from rich.text import Text
 
-    from runtime.deploy import DeployConfig
-    from runtime.pack import open_pack
-    from runtime.policy import load_bundle
-    from runtime.ratios import PRESETS, Ratios
-    from runtime.server import ServerConfig, build_server
+    from builders.serving import ServeOptions, assemble
+    from runtime.server import ServerConfig
 
-    config = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)))
-    with err_console.status("loading model and packs"):
-        bundle = load_bundle(model)
-        packs = [open_pack(p, storage_options(p)) for p in pack or []]
-    base = PRESETS[preset.value] if preset else None
-    source = f"preset {preset.value}" if preset else "pack"
-    if rho_p is not None or rho_n is not None:
-        source = "explicit" + (f" over preset {preset.value}" if preset else "")
-
-    def served(p) -> Ratios:
-        own = base or Ratios(*p.ratios)
-        return Ratios(rho_p if rho_p is not None else own.rho_p, rho_n if rho_n is not None else own.rho_n)
-
-    deploy = DeployConfig(fallback_cosine=fallback_cosine, dense=dense, pack_ratios={p.url: served(p) for p in packs},
-                          ratios_source=source)
+    config_ = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)))
+    opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
+                        rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
+                        seed=seed)
     live = Live(Text("waiting for clients"), console=err_console, refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 
@@ -78,16 +78,26 @@ def serve(
                          f"last {out['policy_timing']['infer_ms']:.1f} ms  ref {r.get('reference')}  "
                          f"cos {r.get('cosine') or 0:.3f}  fallback {r.get('fallback') or '-'}"))
 
-    server = build_server(bundle, packs, deploy, config, seed=seed, on_call=on_call)
+    with err_console.status("loading model and packs"):
+        serving = assemble(opts, config_, storage_options, on_call=on_call)
+    handler = RichHandler(console=err_console, show_path=False)  # the server's, recorder's and learner's one-line logs
+    rmuscle_log = logging.getLogger("rmuscle")
+    rmuscle_log.addHandler(handler)
+    rmuscle_log.setLevel(logging.INFO)
+    meta = serving.server.metadata()
     if dense:
         mode = "dense"
     else:
-        mode = "; ".join(f"{p['task']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
-                         for p in server.metadata["packs"])
-    err_console.print(f"rmuscle serve: {bundle.source} ({bundle.cfg.name}), {len(packs)} pack(s): {mode}; "
-                      f"ws://{host}:{port}  (GET /healthz)", highlight=False)
-    with live:
-        try:
-            asyncio.run(server.serve())
-        except KeyboardInterrupt:
-            pass
+        mode = "; ".join(f"{p['id']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
+                         for p in meta["packs"]) or "no pack yet (every instruction runs dense)"
+    extra = (f"; recording into {record or opts.record}" if serving.recorder else "") + ("; learning" if learn else "")
+    err_console.print(f"rmuscle serve: {serving.bundle.source} ({serving.bundle.cfg.name}), {len(meta['packs'])} "
+                      f"pack(s): {mode}{extra}; ws://{host}:{port}  (GET /healthz)", highlight=False)
+    try:
+        with live:
+            asyncio.run(serving.server.serve())
+    except KeyboardInterrupt:
+        pass
+    finally:
+        serving.close()
+        rmuscle_log.removeHandler(handler)

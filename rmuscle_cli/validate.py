@@ -13,6 +13,7 @@ from typing import Annotated, Optional
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json, storage_options
 from runtime.errors import CheckFailedError
 
@@ -23,6 +24,8 @@ app = typer.Typer()
 def validate(
     pack: Annotated[str, typer.Argument(help="Pack path or fsspec URL.")],
     model: Annotated[str, typer.Option(help="Model the pack must match ('embedded' or a checkpoint).")] = "embedded",
+    config: opt.Config = None,
+    tokenizer: opt.Tokenizer = None,
     min_entries: Annotated[int, typer.Option(help="Entries needed per region and per cluster.")] = 2,
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Cosine below which deploy falls back to dense (default: the pack's calibrated threshold).")] = None,
@@ -49,7 +52,7 @@ def validate(
                     min_token_coverage=min_token_coverage, min_neuron_coverage=min_neuron_coverage, strict=strict)
     out = console(json_out)
     with out.status("validating pack"):
-        report = run(pack, model, th, storage_options(pack))
+        report = run(pack, opt.bundle_from(model, config, tokenizer), th, storage_options(pack))
     if json_out:
         emit_json(report.as_dict())
     else:

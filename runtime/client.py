@@ -41,6 +41,15 @@ class WebsocketPolicy:
             raise RemotePolicyError(reply)
         return codec.unpackb(reply)
 
+    def end_episode(self, success: bool) -> dict:
+        """Report the episode's outcome (a request holding only `episode_end`) → the server's acknowledgement."""
+        self._ws.send(codec.packb({"episode_end": {"success": bool(success)}}))
+        reply = self._ws.recv()
+        if isinstance(reply, str):
+            raise RemotePolicyError(reply)
+        self._next_is_start = True
+        return codec.unpackb(reply)
+
     def reset(self) -> None:
         """Tell the server a new episode starts (an extra key openpi servers ignore)."""
         self._next_is_start = True

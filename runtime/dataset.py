@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import shutil
 import warnings
 from pathlib import Path
@@ -40,8 +41,13 @@ def quiet_datasets() -> Iterator[None]:
             warnings.filterwarnings("ignore", category=UserWarning, module="datasets")
             yield
     finally:
-        if was:
-            datasets.enable_progress_bars()
+        (datasets.enable_progress_bars if was else datasets.disable_progress_bars)()
+
+
+def _bars_off() -> None:
+    import datasets
+
+    datasets.disable_progress_bars()
 
 
 def is_dataset(root: Path) -> bool:
@@ -133,6 +139,39 @@ def recover_interrupted(root: Path) -> bool:
     return True
 
 
+LABEL_JOURNAL = "meta/rmuscle_label_journal.json"
+
+
+def commit_rewrites(root: Path, rewrites: dict[str, bytes]) -> None:
+    """Replace several files of the dataset at once, all or none: each new file is written beside its
+    original, then a journal naming them is renamed into place (the commit point), then each is
+    renamed over its original. `recover_rewrites` finishes a commit that a kill interrupted."""
+    root = Path(root)
+    staged = {}
+    for rel, data in rewrites.items():
+        tmp = root / (rel + ".rmuscle-new")
+        tmp.write_bytes(data)
+        staged[rel] = str(tmp.relative_to(root))
+    write_json_atomic(root / LABEL_JOURNAL, staged)  # from here the rewrite counts as done
+    recover_rewrites(root)
+
+
+def recover_rewrites(root: Path) -> bool:
+    """Finish a committed rewrite (see `commit_rewrites`) and drop uncommitted staged files."""
+    root = Path(root)
+    journal = root / LABEL_JOURNAL
+    done = False
+    if journal.is_file():
+        for rel, tmp in json.loads(journal.read_text()).items():
+            if (root / tmp).is_file():
+                os.replace(root / tmp, root / rel)
+        journal.unlink()
+        done = True
+    for left in root.rglob("*.rmuscle-new") if root.is_dir() else []:
+        left.unlink()  # staged by a rewrite killed before its commit point
+    return done
+
+
 def append_episode(root: Path, features: dict, fps: int, frames: list[dict], meta: dict, use_videos: bool = False) -> int:
     """Add one episode (LeRobot frame dicts, each with its "task") to the dataset at `root`, creating
     it with `meta` as meta/rmuscle.json when it holds no episode yet → the new episode's index.
@@ -157,6 +196,7 @@ def append_episode(root: Path, features: dict, fps: int, frames: list[dict], met
         try:
             for frame in frames:
                 ds.add_frame(frame)
+            _bars_off()  # LeRobot's loader turned them back on
             ds.save_episode()
         finally:
             ds.finalize()
@@ -173,6 +213,7 @@ def open_dataset(root: Path):
         raise BadInputError(f"{root} is not a LeRobotDataset (no meta/info.json); record one with `lerobot-record`, "
                             "`rmuscle serve --record` or `rmuscle record`")
     recover_interrupted(root)
+    recover_rewrites(root)
     try:
         with quiet_datasets():
             return LeRobotDataset(REPO_ID, root=root, video_backend="pyav")

@@ -339,22 +339,75 @@ class Session:
     stall_resets: int = 0
 
 
+class PackRegistry:
+    """The packs a server serves, one per task. `swap` puts in a newer version of a task's pack (or a
+    first pack for a new task); sessions take it up when their next episode starts, so no episode
+    changes packs midway and no connection drops. The learner swaps from its own thread."""
+
+    def __init__(self, packs: list[Pack] = ()):
+        self._lock = threading.Lock()
+        self._by_task: dict[str, Pack] = {}
+        self.generation = 0
+        for p in packs:
+            if p.task in self._by_task and self._by_task[p.task].version == p.version:
+                continue  # the same task and version twice: the first given wins
+            self.swap(p)
+
+    def packs(self) -> list[Pack]:
+        with self._lock:
+            return list(self._by_task.values())
+
+    def swap(self, pack: Pack) -> bool:
+        """Serve `pack` for its task if it is newer than the one served → whether it was put in."""
+        with self._lock:
+            current = self._by_task.get(pack.task)
+            if current is not None and current.version >= pack.version:
+                return False
+            self._by_task[pack.task] = pack
+            self.generation += 1
+            return True
+
+    def current(self, task: str) -> Pack | None:
+        with self._lock:
+            return self._by_task.get(task)
+
+    def for_instruction(self, text: str) -> Pack | None:
+        """The pack that serves this instruction, if any (as sessions route prompts)."""
+        p = normalise_prompt(text)
+        return next((pack for pack in self.packs() if p in {normalise_prompt(t) for t in pack.instructions}), None)
+
+
 class CachedPolicy:
-    """rMuscle's deploy-time policy: `infer(obs)` → actions + timing + per-call statistics."""
+    """rMuscle's deploy-time policy: `infer(obs)` → actions + timing + per-call statistics.
+
+    `packs` is a list, or a `PackRegistry` whose newer versions the session takes up at each
+    episode start."""
 
     name = "rmuscle"
 
-    def __init__(self, bundle: Bundle, packs: list[Pack], cfg: DeployConfig, seed: int = 0, background: bool = True,
-                 cached: CachedPi05 | None = None):
-        self.bundle, self.cfg, self.seed = bundle, cfg, seed
+    def __init__(self, bundle: Bundle, packs: list[Pack] | PackRegistry, cfg: DeployConfig, seed: int = 0,
+                 background: bool = True, cached: CachedPi05 | None = None):
+        self.bundle, self.cfg, self.seed, self.background = bundle, cfg, seed, background
         self.cached = cached or CachedPi05(bundle.model)
         self.lock = self.cached.lock  # sessions over one model share its lock
-        self.indexes = [PackIndex(p, cfg.ratios_for(p)[0]) for p in packs]
-        self.managers = {ix.pack.url: CacheManager(ix, self.cached, cfg, background) for ix in self.indexes}
-        for ix in self.indexes:  # initial-position entries, ready before an episode starts
-            self.managers[ix.pack.url].pin([int(i) for i in np.flatnonzero(ix.initial)])
+        self.registry = packs if isinstance(packs, PackRegistry) else None
+        self.indexes, self.managers = [], {}
+        self._load(self.registry.packs() if self.registry else list(packs))
         self.totals = {"calls": 0, "hits": 0, "fallbacks": 0, "no_pack": 0, "stall_resets": 0}
         self.reset()
+
+    def _load(self, packs: list[Pack]) -> None:
+        """Index `packs` and start their windows (closing those of packs no longer served)."""
+        self._generation = self.registry.generation if self.registry else 0
+        keep = {p.url for p in packs}
+        for url in [u for u in self.managers if u not in keep]:
+            self.managers.pop(url).close()
+        self.indexes = [next((ix for ix in self.indexes if ix.pack.url == p.url), None) or PackIndex(p, self.cfg.ratios_for(p)[0])
+                        for p in packs]
+        for ix in self.indexes:
+            if ix.pack.url not in self.managers:  # initial-position entries, ready before an episode starts
+                self.managers[ix.pack.url] = CacheManager(ix, self.cached, self.cfg, self.background)
+                self.managers[ix.pack.url].pin([int(i) for i in np.flatnonzero(ix.initial)])
 
     def warm(self, timeout_s: float | None = None) -> bool:
         """Block until every pack's initial-state entries are reconstructed (before episodes start)."""
@@ -365,6 +418,8 @@ class CachedPolicy:
                    for m in self.managers.values())
 
     def reset(self) -> None:
+        if self.registry is not None and self.registry.generation != self._generation:
+            self._load(self.registry.packs())  # a newer pack version, between episodes
         self.session = Session()
         self._gen = torch.Generator().manual_seed(self.seed)
         for m in self.managers.values():

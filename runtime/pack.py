@@ -253,6 +253,28 @@ def check_fingerprint(pack: Pack, fingerprint: str) -> None:
                                   f"{fingerprint}; rebuild the pack with this model (`rmuscle build-pack --model`)")
 
 
+def pack_versions(pack: Pack) -> list[dict]:
+    """The versions of `pack`'s task beside it (a `--pack-dir` a learner grows), oldest first; only
+    for local packs."""
+    from pathlib import Path
+
+    if "://" in pack.url and not pack.url.startswith("file://"):
+        return [{"version": pack.version, "pack": pack.url.rstrip("/").rsplit("/", 1)[-1], "entries": pack.num_entries}]
+    rows = []
+    for p in sorted(Path(pack.url.removeprefix("file://")).parent.glob("*.zarr")):
+        if ".tmp-" in p.name or ".old-" in p.name:
+            continue
+        try:
+            other = open_pack(p) if str(p) != pack.url else pack
+        except (PackError, OSError):
+            continue
+        if other.task == pack.task:
+            rows.append({"version": other.version, "pack": p.name, "entries": other.num_entries,
+                         "episodes": int(other.attrs.get("num_episodes", 0)), "created": other.attrs.get("created"),
+                         "parent": other.attrs.get("parent")})
+    return sorted(rows, key=lambda r: r["version"])
+
+
 def pack_summary(pack: Pack, window: int = 20) -> dict:
     """What `rmuscle inspect` shows: identity, contents, ratios, and memory estimates."""
     from runtime.ratios import entry_nbytes
@@ -275,4 +297,6 @@ def pack_summary(pack: Pack, window: int = 20) -> dict:
         "entry_bytes_reconstructed_fp32": m_fp32, "entry_bytes_reconstructed_bf16": m_bf16,
         "window_entries": window, "window_bytes_fp32": window * m_fp32, "window_bytes_bf16": window * m_bf16,
         "created": a["created"], "tool_version": a["tool_version"],
+        "id": pack.pack_id, "version": pack.version, "parent": a.get("parent"),
+        "arm_layout": pack.arm_layout.to_dict(), "sources": a.get("sources"), "versions": pack_versions(pack),
     }

@@ -74,12 +74,15 @@ class PolicyServer:
     """`policy_factory()` makes one policy per connection (sharing a model and lock inside)."""
 
     def __init__(self, policy_factory: Callable[[], object], metadata: dict, config: ServerConfig,
-                 health: Callable[[], dict] | None = None, on_call: Callable[[dict], None] | None = None):
-        self.factory, self.metadata, self.config = policy_factory, metadata, config
+                 health: Callable[[], dict] | None = None, on_call: Callable[[dict], None] | None = None,
+                 recorder=None, spec=None):
+        self.factory, self.config = policy_factory, config
+        self.metadata = metadata if callable(metadata) else (lambda: metadata)  # a dict, or made per connection
         self.health_fn = health or (lambda: {})
         self.on_call = on_call
+        self.recorder = recorder  # runtime.recorder.Recorder: every served call into a LeRobotDataset
         self.stats = ServerStats()
-        self.spec = metadata["_spec"]
+        self.spec = spec or self.metadata()["_spec"]
         self._server = None
         self.bound_port: int | None = None
         self._infer_thread: concurrent.futures.ThreadPoolExecutor | None = None  # while serving
@@ -107,7 +110,7 @@ class PolicyServer:
         self.stats.active += 1
         policy = await asyncio.to_thread(self.factory)
         try:
-            await ws.send(codec.packb({k: v for k, v in self.metadata.items() if not k.startswith("_")}))
+            await ws.send(codec.packb({k: v for k, v in self.metadata().items() if not k.startswith("_")}))
             prev_total = None
             while True:
                 frame = await ws.recv()
@@ -125,6 +128,8 @@ class PolicyServer:
             pass  # the client went away, possibly mid-call: nothing to answer
         finally:
             self.stats.active -= 1
+            if self.recorder is not None:
+                self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
             if hasattr(policy, "close"):
                 await asyncio.to_thread(policy.close)  # joins its background worker
 
@@ -133,15 +138,25 @@ class PolicyServer:
         try:
             if isinstance(frame, str):
                 raise BadInputError("requests must be binary msgpack frames, got a text frame")
-            obs_dict = codec.unpackb(frame, max_bytes=self.config.max_frame_bytes)
-            obs = Observation.from_wire(_str_keys(obs_dict), self.spec)
-            start = bool(obs_dict.get("episode_start", False)) if isinstance(obs_dict, dict) else False
+            request = _str_keys(codec.unpackb(frame, max_bytes=self.config.max_frame_bytes))
+            start, outcome = _episode_flags(request)
+            if set(request) == {EPISODE_END}:  # the robot reports an outcome, and nothing else
+                frames = self.recorder.end(policy, outcome) if self.recorder is not None else 0
+                return {EPISODE_END: {"success": outcome, "frames": frames, "recorded": self.recorder is not None}}
+            obs = Observation.from_wire(request, self.spec)
+            if start and self.recorder is not None:
+                self.recorder.end(policy, None)  # a new episode ends the one before, outcome unknown
             out = await asyncio.get_running_loop().run_in_executor(self._infer_thread, _infer, policy, obs, start)
             self.stats.calls += 1
             self.stats.last_infer_ms = out.get("policy_timing", {}).get("infer_ms")
+            out["actions"] = np.asarray(out["actions"], dtype=np.float32)
+            if self.recorder is not None:
+                why = self.recorder.frame(policy, obs, out, episode_seed=int(getattr(policy, "seed", 0)))
+                out.setdefault("rmuscle", {})["recording"] = why or "recorded"
+                if EPISODE_END in request:
+                    self.recorder.end(policy, outcome)
             if self.on_call:
                 self.on_call(out)
-            out["actions"] = np.asarray(out["actions"], dtype=np.float32)
             return out
         except RMuscleError as exc:
             self.stats.errors += 1
@@ -173,6 +188,30 @@ class PolicyServer:
                     await stop.wait()
         finally:
             self._infer_thread.shutdown(wait=False)  # the idle thread and its OpenMP team end with the server
+
+
+EPISODE_START, EPISODE_END = "episode_start", "episode_end"
+EPISODE_PROTOCOL = {
+    EPISODE_START: "true in a request: a new episode starts with this call (a new connection starts one too)",
+    EPISODE_END: "{'success': true|false}: alone in a request (answered with an acknowledgement map, no actions), or "
+                 "beside an observation (its call is the episode's last); an episode never reported is recorded "
+                 "with an unknown outcome",
+}
+
+
+def _episode_flags(request: dict) -> tuple[bool, bool | None]:
+    """`episode_start` (a bool) and `episode_end`'s success (a bool; None when absent), type-checked."""
+    start = request.get(EPISODE_START, False)
+    if not isinstance(start, (bool, np.bool_)):
+        raise ObservationError(f"{EPISODE_START} must be true or false, got {type(start).__name__}")
+    if EPISODE_END not in request:
+        return bool(start), None
+    end = request[EPISODE_END]
+    if isinstance(end, dict):
+        end = {(k.decode("utf-8", "replace") if isinstance(k, bytes) else k): v for k, v in end.items()}
+    if not isinstance(end, dict) or "success" not in end or not isinstance(end["success"], (bool, np.bool_)):
+        raise ObservationError(f"{EPISODE_END} must be a map {{\"success\": true|false}}")
+    return bool(start), bool(end["success"])
 
 
 def _infer(policy, obs: Observation, start: bool) -> dict:
@@ -238,47 +277,68 @@ def _common_ratios(served: list, deploy) -> dict | None:
     return {"rho_p": p, "rho_n": n}
 
 
-def build_server(bundle, packs: list, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
-                 on_call: Callable[[dict], None] | None = None) -> PolicyServer:
-    """A server over one model: every connection gets its own `CachedPolicy` session; they
-    share the model, its cache wrappers and their lock."""
+def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
+                 on_call: Callable[[dict], None] | None = None, recorder=None,
+                 health_extra: Callable[[], dict] | None = None) -> PolicyServer:
+    """A server over one model: every connection gets its own `CachedPolicy` session; they share the
+    model, its cache wrappers and their lock. `packs`: a list, or a `PackRegistry` that a learner
+    adds versions to; `recorder`: a `runtime.recorder.Recorder` for `--record`."""
     from runtime.caches import CachedPi05
-    from runtime.deploy import CachedPolicy
+    from runtime.deploy import CachedPolicy, PackRegistry
+    from runtime.observation import FORMS
     from runtime.pack import check_fingerprint
 
-    for p in packs:
+    registry = packs if isinstance(packs, PackRegistry) else PackRegistry(packs)
+    for p in registry.packs():
         check_fingerprint(p, bundle.fingerprint())
-    served = [deploy.ratios_for(p) for p in packs]  # refuses a ρn above a pack's own before anything serves
+        deploy.ratios_for(p)  # refuses a ρn above a pack's own before anything serves
     cached = CachedPi05(bundle.model)
     sessions: list = []
 
     def factory():
-        policy = CachedPolicy(bundle, packs, deploy, seed=seed, cached=cached)
+        policy = CachedPolicy(bundle, registry, deploy, seed=seed, cached=cached)
         if warm:
             policy.warm(timeout_s=60)
         sessions.append(policy)
         return policy
 
+    def packs_metadata() -> tuple[list[dict], dict | None]:
+        rows, served = [], []
+        for p in registry.packs():
+            r, source = deploy.ratios_for(p)
+            served.append((r, source))
+            rows.append({"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions,
+                         "entries": p.num_entries,
+                         "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
+                         "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source})
+        return rows, _common_ratios(served, deploy)
+
     def health() -> dict:
         live = sessions[-8:]
         calls = sum(p.totals["calls"] for p in live)
         hits = sum(p.totals["hits"] for p in live)
-        return {"packs": [p.pack_id for p in packs], "hit_rate": hits / calls if calls else None,
-                "sessions": len(sessions), "cache": [p.health()["window"] for p in live]}
+        out = {"packs": [{"id": p.pack_id, "version": p.version} for p in registry.packs()],
+               "hit_rate": hits / calls if calls else None, "sessions": len(sessions),
+               "cache": [p.health()["window"] for p in live]}
+        if recorder is not None:
+            out["recording"] = recorder.health()
+        return {**out, **(health_extra() if health_extra else {})}
 
     cfg = bundle.cfg
-    metadata = {
-        "server": "rmuscle", "version": __version__, "model": bundle.source, "model_config": cfg.name,
-        "model_fingerprint": bundle.fingerprint(),
-        "observation_spec": bundle.spec.as_dict(),
-        "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
-        "packs": [{"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions, "entries": p.num_entries,
-                   "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
-                   "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source}
-                  for p, (r, source) in zip(packs, served)],
-        # One set for every pack when they agree (null when they differ); each pack's entry says its own.
-        "ratios": _common_ratios(served, deploy), "dense": deploy.dense,
-        "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
-        "_spec": bundle.spec,
-    }
-    return PolicyServer(factory, metadata, config, health=health, on_call=on_call)
+
+    def metadata() -> dict:
+        rows, common = packs_metadata()
+        return {
+            "server": "rmuscle", "version": __version__, "model": bundle.source, "model_config": cfg.name,
+            "model_fingerprint": bundle.fingerprint(),
+            "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,
+            "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
+            "packs": rows,
+            # One set for every pack when they agree (null when they differ); each pack's entry says its own.
+            "ratios": common, "dense": deploy.dense,
+            "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
+            "episode_protocol": EPISODE_PROTOCOL,
+            "recording": {"dataset": recorder.root.name} if recorder is not None else None,
+        }
+
+    return PolicyServer(factory, metadata, config, health=health, on_call=on_call, recorder=recorder, spec=bundle.spec)

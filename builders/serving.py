@@ -1,0 +1,108 @@
+"""What `rmuscle serve` puts together: the model, its packs (given, or a pack directory), the
+ratios each is served at, the recorder (`--record`) and the learner (`--learn`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from runtime.errors import BadInputError
+
+
+@dataclass
+class ServeOptions:
+    model: str = "embedded"
+    config: str | None = None
+    tokenizer: Path | None = None
+    packs: list[str] = field(default_factory=list)
+    pack_dir: Path | None = None
+    preset: str | None = None  # None: each pack's own ratios
+    rho_p: float | None = None
+    rho_n: float | None = None
+    dense: bool = False
+    fallback_cosine: float | None = None
+    record: Path | None = None
+    record_fps: int = 10
+    learn: bool = False
+    learn_min_episodes: int = 2
+    learn_batch: int = 4
+    learn_preset: str = "default"
+    seed: int = 0
+
+    def model_args(self) -> list[str]:
+        """The model options again, for the learner's child processes."""
+        args = ["--model", str(self.model)]
+        if self.config:
+            args += ["--config", self.config]
+        if self.tokenizer:
+            args += ["--tokenizer", str(self.tokenizer)]
+        return args
+
+
+@dataclass
+class Serving:
+    server: object  # runtime.server.PolicyServer
+    bundle: object
+    recorder: object | None
+    learner: object | None
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()  # writes what is buffered; the learner may still be offered episodes
+        if self.learner is not None:
+            self.learner.close()
+
+
+def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=None, on_learn=None) -> Serving:
+    from runtime.deploy import DeployConfig, PackRegistry
+    from runtime.pack import open_pack
+    from runtime.policy import load_bundle
+    from runtime.ratios import PRESETS, Ratios
+    from runtime.recorder import Recorder
+    from runtime.server import build_server
+
+    if not (opts.packs or opts.pack_dir or opts.dense):
+        raise BadInputError("give at least one --pack, a --pack-dir, or --dense for the baseline")
+    if opts.learn and opts.pack_dir is None:
+        raise BadInputError("--learn writes new pack versions into a --pack-dir; give one")
+    if opts.learn and opts.dense:
+        raise BadInputError("--learn builds packs to serve; drop --dense")
+    bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer)
+    packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]
+    if opts.pack_dir is not None:
+        from builders.learn import pack_dir_packs
+
+        packs += pack_dir_packs(opts.pack_dir)
+    base = PRESETS[opts.preset] if opts.preset else None
+    source = f"preset {opts.preset}" if opts.preset else "pack"
+    if opts.rho_p is not None or opts.rho_n is not None:
+        source = "explicit" + (f" over preset {opts.preset}" if opts.preset else "")
+
+    def served(p) -> Ratios:
+        own = base or Ratios(*p.ratios)
+        return Ratios(opts.rho_p if opts.rho_p is not None else own.rho_p, opts.rho_n if opts.rho_n is not None else own.rho_n)
+
+    # Packs a learner adds later are served at the preset when one was given, else at their own ratios.
+    deploy = DeployConfig(fallback_cosine=opts.fallback_cosine, dense=opts.dense, ratios=base,
+                          pack_ratios={p.url: served(p) for p in packs}, ratios_source=source)
+    registry = PackRegistry(packs)
+    recorder = learner = None
+    if opts.learn and opts.record is None:
+        opts.record = opts.pack_dir / "recordings"
+    if opts.record is not None:
+        recorder = Recorder(opts.record, bundle.spec, bundle.action_dim, bundle.cfg.chunk_size,
+                            {"model": bundle.source, "model_fingerprint": bundle.fingerprint(),
+                             "model_config": bundle.cfg.name}, fps=opts.record_fps)
+    if opts.learn:
+        from builders.learn import Learner
+
+        learner = Learner(opts.pack_dir, opts.record, registry, opts.model_args(), opts.learn_min_episodes,
+                          opts.learn_batch, opts.preset or opts.learn_preset, on_event=on_learn)
+        recorder.on_episode = learner.offer
+    try:
+        server = build_server(bundle, registry, deploy, server_config, seed=opts.seed, on_call=on_call, recorder=recorder,
+                              health_extra=(lambda: {"learn": learner.status()}) if learner is not None else None)
+    except BaseException:
+        Serving(None, bundle, recorder, learner).close()
+        raise
+    return Serving(server, bundle, recorder, learner)

@@ -1,0 +1,42 @@
+"""`rmuscle label DIR --episodes 3,5 --success|--failure`: set recorded episodes' outcomes after the fact.
+
+    rmuscle label data/served --episodes 0,2 --success
+    rmuscle label data/served --episodes 1 --failure --json
+
+The dataset (one `rmuscle serve --record` or `rmuscle record` wrote) is rewritten atomically or not
+at all; `build-pack` then takes the successful episodes as references.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+from rmuscle_cli.output import console, emit_json
+from runtime.errors import BadInputError
+
+app = typer.Typer()
+
+
+@app.command()
+def label(
+    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset rMuscle recorded (serve --record, record).")],
+    episodes: Annotated[str, typer.Option(help="Episode indices, e.g. 3,5 or 0-4.")],
+    success: Annotated[Optional[bool], typer.Option("--success/--failure", help="The outcome to set.")] = None,
+    json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+) -> None:
+    """Set the outcome of recorded episodes."""
+    if success is None:
+        raise BadInputError("say which outcome: --success or --failure")
+    from builders.episodes import parse_episode_list
+    from builders.label import label as run
+
+    summary = run(dataset, parse_episode_list(episodes, "--episodes"), success)
+    d = summary.as_dict()
+    if json_out:
+        emit_json(d)
+        return
+    console(False).print(f"episodes {d['episodes']} of {dataset}: {'success' if success else 'failure'} "
+                         f"({d['frames']} frames, {d['files']} files rewritten)", highlight=False)

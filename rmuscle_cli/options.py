@@ -1,0 +1,36 @@
+"""Options shared by the commands that load a model or read a dataset (typer `Annotated` types),
+and the two helpers that turn them into library arguments."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated, Optional
+
+import typer
+
+Model = Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")]
+Config = Annotated[Optional[str], typer.Option(
+    help="Named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants.")]
+Tokenizer = Annotated[Optional[Path], typer.Option(
+    help="PaliGemma's SentencePiece tokenizer.model, for a checkpoint saved without one (LeRobot saves none).")]
+CallEvery = Annotated[Optional[int], typer.Option(
+    min=1, help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
+SuccessEpisodes = Annotated[Optional[str], typer.Option(
+    help="Episodes that count as references, e.g. 0,2,5 or 0-3 (default: the successful ones, or all if none is known).")]
+FailedEpisodes = Annotated[Optional[str], typer.Option(help="Episodes that do not count as references, e.g. 1,4.")]
+CameraMap = Annotated[Optional[list[str]], typer.Option(
+    help="DATASET_CAMERA=CHECKPOINT_CAMERA when the dataset names a camera differently; repeat per camera.")]
+
+
+def bundle_from(model: str, config: str | None, tokenizer: Path | None):
+    from runtime.policy import load_bundle
+
+    return load_bundle(model, config=config, tokenizer=tokenizer)
+
+
+def source_from(call_every: int | None, success_episodes: str | None, failed_episodes: str | None,
+                camera_map: list[str] | None):
+    from builders.episodes import CallSource, parse_camera_map, parse_episode_list
+
+    return CallSource(call_every, parse_episode_list(success_episodes, "--success-episodes"),
+                      parse_episode_list(failed_episodes, "--failed-episodes"), parse_camera_map(camera_map))
