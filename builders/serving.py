@@ -61,10 +61,10 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     from runtime.recorder import Recorder
     from runtime.server import build_server
 
-    if not (opts.packs or opts.pack_dir or opts.dense):
-        raise BadInputError("give at least one --pack, a --pack-dir, or --dense for the baseline")
     if opts.learn and opts.pack_dir is None:
         raise BadInputError("--learn writes new pack versions into a --pack-dir; give one")
+    if not (opts.packs or opts.pack_dir or opts.dense):
+        raise BadInputError("give at least one --pack, a --pack-dir, or --dense for the baseline")
     if opts.learn and opts.dense:
         raise BadInputError("--learn builds packs to serve; drop --dense")
     bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer)

@@ -80,12 +80,12 @@ def lerobot_config(cfg: Pi05Config, action_dim: int | None = None, state_dim: in
     )
 
 
-def build_policy(cfg: Pi05Config, seed: int | None = 0):
+def build_policy(cfg: Pi05Config, seed: int | None = 0, action_dim: int | None = None, state_dim: int | None = None):
     """LeRobot's `PI05Policy` at our sizes. With `seed`, every parameter is randomised
     (LeRobot zero-inits norms and adaRMS, which would hide them from a parity test)."""
     _, mp = _import_pi05()
     with _patched_sizes(cfg):
-        policy = mp.PI05Policy(lerobot_config(cfg))
+        policy = mp.PI05Policy(lerobot_config(cfg, action_dim, state_dim))
     if seed is not None:
         gen = torch.Generator().manual_seed(seed)
         with torch.no_grad():

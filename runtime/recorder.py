@@ -3,7 +3,7 @@ episode per robot episode, written through LeRobot's API off the inference threa
 
 A frame holds the observation as received (cameras under the checkpoint's names, native size),
 the state, the prompt as the task, the chunk's first action as `action` and the whole chunk as
-`rmuscle.action_chunk`, and the call's statistics: `rmuscle.call` (index in the episode),
+`rmuscle.action_chunk` ([chunk·action_dim], row-major), and the call's statistics: `rmuscle.call` (index in the episode),
 `rmuscle.hit`, `rmuscle.reference`, `rmuscle.cosine`, `rmuscle.latency_ms`, and the episode's
 outcome `rmuscle.success` (1, 0, or -1 when the robot never reported it). The dataset is what
 `build-pack` reads, so a pack can be built from a recording alone.
@@ -47,7 +47,8 @@ def served_features(image_shapes: dict[str, tuple[int, int, int]], state_dim: in
                         ("rmuscle.success", "int64"), ("rmuscle.hit", "bool"), ("rmuscle.reference", "int64"),
                         ("rmuscle.cosine", "float32"), ("rmuscle.latency_ms", "float32")):
         f[name] = {"dtype": dtype, "shape": (1,), "names": None}
-    f["rmuscle.action_chunk"] = {"dtype": "float32", "shape": (chunk, action_dim), "names": None}
+    # flat [chunk·action_dim]: LeRobot's statistics cannot aggregate a 2-D feature over episodes of one frame
+    f["rmuscle.action_chunk"] = {"dtype": "float32", "shape": (chunk * action_dim,), "names": None}
     return f
 
 
@@ -148,7 +149,8 @@ class Recorder:
         ep.hits += bool(stats.get("hit"))
         frame = {f"observation.images.{c}": obs.images[c] for c in self.spec.cameras}
         frame.update({
-            "observation.state": obs.state, "action": actions[0], "rmuscle.action_chunk": actions, "task": obs.prompt,
+            "observation.state": obs.state, "action": actions[0], "rmuscle.action_chunk": actions.reshape(-1),
+            "task": obs.prompt,
             "rmuscle.call": np.array([len(ep.frames)], np.int64), "rmuscle.region": np.array([-1], np.int64),
             "rmuscle.episode_seed": np.array([episode_seed], np.int64),
             "rmuscle.hit": np.array([bool(stats.get("hit"))]),

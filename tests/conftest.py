@@ -2,11 +2,18 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
 
 from runtime.config import from_name
+
+ROOT = Path(__file__).resolve().parents[1]
+CLIENT_VENV = ROOT / ".venv-client"
 
 
 @pytest.fixture(autouse=True)
@@ -77,3 +84,48 @@ def expert_pack(root, episodes_per_region: int, task: str = "bottle_to_pad"):
     record(root / "eps", RecordSettings(task=task, episodes_per_region=episodes_per_region, regions=4, n_action_steps=5))
     build_pack(root / "eps", str(root / "pack.zarr"))
     return open_pack(root / "pack.zarr")
+
+
+def lerobot_dataset(root, task: str = "bottle_to_pad", episodes: int = 4, cameras=("top", "wrist"),
+                    size: tuple[int, int] = (48, 64), video: bool = True, success_column: bool = False, seed: int = 0):
+    """A dataset written with LeRobot's own API as lerobot-record would: the workstation's expert at a
+    camera-native size (48x64), cameras under the robot's names, video features; no rMuscle columns."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from builders.rollout import ExpertActor, run_episode
+    from builders.workstation import StationConfig, task as family
+
+    h, w = size
+    station = StationConfig(task=task, image_size=w, cameras=("cam_high", "cam_wrist"))
+    feats = {f"observation.images.{c}": {"dtype": "video" if video else "image", "shape": (h, w, 3),
+                                         "names": ["height", "width", "channels"]} for c in cameras}
+    feats["observation.state"] = {"dtype": "float32", "shape": (14,), "names": None}
+    feats["action"] = {"dtype": "float32", "shape": (14,), "names": None}
+    if success_column:
+        feats["next.success"] = {"dtype": "bool", "shape": (1,), "names": None}
+    ds = LeRobotDataset.create("user/robot", fps=10, features=feats, root=root, use_videos=video)
+    outcomes = []
+    for e in range(episodes):
+        ep = run_episode(station, ExpertActor(), seed + e, e % 4, 10)
+        for t, fr in enumerate(ep.frames):
+            frame = {f"observation.images.{c}": fr.images[src][(w - h) // 2:(w - h) // 2 + h]
+                     for c, src in zip(cameras, station.cameras)}
+            frame.update({"observation.state": fr.state, "action": fr.action, "task": family(task).instruction})
+            if success_column:  # as sim datasets mark it: true from the frame the task is done
+                frame["next.success"] = np.array([bool(ep.success and e % 2 == 0 and t == len(ep.frames) - 1)])
+            ds.add_frame(frame)
+        ds.save_episode()
+        outcomes.append(ep.success)
+    ds.finalize()
+    return root
+
+
+@pytest.fixture(scope="session")
+def client_python() -> Path:
+    """The robot side's environment: openpi-client 0.1.2 (numpy < 2), made once if missing."""
+    py = CLIENT_VENV / "bin" / "python"
+    if not py.exists():
+        subprocess.run([sys.executable, "-m", "venv", str(CLIENT_VENV)], check=True)
+        # openpi-client 0.1.2 imports typing_extensions without declaring it
+        subprocess.run([str(py), "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
+    return py

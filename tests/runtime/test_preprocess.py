@@ -60,3 +60,72 @@ def test_normalizer_matches_lerobot_and_reads_its_files(tmp_path, mode):
 def test_identity_normalizer_passes_through():
     x = np.arange(3, dtype=np.float32)
     assert np.array_equal(Normalizer.identity().normalize("action", x), x)
+
+
+def test_resize_with_pad_matches_lerobots_pi05_preprocessing():
+    """Frames of any size reach SigLIP as LeRobot's pi05 makes them (its padding quirk included)."""
+    from profiling.lerobot_ref import build_policy
+    from runtime.config import from_name
+    from runtime.policy import image_batch
+
+    cfg = from_name("tiny")
+    policy = build_policy(cfg, seed=0)
+    rng = np.random.default_rng(0)
+    for h, w in ((48, 64), (64, 40), (56, 56), (120, 160)):
+        frames = [rng.integers(0, 256, (h, w, 3), dtype=np.uint8) for _ in range(2)]
+        batch = {f"observation.images.cam{i}": torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0
+                 for i in range(cfg.num_cameras)}
+        theirs, _ = policy._preprocess_images(batch)
+        ours = image_batch(frames, cfg.vision.image_size)
+        assert ours.shape == theirs[0].shape == (2, 3, 56, 56)
+        assert (ours - theirs[0]).abs().max().item() < 1e-6, (h, w)
+    padded = image_batch([np.zeros((48, 64, 3), np.uint8)], 56)
+    assert padded[0, :, 0].max().item() == -3.0  # LeRobot pads with -1 before ×2−1
+
+
+def _export(tmp_path, **kw):
+    from runtime.checkpoint import export_checkpoint
+    from runtime.model import Pi05
+
+    return export_checkpoint(Pi05.from_config("tiny", seed=3), tmp_path / "ckpt", action_dim=14, state_dim=14, **kw)
+
+
+def test_a_checkpoint_without_a_tokenizer_is_refused_unless_one_is_given(tmp_path):
+    from runtime.errors import CheckpointError
+    from runtime.policy import load_bundle
+    from runtime.preprocess import TINY_TOKENIZER
+
+    ckpt = _export(tmp_path)
+    with pytest.raises(CheckpointError, match=r"holds no tokenizer .* pass --tokenizer PATH"):
+        load_bundle(ckpt)
+    assert load_bundle(ckpt, tokenizer=TINY_TOKENIZER).tokenizer.vocab_size == 1024
+    big = tmp_path / "big.json"
+    big.write_text(TINY_TOKENIZER.read_text().replace('"vocab_size": 1024', '"vocab_size": 4096'))
+    with pytest.raises(CheckpointError, match=r"has 4096 ids, the model's vocabulary 1024"):
+        load_bundle(ckpt, tokenizer=big)
+
+
+def test_normalisation_without_statistics_is_refused(tmp_path):
+    import json
+
+    from runtime.errors import CheckpointError
+    from runtime.policy import load_bundle
+    from runtime.preprocess import TINY_TOKENIZER
+
+    ckpt = _export(tmp_path, tokenizer=TINY_TOKENIZER)  # no statistics: the config says IDENTITY
+    assert load_bundle(ckpt).normalizer.stats == {}
+    conf = json.loads((ckpt / "config.json").read_text())
+    conf["normalization_mapping"] = {"VISUAL": "IDENTITY", "STATE": "QUANTILES", "ACTION": "MEAN_STD"}
+    (ckpt / "config.json").write_text(json.dumps(conf))
+    with pytest.raises(CheckpointError, match=r"normalises observation.state \(QUANTILES: q01, q99\); "
+                                              r"action \(MEAN_STD: mean, std\) but the checkpoint holds no such"):
+        load_bundle(ckpt)
+
+
+def test_missing_embedded_weights_are_a_broken_install(tmp_path, monkeypatch):
+    import runtime.policy as policy
+    from runtime.errors import CheckpointError
+
+    monkeypatch.setattr(policy, "EMBEDDED_DIR", tmp_path)
+    with pytest.raises(CheckpointError, match="the embedded policy's weights are missing .* reinstall rMuscle"):
+        policy.embedded_bundle()

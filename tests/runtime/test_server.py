@@ -24,18 +24,6 @@ from runtime.server import BackgroundServer, PolicyServer, ServerConfig, build_s
 from tests.conftest import expert_pack
 
 ROOT = Path(__file__).resolve().parents[2]
-CLIENT_VENV = ROOT / ".venv-client"
-
-
-@pytest.fixture(scope="module")
-def client_python() -> Path:
-    """The robot side's environment: openpi-client 0.1.2 (numpy < 2), made once if missing."""
-    py = CLIENT_VENV / "bin" / "python"
-    if not py.exists():
-        subprocess.run([sys.executable, "-m", "venv", str(CLIENT_VENV)], check=True)
-        # openpi-client 0.1.2 imports typing_extensions without declaring it
-        subprocess.run([str(py), "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
-    return py
 
 
 @pytest.fixture(scope="module")
@@ -284,7 +272,7 @@ def test_serve_cli_bad_input():
     from rmuscle_cli.main import app
 
     r = CliRunner().invoke(app, ["serve"])
-    assert r.exit_code == 2 and "give at least one --pack, or --dense" in r.stderr
+    assert r.exit_code == 2 and "give at least one --pack, a --pack-dir, or --dense" in r.stderr
     r = CliRunner().invoke(app, ["serve", "--dense", "--host", "0.0.0.0"])
     assert r.exit_code == 2 and "--api-key" in r.stderr
 
@@ -305,8 +293,8 @@ def test_each_pack_is_served_at_the_ratios_it_was_built_with(pack, fast_stack_pa
     bundle = embedded_bundle()
     srv = build_server(bundle, [pack, fast_stack_pack], DeployConfig(), ServerConfig(port=0))
     default, fast = {"rho_p": 0.4, "rho_n": 0.5}, {"rho_p": 0.2, "rho_n": 0.25}
-    assert [(p["ratios"], p["ratios_source"]) for p in srv.metadata["packs"]] == [(default, "pack"), (fast, "pack")]
-    assert srv.metadata["ratios"] is None  # they differ: each pack's entry says its own
+    assert [(p["ratios"], p["ratios_source"]) for p in srv.metadata()["packs"]] == [(default, "pack"), (fast, "pack")]
+    assert srv.metadata()["ratios"] is None  # they differ: each pack's entry says its own
     with BackgroundServer(srv) as bg:
         ws, meta = _connect(bg.url)
         assert [p["ratios"] for p in meta["packs"]] == [default, fast]
@@ -333,5 +321,5 @@ def test_a_preset_above_a_packs_rho_n_is_refused_naming_its_own_ratios(pack, fas
     assert r.exit_code == 2 and "(its ratios: rho_p 0.2, rho_n 0.25)" in r.stderr and "Traceback" not in r.stderr
     srv = build_server(bundle, [pack, fast_stack_pack], DeployConfig(PRESETS["fast"], ratios_source="preset fast"),
                        ServerConfig(port=0))
-    assert srv.metadata["ratios"] == {"rho_p": 0.2, "rho_n": 0.25}
-    assert {p["ratios_source"] for p in srv.metadata["packs"]} == {"preset fast"}
+    assert srv.metadata()["ratios"] == {"rho_p": 0.2, "rho_n": 0.25}
+    assert {p["ratios_source"] for p in srv.metadata()["packs"]} == {"preset fast"}
