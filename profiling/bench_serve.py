@@ -1,5 +1,6 @@
 """Deploy runtime costs on the `bench` config: retrieval + cache management on the critical
-path, reconstruction per entry, window memory, and websocket protocol overhead.
+path, reconstruction per entry, window memory, websocket protocol overhead, and what recording
+every served call (`serve --record`) costs a call.
 
 A pack is built from two recorded expert episodes (224², three cameras); the calls of a third
 episode of the same task are replayed through `CachedPolicy` in-process and through the
@@ -70,6 +71,7 @@ def run(quick: bool = False) -> dict:
                     ws_ms.append(1e3 * (time.perf_counter() - t))
             client.close()
         bare_ms = _bare_round_trip(bundle.spec, obs[0])
+        record = _record_overhead(bundle, obs, d, repeats=1 if quick else 3)
         out = {
             "config": "bench", "calls": len(obs), "hits": hits,
             "critical_path_overhead_frac": float(np.median(overhead_frac)),
@@ -81,11 +83,58 @@ def run(quick: bool = False) -> dict:
             "entry_bytes_formula_fp32": entry_nbytes(bundle.cfg, 4),
             "cached_in_process_ms": median(in_proc), "in_process_ms": median(dense_ms), "ws_ms": median(ws_ms),
             "ws_overhead_ms": median([w - d for w, d in zip(ws_ms, dense_ms)]), "ws_bare_round_trip_ms": bare_ms,
-            "machine": machine(),
+            **record, "machine": machine(),
         }
         return out
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+def _record_overhead(bundle, obs, d: Path, repeats: int) -> dict:
+    """What `serve --record` costs a call: dense `bench` calls through two servers, one recording,
+    call by call in alternating order; each replayed episode is reported ended on the recording
+    server, so its writer (LeRobot's image encoding and parquet) runs while the next episode's calls
+    do. Also the inference-side cost alone: `Recorder.frame` on a call's observation and reply."""
+    from runtime.client import WebsocketPolicy
+    from runtime.deploy import DeployConfig
+    from runtime.ratios import PRESETS
+    from runtime.recorder import Recorder
+    from runtime.server import BackgroundServer, ServerConfig, build_server
+
+    dense = DeployConfig(PRESETS["default"], dense=True)
+    recorder = Recorder(d / "recorded", bundle.spec, bundle.action_dim, bundle.cfg.chunk_size, {"model": "bench"})
+    plain = build_server(bundle, [], dense, ServerConfig(port=0))
+    recording = build_server(bundle, [], dense, ServerConfig(port=0), recorder=recorder)
+    plain_ms, rec_ms = [], []
+    with BackgroundServer(plain) as a, BackgroundServer(recording) as b:
+        ca, cb = WebsocketPolicy(a.url), WebsocketPolicy(b.url)
+        ca.infer(obs[0])
+        cb.infer(obs[0])  # warm both; this call becomes a one-frame episode
+        for rep in range(repeats):
+            for i, o in enumerate(obs):
+                pair = [(ca, plain_ms), (cb, rec_ms)]
+                for client, sink in (pair if (rep * len(obs) + i) % 2 == 0 else pair[::-1]):
+                    t = time.perf_counter()
+                    client.infer(o)
+                    sink.append(1e3 * (time.perf_counter() - t))
+            cb.end_episode(True)  # written by the recorder's thread during the next episode's calls
+        ca.close()
+        cb.close()
+    recorder.close()
+    reply = {"actions": np.zeros((bundle.cfg.chunk_size, bundle.action_dim), np.float32), "rmuscle": {},
+             "policy_timing": {"infer_ms": 0.0}}
+    probe = Recorder(d / "probe", bundle.spec, bundle.action_dim, bundle.cfg.chunk_size, {"model": "bench"})
+    frame_ms = []
+    for o in obs * 4:
+        t = time.perf_counter()
+        probe.frame("session", o, reply)
+        frame_ms.append(1e3 * (time.perf_counter() - t))
+    probe._open.clear()  # nothing to write
+    probe.close()
+    diffs = [r - p for r, p in zip(rec_ms, plain_ms)]
+    return {"record_overhead_ms": median(diffs), "record_overhead_frac": median(diffs) / median(plain_ms),
+            "record_calls": len(diffs), "record_plain_ms": median(plain_ms), "record_recorded_ms": median(rec_ms),
+            "record_frame_ms": median(frame_ms), "record_episodes_written": recorder.health()["episodes_written"]}
 
 
 def _bare_round_trip(spec, obs, n: int = 30) -> float:
@@ -118,4 +167,6 @@ def table(r: dict) -> list[tuple[str, str, str]]:
         ("bare protocol round trip (3 × 224² images)", f"{r['ws_bare_round_trip_ms']:.1f} ms", ""),
         ("cached call in-process", f"{r['cached_in_process_ms']:.0f} ms", ""),
         ("cache hits", f"{r['hits']} / {r['calls']}", ""),
+        ("serve --record: paired cost per dense call", f"{r['record_overhead_ms']:.1f} ms",
+         f"{100 * r['record_overhead_frac']:.2f} % of {r['record_plain_ms']:.0f} ms; Recorder.frame {r['record_frame_ms']:.3f} ms"),
     ]
