@@ -9,7 +9,6 @@ k is given or chosen by silhouette score.
 
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -227,9 +226,6 @@ def plot(x: np.ndarray, labels: np.ndarray, report: ClusterReport, path: Path) -
 
 
 def write_report(report: ClusterReport, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(report.as_dict(), indent=2))
-    tmp.replace(path)
-    return path
+    from runtime.jsonio import write_json_atomic
+
+    return write_json_atomic(path, report.as_dict())

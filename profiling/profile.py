@@ -6,7 +6,6 @@ Writes `profile.json` (schema: `PROFILE_SCHEMA`, documented in docs/profile_form
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Callable
@@ -16,6 +15,7 @@ import numpy as np
 from profiling import coverage as cov
 from runtime import __version__
 from runtime.errors import BadInputError
+from runtime.jsonio import plain, write_json_atomic
 
 FORMAT = "rmuscle-profile"
 VERSION = 1
@@ -69,18 +69,6 @@ def validate_profile(d: dict) -> None:
         raise BadInputError(f"profile does not match its schema: {exc.message} at {list(exc.absolute_path)}") from exc
 
 
-def _lists(d):
-    if isinstance(d, dict):
-        return {str(k): _lists(v) for k, v in d.items()}
-    if isinstance(d, (list, tuple)):
-        return [_lists(v) for v in d]
-    if isinstance(d, np.ndarray):
-        return d.tolist()
-    if isinstance(d, np.generic):
-        return d.item()
-    return d
-
-
 def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
             max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
             on_progress: Callable[[str, int, int], None] | None = None, fidelity_calls: int = 12,
@@ -104,7 +92,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
     if len(calls.episodes()) < 2:
         raise BadInputError(f"{dataset} holds one reference episode: coverage needs references from other episodes of "
                             "the task (record at least 2)")
-    if sweep_episodes and calls.meta.get("tool") != "rmuscle":
+    if sweep_episodes and "episodes_per_region" not in calls.meta.get("settings", {}):  # not `rmuscle record`'s
         raise BadInputError("--sweep runs episodes on the synthetic workstation; on your robot, serve with --record "
                             "and compare outcomes (`rmuscle label`)")
     progress = (lambda i, n: on_progress("calls", i, n)) if on_progress else None
@@ -138,7 +126,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
                                 "n": cov.value_at(f, neurons["mean"], DEFAULT_RATIOS[1])},
         "sweep": None,
     }
-    out = _lists(out)
+    out = plain(out)
     if fidelity_calls:
         from profiling.validate import Thresholds
         from runtime.ratios import PRESETS
@@ -243,9 +231,4 @@ def write_plots(prof: dict, d: Path) -> dict:
 
 
 def write(prof: dict, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(prof, indent=2))
-    tmp.replace(path)
-    return path
+    return write_json_atomic(path, prof)

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Iterator
 
 from runtime.errors import BadInputError
+from runtime.jsonio import write_json_atomic
 
 REPO_ID = "local/rmuscle"
 META_FILE = "meta/rmuscle.json"
@@ -63,26 +64,6 @@ def read_meta(root: Path) -> dict | None:
         return json.loads(f.read_text())
     except json.JSONDecodeError as exc:
         raise BadInputError(f"{f} is not valid JSON ({exc}); restore it or re-record the dataset") from exc
-
-
-def write_json_atomic(path: Path, obj) -> Path:
-    """Write JSON beside `path` and rename it into place: readers see the old file or the new one."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, default=_json_default))
-    tmp.replace(path)
-    return path
-
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
 def finished_episodes(root: Path) -> int:

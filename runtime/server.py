@@ -32,6 +32,7 @@ import numpy as np
 
 from runtime import __version__, codec
 from runtime.errors import BadInputError, ObservationError, RMuscleError
+from runtime.jsonio import json_default
 from runtime.observation import Observation
 
 log = logging.getLogger("rmuscle.server")
@@ -92,7 +93,7 @@ class PolicyServer:
         if request.path == "/healthz":
             body = {"status": "ok", "server": "rmuscle", "version": __version__, "connections": self.stats.active,
                     "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()}
-            resp = connection.respond(http.HTTPStatus.OK, json.dumps(body, default=_json_default) + "\n")
+            resp = connection.respond(http.HTTPStatus.OK, json.dumps(body, default=json_default) + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
         if self.config.api_key:
@@ -229,14 +230,6 @@ def _str_keys(d):
             raise ObservationError(f"observation keys must be strings, got {type(k).__name__}")
         out[k] = v
     return out
-
-
-def _json_default(o):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    return str(o)
 
 
 class BackgroundServer:

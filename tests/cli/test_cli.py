@@ -79,7 +79,27 @@ def test_subprocess_help_does_not_import_torch_and_exit_codes():
 import pytest  # noqa: E402
 
 
-@pytest.mark.parametrize("command", ["record", "cluster", "profile", "build-pack", "inspect", "validate", "serve", "demo"])
-def test_every_command_has_help(command):
+@pytest.mark.parametrize("command, option", [("record", "--json"), ("cluster", "--json"), ("profile", "--json"),
+                                             ("build-pack", "--json"), ("inspect", "--json"), ("validate", "--json"),
+                                             ("serve", "--record"), ("label", "--json"), ("demo", "--json")])
+def test_every_command_has_help(command, option):
     r = runner.invoke(app, [command, "--help"])
-    assert r.exit_code == 0 and "--json" in r.output or command == "serve"
+    assert r.exit_code == 0 and option in r.output
+
+
+@pytest.mark.parametrize("command", ["record", "cluster", "profile", "build-pack", "validate", "serve"])
+def test_every_command_that_loads_a_model_takes_config_and_tokenizer(command):
+    r = runner.invoke(app, [command, "--help"])
+    assert "--config" in r.output and "--tokenizer" in r.output
+
+
+def test_record_refuses_a_checkpoint_for_another_robot(tmp_path):
+    from runtime.checkpoint import export_checkpoint
+    from runtime.model import Pi05
+    from runtime.preprocess import TINY_TOKENIZER
+
+    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=1), tmp_path / "franka", action_dim=7, state_dim=8,
+                             cameras=("cam_high", "cam_wrist"), tokenizer=TINY_TOKENIZER)
+    r = runner.invoke(app, ["record", "--task", "bottle_to_pad", "--out", str(tmp_path / "o"), "--policy", str(ckpt)])
+    assert r.exit_code == 2 and "takes 8-D states; the synthetic workstation's robot has 7" in r.stderr
+    assert "Traceback" not in r.output
