@@ -22,6 +22,7 @@ import numpy as np
 
 from runtime.dataset import open_dataset, read_meta
 from runtime.errors import BadInputError
+from runtime.policy import padded_history
 from runtime.retrieval import ArmLayout
 
 IMAGE_PREFIX = "observation.images."
@@ -80,9 +81,7 @@ class Calls:
         """States at the last `length` calls of call i's episode, oldest first ([L, D]), padded
         with the episode's first state."""
         c = self.calls[i]
-        same = [x for x in self.calls[: i + 1] if x.episode == c.episode][-length:]
-        states = [s.state for s in same]
-        return np.stack([states[0]] * (length - len(states)) + states)
+        return padded_history([x.state for x in self.calls[: i + 1] if x.episode == c.episode], length)
 
 
 def parse_episode_list(text: str | None, option: str) -> tuple[int, ...] | None:

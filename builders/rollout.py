@@ -45,8 +45,7 @@ class PolicyActor:
         self.name = name or getattr(policy, "name", "policy")
 
     def start(self, station: Workstation, seed: int) -> None:
-        if hasattr(self.policy, "reset"):
-            self.policy.reset()
+        self.policy.reset()
 
     def act(self, obs: dict, t: int, n: int) -> tuple[np.ndarray, dict]:
         out = self.policy.infer(Observation(obs["images"], obs["state"], obs["task"]))
@@ -72,6 +71,7 @@ class Episode:
     steps: int
     calls: int
     frames: list[Frame] = field(default_factory=list)
+    stalled: bool = False  # the policy reported the robot stalled: the episode ends as a failure (paper §4.2)
     call_ms: list[float] = field(default_factory=list)
     call_info: list[dict] = field(default_factory=list)
 
@@ -92,6 +92,9 @@ def run_episode(config: StationConfig, actor: Actor, seed: int, region: int, n_a
             ep.call_info.append(info)
             call, pos = ep.calls, 0
             ep.calls += 1
+            if (info.get("rmuscle") or {}).get("stalled"):
+                ep.stalled = True
+                break
         action = chunk[pos]
         pos += 1
         if keep_frames:

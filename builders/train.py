@@ -141,8 +141,7 @@ class _Episodes:
                     # deployment); waiting for it here, not right after that call, lets it overlap the
                     # expert's labelling and the physics of the steps between (the same cache state at
                     # this call, unless the work ran past the bound either way).
-                    if hasattr(policy, "settle"):
-                        policy.settle()
+                    policy.settle()
                     out = policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=state["first"])
                     state["chunk"] = np.asarray(out["actions"], np.float32)
                     state["first"] = False  # the policy's first call of the episode starts it
@@ -151,8 +150,7 @@ class _Episodes:
 
     def close(self) -> None:
         for policy in self.policies.values():
-            if hasattr(policy, "close"):
-                policy.close()
+            policy.close()
         self.policies.clear()
 
 

@@ -122,7 +122,7 @@ def consistency(pack: Pack, bundle, entries) -> dict:
     ending in its entry's state and continuing its episode's previous one."""
     import torch
 
-    from runtime.caches import build_masks, expert_contributions
+    from runtime.caches import build_masks, compact_args, expert_contributions
     from runtime.policy import prompt_tokens
 
     model, cfg = bundle.model, bundle.cfg
@@ -130,11 +130,10 @@ def consistency(pack: Pack, bundle, entries) -> dict:
     seeds = pack.array("entries/noise_seed")
     overlaps = []
     for j in entries:
-        compact = pack.compact_inputs(int(j))
+        args, feats = compact_args(pack.compact_inputs(int(j)))
         noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(int(seeds[j])))
         with torch.inference_mode():
-            prefix = model.prefill(None, [m.view(1) for m in compact.img_masks], compact.tokens[None],
-                                   compact.token_mask[None], features=[f[None] for f in compact.features])
+            prefix = model.prefill(*args, features=feats)
             fresh = build_masks(expert_contributions(model, prefix, noise), rho_n, groups)
         stored = pack.masks(int(j))
         overlaps.append(float(np.mean([len(np.intersect1d(f[:k].numpy(), m[:k].numpy())) / k
@@ -163,7 +162,7 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
     import torch
 
     from profiling.coverage import mask_coverage, token_coverage
-    from runtime.caches import CachedPi05, Ratios, dense_denoise_with_contributions, drift
+    from runtime.caches import CachedPi05, Ratios, compact_args, dense_denoise_with_contributions, drift
     from runtime.model import capture_ffn
     from runtime.policy import finish_actions
     from runtime.ratios import top_count
@@ -187,9 +186,7 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
         match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i], layout=layout)
         entry = pack.reconstruct(model, match.index)
         refs.append(match.index)
-        cur = pack.compact_inputs(int(i))
-        feats = [f[None] for f in cur.features]
-        args = (None, [m.view(1) for m in cur.img_masks], cur.tokens[None], cur.token_mask[None])
+        args, feats = compact_args(pack.compact_inputs(int(i)))
         gen = torch.Generator().manual_seed(int(seeds[i]))
         noise, other = (torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=gen) for _ in range(2))
         with torch.inference_mode():

@@ -92,16 +92,22 @@ def compact_from_features(feature: Tensor, img_masks: list[Tensor], tokens: Tens
                          torch.stack([m[0] for m in img_masks]), tokens[0].clone(), masks[0].clone())
 
 
+def compact_args(compact: CompactInputs) -> tuple[tuple, list[Tensor]]:
+    """Compact inputs → `Pi05.prefill`'s (images, img_masks, tokens, masks) with batch 1, and the
+    per-camera features [1, N, Dv] the tower resumes from: `model.prefill(*args, features=features)`."""
+    args = (None, [m.view(1) for m in compact.img_masks], compact.tokens[None], compact.token_mask[None])
+    return args, [f[None] for f in compact.features]
+
+
 @torch.no_grad()
 def reconstruct_entry(model: Pi05, compact: CompactInputs, masks: list[list[Tensor]] | None = None,
                       mask_ratio: float | None = None, entry_id: int = -1) -> ReferenceEntry:
     """Dense prefill on an entry's compact inputs, capturing the visual rows' FFN inputs/outputs."""
     cfg = model.cfg
     P = cfg.num_visual_tokens
-    feats = [f[None] for f in compact.features]  # per camera [1, N, Dv]
-    img_masks = [m.view(1) for m in compact.img_masks]
+    args, feats = compact_args(compact)
     with _dense(model), capture_ffn(model, "vlm") as records:
-        model.prefill(None, img_masks, compact.tokens[None], compact.token_mask[None], features=feats)
+        model.prefill(*args, features=feats)
     x_ref = [r.x[0, :P].clone() for r in records]
     y_ref = [r.y[0, :P].clone() for r in records]
     return ReferenceEntry(cfg.fingerprint(), x_ref, y_ref, masks, mask_ratio, entry_id)

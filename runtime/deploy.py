@@ -1,42 +1,48 @@
-"""Deploy-time runtime (paper §4.2, §5): route → retrieve → cached call, with a sliding window of
-reconstructed entries prepared in the background while the robot executes.
+"""Deploy-time runtime (paper §4.2, §5): route → choose a reference → cached call → slide the window,
+with the window's entries reconstructed in the gaps between calls.
 
-* `PackIndex`: one pack's retrieval keys (unit-norm flattened ViT features), joint histories
-  and entry coordinates, loaded once.
-* `CacheManager`: the window of ready entries. `set_window(ids)` retains what stays, releases
-  what leaves and queues what enters; a worker reconstructs entries (dense prefill on compact
-  inputs, then the masked-weight gather) one at a time, within the budget
-  `N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}`. A failed
-  reconstruction marks the entry unusable; it never reaches a call.
-* `CachedPolicy`: one robot's session. Each call computes the ViT up to the retrieval layer,
-  retrieves among *ready* entries only (never waiting beyond `wait_ms`), falls back to dense
-  for the rest of the episode when the best cosine is below the threshold, resets the window
-  when the same reference repeats more than `max_calls` times (a stall), and runs the cached
-  model. Without a pack for the prompt it runs dense and says so.
-
-The model is shared: a lock serialises calls and reconstructions, and a waiting call makes
-the worker pause after the entry in hand, so a call waits at most one reconstruction. Each job
-runs in a thread of its own that ends with it (`in_passing_thread`): a long-lived second thread
-running torch slows every call on a small CPU.
+* `PackIndex`: one pack's retrieval keys (unit-norm flattened ViT features), joint histories,
+  entry coordinates and arm layout, loaded once per process.
+* `PackStore`: one pack's reconstructed entries, shared by every session of the process. An entry is
+  reconstructed once (a dense prefill on its compact inputs) and kept while a session's window holds
+  it; the initial-state entries are pinned for every episode's first call.
+* `Engine`: everything that runs the model, on one thread. Calls go first; reconstruction and
+  weight-gather jobs wait in a queue and run in the gaps, within the budget
+  `N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}` (memory over the whole
+  process, pinned entries included). A server's engine has its own thread (`submit`); elsewhere
+  (tests, the evaluation) work runs in the caller's thread and queued jobs run in `settle`, the time
+  the robot spends executing a chunk. Cache state is touched by that one thread only: no locks.
+* `CachedPolicy`: one robot's session: `infer(obs)` prepares the inputs, chooses an entry
+  (`choose_entry`, a pure function: a match, or why this call runs dense), runs the model, slides the
+  window, and returns a `CallReport` as the reply's `rmuscle` map. A reference not yet reconstructed
+  makes that call dense; a scene unlike every reference (best cosine below the threshold) makes the
+  rest of the episode dense. The same reference retrieved more often than the pack's longest episode
+  has calls is a stall: the episode is reset and reported (`stalled`), and the evaluation counts it
+  a failure, as the paper does.
 """
 
 from __future__ import annotations
 
-import queue
+import collections
+import concurrent.futures
+import itertools
+import logging
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 import torch
 
 from runtime.caches import CachedPi05, ReferenceEntry, reconstruct_entry
+from runtime.errors import CacheEntryError
 from runtime.observation import Observation
 from runtime.pack import Pack
-from runtime.policy import Bundle, finish_actions, prepare_inputs
-from runtime.errors import CacheEntryError
-from runtime.ratios import Ratios
-from runtime.retrieval import cosine_topk, normalise_rows, retrieve
+from runtime.policy import Bundle, PolicyBase, finish_actions, padded_history, prepare_inputs
+from runtime.ratios import Ratios, entry_nbytes
+from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
+
+log = logging.getLogger("rmuscle.deploy")
 
 
 def normalise_prompt(text: str) -> str:
@@ -48,16 +54,15 @@ class DeployConfig:
     ratios: Ratios | None = None  # one set for every pack; None: each pack's own (those it was built with)
     top_t: int = 4  # T: candidate episodes / retrieval candidates
     lookahead: int = 4  # L: positions ahead kept per candidate episode (window T(L+1))
-    history_len: int = 4  # joint history length for the rerank
     fallback_cosine: float | None = None  # None: each pack's calibrated threshold (0.8 for packs without one)
-    max_calls: int | None = None  # stall: same reference more often than this in a row (default: longest episode)
-    wait_ms: float = 50.0  # the most a call waits for a reconstruction in flight
-    memory_cap_bytes: int = 2 << 30  # M_free is this cap minus the window's bytes
+    max_calls: int | None = None  # stall: one reference retrieved more often than this (default: longest episode)
+    memory_cap_bytes: int = 2 << 30  # M_free is this cap minus every store's bytes, pinned entries included
     t_avl_ms: float = 1000.0  # time the robot executes a chunk (reconstruction interval)
     t_trans_ms: float = 0.0  # input transfer time (0 on CPU: compact inputs are already in host memory)
     dense: bool = False  # baseline: never use a pack
     use_context: bool = True  # Context Cache on hits (off: dense prefill; an ablation)
     use_action: bool = True  # Action Cache on hits (off: dense denoise; an ablation)
+    max_prepared: int = 2  # entries per pack holding gathered expert weights (large: ~100 MB each on `bench`)
     pack_ratios: dict[str, Ratios] = field(default_factory=dict)  # per pack URL; before `ratios`
     ratios_source: str = "given"  # where `ratios`/`pack_ratios` came from, for the startup line and metadata
 
@@ -76,6 +81,8 @@ class DeployConfig:
 
 
 class PackIndex:
+    """One pack's retrieval keys, histories and entry coordinates, read once per process."""
+
     def __init__(self, pack: Pack, ratios: Ratios | None = None):
         self.pack = pack
         self.ratios = ratios or Ratios(*pack.ratios)  # what this pack is served at
@@ -86,9 +93,10 @@ class PackIndex:
         self.step = pack.array("entries/step")
         self.initial = pack.array("entries/initial")
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
-        self.max_calls = int(max(np.bincount(self.episode))) if n else 0
+        self.max_calls = int(max(collections.Counter(self.episode.tolist()).values())) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
         self.layout = pack.arm_layout
+        self.history_len = pack.history_len
         self.fallback_cosine = pack.fallback_cosine
 
     @property
@@ -98,245 +106,8 @@ class PackIndex:
     def position(self, episode: int, step: int) -> int | None:
         return self.by_position.get((int(episode), int(step)))
 
-
-class CacheManager:
-    """The window of reconstructed entries for one session, filled by a background worker."""
-
-    def __init__(self, index: PackIndex, cached: CachedPi05, cfg: DeployConfig, background: bool = True):
-        self.index, self.cached, self.cfg = index, cached, cfg
-        self.lock = cached.lock  # the model's: calls and every session's reconstructions take turns
-        self.ready: dict[int, ReferenceEntry] = {}
-        self.pinned: set[int] = set()  # initial-state entries: kept for every episode's first call
-        self.wanted: set[int] = set()
-        self.failed: set[int] = set()
-        self.queue: queue.Queue[tuple[str, int] | None] = queue.Queue()
-        self.prepared: list[int] = []  # entries holding gathered expert weights, oldest first
-        self.queued: set[int] = set()
-        self.rec_ms: float | None = None  # T̄_rec, running mean
-        self.entry_bytes: int | None = None  # M_entry, measured
-        self.call_waiting = threading.Event()
-        self.max_prepared = 2
-        self.reconstructed = 0
-        self.pending = 0  # jobs submitted and not yet finished
-        self._cv = threading.Condition()
-        self.worker = threading.Thread(target=self._work, daemon=True) if background else None
-        if self.worker:
-            self.worker.start()
-
-    # -- budget --------------------------------------------------------------------------------
-    def used_bytes(self) -> int:
-        return sum(_entry_bytes(e) + _gathered_bytes(e) for e in self.ready.values())
-
-    def budget(self, n_cand: int) -> int:
-        """N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}."""
-        n = n_cand
-        if self.entry_bytes:
-            n = min(n, max(0, (self.cfg.memory_cap_bytes - self.used_bytes()) // self.entry_bytes))
-        if self.rec_ms:
-            n = min(n, max(0, int((self.cfg.t_avl_ms - self.cfg.t_trans_ms) // self.rec_ms)))
-        return int(n)
-
-    # -- window --------------------------------------------------------------------------------
-    def set_window(self, ids: list[int]) -> dict:
-        """Retain entries in `ids`, release the others (pinned ones stay), queue entering ones."""
-        wanted = set(ids)
-        with self._cv:
-            released = [i for i in self.ready if i not in wanted and i not in self.pinned]
-            for i in released:
-                del self.ready[i]
-                if i in self.prepared:
-                    self.prepared.remove(i)
-            self.wanted = wanted | self.pinned
-            entering = [i for i in ids if i not in self.ready and i not in self.queued and i not in self.failed]
-            n = self.budget(len(entering))
-            for i in entering[:n]:
-                self.queued.add(i)
-                self._submit(("reconstruct", i))
-        return {"retained": sorted(wanted & set(self.ready)), "released": sorted(released),
-                "entering": entering[:n], "deferred": entering[n:]}
-
-    def pin(self, ids: list[int]) -> None:
-        with self._cv:
-            self.pinned |= set(ids)
-        self.set_window(sorted(self.wanted | set(ids)))
-
-    def wait_all(self, ids: set[int], timeout_ms: float | None) -> bool:
-        """Wait until every entry of `ids` is ready or failed (None: no time limit)."""
-        deadline = None if timeout_ms is None else time.perf_counter() + timeout_ms / 1e3
-        with self._cv:
-            while ids - set(self.ready) - self.failed:
-                if not (ids & self.queued):
-                    break
-                left = None if deadline is None else deadline - time.perf_counter()
-                if left is not None and left <= 0:
-                    break
-                self._cv.wait(left)
-            return not (ids - set(self.ready) - self.failed)
-
-    def wait_ready(self, ids: set[int], timeout_ms: float) -> bool:
-        deadline = time.perf_counter() + timeout_ms / 1e3
-        with self._cv:
-            while not (ids & set(self.ready)):
-                left = deadline - time.perf_counter()
-                if left <= 0 or not (ids & (self.queued | set(self.ready))):
-                    return bool(ids & set(self.ready))
-                self._cv.wait(left)
-            return True
-
-    def prefetch(self, ids: list[int]) -> None:
-        """Gather the masked expert weights of the entries likely used next (in the background).
-
-        Gathered weights are large (3·K·D floats per expert layer and group: ~100 MB per entry on
-        `bench`), so only `max_prepared` entries hold them; the rest gather on demand."""
-        for i in ids:
-            if i is not None:
-                self._submit(("gather", int(i)))
-
-    def _submit(self, job: tuple[str, int]) -> None:
-        with self._cv:
-            self.pending += 1
-        self.queue.put(job)
-
-    def _done(self) -> None:
-        with self._cv:
-            self.pending -= 1
-            self._cv.notify_all()
-
-    def settle(self, timeout_ms: float | None) -> bool:
-        """Wait until no job is queued or running (None: no time limit) → whether it settled.
-
-        What the window gets done while the robot executes a chunk: an evaluation whose robot
-        executes instantly calls this with the chunk's execution time."""
-        if self.worker is None:
-            self.drain()
-        deadline = None if timeout_ms is None else time.perf_counter() + timeout_ms / 1e3
-        with self._cv:
-            while self.pending:
-                left = None if deadline is None else deadline - time.perf_counter()
-                if left is not None and left <= 0:
-                    return False
-                self._cv.wait(left)
-            return True
-
-    def drain(self) -> None:
-        """Run everything queued, in the caller's thread (tests and no-worker mode)."""
-        while not self.queue.empty():
-            job = self.queue.get_nowait()
-            if job is not None:
-                try:
-                    self._run(job)
-                finally:
-                    self._done()
-
-    def close(self) -> None:
-        if self.worker:
-            self.queue.put(None)
-            self.worker.join(30)
-
-    def _work(self) -> None:
-        while True:
-            job = self.queue.get()
-            if job is None:
-                return
-            while self.call_waiting.is_set():  # calls go first
-                time.sleep(0.001)
-            try:
-                in_passing_thread(self._run, job)
-            finally:
-                self._done()
-
-    def _run(self, job: tuple[str, int]) -> None:
-        kind, i = job
-        if kind == "reconstruct":
-            self._reconstruct(i)
-        else:
-            self._gather(i)
-
-    def _gather(self, i: int) -> None:
-        entry = self.ready.get(i)
-        if entry is None or i in self.prepared:
-            return
-        with self.lock:
-            self.cached.prepare(entry, self.index.ratios.rho_n)
-        self.note_prepared(i)
-
-    def note_prepared(self, i: int) -> None:
-        """Entry i now holds gathered weights (here or on a call): keep at most `max_prepared`."""
-        with self._cv:
-            if i in self.prepared:
-                return
-            self.prepared.append(i)
-            while len(self.prepared) > self.max_prepared:
-                old = self.ready.get(self.prepared.pop(0))
-                if old is not None:
-                    old._gathered.clear()
-
-    def _reconstruct(self, i: int) -> None:
-        if i not in self.wanted:  # left the window while queued
-            with self._cv:
-                self.queued.discard(i)
-            return
-        t = time.perf_counter()
-        try:
-            pack = self.index.pack
-            compact, masks = pack.compact_inputs(i), pack.masks(i)  # storage reads: outside the model lock
-            with self.lock:  # compute: a waiting call waits for at most this one entry
-                entry = reconstruct_entry(self.cached.model, compact, masks, float(pack.attrs["rho_n"]), entry_id=i)
-        except Exception:  # noqa: BLE001 - a bad entry must never reach a call; it is marked and skipped
-            with self._cv:
-                self.failed.add(i)
-                self.queued.discard(i)
-                self._cv.notify_all()
-            return
-        ms = 1e3 * (time.perf_counter() - t)
-        with self._cv:
-            self.rec_ms = ms if self.rec_ms is None else 0.8 * self.rec_ms + 0.2 * ms
-            self.entry_bytes = _entry_bytes(entry)
-            self.queued.discard(i)
-            self.reconstructed += 1
-            if i in self.wanted:
-                self.ready[i] = entry
-            self._cv.notify_all()
-
-    def state(self) -> dict:
-        return {"ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
-                "prepared": len(self.prepared),
-                "pinned": len(self.pinned), "window": len(self.wanted), "bytes": self.used_bytes(),
-                "reconstruct_ms": self.rec_ms, "reconstructed": self.reconstructed}
-
-
-def in_passing_thread(fn, *args) -> None:
-    """Run fn(*args) in a thread that ends with it.
-
-    A thread that has run torch ops keeps its OpenMP team until it exits. With a second team on the
-    cores the calls use, libgomp stops its threads spinning between parallel regions, and each of a
-    call's many small ops pays a wake-up: on 2 cores the cached `bench` denoise went from 225 to
-    280 ms beside an idle worker, and back to 225 ms once the worker's thread had ended."""
-    t = threading.Thread(target=fn, args=args, daemon=True, name="rmuscle-reconstruct")
-    t.start()
-    t.join()
-
-
-def _entry_bytes(e: ReferenceEntry) -> int:
-    """Reconstructed states and masks (what every window entry holds)."""
-    return e.nbytes()
-
-
-def _gathered_bytes(e: ReferenceEntry) -> int:
-    """Gathered expert weights (held by at most `max_prepared` entries)."""
-    return sum((w.gate.numel() + w.up.numel() + w.down.numel()) * w.gate.element_size() for w in e._gathered.values())
-
-
-@dataclass
-class Session:
-    calls: int = 0
-    fallback: str | None = None  # why this episode runs dense
-    candidates: list[int] = field(default_factory=list)  # T candidate episodes
-    states: list[np.ndarray] = field(default_factory=list)
-    last_ref: int | None = None
-    repeats: int = 0
-    hits: int = 0
-    stall_resets: int = 0
+    def entries_of(self, episodes) -> np.ndarray:
+        return np.isin(self.episode, list(episodes))
 
 
 class PackRegistry:
@@ -377,187 +148,500 @@ class PackRegistry:
         return next((pack for pack in self.packs() if p in {normalise_prompt(t) for t in pack.instructions}), None)
 
 
-class CachedPolicy:
-    """rMuscle's deploy-time policy: `infer(obs)` → actions + timing + per-call statistics.
+# ----------------------------------------------------------------------------- the shared store
+def _gathered_bytes(e: ReferenceEntry) -> int:
+    """Gathered expert weights an entry holds (at most `max_prepared` entries per pack do)."""
+    return sum((w.gate.numel() + w.up.numel() + w.down.numel()) * w.gate.element_size() for w in e._gathered.values())
 
-    `packs` is a list, or a `PackRegistry` whose newer versions the session takes up at each
-    episode start."""
+
+class PackStore:
+    """One pack's reconstructed entries in this process, shared by every session's window."""
+
+    def __init__(self, index: PackIndex):
+        self.index = index
+        self.ready: dict[int, ReferenceEntry] = {}
+        self.holders: collections.Counter[int] = collections.Counter()  # entry → windows holding it
+        self.pinned = {int(i) for i in np.flatnonzero(index.initial)}
+        self.queued: set[int] = set()
+        self.failed: set[int] = set()
+        self.prepared: list[int] = []  # entries holding gathered weights, oldest first
+        self.reconstructed = 0
+
+    def wanted(self, i: int) -> bool:
+        return i in self.pinned or self.holders[i] > 0
+
+    def hold(self, ids) -> None:
+        self.holders.update(ids)
+
+    def release(self, ids) -> None:
+        """Drop one window's hold on `ids`; entries nobody holds leave memory (pinned ones stay)."""
+        self.holders.subtract(ids)
+        for i in set(ids):
+            if self.holders[i] <= 0:
+                del self.holders[i]
+                if i not in self.pinned:
+                    self.ready.pop(i, None)
+                    if i in self.prepared:
+                        self.prepared.remove(i)
+
+    def note_prepared(self, i: int, keep: int) -> None:
+        """Entry i now holds gathered weights: keep at most `keep` entries so."""
+        if i in self.prepared:
+            self.prepared.remove(i)
+        self.prepared.append(i)
+        while len(self.prepared) > keep:
+            old = self.ready.get(self.prepared.pop(0))
+            if old is not None:
+                old._gathered.clear()
+
+    def nbytes(self) -> int:
+        return sum(e.nbytes() + _gathered_bytes(e) for e in self.ready.values())
+
+    def state(self) -> dict:
+        return {"ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
+                "pinned": len(self.pinned), "held": len(self.holders), "prepared": len(self.prepared),
+                "bytes": self.nbytes(), "reconstructed": self.reconstructed}
+
+
+# ----------------------------------------------------------------------------- the engine
+class Engine:
+    """Runs the model on one thread: calls first, the stores' jobs in the gaps (see the module doc)."""
+
+    def __init__(self, bundle: Bundle, cfg: DeployConfig, packs: list[Pack] | PackRegistry = (), threaded: bool = False):
+        self.bundle, self.cfg = bundle, cfg
+        self.cached = CachedPi05(bundle.model)
+        self.registry = packs if isinstance(packs, PackRegistry) else PackRegistry(list(packs))
+        self.stores: dict[str, PackStore] = {}
+        self.jobs: collections.deque[tuple[str, PackStore, int]] = collections.deque()
+        self.rec_ms: float | None = None  # T̄_rec, running mean
+        self.entry_bytes: int | None = None  # M_entry, measured (estimated before the first reconstruction)
+        self.sessions: dict[int, CachedPolicy] = {}
+        self._closed_totals: collections.Counter = collections.Counter()
+        self._ids = itertools.count()
+        self.threaded = threaded
+        self._calls: collections.deque = collections.deque()
+        self._cv = threading.Condition()
+        self._stop = False
+        self._thread = threading.Thread(target=self._loop, name="rmuscle-infer", daemon=True) if threaded else None
+        self._idle = threading.Event()
+        self._idle.set()
+        for p in self.registry.packs():
+            self.store_for(p)
+        self._snapshot = self._health()
+        if self._thread:
+            self._thread.start()
+
+    # -- stores and budget ------------------------------------------------------------------------
+    def store_for(self, pack: Pack) -> PackStore:
+        """The process's store of `pack` (made once; its initial entries queued for reconstruction)."""
+        store = self.stores.get(pack.url)
+        if store is None:
+            store = self.stores[pack.url] = PackStore(PackIndex(pack, self.cfg.ratios_for(pack)[0]))
+            estimate = entry_nbytes(self.bundle.cfg, 4, store.index.ratios.rho_n) * len(store.pinned)
+            if estimate > self.cfg.memory_cap_bytes:
+                raise CacheEntryError(f"{pack.pack_id}'s {len(store.pinned)} initial entries need about {estimate >> 20} MB, "
+                                      f"over the {self.cfg.memory_cap_bytes >> 20} MB memory cap; raise the cap")
+            self._queue(store, sorted(store.pinned), budgeted=False)
+        return store
+
+    def prune(self) -> None:
+        """Drop the stores of packs no longer served (a learner put in a newer version) once no window holds them."""
+        served = {p.url for p in self.registry.packs()}
+        for url in [u for u, st in self.stores.items() if u not in served and not st.holders]:
+            del self.stores[url]
+
+    def used_bytes(self) -> int:
+        return sum(s.nbytes() for s in self.stores.values())
+
+    def budget(self, n_cand: int) -> int:
+        """N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}."""
+        n = n_cand
+        if self.entry_bytes:
+            n = min(n, max(0, (self.cfg.memory_cap_bytes - self.used_bytes()) // self.entry_bytes))
+        if self.rec_ms:
+            n = min(n, max(0, int((self.cfg.t_avl_ms - self.cfg.t_trans_ms) // self.rec_ms)))
+        return int(n)
+
+    def _queue(self, store: PackStore, ids: list[int], budgeted: bool = True) -> tuple[list[int], list[int]]:
+        """Queue reconstructions of `ids` not ready, queued or failed → (queued, deferred by the budget)."""
+        entering = [i for i in ids if i not in store.ready and i not in store.queued and i not in store.failed]
+        n = self.budget(len(entering)) if budgeted else len(entering)
+        for i in entering[:n]:
+            store.queued.add(i)
+            self.jobs.append(("reconstruct", store, i))
+        self._idle.clear()
+        return entering[:n], entering[n:]
+
+    def prefetch(self, store: PackStore, ids) -> None:
+        """Gather the masked expert weights of the entries likely used next, in a gap."""
+        for i in ids:
+            if i is not None:
+                self.jobs.append(("gather", store, int(i)))
+        self._idle.clear()
+
+    # -- jobs ---------------------------------------------------------------------------------------
+    def _run_job(self) -> bool:
+        """Run the oldest queued job → whether there was one."""
+        if not self.jobs:
+            self._idle.set()
+            return False
+        kind, store, i = self.jobs.popleft()
+        if kind == "reconstruct":
+            self._reconstruct(store, i)
+        else:
+            entry = store.ready.get(i)
+            if entry is not None and i not in store.prepared:
+                self.cached.prepare(entry, store.index.ratios.rho_n)
+                store.note_prepared(i, self.cfg.max_prepared)
+        if not self.jobs:
+            self._idle.set()
+        return True
+
+    def _reconstruct(self, store: PackStore, i: int) -> None:
+        store.queued.discard(i)
+        if not store.wanted(i) or i in store.ready:  # left every window while it waited
+            return
+        t = time.perf_counter()
+        try:
+            pack = store.index.pack
+            entry = reconstruct_entry(self.cached.model, pack.compact_inputs(i), pack.masks(i), pack.ratios[1], entry_id=i)
+        except Exception as exc:  # noqa: BLE001 - a bad entry must never reach a call: marked, logged, skipped
+            store.failed.add(i)
+            log.warning("entry %d of %s could not be reconstructed (%s: %s)", i, store.index.id, type(exc).__name__, exc)
+            return
+        ms = 1e3 * (time.perf_counter() - t)
+        self.rec_ms = ms if self.rec_ms is None else 0.8 * self.rec_ms + 0.2 * ms
+        self.entry_bytes = entry.nbytes()
+        store.ready[i] = entry
+        store.reconstructed += 1
+
+    def settle(self, timeout_ms: float | None = None) -> bool:
+        """Run queued jobs for at most `timeout_ms` (None: until none is left) → whether none is left.
+
+        The time the robot spends executing a chunk: an evaluation whose robot executes instantly
+        calls this after each call. A threaded engine's own thread does this in its gaps; here it waits."""
+        deadline = None if timeout_ms is None else time.perf_counter() + timeout_ms / 1e3
+        if self.threaded:
+            return self._idle.wait(None if deadline is None else max(0.0, deadline - time.perf_counter()))
+        while self.jobs:
+            if deadline is not None and time.perf_counter() >= deadline:
+                return False
+            self._run_job()
+        return True
+
+    # -- the thread ---------------------------------------------------------------------------------
+    def submit(self, fn, *args) -> concurrent.futures.Future:
+        """Run fn(*args) on the engine's thread before any queued job (a threaded engine; else now)."""
+        future: concurrent.futures.Future = concurrent.futures.Future()
+        if not self.threaded:
+            try:
+                future.set_result(fn(*args))
+            except BaseException as exc:  # noqa: BLE001 - handed to the waiter
+                future.set_exception(exc)
+            return future
+        with self._cv:
+            self._calls.append((fn, args, future))
+            self._cv.notify()
+        return future
+
+    def _loop(self) -> None:
+        while True:
+            with self._cv:
+                while not self._calls and not self.jobs and not self._stop:
+                    self._cv.wait()
+                if self._stop and not self._calls:
+                    return
+                call = self._calls.popleft() if self._calls else None
+            if call is not None:
+                fn, args, future = call
+                if future.set_running_or_notify_cancel():
+                    try:
+                        future.set_result(fn(*args))
+                    except BaseException as exc:  # noqa: BLE001 - handed to the waiter
+                        future.set_exception(exc)
+            else:
+                self._run_job()  # jobs are only touched on this thread
+            self._snapshot = self._health()  # what other threads read (healthz): never the live state
+
+    def close(self) -> None:
+        if self._thread is not None:
+            with self._cv:
+                self._stop = True
+                self._cv.notify()
+            self._thread.join(60)
+
+    def shutdown(self, wait: bool = False) -> None:
+        """As an executor's: the server stops its runner so."""
+        self.close()
+
+    # -- sessions -----------------------------------------------------------------------------------
+    def open_session(self, policy: CachedPolicy) -> int:
+        sid = next(self._ids)
+        self.sessions[sid] = policy
+        return sid
+
+    def close_session(self, sid: int) -> None:
+        policy = self.sessions.pop(sid, None)
+        if policy is not None:
+            policy.release_window()
+            self._closed_totals.update(policy.totals)
+
+    def health(self) -> dict:
+        """Sessions, memory against the cap, queued jobs, each store's state (a threaded engine: as of its
+        last call or job, so reading it never races the engine's thread)."""
+        return self._snapshot if self.threaded else self._health()
+
+    def _health(self) -> dict:
+        totals = [p.totals for p in self.sessions.values()] + [self._closed_totals]
+        calls, hits = sum(t["calls"] for t in totals), sum(t["hits"] for t in totals)  # every session's, closed ones too
+        live = [{"id": sid, **p.health(), "window": len(p.session.window)} for sid, p in self.sessions.items()]
+        return {"sessions": len(self.sessions), "live_sessions": live, "bytes": self.used_bytes(),
+                "memory_cap_bytes": self.cfg.memory_cap_bytes,
+                "reconstruct_ms": self.rec_ms, "jobs": len(self.jobs), "calls": calls,
+                "hit_rate": hits / calls if calls else None,
+                "stores": {s.index.id: s.state() for s in self.stores.values()}}
+
+
+# ----------------------------------------------------------------------------- choosing an entry
+@dataclass
+class Session:
+    """One robot episode's retrieval state."""
+
+    calls: int = 0
+    fallback: str | None = None  # why the rest of this episode runs dense (a scene unlike every reference)
+    candidates: list[int] = field(default_factory=list)  # T candidate episodes, chosen at the first call
+    states: list[np.ndarray] = field(default_factory=list)
+    window: list[int] = field(default_factory=list)  # entries this session holds in its store
+    store: PackStore | None = None  # the store `window` is held in
+    retrieved: collections.Counter = field(default_factory=collections.Counter)  # reference → times retrieved
+    routes: dict = field(default_factory=dict)  # prompt → its store, fixed for the episode
+    hits: int = 0
+    stall_resets: int = 0
+
+
+@dataclass(frozen=True)
+class Choice:
+    """What a call reuses: `use`, the best reference ready now (None: this call runs dense, `reason`
+    says why); `match`, the best by the keys whether ready or not, which the window follows;
+    `dissimilar`: the scene is unlike every reference, so the rest of the episode runs dense."""
+
+    use: Match | None
+    match: Match | None
+    reason: str | None
+    candidates: list[int]
+    dissimilar: bool = False
+
+
+def choose_entry(session: Session, index: PackIndex, ready, query: np.ndarray, history: np.ndarray, top_t: int,
+                 threshold: float) -> Choice:
+    """The reference a call reuses (paper §5, joint-history retrieval), a pure function of its inputs.
+
+    The first call picks the T candidate episodes whose initial states look most like the scene; every
+    call then retrieves among the candidates' entries, by visual cosine and the joint-history rerank.
+    Dissimilarity is judged on the keys of every candidate entry, so an entry still being
+    reconstructed never makes a scene look unfamiliar: that call runs dense and the episode keeps its
+    chance."""
+    if session.calls == 0 or not session.candidates:
+        pool = index.initial.astype(bool)
+        top, _ = cosine_topk(query, index.keys, top_t, pool)
+        candidates = [int(index.episode[i]) for i in top]
+    else:
+        pool, candidates = index.entries_of(session.candidates), session.candidates
+    idx, cos = cosine_topk(query, index.keys, int(pool.sum()), pool)  # every candidate row, best first, read once
+    best = rerank(idx[:top_t], cos[:top_t], history, index.history, index.layout)
+    if best is None:
+        return Choice(None, None, "the pack holds no entry to compare with", candidates)
+    if best.cosine < threshold:
+        return Choice(None, best, f"best cosine {best.cosine:.3f} < {threshold:.3f}", candidates, dissimilar=True)
+    now = np.array([int(i) in ready for i in idx], dtype=bool)
+    usable = rerank(idx[now][:top_t], cos[now][:top_t], history, index.history, index.layout)
+    if usable is None or usable.cosine < threshold:
+        where = "initial entries" if session.calls == 0 else "the window's entries"
+        return Choice(None, best, f"{where} not reconstructed yet (best reference {best.index})", candidates)
+    return Choice(usable, best, None, candidates)
+
+
+# ----------------------------------------------------------------------------- the session
+@dataclass
+class CallReport:
+    """What one call did; `as_wire()` is the reply's `rmuscle` map (keys as documented in README)."""
+
+    pack: str | None
+    hit: bool
+    fallback: str | None
+    ratios: dict | None
+    reference: int | None = None
+    cosine: float | None = None
+    joint_distance: float | None = None
+    episode: int | None = None
+    step: int | None = None
+    rows_recomputed: list[int] = field(default_factory=list)
+    visual_rows: int = 0
+    neurons_used: list[int] = field(default_factory=list)
+    retrieval_ms: float = 0.0
+    manage_ms: float = 0.0
+    gather_ms: float = 0.0
+    stall_resets: int = 0
+    stalled: bool = False
+    window: dict | None = None
+    cache: dict | None = None
+
+    def as_wire(self) -> dict:
+        return asdict(self)
+
+
+class CachedPolicy(PolicyBase):
+    """rMuscle's deploy-time policy, one robot's session: `infer(obs)` → actions + timing + a `CallReport`.
+
+    `engine` (shared by a server's sessions) runs the model; without one the session makes its own,
+    synchronous, over `packs` (a list, or a `PackRegistry` whose newer versions it takes up at each
+    episode start)."""
 
     name = "rmuscle"
 
-    def __init__(self, bundle: Bundle, packs: list[Pack] | PackRegistry, cfg: DeployConfig, seed: int = 0,
-                 background: bool = True, cached: CachedPi05 | None = None):
-        self.bundle, self.cfg, self.seed, self.background = bundle, cfg, seed, background
-        self.cached = cached or CachedPi05(bundle.model)
-        self.lock = self.cached.lock  # sessions over one model share its lock
-        self.registry = packs if isinstance(packs, PackRegistry) else None
-        self.indexes, self.managers = [], {}
-        self._load(self.registry.packs() if self.registry else list(packs))
+    def __init__(self, bundle: Bundle, packs: list[Pack] | PackRegistry = (), cfg: DeployConfig | None = None,
+                 seed: int = 0, engine: Engine | None = None):
+        self.bundle, self.seed = bundle, seed
+        self.engine = engine or Engine(bundle, cfg or DeployConfig(), packs)
+        self._own_engine = engine is None
+        self.cfg = self.engine.cfg
+        self.cached = self.engine.cached
+        self.sid = self.engine.open_session(self)
         self.totals = {"calls": 0, "hits": 0, "fallbacks": 0, "no_pack": 0, "stall_resets": 0}
+        self.session = Session()
         self.reset()
 
-    def _load(self, packs: list[Pack]) -> None:
-        """Index `packs` and start their windows (closing those of packs no longer served)."""
-        self._generation = self.registry.generation if self.registry else 0
-        keep = {p.url for p in packs}
-        for url in [u for u in self.managers if u not in keep]:
-            self.managers.pop(url).close()
-        self.indexes = [next((ix for ix in self.indexes if ix.pack.url == p.url), None) or PackIndex(p, self.cfg.ratios_for(p)[0])
-                        for p in packs]
-        for ix in self.indexes:
-            if ix.pack.url not in self.managers:  # initial-position entries, ready before an episode starts
-                self.managers[ix.pack.url] = CacheManager(ix, self.cached, self.cfg, self.background)
-                self.managers[ix.pack.url].pin([int(i) for i in np.flatnonzero(ix.initial)])
+    @property
+    def stores(self) -> list[PackStore]:
+        return [self.engine.store_for(p) for p in self.engine.registry.packs()]
 
     def warm(self, timeout_s: float | None = None) -> bool:
-        """Block until every pack's initial-state entries are reconstructed (before episodes start)."""
-        for m in self.managers.values():
-            if m.worker is None:
-                m.drain()
-        return all(m.wait_all(set(m.pinned), None if timeout_s is None else 1e3 * timeout_s)
-                   for m in self.managers.values())
+        """Until the queued work, every pack's initial-state entries first, is done (before episodes start)."""
+        return self.engine.settle(None if timeout_s is None else 1e3 * timeout_s)
+
+    def release_window(self) -> None:
+        s = self.session
+        if s.store is not None:
+            s.store.release(s.window)
+        s.window, s.store = [], None
 
     def reset(self) -> None:
-        if self.registry is not None and self.registry.generation != self._generation:
-            self._load(self.registry.packs())  # a newer pack version, between episodes
-        self.session = Session()
+        """A new episode: window released, retrieval state cleared, noise reseeded, packs routed afresh."""
+        self.release_window()
+        self.session = Session(stall_resets=self.session.stall_resets)
         self._gen = torch.Generator().manual_seed(self.seed)
-        for m in self.managers.values():
-            m.set_window(sorted(m.pinned))
+        self.engine.prune()
 
     def close(self) -> None:
-        for m in self.managers.values():
-            m.close()
+        self.engine.close_session(self.sid)
+        if self._own_engine:
+            self.engine.close()
 
     def settle(self, timeout_ms: float | None = None) -> bool:
-        """Let the background work queued by the last call finish, for at most `timeout_ms`
-        (None: the chunk's execution time, `t_avl_ms`): the robot executing the chunk."""
-        bound = self.cfg.t_avl_ms if timeout_ms is None else timeout_ms
-        return all([m.settle(bound) for m in self.managers.values()])
+        """Let the background work queued by the last call finish, for at most `timeout_ms` (None: the
+        chunk's execution time, `t_avl_ms`): the robot executing the chunk."""
+        return self.engine.settle(self.cfg.t_avl_ms if timeout_ms is None else timeout_ms)
 
-    def route(self, prompt: str) -> PackIndex | None:
-        p = normalise_prompt(prompt)
-        return next((ix for ix in self.indexes if p in ix.instructions), None)
+    def route(self, prompt: str) -> PackStore | None:
+        """The store serving `prompt` in this episode (a newer pack version waits for the next one)."""
+        if self.cfg.dense:
+            return None
+        s = self.session
+        if prompt not in s.routes:
+            pack = self.engine.registry.for_instruction(prompt)
+            s.routes[prompt] = self.engine.store_for(pack) if pack is not None else None
+        return s.routes[prompt]
 
     def infer(self, obs: Observation, episode_start: bool = False) -> dict:
+        """One call: prepare inputs → choose an entry → run → slide the window → report."""
         if episode_start:
             self.reset()
         t0 = time.perf_counter()
         s, cfg, model = self.session, self.bundle.cfg, self.bundle.model
         inputs = prepare_inputs(self.bundle, [obs])
         noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
-        index = None if self.cfg.dense else self.route(obs.prompt)
-        stats: dict = {"pack": index.id if index else None, "reference": None, "cosine": None, "fallback": None,
-                       "ratios": {"rho_p": index.ratios.rho_p, "rho_n": index.ratios.rho_n} if index else None}
+        store = self.route(obs.prompt)
+        index = store.index if store is not None else None
+        s.states = (s.states + [obs.state.astype(np.float32)])[-(index.history_len if index else 1):]
+        with torch.inference_mode():
+            t1 = time.perf_counter()
+            feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
+            t_vit = time.perf_counter()
+        report = CallReport(pack=index.id if index else None, hit=False, fallback=None,
+                            ratios=asdict(index.ratios) if index else None)
+        choice = None
         if index is None:
-            stats["fallback"] = "dense baseline" if self.cfg.dense else "no pack serves this instruction"
+            report.fallback = "dense baseline" if self.cfg.dense else "no pack serves this instruction"
             self.totals["no_pack"] += not self.cfg.dense
-        s.states = (s.states + [obs.state.astype(np.float32)])[-self.cfg.history_len:]
-        history = np.stack([s.states[0]] * (self.cfg.history_len - len(s.states)) + s.states)
-        manager = self.managers[index.pack.url] if index else None
-        manage_ms = retrieval_ms = 0.0
-        entry = None
-        self._waiting(True)
-        try:
-            with self.lock:
-                self._waiting(False)
-                with torch.inference_mode():
-                    t1 = time.perf_counter()
-                    feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
-                    t_vit = time.perf_counter()
-                if manager is not None and s.fallback is None:
-                    tr = time.perf_counter()
-                    match = self._retrieve(index, manager, feats, history)
-                    retrieval_ms = 1e3 * (time.perf_counter() - tr)
-                    if match is not None:
-                        stats.update(reference=match.index, cosine=match.cosine, joint_distance=match.joint_distance,
-                                     episode=int(index.episode[match.index]), step=int(index.step[match.index]))
-                        threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
-                        if match.cosine < threshold:
-                            s.fallback = f"best cosine {match.cosine:.3f} < {threshold:.3f}"
-                            self.totals["fallbacks"] += 1
-                        else:
-                            entry = manager.ready.get(match.index)
-                    elif s.calls == 0:
-                        stats["fallback"] = "no initial entry ready yet"
-                stats["fallback"] = stats["fallback"] or s.fallback
-                actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
-                                              self.cfg.use_context, self.cfg.use_action, features=feats)
-            if entry is not None:
-                s.hits += 1
-                self.totals["hits"] += 1
-                manager.note_prepared(int(stats["reference"]))
-            if manager is not None and s.fallback is None and stats["reference"] is not None:
-                tm = time.perf_counter()
-                ref = int(stats["reference"])
-                stats["window"] = self._slide(index, manager, ref)
-                manager.prefetch([index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
-                manage_ms = 1e3 * (time.perf_counter() - tm)
-        finally:
-            self._waiting(False)
+        elif s.fallback is not None:
+            report.fallback = s.fallback
+        else:
+            tr = time.perf_counter()
+            query = torch.cat([f.flatten(1) for f in feats], dim=1)[0].numpy()
+            threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
+            choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len),
+                                  self.cfg.top_t, threshold)
+            report.retrieval_ms = 1e3 * (time.perf_counter() - tr)
+            report.fallback = choice.reason
+            s.candidates = choice.candidates
+            m = choice.use or choice.match
+            if m is not None:
+                report.reference, report.cosine, report.joint_distance = m.index, m.cosine, m.joint_distance
+                report.episode, report.step = int(index.episode[m.index]), int(index.step[m.index])
+            if choice.dissimilar:
+                s.fallback = choice.reason
+                self.totals["fallbacks"] += 1
+        entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
+        actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
+                                      self.cfg.use_context, self.cfg.use_action, features=feats)
+        if entry is not None:
+            ref = choice.use.index
+            s.hits += 1
+            self.totals["hits"] += 1
+            store.note_prepared(ref, self.cfg.max_prepared)
+            s.retrieved[ref] += 1
+            report.stalled = s.retrieved[ref] > (self.cfg.max_calls or index.max_calls)  # the same scene, over and over
+        if choice is not None and choice.match is not None and s.fallback is None and not report.stalled:
+            tm = time.perf_counter()
+            report.window = self._slide(store, choice.match.index)
+            ref = (choice.use or choice.match).index
+            self.engine.prefetch(store, [index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
+            report.manage_ms = 1e3 * (time.perf_counter() - tm)
         s.calls += 1
         self.totals["calls"] += 1
-        total = 1e3 * (time.perf_counter() - t0)
-        stats.update(hit=entry is not None, rows_recomputed=st.rows_recomputed, visual_rows=st.visual_rows,
-                     neurons_used=[min(d.values(), default=0) for d in st.neurons_used],  # per layer, masked steps
-                     retrieval_ms=retrieval_ms, manage_ms=manage_ms, gather_ms=st.gather_ms, stall_resets=s.stall_resets,
-                     cache=manager.state() if manager else None)
-        timing = {"vit_ms": 1e3 * (t_vit - t1), "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
-                  "infer_ms": total}
-        return {"actions": finish_actions(self.bundle, actions)[0], "policy_timing": timing, "rmuscle": stats}
-
-    # -- internals -------------------------------------------------------------------------------
-    def _waiting(self, on: bool) -> None:
-        """Tell this session's background workers that a call wants the model lock."""
-        for m in self.managers.values():
-            m.call_waiting.set() if on else m.call_waiting.clear()
-
-    def _retrieve(self, index: PackIndex, manager: CacheManager, feats, history):
-        s = self.session
-        query = torch.cat([f.flatten(1) for f in feats], dim=1)[0].numpy()
-        if s.calls == 0:
-            initial = set(int(i) for i in np.flatnonzero(index.initial))
-            manager.wait_all(initial, self.cfg.wait_ms)  # normally ready long before (see warm)
-            if not initial & set(manager.ready):
-                return None
-            allowed = np.zeros(len(index.keys), bool)
-            allowed[list(initial & set(manager.ready))] = True
-            top, _ = cosine_topk(query, index.keys, self.cfg.top_t, allowed)  # candidate episodes: the T most similar starts
-            s.candidates = [int(index.episode[i]) for i in top]
-        else:
-            ready = [i for i in manager.ready if int(index.episode[i]) in s.candidates] or list(manager.ready)
-            if not ready and not manager.wait_ready(manager.wanted, self.cfg.wait_ms):
-                return None
-            allowed = np.zeros(len(index.keys), bool)
-            allowed[ready or list(manager.ready)] = True
-        match = retrieve(query, history, index.keys, index.history, self.cfg.top_t, allowed, index.layout)
-        if match is None:
-            return None
-        s.repeats = s.repeats + 1 if match.index == s.last_ref else 1
-        s.last_ref = match.index
-        limit = self.cfg.max_calls or index.max_calls
-        if s.repeats > limit:  # stalled: the robot keeps seeing the same reference
+        if report.stalled:
             s.stall_resets += 1
             self.totals["stall_resets"] += 1
-            s.repeats, s.last_ref = 0, None
-            manager.set_window(sorted(manager.pinned))
-        return match
+            stalls = s.stall_resets
+            self.reset()
+            self.session.stall_resets = stalls
+        report.hit = entry is not None
+        report.rows_recomputed, report.visual_rows = st.rows_recomputed, st.visual_rows
+        report.neurons_used = [min(d.values(), default=0) for d in st.neurons_used]  # per layer, masked steps
+        report.gather_ms, report.stall_resets = st.gather_ms, self.session.stall_resets
+        report.cache = store.state() if store is not None else None
+        timing = {"vit_ms": 1e3 * (t_vit - t1), "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
+                  "infer_ms": 1e3 * (time.perf_counter() - t0)}
+        return {"actions": finish_actions(self.bundle, actions)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
 
-    def _slide(self, index: PackIndex, manager: CacheManager, ref: int) -> dict:
-        """Window: for each candidate episode, its position aligned with the match and the next L."""
-        s = self.session
+    def _slide(self, store: PackStore, ref: int) -> dict:
+        """Window: for each candidate episode, its position aligned with the match and the next L; the
+        store keeps what stays, drops what leaves and reconstructs what enters, within the budget."""
+        s, index = self.session, store.index
         step = int(index.step[ref])
-        ids = []
-        for e in s.candidates or [int(index.episode[ref])]:
-            for d in range(self.cfg.lookahead + 1):
-                i = index.position(e, step + d)
-                if i is not None:
-                    ids.append(i)
-        return manager.set_window(ids)
+        ids = [i for e in s.candidates or [int(index.episode[ref])] for d in range(self.cfg.lookahead + 1)
+               if (i := index.position(e, step + d)) is not None]
+        before = set(s.window)
+        if s.store is not store:
+            self.release_window()
+        store.hold(ids)
+        store.release(s.window)
+        s.window, s.store = ids, store
+        queued, deferred = self.engine._queue(store, ids)
+        return {"retained": sorted(before & set(ids)), "released": sorted(before - set(ids)), "entering": queued,
+                "deferred": deferred}
 
     def health(self) -> dict:
         t = self.totals
-        return {"packs": [ix.id for ix in self.indexes], "calls": t["calls"],
-                "hit_rate": t["hits"] / t["calls"] if t["calls"] else None, "fallbacks": t["fallbacks"],
-                "no_pack_calls": t["no_pack"], "stall_resets": t["stall_resets"],
-                "window": {m.index.id: m.state() for m in self.managers.values()}}
+        return {"calls": t["calls"], "hit_rate": t["hits"] / t["calls"] if t["calls"] else None,
+                "fallbacks": t["fallbacks"], "no_pack_calls": t["no_pack"], "stall_resets": t["stall_resets"]}

@@ -379,13 +379,12 @@ class Pi05(nn.Module):
         return self.action_out_proj(x).float()
 
     def denoise(self, prefix: Prefix, noise: Tensor, num_steps: int | None = None, start_step: int = 0,
-                compute_steps: set[int] | None = None, trajectory: list[Tensor] | None = None) -> Tensor:
+                step_hook: Callable[[int, Tensor, Callable[[], Tensor]], Tensor] | None = None) -> Tensor:
         """Euler integration of the flow from t=1 (noise) to t=0 (actions). noise [B, C, A].
 
-        For the step-reuse baselines: `start_step` > 0 starts from `noise` taken as x at that step
-        (NIRVANA resumes a reference's partial trajectory); with `compute_steps`, other steps reuse
-        the latest computed velocity (DP-Cache); `trajectory`, when given, collects x before each step.
-        """
+        `start_step` > 0 starts from `noise` taken as x at that step (NIRVANA resumes a reference's
+        partial trajectory). `step_hook(step, x_t, velocity)`, when given, returns the velocity each
+        step uses; `velocity()` computes it (the step-reuse baselines skip it at some steps)."""
         T = num_steps or self.cfg.num_steps
         B, C, _ = noise.shape
         S = prefix.pad_mask.shape[1]
@@ -408,15 +407,12 @@ class Pi05(nn.Module):
             kv.append((kbuf, vbuf))
         x_t = noise.float()
         self.flow.num_steps = T
-        v_t = None
         try:
             for s in range(start_step, T):
                 self.flow.step = s
-                if trajectory is not None:
-                    trajectory.append(x_t)
-                if v_t is None or compute_steps is None or s in compute_steps:
-                    mods = [m[s].expand(B, -1) for m in mods_per_norm]
-                    v_t = self.velocity(prefix, x_t, mods, kv, mask, cos, sin)
+                mods = [m[s].expand(B, -1) for m in mods_per_norm]
+                velocity = lambda x=x_t, mods=mods: self.velocity(prefix, x, mods, kv, mask, cos, sin)  # noqa: E731
+                v_t = step_hook(s, x_t, velocity) if step_hook is not None else velocity()
                 x_t = x_t + dt * v_t  # fp32 flow update
         finally:
             self.flow.step = -1

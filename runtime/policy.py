@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -175,14 +176,55 @@ def finish_actions(bundle: Bundle, actions: torch.Tensor) -> np.ndarray:
     return bundle.normalizer.unnormalize(ACTION_KEY, a)
 
 
-class DensePolicy:
-    """The plain model: every call computes the full prefill and all denoise steps."""
+def padded_history(states: list[np.ndarray], length: int) -> np.ndarray:
+    """The last `length` joint states, oldest first ([L, D]), padded at the front with the first one:
+    retrieval's rerank key, as packs store it and deploy builds it."""
+    states = list(states)[-length:]
+    return np.stack([states[0]] * (length - len(states)) + states)
+
+
+class Policy(Protocol):
+    """What the server, the evaluation and the recorder drive: openpi's `infer`/`reset`, plus `settle`
+    (let background work use the time the robot executes a chunk) and `close`."""
+
+    name: str
+
+    def infer(self, obs: Observation, episode_start: bool = False) -> dict: ...
+
+    def reset(self) -> None: ...
+
+    def settle(self, timeout_ms: float | None = None) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+class PolicyBase:
+    """`Policy`'s defaults: nothing to reset, settle or close."""
+
+    name = "policy"
+
+    def reset(self) -> None:
+        pass
+
+    def settle(self, timeout_ms: float | None = None) -> bool:
+        return True
+
+    def close(self) -> None:
+        pass
+
+
+class DensePolicy(PolicyBase):
+    """The plain model: every call computes the full prefill and all denoise steps (Vanilla).
+
+    `step_hook` (the baselines' way in) is handed to the sampler: see `Pi05.denoise`."""
 
     name = "vanilla"
 
-    def __init__(self, bundle: Bundle, seed: int = 0):
+    def __init__(self, bundle: Bundle, seed: int = 0, step_hook=None, name: str | None = None):
         self.bundle = bundle
         self.seed = seed
+        self.step_hook = step_hook
+        self.name = name or self.name
         self.reset()
 
     def noise(self) -> torch.Tensor:
@@ -199,7 +241,7 @@ class DensePolicy:
             t1 = time.perf_counter()
             prefix = self.bundle.model.prefill(*inputs.as_args())
             t2 = time.perf_counter()
-            actions = self.bundle.model.denoise(prefix, self.noise())
+            actions = self.bundle.model.denoise(prefix, self.noise(), step_hook=self.step_hook)
             t3 = time.perf_counter()
         out = finish_actions(self.bundle, actions)[0]
         return {"actions": out, "policy_timing": {

@@ -168,6 +168,12 @@ def retrieve(query_feature: np.ndarray, query_history: np.ndarray, keys_unit: np
              top_t: int = 4, allowed: np.ndarray | None = None, layout: ArmLayout | None = None) -> Match | None:
     """Top-T by cosine, then the smallest joint distance among them; None when nothing is allowed."""
     idx, cos = cosine_topk(query_feature, keys_unit, top_t, allowed)
+    return rerank(idx, cos, query_history, histories, layout)
+
+
+def rerank(idx: np.ndarray, cos: np.ndarray, query_history: np.ndarray, histories: np.ndarray,
+           layout: ArmLayout | None = None) -> Match | None:
+    """Among candidates (indices and cosines, best first) the one with the smallest joint distance."""
     if len(idx) == 0:
         return None
     dist = joint_distance(query_history, histories[idx], layout)

@@ -10,7 +10,7 @@ from builders.train import collect_demos, collect_on_policy, concat_demos, expor
 from builders.workstation import StationConfig, run_expert_episode
 from runtime.model import Pi05
 from runtime.observation import Observation
-from runtime.policy import EMBEDDED_CAMERAS, Bundle, DensePolicy, load_bundle
+from runtime.policy import EMBEDDED_CAMERAS, Bundle, DensePolicy, PolicyBase, load_bundle
 from runtime.preprocess import Normalizer, TinyTokenizer
 
 
@@ -35,7 +35,7 @@ def test_noisy_demos_leave_the_clean_path_and_are_labelled_from_where_the_robot_
     assert set(np.unique(grip)) <= {0.0, 1.0}
 
 
-class HoldStill:
+class HoldStill(PolicyBase):
     """A policy that commands the pose it sees: the robot never moves unless something else drives it."""
 
     def __init__(self):

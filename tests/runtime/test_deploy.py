@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 import threading
-import time
 
 import numpy as np
 import pytest
 
 from builders.rollout import PolicyActor, run_episode
-from runtime.deploy import CachedPolicy, CacheManager, DeployConfig, PackIndex
-from runtime.caches import CachedPi05
+from runtime.deploy import CachedPolicy, DeployConfig, Engine, PackIndex
 from runtime.observation import Observation
 from runtime.policy import embedded_bundle
 from runtime.ratios import PRESETS
@@ -94,38 +92,43 @@ def _obs_of_entry(pack, i):
     return Observation(c.images, c.state, c.task)
 
 
+def _store(policy):
+    return next(iter(policy.engine.stores.values()))
+
+
 def test_first_call_uses_initial_entries_and_window_slides(pack, bundle):
     # no time budget here (it depends on measured reconstruction times); test_budget_limits_reconstruction covers it
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9), background=False)
-    manager = next(iter(policy.managers.values()))
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9))
+    store = _store(policy)
     policy.warm()
     initial = set(np.flatnonzero(pack.array("entries/initial")).tolist())
-    assert set(manager.ready) == initial == manager.pinned
+    assert set(store.ready) == initial == store.pinned
     i0 = sorted(initial)[3]
     out = policy.infer(_obs_of_entry(pack, i0), episode_start=True)
     r = out["rmuscle"]
     assert r["reference"] == i0 and r["hit"] and r["cosine"] > 0.99
     w = r["window"]
-    ix = policy.indexes[0]
+    ix = store.index
     step0 = {(int(ix.episode[i]), int(ix.step[i])) for i in w["entering"]}
     assert all(s in range(0, 5) for _, s in step0) and len({e for e, _ in step0}) == 4  # T episodes × L ahead
-    manager.drain()
-    assert set(w["entering"]) <= set(manager.ready)
+    policy.settle(None)
+    assert set(w["entering"]) <= set(store.ready)
     # the same episode's next call (same view, same joint history): the window moves on one step
     nxt = ix.position(int(ix.episode[i0]), 1)
     out = policy.infer(_obs_of_entry(pack, nxt))
     assert out["rmuscle"]["reference"] == nxt and out["rmuscle"]["hit"]
     w2 = out["rmuscle"]["window"]
-    assert all(int(ix.step[i]) >= 1 for i in w2["retained"] if i not in manager.pinned)
     assert {(int(ix.episode[i]), int(ix.step[i])) for i in w2["entering"]} == {(e, 5) for e, _ in step0}
-    assert w2["released"] == []  # step-0 entries are the pinned initial ones: they stay
+    assert all(int(ix.step[i]) == 0 for i in w2["released"])  # the step-0 positions left the window ...
+    assert set(w2["released"]) <= store.pinned <= set(store.ready)  # ... but initial entries stay resident
+    policy.close()
 
 
 def test_ablation_switches_turn_each_cache_off_on_hits(pack, bundle):
     obs = _obs_of_entry(pack, int(np.flatnonzero(pack.array("entries/initial"))[0]))  # retrieves itself
 
     def first_call(**switches):
-        policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], **switches), background=False)
+        policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], **switches))
         policy.warm()
         return policy.infer(obs, episode_start=True)
 
@@ -138,7 +141,7 @@ def test_ablation_switches_turn_each_cache_off_on_hits(pack, bundle):
 
 
 def test_fallback_below_threshold_runs_the_rest_dense(pack, bundle):
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], fallback_cosine=0.9999), background=False)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], fallback_cosine=0.9999))
     policy.warm()
     obs = _obs_of_entry(pack, 1)
     obs = Observation({k: 255 - v for k, v in obs.images.items()}, obs.state, obs.prompt)  # an alien scene
@@ -150,23 +153,47 @@ def test_fallback_below_threshold_runs_the_rest_dense(pack, bundle):
     assert out["rmuscle"]["hit"]
 
 
+def test_an_entry_not_reconstructed_yet_is_not_a_dissimilar_scene(pack, bundle):
+    """Back to back, before the window's entries are reconstructed: the call runs dense and says why,
+    and the episode keeps its chance (before, it retrieved another episode's entry, found it
+    dissimilar and ran the rest of the episode dense)."""
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9))
+    policy.warm()
+    ix = _store(policy).index
+    i0 = int(np.flatnonzero(pack.array("entries/initial"))[0])
+    assert policy.infer(_obs_of_entry(pack, i0), episode_start=True)["rmuscle"]["hit"]
+    nxt = ix.position(int(ix.episode[i0]), 1)
+    out = policy.infer(_obs_of_entry(pack, nxt))["rmuscle"]  # no settle: step 1 is still queued
+    assert not out["hit"] and "not reconstructed yet" in out["fallback"] and out["reference"] == nxt
+    assert policy.session.fallback is None  # the episode is not given up
+    policy.settle(None)
+    out = policy.infer(_obs_of_entry(pack, ix.position(int(ix.episode[i0]), 2)))["rmuscle"]
+    assert out["hit"] and out["fallback"] is None
+
+
 def test_no_pack_for_the_instruction_runs_dense_and_says_so(pack, bundle):
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))
     obs = _obs_of_entry(pack, 0)
     out = policy.infer(Observation(obs.images, obs.state, "juggle three balls"), episode_start=True)
     assert out["rmuscle"]["pack"] is None and out["rmuscle"]["fallback"] == "no pack serves this instruction"
 
 
-def test_stall_resets_the_window(pack, bundle):
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], max_calls=3), background=False)
+def test_a_stall_resets_the_episode_and_is_reported(pack, bundle):
+    """The same reference retrieved more often than the task's longest episode has calls: the robot is
+    stalled (paper §4.2): the episode is reset, and the reply says so."""
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], max_calls=3))
     policy.warm()
     obs = _obs_of_entry(pack, 0)
-    for _ in range(5):
-        out = policy.infer(obs)
-    assert out["rmuscle"]["stall_resets"] == 1 and policy.totals["stall_resets"] == 1
+    stalled = []
+    for i in range(5):
+        out = policy.infer(obs, episode_start=(i == 0))["rmuscle"]
+        stalled.append(out["stalled"])
+        policy.settle(None)
+    assert stalled == [False, False, False, True, False] and out["stall_resets"] == 1
+    assert policy.totals["stall_resets"] == 1 and policy.session.calls == 1  # counted afresh after the reset
 
 
-def test_background_reconstructions_run_in_threads_that_end_with_them(pack, bundle, monkeypatch):
+def test_every_call_and_reconstruction_of_a_server_runs_on_its_one_thread(pack, bundle, monkeypatch):
     import runtime.deploy as deploy
 
     ran_in = []
@@ -177,42 +204,57 @@ def test_background_reconstructions_run_in_threads_that_end_with_them(pack, bund
         return original(*args, **kwargs)
 
     monkeypatch.setattr(deploy, "reconstruct_entry", recording)
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))  # with its background worker
-    assert policy.warm(timeout_s=60)
-    workers = {m.worker for m in policy.managers.values()}
-    assert ran_in and not any(t in workers or t is threading.main_thread() for t in ran_in)
-    policy.close()  # the worker finishes the job in hand (joining its thread), then ends
-    assert not any(t.is_alive() for t in ran_in)
-
-
-def test_sessions_over_one_model_share_its_lock(pack, bundle, monkeypatch):
-    """One session's background reconstruction must not run inside another session's call: both
-    set and capture the same FFN wrappers (before the fix each session had a lock of its own)."""
-    import runtime.deploy as deploy
-
-    inside, release = threading.Event(), threading.Event()
-    original = deploy.reconstruct_entry
-
-    def blocking(*args, **kwargs):  # runs under the model lock
-        inside.set()
-        release.wait(30)
-        return original(*args, **kwargs)
-
-    monkeypatch.setattr(deploy, "reconstruct_entry", blocking)
-    cached = CachedPi05(bundle.model)
-    reconstructing = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), cached=cached)
-    calling = CachedPolicy(bundle, [], DeployConfig(PRESETS["default"], dense=True), cached=cached, background=False)
+    engine = Engine(bundle, DeployConfig(PRESETS["default"], t_avl_ms=1e9), [pack], threaded=True)
     try:
-        assert inside.wait(30)
-        done = threading.Event()
-        threading.Thread(target=lambda: (calling.infer(_obs_of_entry(pack, 0), episode_start=True), done.set()),
-                         daemon=True).start()
-        assert not done.wait(0.5)  # the call waits for the reconstruction in hand
-        release.set()
-        assert done.wait(60)
+        sessions = [engine.submit(CachedPolicy, bundle, (), None, k, engine).result(60) for k in range(3)]
+        calls = [engine.submit(threading.current_thread).result(60)]
+        for k, p in enumerate(sessions):
+            engine.submit(p.infer, _obs_of_entry(pack, k), True).result(60)
+        assert engine.settle(60_000)
+        assert {t.name for t in ran_in} == {"rmuscle-infer"} and set(ran_in) == set(calls)
+        assert engine.health()["sessions"] == 3
+        for p in sessions:
+            engine.submit(p.close).result(60)
+        engine.submit(lambda: None).result(60)
+        assert engine.health()["sessions"] == 0 and not _store_of(engine).holders  # windows released
     finally:
-        release.set()
-        reconstructing.close()
+        engine.close()
+
+
+def _store_of(engine):
+    return next(iter(engine.stores.values()))
+
+
+def test_many_sessions_with_background_work_for_hundreds_of_calls(pack, bundle):
+    """Sessions calling at once through one threaded engine, windows sliding and entries reconstructed
+    in the gaps: no error, every entry reconstructed once per store, every window released at the end."""
+    import concurrent.futures
+
+    engine = Engine(bundle, DeployConfig(PRESETS["default"], t_avl_ms=1e9), [pack], threaded=True)
+    obs = [_obs_of_entry(pack, i) for i in range(pack.num_entries)]
+    try:
+        sessions = [engine.submit(CachedPolicy, bundle, (), None, k, engine).result(60) for k in range(6)]
+
+        def robot(k):
+            out = []
+            for j in range(40):
+                o = obs[(7 * k + j) % len(obs)]
+                out.append(engine.submit(sessions[k].infer, o, j % 10 == 0).result(120)["rmuscle"])
+                if j % 3 == 0:
+                    engine.health()  # read from another thread while the engine works
+            return out
+
+        with concurrent.futures.ThreadPoolExecutor(6) as pool:
+            replies = [r for rs in pool.map(robot, range(6)) for r in rs]
+        assert len(replies) == 240 and sum(r["hit"] for r in replies) > 0
+        store = _store_of(engine)
+        assert engine.settle(60_000) and not store.failed and store.reconstructed >= len(store.ready)
+        for p in sessions:
+            engine.submit(p.close).result(60)
+        engine.submit(lambda: None).result(60)
+        assert not store.holders and set(store.ready) == store.pinned  # only the initial entries stay
+    finally:
+        engine.close()
 
 
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
@@ -225,49 +267,25 @@ def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
         return original(i)
 
     monkeypatch.setattr(pack, "compact_inputs", flaky)
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]), background=False)
+    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))
     policy.warm()
-    manager = next(iter(policy.managers.values()))
-    assert bad in manager.failed and bad not in manager.ready
+    store = _store(policy)
+    assert bad in store.failed and bad not in store.ready
     out = policy.infer(_obs_of_entry(pack, bad), episode_start=True)
-    assert out["rmuscle"]["reference"] != bad  # the failed entry is never used
-    dense = CachedPolicy(bundle, [], DeployConfig(PRESETS["default"], dense=True), background=False)
-    dense_out = dense.infer(_obs_of_entry(pack, bad), episode_start=True)
-    if not out["rmuscle"]["hit"]:
-        assert np.allclose(out["actions"], dense_out["actions"])
-
-
-def test_slow_reconstruction_means_dense_within_the_wait_bound(pack, bundle, monkeypatch):
-    original = pack.compact_inputs
-
-    def slow(i):  # slow storage: the read happens outside the model lock
-        time.sleep(3.0)
-        return original(i)
-
-    monkeypatch.setattr(pack, "compact_inputs", slow)
-    policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], wait_ms=30), background=True)
-    try:
-        t = time.perf_counter()
-        out = policy.infer(_obs_of_entry(pack, 0), episode_start=True)
-        # the call waited its 30 ms bound, not for the 3 s read (generous: the machine may be loaded)
-        assert time.perf_counter() - t < 2.0
-        assert not out["rmuscle"]["hit"] and out["rmuscle"]["fallback"] == "no initial entry ready yet"
-    finally:
-        policy.close()
+    assert not out["rmuscle"]["hit"] or out["rmuscle"]["reference"] != bad  # the failed entry is never used
 
 
 def test_budget_limits_reconstruction(pack, bundle):
-    cfg = DeployConfig(PRESETS["default"], memory_cap_bytes=10_000, t_avl_ms=100)
-    ix = PackIndex(pack)
-    import threading
-
-    m = CacheManager(ix, CachedPi05(bundle.model), cfg, background=False)
-    m.entry_bytes, m.rec_ms = 4_000, 30.0
-    assert m.budget(20) == 2  # memory: ⌊10000 / 4000⌋
-    m.entry_bytes = 100
-    assert m.budget(20) == 3  # time: ⌊(100 − 0) / 30⌋
-    plan = m.set_window(list(range(10)))
-    assert len(plan["entering"]) == 3 and len(plan["deferred"]) == 7
+    engine = Engine(bundle, DeployConfig(PRESETS["default"], memory_cap_bytes=10 << 20, t_avl_ms=100), [pack])
+    engine.settle(None)
+    used = engine.used_bytes()  # the pinned initial entries count
+    engine.entry_bytes, engine.rec_ms = 4 << 20, 30.0
+    assert engine.budget(20) == ((10 << 20) - used) // (4 << 20)  # memory: ⌊M_free / M_entry⌋
+    engine.entry_bytes = 100
+    assert engine.budget(20) == 3  # time: ⌊(100 − 0) / 30⌋
+    store = _store_of(engine)
+    queued, deferred = engine._queue(store, [i for i in range(pack.num_entries) if i not in store.pinned][:10])
+    assert len(queued) == 3 and len(deferred) == 7
 
 
 def test_cached_episode_runs_closed_loop(pack, bundle):
@@ -305,7 +323,7 @@ def test_pack_carries_a_fallback_threshold_calibrated_on_its_own_episodes(pack):
     assert calibrate_fallback_cosine(near[:5], episode[:5], initial[:5])["fallback_cosine"] == 0.8  # one episode
 
 
-def test_settle_waits_for_queued_reconstructions_and_gathers(pack, bundle):
+def test_settle_runs_queued_reconstructions_and_gathers(pack, bundle):
     """An evaluation's robot executes instantly; `settle` gives the window the chunk's execution time."""
     policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], t_avl_ms=1e9))
     try:
@@ -313,10 +331,11 @@ def test_settle_waits_for_queued_reconstructions_and_gathers(pack, bundle):
         i0 = int(np.flatnonzero(pack.array("entries/initial"))[0])
         out = policy.infer(_obs_of_entry(pack, i0), episode_start=True)
         assert out["rmuscle"]["hit"] and out["rmuscle"]["window"]["entering"]
+        store = _store(policy)
+        assert policy.engine.jobs and not set(out["rmuscle"]["window"]["entering"]) <= set(store.ready)
         assert policy.settle(60_000)
-        manager = next(iter(policy.managers.values()))
-        assert manager.pending == 0 and manager.queue.empty() and not manager.queued
-        assert set(out["rmuscle"]["window"]["entering"]) <= set(manager.ready)
-        assert manager.prepared  # the prefetched gather ran too
+        assert not policy.engine.jobs and not store.queued
+        assert set(out["rmuscle"]["window"]["entering"]) <= set(store.ready)
+        assert store.prepared  # the prefetched gather ran too
     finally:
         policy.close()
