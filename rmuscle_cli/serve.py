@@ -50,6 +50,8 @@ def serve(
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Below this reference cosine an episode runs dense (default: each pack's calibrated threshold).")] = None,
     max_frame_mb: Annotated[float, typer.Option(help="Largest request frame accepted.")] = 16.0,
+    max_sessions: Annotated[int, typer.Option(
+        min=1, help="Concurrent sessions served; the next connection is refused in one line (HTTP 503).")] = 8,
     seed: Annotated[int, typer.Option(help="Seed of the flow noise per session.")] = 0,
 ) -> None:
     """Serve a policy over websocket (openpi protocol), reusing task packs."""
@@ -63,7 +65,7 @@ def serve(
     from builders.serving import ServeOptions, assemble
     from runtime.server import ServerConfig
 
-    config_ = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)))
+    config_ = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)), max_sessions=max_sessions)
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
                         seed=seed)

@@ -44,6 +44,7 @@ class ServerConfig:
     port: int = 8000
     api_key: str | None = None
     max_frame_bytes: int = 16 << 20
+    max_sessions: int = 8  # connections beyond this are refused (HTTP 503), the open ones unaffected
 
     def __post_init__(self) -> None:
         if not _is_loopback(self.host) and not self.api_key:
@@ -72,12 +73,15 @@ class ServerStats:
 
 
 class PolicyServer:
-    """`policy_factory()` makes one policy per connection (sharing a model and lock inside)."""
+    """`policy_factory()` makes one policy per connection. Every policy is made, called and closed on
+    one thread, `runner`'s (a deploy `Engine`, whose thread also reconstructs cache entries in the
+    gaps; by default a thread of the server's own), so the event loop never runs the model and a
+    slow call never freezes health checks or new connections."""
 
     def __init__(self, policy_factory: Callable[[], object], metadata: dict, config: ServerConfig,
                  health: Callable[[], dict] | None = None, on_call: Callable[[dict], None] | None = None,
-                 recorder=None, spec=None):
-        self.factory, self.config = policy_factory, config
+                 recorder=None, spec=None, runner=None):
+        self.factory, self.config, self.runner = policy_factory, config, runner
         self.metadata = metadata if callable(metadata) else (lambda: metadata)  # a dict, or made per connection
         self.health_fn = health or (lambda: {})
         self.on_call = on_call
@@ -86,10 +90,14 @@ class PolicyServer:
         self.spec = spec or self.metadata()["_spec"]
         self._server = None
         self.bound_port: int | None = None
-        self._infer_thread: concurrent.futures.ThreadPoolExecutor | None = None  # while serving
+        self._run = None  # the runner while serving
 
     # -- HTTP side: health and authentication --------------------------------------------------
     def _process_request(self, connection, request):
+        if request.path != "/healthz" and self.stats.active >= self.config.max_sessions:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"server busy: {self.stats.active} sessions open (--max-sessions "
+                                      f"{self.config.max_sessions}); try again later\n")
         if request.path == "/healthz":
             body = {"status": "ok", "server": "rmuscle", "version": __version__, "connections": self.stats.active,
                     "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()}
@@ -109,13 +117,15 @@ class PolicyServer:
 
         self.stats.connections += 1
         self.stats.active += 1
-        policy = await asyncio.to_thread(self.factory)
+        policy = None
         try:
             await ws.send(codec.packb({k: v for k, v in self.metadata().items() if not k.startswith("_")}))
             prev_total = None
             while True:
                 frame = await ws.recv()
                 t0 = time.perf_counter()
+                if policy is None:  # made with the first request, so opening never waits for a call in flight
+                    policy = await self._on_runner(self.factory)
                 reply = await self._answer(policy, frame)
                 if isinstance(reply, str):
                     await ws.send(reply)
@@ -129,10 +139,13 @@ class PolicyServer:
             pass  # the client went away, possibly mid-call: nothing to answer
         finally:
             self.stats.active -= 1
-            if self.recorder is not None:
-                self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
-            if hasattr(policy, "close"):
-                await asyncio.to_thread(policy.close)  # joins its background worker
+            if policy is not None:
+                if self.recorder is not None:
+                    self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
+                await self._on_runner(policy.close)  # its window's entries go back to the store
+
+    async def _on_runner(self, fn, *args):
+        return await asyncio.wrap_future(self._run.submit(fn, *args))
 
     async def _answer(self, policy, frame) -> dict | str:
         """One request → a reply dict, or a one-line error string (sent as a text frame)."""
@@ -147,7 +160,7 @@ class PolicyServer:
             obs = Observation.from_wire(request, self.spec)
             if start and self.recorder is not None:
                 self.recorder.end(policy, None)  # a new episode ends the one before, outcome unknown
-            out = await asyncio.get_running_loop().run_in_executor(self._infer_thread, _infer, policy, obs, start)
+            out = await self._on_runner(_infer, policy, obs, start)
             self.stats.calls += 1
             self.stats.last_infer_ms = out.get("policy_timing", {}).get("infer_ms")
             out["actions"] = np.asarray(out["actions"], dtype=np.float32)
@@ -173,8 +186,8 @@ class PolicyServer:
         from websockets.asyncio.server import serve
 
         # Every call of every session on one thread: each thread that runs torch keeps an OpenMP team,
-        # and several teams on a few cores slow each other's small ops (see runtime.deploy.in_passing_thread).
-        self._infer_thread = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
+        # and several teams on a few cores slow each other's small ops.
+        self._run = self.runner or concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
         try:
             async with serve(self._handler, self.config.host, self.config.port, compression=None,
                              max_size=2 * self.config.max_frame_bytes, process_request=self._process_request,
@@ -188,7 +201,7 @@ class PolicyServer:
                 else:
                     await stop.wait()
         finally:
-            self._infer_thread.shutdown(wait=False)  # the idle thread and its OpenMP team end with the server
+            self._run.shutdown(wait=False)  # its thread and OpenMP team end with the server
 
 
 EPISODE_START, EPISODE_END = "episode_start", "episode_end"
@@ -273,11 +286,10 @@ def _common_ratios(served: list, deploy) -> dict | None:
 def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, warm: bool = True,
                  on_call: Callable[[dict], None] | None = None, recorder=None,
                  health_extra: Callable[[], dict] | None = None) -> PolicyServer:
-    """A server over one model: every connection gets its own `CachedPolicy` session; they share the
-    model, its cache wrappers and their lock. `packs`: a list, or a `PackRegistry` that a learner
-    adds versions to; `recorder`: a `runtime.recorder.Recorder` for `--record`."""
-    from runtime.caches import CachedPi05
-    from runtime.deploy import CachedPolicy, PackRegistry
+    """A server over one model: one `Engine` (one inference thread, one store per pack, shared by
+    every session) and a `CachedPolicy` session per connection. `packs`: a list, or a `PackRegistry`
+    that a learner adds versions to; `recorder`: a `runtime.recorder.Recorder` for `--record`."""
+    from runtime.deploy import CachedPolicy, Engine, PackRegistry
     from runtime.observation import FORMS
     from runtime.pack import check_fingerprint
 
@@ -285,15 +297,12 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     for p in registry.packs():
         check_fingerprint(p, bundle.fingerprint())
         deploy.ratios_for(p)  # refuses a ρn above a pack's own before anything serves
-    cached = CachedPi05(bundle.model)
-    sessions: list = []
+    engine = Engine(bundle, deploy, registry, threaded=True)
+    if warm:
+        engine.settle(60_000)  # every pack's initial entries, before the first connection
 
     def factory():
-        policy = CachedPolicy(bundle, registry, deploy, seed=seed, cached=cached)
-        if warm:
-            policy.warm(timeout_s=60)
-        sessions.append(policy)
-        return policy
+        return CachedPolicy(bundle, seed=seed, engine=engine)
 
     def packs_metadata() -> tuple[list[dict], dict | None]:
         rows, served = [], []
@@ -307,12 +316,10 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
         return rows, _common_ratios(served, deploy)
 
     def health() -> dict:
-        live = sessions[-8:]
-        calls = sum(p.totals["calls"] for p in live)
-        hits = sum(p.totals["hits"] for p in live)
+        state = dict(engine.health())  # a copy: the engine's snapshot is shared
         out = {"packs": [{"id": p.pack_id, "version": p.version} for p in registry.packs()],
-               "hit_rate": hits / calls if calls else None, "sessions": len(sessions),
-               "cache": [p.health()["window"] for p in live]}
+               "sessions": state["sessions"], "live_sessions": state.pop("live_sessions"), "hit_rate": state["hit_rate"],
+               "cache": state}
         if recorder is not None:
             out["recording"] = recorder.health()
         return {**out, **(health_extra() if health_extra else {})}
@@ -334,4 +341,5 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             "recording": {"dataset": recorder.root.name} if recorder is not None else None,
         }
 
-    return PolicyServer(factory, metadata, config, health=health, on_call=on_call, recorder=recorder, spec=bundle.spec)
+    return PolicyServer(factory, metadata, config, health=health, on_call=on_call, recorder=recorder, spec=bundle.spec,
+                        runner=engine)

@@ -18,7 +18,7 @@ import pytest
 from runtime import codec
 from runtime.deploy import DeployConfig
 from runtime.observation import fake_observation
-from runtime.policy import embedded_bundle
+from runtime.policy import PolicyBase, embedded_bundle
 from runtime.ratios import PRESETS
 from runtime.server import BackgroundServer, PolicyServer, ServerConfig, build_server
 from tests.conftest import expert_pack
@@ -197,7 +197,7 @@ def test_several_clients_at_once(server):
     assert not failures and results == [(10, 14)] * 12
 
 
-class _WhereCalled:
+class _WhereCalled(PolicyBase):
     threads: set = set()
 
     def infer(self, obs, episode_start=False):
@@ -221,27 +221,35 @@ def test_every_call_of_every_session_runs_on_one_thread():
     assert len(_WhereCalled.threads) == 1 and threading.get_ident() not in _WhereCalled.threads
 
 
-class _Slow:
+class _Blocking(PolicyBase):
+    """A call that lasts until the test lets it end."""
+
+    entered, release = threading.Event(), threading.Event()
+
     def infer(self, obs, episode_start=False):
-        time.sleep(4.0)
-        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 4000.0}}
+        _Blocking.entered.set()
+        assert _Blocking.release.wait(60)
+        return {"actions": np.zeros((10, 14), np.float32), "policy_timing": {"infer_ms": 0.0}}
 
 
-def test_slow_inference_does_not_freeze_health_or_new_connections():
+def test_a_long_call_does_not_freeze_health_or_new_connections():
     bundle = embedded_bundle()
     meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
-    srv = PolicyServer(lambda: _Slow(), meta, ServerConfig(port=0))
+    srv = PolicyServer(lambda: _Blocking(), meta, ServerConfig(port=0))
+    _Blocking.entered.clear()
+    _Blocking.release.clear()
     with BackgroundServer(srv) as bg:
         ws, _ = _connect(bg.url)
         ws.send(codec.packb(_valid(bundle)))
-        time.sleep(0.2)  # the call is now in flight
-        t = time.perf_counter()
-        with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=5) as r:
-            assert r.status == 200
-        ws2, meta2 = _connect(bg.url)
-        # answered while the 4 s inference is still running (generous bound for a loaded machine)
-        assert time.perf_counter() - t < 2.5 and "observation_spec" in meta2
-        assert codec.unpackb(ws.recv(timeout=10))["actions"].shape == (10, 14)
+        assert _Blocking.entered.wait(30)  # the call is in flight, and stays so until released
+        try:
+            with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=10) as r:
+                assert r.status == 200 and json.loads(r.read())["connections"] == 1
+            ws2, meta2 = _connect(bg.url)  # a new connection gets its metadata meanwhile
+            assert "observation_spec" in meta2 and not _Blocking.release.is_set()
+        finally:
+            _Blocking.release.set()
+        assert codec.unpackb(ws.recv(timeout=30))["actions"].shape == (10, 14)
         ws.close()
         ws2.close()
 
@@ -255,7 +263,7 @@ def test_api_key_is_checked_and_required_off_loopback():
         ServerConfig(host="0.0.0.0")
     bundle = embedded_bundle()
     meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
-    srv = PolicyServer(lambda: _Slow(), meta, ServerConfig(port=0, api_key="s3cret"))
+    srv = PolicyServer(lambda: _WhereCalled(), meta, ServerConfig(port=0, api_key="s3cret"))
     with BackgroundServer(srv) as bg:
         with pytest.raises(InvalidStatus, match="401"):
             _connect(bg.url)
@@ -323,3 +331,74 @@ def test_a_preset_above_a_packs_rho_n_is_refused_naming_its_own_ratios(pack, fas
                        ServerConfig(port=0))
     assert srv.metadata()["ratios"] == {"rho_p": 0.2, "rho_n": 0.25}
     assert {p["ratios_source"] for p in srv.metadata()["packs"]} == {"preset fast"}
+
+
+def test_sessions_calling_at_once_get_no_error_and_leave_nothing_held(pack):
+    """Six robots at once, 30 calls each, windows sliding and entries reconstructed between calls,
+    /healthz read meanwhile: every reply has actions, and closing the connections releases every window."""
+    bundle = embedded_bundle()
+    srv = build_server(bundle, [pack], DeployConfig(PRESETS["default"]), ServerConfig(port=0))
+    errors, replies = [], []
+    with BackgroundServer(srv) as bg:
+        def robot(k):
+            try:
+                ws, _ = _connect(bg.url)
+                for j in range(30):
+                    obs = _valid(bundle, 100 * k + j)
+                    obs["episode_start"] = j % 10 == 0
+                    ws.send(codec.packb(obs))
+                    reply = ws.recv(timeout=120)
+                    (errors if isinstance(reply, str) else replies).append(reply)
+                ws.close()
+            except Exception as exc:  # noqa: BLE001
+                errors.append(repr(exc))
+
+        threads = [threading.Thread(target=robot, args=(k,)) for k in range(6)]
+        for t in threads:
+            t.start()
+        for _ in range(20):
+            with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30) as r:
+                assert r.status == 200
+        for t in threads:
+            t.join(600)
+        deadline = time.monotonic() + 60
+        while json.loads(urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30).read()
+                         )["sessions"]:
+            assert time.monotonic() < deadline, "sessions were not closed"
+            time.sleep(0.05)
+        health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30).read())
+    assert errors == [] and len(replies) == 180
+    (store,) = health["cache"]["stores"].values()
+    assert store["held"] == 0 and store["ready"] == store["pinned"]  # closed sessions keep nothing resident
+
+
+
+def test_a_connection_beyond_max_sessions_is_refused_and_the_open_ones_keep_working(pack):
+    from websockets.exceptions import InvalidStatus
+
+    bundle = embedded_bundle()
+    srv = build_server(bundle, [pack], DeployConfig(PRESETS["default"]), ServerConfig(port=0, max_sessions=2))
+    with BackgroundServer(srv) as bg:
+        open_ = [_connect(bg.url)[0] for _ in range(2)]
+        for k, ws in enumerate(open_):
+            ws.send(codec.packb({**_valid(bundle, k), "episode_start": True}))
+            assert not isinstance(ws.recv(timeout=120), str)
+        with pytest.raises(InvalidStatus) as refused:
+            _connect(bg.url)
+        assert refused.value.response.status_code == 503
+        body = refused.value.response.body.decode()
+        assert body.count("\n") == 1 and "--max-sessions 2" in body
+        with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30) as r:
+            health = json.loads(r.read())  # health checks are never refused
+        assert health["sessions"] == 2 and [s["calls"] for s in health["live_sessions"]] == [1, 1]
+        for ws in open_:  # the sessions already open are unaffected
+            ws.send(codec.packb(_valid(bundle, 9)))
+            assert not isinstance(ws.recv(timeout=120), str)
+        open_[0].close()
+        deadline = time.monotonic() + 60
+        while bg.server.stats.active > 1:
+            assert time.monotonic() < deadline, "the closed connection was not counted out"
+            time.sleep(0.01)
+        ws, _ = _connect(bg.url)  # a freed place is taken again
+        ws.close()
+        open_[1].close()
