@@ -46,7 +46,9 @@ def _row(name: str, eps) -> dict:
     wins = sum(ep.success for ep in eps)
     hits = [bool(i.get("rmuscle", {}).get("hit")) for ep in eps for i in ep.call_info]
     return {"method": name, "episodes": len(eps), "success_rate": wins / len(eps), "success_ci95": list(wilson(wins, len(eps))),
-            "avg_calls": float(np.mean([ep.calls for ep in eps])), "latency_median_ms": float(np.median(ms)),
+            # calls per successful episode, as the paper counts them; and over every episode
+            "avg_calls": float(np.mean([ep.calls for ep in eps if ep.success])) if wins else None,
+            "avg_calls_all": float(np.mean([ep.calls for ep in eps])), "latency_median_ms": float(np.median(ms)),
             "latency_p90_ms": float(np.percentile(ms, 90)), "hit_rate": float(np.mean(hits)) if hits else 0.0}
 
 
@@ -135,11 +137,12 @@ def markdown(r: dict) -> str:
     lines = [f"# rMuscle demo — {r['task']}", "",
              f"{r['reference_episodes']} reference episodes ({100 * r['reference_success']:.0f} % successful), "
              f"{r['pack_entries']} pack entries, profile chose ρp = {r['profile']['rho_p']}, ρn = {r['profile']['rho_n']}.", "",
-             "| method | success (95 % CI) | avg calls | median ms / call | p90 ms | speedup | cache hits | bench ms / call | bench speedup |",
+             "| method | success (95 % CI) | calls per success | median ms / call | p90 ms | speedup | cache hits | bench ms / call | bench speedup |",
              "| --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for row in r["table"]:
         lo, hi = row["success_ci95"]
-        lines.append(f"| {row['method']} | {100 * row['success_rate']:.0f} % ({100 * lo:.0f}–{100 * hi:.0f}) | {row['avg_calls']:.1f} "
+        calls = "–" if row["avg_calls"] is None else f"{row['avg_calls']:.1f}"
+        lines.append(f"| {row['method']} | {100 * row['success_rate']:.0f} % ({100 * lo:.0f}–{100 * hi:.0f}) | {calls} "
                      f"| {row['latency_median_ms']:.1f} | {row['latency_p90_ms']:.1f} | {row['speedup']:.2f}× | {100 * row['hit_rate']:.0f} % "
                      f"| {row['bench_latency_ms']:.0f} | {row['bench_speedup']:.2f}× |")
     lines += ["", "Latency columns: the tiny model's round trip through the websocket server (its per-call work is so",

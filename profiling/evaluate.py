@@ -68,19 +68,17 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
     Speedup: ratio of medians over every call, with a 95 % interval from resampling calls."""
     from profiling.baselines import make_policy
     from profiling.bench_pack import bench_replay_setup
-    from runtime.caches import CachedPi05
 
     methods = list(methods)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
         bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes)
-        cached = CachedPi05(bundle.model)
         make_policy("vanilla", bundle).infer(held[0][0], episode_start=True)  # the process's first call warms torch
         ms: dict[str, list[float]] = {m: [] for m in methods}
         phases: dict[str, dict[str, list[float]]] = {m: {"prefill_ms": [], "denoise_ms": []} for m in methods}
         hits: dict[str, list[bool]] = {m: [] for m in methods}
         for obs in held:
-            policies = {m: make_policy(m, bundle, pack, cached=cached) for m in methods}
+            policies = {m: make_policy(m, bundle, pack) for m in methods}
             try:
                 for i, o in enumerate(obs):
                     for m in methods[i % len(methods):] + methods[: i % len(methods)]:
@@ -92,12 +90,10 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
                             phases[m]["prefill_ms"].append(timing.get("vit_ms", 0.0) + timing["prefill_ms"])
                             phases[m]["denoise_ms"].append(timing["denoise_ms"])
                         hits[m].append(bool(r.get("rmuscle", {}).get("hit", False)))
-                        if hasattr(policy, "settle"):  # the robot executes: queued reconstructions and gathers finish
-                            policy.settle(60_000)
+                        policy.settle(60_000)  # the robot executes: queued reconstructions and gathers finish
             finally:
                 for policy in policies.values():
-                    if hasattr(policy, "close"):
-                        policy.close()
+                    policy.close()
         out = {m: {"latency_ms": median(ms[m]), "latency_p90_ms": float(np.percentile(ms[m], 90)),
                    "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held),
                    **{k: median(v) for k, v in phases[m].items() if v}} for m in methods}
@@ -122,9 +118,13 @@ def pooled(per_task: dict) -> dict:
     for m in next(iter(per_task.values())):
         rs = [per_task[t][m] for t in per_task]
         n = sum(r["episodes"] for r in rs)
-        wins = sum(round(r["success_rate"] * r["episodes"]) for r in rs)
+        won = [round(r["success_rate"] * r["episodes"]) for r in rs]
+        wins = sum(won)
         out[m] = {"success_rate": wins / n, "success_ci95": list(wilson(wins, n)), "episodes": n,
-                  "avg_calls": float(np.mean([r["avg_calls"] for r in rs])),
+                  # calls per successful episode, as the paper counts them; and over every episode
+                  "avg_calls": sum(w * r["avg_calls"] for w, r in zip(won, rs) if w) / wins if wins else None,
+                  "avg_calls_all": float(np.mean([r["avg_calls_all"] for r in rs])),
+                  "stalls": sum(r.get("stalls", 0) for r in rs),
                   "tiny_latency_ms": float(np.mean([r["latency_ms"] for r in rs]))}
         if m != "vanilla" and all("vanilla" in per_task[t] and per_task[t][m].get("outcomes") for t in per_task):
             out[m]["vs_vanilla"] = mcnemar([o for t in per_task for o in per_task[t]["vanilla"]["outcomes"]],
@@ -150,23 +150,27 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
             "seconds": time.perf_counter() - t0, "machine": machine()}
 
 
+def _calls(v: float | None) -> str:
+    return "–" if v is None else f"{v:.1f}"
+
+
 def table(r: dict) -> list[tuple[str, str, str]]:
     rows = []
     for m, v in r["methods"].items():
         rows.append((m, f"{100 * v['success_rate']:.1f} % [{100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}], "
-                        f"{v['avg_calls']:.1f} calls", f"bench {v['latency_ms']:.0f} ms, {v['speedup']:.2f}x"))
+                        f"{_calls(v['avg_calls'])} calls", f"bench {v['latency_ms']:.0f} ms, {v['speedup']:.2f}x"))
     return rows
 
 
 def markdown(r: dict) -> str:
-    lines = ["| method | success (95 % CI) | vs vanilla, same episodes: lost / gained (p) | avg calls "
+    lines = ["| method | success (95 % CI) | vs vanilla, same episodes: lost / gained (p) | calls (successes / all) "
              "| bench latency / call | speedup (95 % CI) |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
     for m, v in r["methods"].items():
         ci, vs = v.get("speedup_ci95"), v.get("vs_vanilla")
         paired = f"{vs['lost']} / {vs['gained']} ({vs['p_value']:.2g})" if vs else ""
         lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
                      f"| {paired} "
-                     f"| {v['avg_calls']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
+                     f"| {_calls(v['avg_calls'])} / {v['avg_calls_all']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
                      + (f" ({ci[0]:.2f}–{ci[1]:.2f})" if ci and m != "vanilla" else "") + " |")
     tasks = list(r.get("per_task", {}))
     if tasks:  # success per task family: the same seeded episodes for every method
@@ -174,7 +178,7 @@ def markdown(r: dict) -> str:
         for m in r["methods"]:
             cells = [r["per_task"][t][m] for t in tasks]
             lines.append(f"| {m} | " + " | ".join(f"{100 * c['success_rate']:.0f} % ({100 * c['success_ci95'][0]:.0f}–"
-                                                   f"{100 * c['success_ci95'][1]:.0f}), {c['avg_calls']:.1f} calls"
+                                                   f"{100 * c['success_ci95'][1]:.0f}), {_calls(c['avg_calls'])} calls"
                                                    + (f" [hits {100 * c['hit_rate']:.0f} %]" if c.get("hit_rate") is not None else "")
                                                    for c in cells) + " |")
     return "\n".join(lines) + "\n"

@@ -42,42 +42,44 @@ class MethodResult:
     method: str
     episodes: int
     successes: int
-    avg_calls: float
+    avg_calls: float  # over successful episodes, as the paper counts them (None when none succeeded)
     latency_ms: float  # median per call
     latency_p90_ms: float
     hit_rate: float | None
     outcomes: list[bool] = field(default_factory=list)  # per episode, in seed order
+    avg_calls_all: float = 0.0  # over every episode
+    stalls: int = 0  # episodes ended as failures because the robot stalled
 
     def as_dict(self) -> dict:
         lo, hi = wilson(self.successes, self.episodes)
         return {"success_rate": self.successes / self.episodes, "success_ci95": [lo, hi], "episodes": self.episodes,
-                "avg_calls": self.avg_calls, "latency_ms": self.latency_ms, "latency_p90_ms": self.latency_p90_ms,
-                "hit_rate": self.hit_rate, "outcomes": list(self.outcomes)}
+                "avg_calls": self.avg_calls, "avg_calls_all": self.avg_calls_all, "latency_ms": self.latency_ms,
+                "latency_p90_ms": self.latency_p90_ms, "hit_rate": self.hit_rate, "stalls": self.stalls,
+                "outcomes": list(self.outcomes)}
 
 
 def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int = 220,
           on_episode: Callable[[str, int, int], None] | None = None) -> dict[str, MethodResult]:
-    from runtime.caches import CachedPi05
-
-    cached = CachedPi05(bundle.model)  # one set of cache wrappers for every method
     cfg = StationConfig(task=task, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras, max_steps=max_steps)
     out = {}
     for method in methods:
-        policy = make_policy(method, bundle, pack, cached=cached)
+        policy = make_policy(method, bundle, pack)
         actor = PolicyActor(policy, name=method)
-        outcomes, calls, lat, hits = [], [], [], []
+        outcomes, calls, lat, hits, stalls = [], [], [], [], 0
         for e in range(episodes):
             ep = run_episode(cfg, _Starting(actor), seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False)
             outcomes.append(bool(ep.success))
             calls.append(ep.calls)
+            stalls += ep.stalled
             lat += [i["policy_timing"]["infer_ms"] for i in ep.call_info]
             hits += [bool(i.get("rmuscle", {}).get("hit")) for i in ep.call_info if "rmuscle" in i]
             if on_episode:
                 on_episode(method, e + 1, episodes)
-        if hasattr(policy, "close"):
-            policy.close()
-        out[method] = MethodResult(method, episodes, sum(outcomes), float(np.mean(calls)), float(np.median(lat)),
-                                   float(np.percentile(lat, 90)), float(np.mean(hits)) if hits else None, outcomes)
+        policy.close()
+        won = [c for c, o in zip(calls, outcomes) if o]
+        out[method] = MethodResult(method, episodes, sum(outcomes), float(np.mean(won)) if won else None,
+                                   float(np.median(lat)), float(np.percentile(lat, 90)),
+                                   float(np.mean(hits)) if hits else None, outcomes, float(np.mean(calls)), stalls)
     return out
 
 
@@ -97,7 +99,6 @@ class _Starting:
 
         out = self.actor.policy.infer(Observation(obs["images"], obs["state"], obs["task"]), episode_start=self._first)
         self._first = False
-        if hasattr(self.actor.policy, "settle"):
-            self.actor.policy.settle()
+        self.actor.policy.settle()
         info = {k: v for k, v in out.items() if k != "actions"}
         return np.asarray(out["actions"], dtype=np.float32), info

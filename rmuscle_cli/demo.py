@@ -61,10 +61,11 @@ def demo(
     from rich.table import Table
 
     t = Table(title=f"rMuscle demo: {task}, {eval_episodes} episodes per method through the websocket server")
-    for col in ("method", "success", "calls", "median ms", "p90 ms", "speedup", "hits", "bench ms", "bench speedup"):
+    for col in ("method", "success", "calls per success", "median ms", "p90 ms", "speedup", "hits", "bench ms", "bench speedup"):
         t.add_column(col, justify="left" if col == "method" else "right")
     for r in result["table"]:
-        t.add_row(r["method"], f"{100 * r['success_rate']:.0f} %", f"{r['avg_calls']:.1f}", f"{r['latency_median_ms']:.1f}",
+        t.add_row(r["method"], f"{100 * r['success_rate']:.0f} %", "–" if r["avg_calls"] is None else f"{r['avg_calls']:.1f}",
+                  f"{r['latency_median_ms']:.1f}",
                   f"{r['latency_p90_ms']:.1f}", f"{r['speedup']:.2f}x", f"{100 * r['hit_rate']:.0f} %",
                   f"{r['bench_latency_ms']:.0f}", f"{r['bench_speedup']:.2f}x")
     c.print(t)

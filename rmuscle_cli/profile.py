@@ -104,5 +104,5 @@ def profile(
             t.add_column(col)
         for name, r in prof["sweep"]["methods"].items():
             t.add_row(name, f"{100 * r['success_rate']:.0f} %", f"{100 * r['success_ci95'][0]:.0f}–{100 * r['success_ci95'][1]:.0f} %",
-                      f"{r['avg_calls']:.1f}", f"{r['latency_ms']:.1f}")
+                      "–" if r["avg_calls"] is None else f"{r['avg_calls']:.1f}", f"{r['latency_ms']:.1f}")
         c.print(t)

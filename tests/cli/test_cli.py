@@ -50,7 +50,7 @@ def test_shortened_demo_completes_episodes_for_both_methods(tmp_path):
     methods = [row["method"] for row in out["table"]]
     assert methods == ["vanilla", "rmuscle_default"]
     for row in out["table"]:
-        assert row["episodes"] == 2 and row["avg_calls"] >= 1
+        assert row["episodes"] == 2 and row["avg_calls_all"] >= 1 and (row["avg_calls"] is None or row["avg_calls"] >= 1)
         for key in ("success_rate", "success_ci95", "latency_median_ms", "latency_p90_ms", "speedup", "bench_latency_ms",
                     "bench_speedup"):
             assert key in row

@@ -18,13 +18,10 @@ def test_replayed_episodes_are_not_in_the_reference_dataset(tmp_path):
             assert not any(np.array_equal(o.images["cam_high"], c.images["cam_high"]) for c in ref_calls)
 
 
-def test_evaluation_gives_the_window_the_chunks_execution_time(tmp_path, monkeypatch):
+def test_evaluation_gives_the_window_the_chunks_execution_time(tmp_path):
     """The simulated robot executes instantly: after each call the evaluation lets the policy's
     queued reconstructions finish, as a real robot's chunk execution would (before, the window
     of a slow reconstruction was still filling when the next call came)."""
-    import time
-
-    import runtime.deploy as deploy
     from builders.workstation import StationConfig, Workstation
     from profiling.baselines import make_policy
     from profiling.sweep import _Starting
@@ -35,16 +32,14 @@ def test_evaluation_gives_the_window_the_chunks_execution_time(tmp_path, monkeyp
     pack = expert_pack(tmp_path, episodes_per_region=1)
     bundle = embedded_bundle()
     policy = make_policy("rmuscle_default", bundle, pack, deploy_overrides={"t_avl_ms": 60_000})  # a slow robot
-    original = deploy.reconstruct_entry
-    monkeypatch.setattr(deploy, "reconstruct_entry", lambda *a, **k: (time.sleep(0.05), original(*a, **k))[1])
     try:
         station = Workstation(StationConfig(task="bottle_to_pad", image_size=bundle.cfg.vision.image_size,
                                             cameras=bundle.spec.cameras))
         actor = _Starting(PolicyActor(policy))
         actor.start(station, 0)
         _, info = actor.act(station.reset(0, 0), 0, bundle.cfg.chunk_size)
-        manager = next(iter(policy.managers.values()))
+        store = next(iter(policy.engine.stores.values()))
         assert info["rmuscle"]["window"]["entering"]  # the call queued reconstructions ...
-        assert manager.pending == 0 and set(info["rmuscle"]["window"]["entering"]) <= set(manager.ready)  # ... done
+        assert not policy.engine.jobs and set(info["rmuscle"]["window"]["entering"]) <= set(store.ready)  # ... done
     finally:
         policy.close()

@@ -28,16 +28,18 @@ def test_mcnemar_without_discordant_pairs_and_on_unequal_episodes():
 
 
 def test_pooled_pairs_each_method_with_vanilla_over_every_family():
-    def res(outcomes):
-        return {"episodes": len(outcomes), "success_rate": float(np.mean(outcomes)), "avg_calls": 5.0,
-                "latency_ms": 1.0, "outcomes": outcomes}
+    def res(outcomes, calls=5.0):
+        return {"episodes": len(outcomes), "success_rate": float(np.mean(outcomes)), "avg_calls": calls,
+                "avg_calls_all": 6.0, "latency_ms": 1.0, "outcomes": outcomes}
 
-    per_task = {"a": {"vanilla": res([True, True, False]), "m": res([False, True, True])},
-                "b": {"vanilla": res([True, True]), "m": res([True, False])}}
+    per_task = {"a": {"vanilla": res([True, True, False]), "m": res([False, True, True], 4.0)},
+                "b": {"vanilla": res([True, True]), "m": res([True, False], 7.0)}}
     out = pooled(per_task)
     assert out["m"]["vs_vanilla"]["lost"] == 2 and out["m"]["vs_vanilla"]["gained"] == 1
     assert "vs_vanilla" not in out["vanilla"]
     assert out["m"]["success_rate"] == pytest.approx(3 / 5)
+    assert out["m"]["avg_calls"] == pytest.approx((2 * 4.0 + 1 * 7.0) / 3)  # per successful episode, as the paper
+    assert out["m"]["avg_calls_all"] == 6.0
 
 
 def test_reference_pack_records_the_asked_episodes_per_region(tmp_path):
