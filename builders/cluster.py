@@ -200,15 +200,14 @@ def fill(root: Path, report: ClusterReport, calls: Calls, labels: np.ndarray, ep
 def plot(x: np.ndarray, labels: np.ndarray, report: ClusterReport, path: Path) -> Path:
     """2-D PCA of the call features coloured by cluster; under-represented clusters as crosses."""
     import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
     from sklearn.decomposition import PCA
     from sklearn.preprocessing import StandardScaler
 
     xy = PCA(n_components=2, random_state=0).fit_transform(StandardScaler().fit_transform(x))
-    fig, ax = plt.subplots(figsize=(6.4, 4.8), dpi=110)
-    cmap = plt.get_cmap("tab10")
+    fig = Figure(figsize=(6.4, 4.8), dpi=110)  # no pyplot: no backend or global figure state for the process
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps["tab10"]
     for c in report.clusters:
         m = labels == c.cluster
         ax.scatter(xy[m, 0], xy[m, 1], s=40 if c.under_represented else 18, marker="x" if c.under_represented else "o",
@@ -221,7 +220,6 @@ def plot(x: np.ndarray, labels: np.ndarray, report: ClusterReport, path: Path) -
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
-    plt.close(fig)
     return path
 
 

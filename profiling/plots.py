@@ -7,31 +7,28 @@ from pathlib import Path
 import numpy as np
 
 
-def _plt():
-    import matplotlib
+def _subplots(*args, figsize=None, **kw):
+    """A figure of its own (matplotlib's object API: no pyplot state, no backend chosen for the process)."""
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kw)
 
 
 def _save(fig, path: Path) -> str:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
-    _plt().close(fig)
     return str(path)
 
 
 def token_coverage(profile: dict, path: Path) -> str:
-    plt = _plt()
     f = profile["fractions"]
     tc = profile["token_coverage"]
     layers = sorted(tc["per_layer"], key=int)
     shown = sorted({layers[0], layers[-1]}, key=int) if len(layers) > 1 else []
     panels = [("average over layers" if shown else f"layer {layers[0]}", tc["mean"])] + [(f"layer {l}", tc["per_layer"][l]) for l in shown]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
+    fig, axes = _subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), squeeze=False)
     for ax, (title, curves) in zip(axes[0], panels):
         ax.plot(f, curves["input_ranked"], "o-", label="input-drift ranking")
         ax.plot(f, curves["optimal"], "s--", label="optimal (by output change)")
@@ -44,9 +41,8 @@ def token_coverage(profile: dict, path: Path) -> str:
 
 
 def neuron_coverage(profile: dict, path: Path) -> str:
-    plt = _plt()
     f = profile["fractions"]
-    fig, ax = plt.subplots(figsize=(5.2, 3.8))
+    fig, ax = _subplots(figsize=(5.2, 3.8))
     for l, curve in sorted(profile["neuron_coverage"]["per_layer"].items(), key=lambda kv: int(kv[0])):
         ax.plot(f, curve, lw=1, label=f"layer {l}")
     ax.plot(f, profile["neuron_coverage"]["mean"], "k-", lw=2.2, label="mean")
@@ -59,7 +55,6 @@ def neuron_coverage(profile: dict, path: Path) -> str:
 
 
 def overlap(profile: dict, path: Path) -> str:
-    plt = _plt()
     o = profile["overlap"]
     labels, vals, errs = [], [], []
     for key, label in (("same_task", "same task"), ("different_task", "different tasks")):
@@ -68,7 +63,7 @@ def overlap(profile: dict, path: Path) -> str:
             vals.append(o[key])
             lo, hi = o[f"{key}_range"]
             errs.append([o[key] - lo, hi - o[key]])
-    fig, ax = plt.subplots(figsize=(4.2, 3.6))
+    fig, ax = _subplots(figsize=(4.2, 3.6))
     ax.bar(labels, vals, yerr=np.array(errs).T if errs else None, capsize=6, color=["tab:blue", "tab:orange"][: len(vals)])
     for i, v in enumerate(vals):
         ax.text(i, v + 0.02, f"{100 * v:.0f} %", ha="center")
@@ -77,10 +72,9 @@ def overlap(profile: dict, path: Path) -> str:
 
 
 def group_masks(profile: dict, path: Path) -> str:
-    plt = _plt()
     g = profile["group_masks"]
     steps = np.arange(len(g["step_specific"]))
-    fig, ax = plt.subplots(figsize=(5.2, 3.6))
+    fig, ax = _subplots(figsize=(5.2, 3.6))
     for key, label, style in (("step_specific", "step-specific", "o-"), ("one_shared", "one shared mask", "s--"),
                               ("two_groups", "two group masks", "^-")):
         ax.plot(steps, g[key], style, label=label)
@@ -92,13 +86,12 @@ def group_masks(profile: dict, path: Path) -> str:
 
 
 def success_latency(methods: dict, path: Path, title: str = "success vs latency") -> str:
-    plt = _plt()
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    fig, ax = _subplots(figsize=(6.4, 4.2))
     markers = "osD^v<>P*X"
     for i, (name, r) in enumerate(methods.items()):
         ax.errorbar(r["latency_ms"], r["success_rate"], fmt=markers[i % len(markers)], capsize=3, ms=7,
                     yerr=[[r["success_rate"] - r["success_ci95"][0]], [r["success_ci95"][1] - r["success_rate"]]],
-                    label=f"{name} ({r['avg_calls']:.1f} calls)")
+                    label=f"{name} ({'–' if r['avg_calls'] is None else format(r['avg_calls'], '.1f')} calls)")
     ax.set(xlabel="median latency per call (ms)", ylabel="success rate (95 % CI)", ylim=(-0.05, 1.05), title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.0, 0.5))
