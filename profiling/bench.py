@@ -20,9 +20,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("name", choices=sorted(BENCHMARKS))
     p.add_argument("--quick", action="store_true", help="fewer repetitions (under 2 minutes here)")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
+    p.add_argument("--load", action="store_true", help="serve: concurrent openpi-client sessions (latency, errors, RSS)")
     args = p.parse_args(argv)
+    if args.load and args.name != "serve":
+        p.error("--load applies to the serve benchmark")
     mod = importlib.import_module(BENCHMARKS[args.name])
-    result = mod.run(quick=args.quick)
+    result = mod.run(quick=args.quick, **({"load": True} if args.load else {}))
     if args.json:
         print(json.dumps(result, indent=2))
         return 0

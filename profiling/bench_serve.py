@@ -5,10 +5,16 @@ every served call (`serve --record`) costs a call.
 A pack is built from two recorded expert episodes (224², three cameras); the calls of a third
 episode of the same task are replayed through `CachedPolicy` in-process and through the
 websocket server with the same inputs.
+
+`--load`: N = 1, 4, 8 concurrent unmodified openpi-client sessions (each its own process)
+against one server, on `tiny` (the embedded policy) and `bench`: latency p50/p99, errors, hits,
+server RSS at start and after 200 and 1000 connections opened and closed, and /healthz latency
+while a long call runs.
 """
 
 from __future__ import annotations
 
+import json
 import shutil
 import tempfile
 import time
@@ -20,9 +26,11 @@ from profiling.bench_pack import bench_replay_setup
 from profiling.timing import machine, median
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, load: bool = False) -> dict:
+    if load:
+        return run_load(quick)
     from runtime.client import WebsocketPolicy
-    from runtime.deploy import CachedPolicy, DeployConfig
+    from runtime.deploy import CachedPolicy, DeployConfig, _gathered_bytes
     from runtime.ratios import PRESETS, entry_nbytes
     from runtime.server import BackgroundServer, ServerConfig, build_server
 
@@ -38,12 +46,7 @@ def run(quick: bool = False) -> dict:
         entry = pack.reconstruct(bundle.model, 0)
         reconstruct_ms = 1e3 * (time.perf_counter() - t)
         gather_ms = policy.cached.prepare(entry, deploy.ratios.rho_n)
-        from runtime.deploy import _entry_bytes
-
-        entry_bytes = _entry_bytes(entry)
-        from runtime.deploy import _gathered_bytes
-
-        gathered_bytes = _gathered_bytes(entry)
+        entry_bytes, gathered_bytes = entry.nbytes(), _gathered_bytes(entry)
         in_proc, overhead_frac, hits = [], [], 0
         for i, o in enumerate(obs):
             out = policy.infer(o, episode_start=(i == 0))
@@ -159,6 +162,8 @@ def _bare_round_trip(spec, obs, n: int = 30) -> float:
 
 
 def table(r: dict) -> list[tuple[str, str, str]]:
+    if "load" in r:
+        return load_table(r)
     return [
         ("retrieval + window management / call", f"{100 * r['critical_path_overhead_frac']:.2f} %", f"max {100 * r['critical_path_overhead_frac_max']:.2f} %"),
         ("reconstruction per entry", f"{r['reconstruct_ms']:.0f} ms", f"+ gather {r['gather_ms']:.0f} ms"),
@@ -170,3 +175,206 @@ def table(r: dict) -> list[tuple[str, str, str]]:
         ("serve --record: paired cost per dense call", f"{r['record_overhead_ms']:.1f} ms",
          f"{100 * r['record_overhead_frac']:.2f} % of {r['record_plain_ms']:.0f} ms; Recorder.frame {r['record_frame_ms']:.3f} ms"),
     ]
+
+
+# ----------------------------------------------------------------------------- --load
+LOAD_SESSIONS = (1, 4, 8)
+
+
+def run_load(quick: bool = False) -> dict:
+    client_py = _client_python()
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-loadbench-"))
+    try:
+        out = {"load": {}, "client": f"openpi-client ({client_py})", "machine": machine()}
+        out["load"]["tiny"] = _load_config("tiny", d / "tiny", client_py, calls=50 if quick else 200,
+                                          connections=(50, 200) if quick else (200, 1000))
+        out["load"]["bench"] = _load_config("bench", d / "bench", client_py, calls=6 if quick else 20,
+                                           connections=None)
+        return out
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
+def _client_python() -> str:
+    """An interpreter with openpi-client: this one, or the checkout's .venv-client (as the tests use)."""
+    import importlib.util
+    import sys
+
+    if importlib.util.find_spec("openpi_client") is not None:
+        return sys.executable
+    venv = Path(__file__).resolve().parent.parent / ".venv-client" / "bin" / "python"
+    if venv.exists():
+        return str(venv)
+    from runtime.errors import BadInputError
+
+    raise BadInputError("serve --load drives real openpi-client sessions: pip install openpi-client here, or make "
+                        ".venv-client (python -m venv .venv-client && .venv-client/bin/pip install openpi-client)")
+
+
+def _tiny_setup(root: Path):
+    """The embedded policy, a pack from expert episodes in all four regions, and other seeds' calls."""
+    from builders.build_pack import build_pack
+    from builders.episodes import load_calls
+    from builders.record import RecordSettings, record
+    from runtime.observation import Observation
+    from runtime.pack import open_pack
+    from runtime.policy import embedded_bundle
+
+    record(root / "refs", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5))
+    record(root / "held", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5, seed=1))
+    bundle = embedded_bundle()
+    build_pack(root / "refs", str(root / "pack.zarr"), bundle)
+    calls = load_calls(root / "held").calls
+    return bundle, open_pack(root / "pack.zarr"), [Observation(c.images, c.state, c.task) for c in calls]
+
+
+def _write_calls(obs: list, d: Path) -> Path:
+    """The replayed observations as the client reads them: calls.npz (arrays) + calls.json (keys, prompts)."""
+    d.mkdir(parents=True, exist_ok=True)
+    arrays, manifest = {}, []
+    for i, o in enumerate(obs):
+        call = {}
+        for k, v in o.to_wire().items():
+            if isinstance(v, np.ndarray):
+                arrays[name := f"a{len(arrays)}"] = v
+                call[k] = name
+            else:
+                call[k] = v
+        manifest.append(call)
+    np.savez(d / "calls.npz", **arrays)
+    (d / "calls.json").write_text(json.dumps({"calls": manifest}))
+    return d
+
+
+def _rss_mb() -> float | None:
+    """This process's resident memory (the server runs in it; the clients are other processes)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return None
+
+
+def _load_config(name: str, root: Path, client_py: str, calls: int, connections) -> dict:
+    import gc
+    import subprocess
+
+    from runtime.deploy import DeployConfig
+    from runtime.server import BackgroundServer, ServerConfig, build_server
+
+    if name == "tiny":
+        bundle, pack, obs = _tiny_setup(root)
+    else:
+        bundle, pack, episodes = bench_replay_setup(root, 8)
+        obs = [o for ep in episodes for o in ep]
+    calls_dir = _write_calls(obs, root / "calls")
+    srv = build_server(bundle, [pack], DeployConfig(), ServerConfig(port=0, max_sessions=max(LOAD_SESSIONS)))
+    script = str(Path(__file__).with_name("load_client.py"))
+    res: dict = {"replayed_calls": len(obs), "calls_per_session": calls, "sessions": {}}
+    with BackgroundServer(srv) as bg:
+        port = str(bg.server.bound_port)
+        for n in LOAD_SESSIONS:
+            go = root / f"go-{n}"
+            procs = [subprocess.Popen([client_py, script, "127.0.0.1", port, str(calls_dir), "--calls", str(calls),
+                                       "--go", str(go)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                     for _ in range(n)]
+            _wait_sessions(bg, n, procs)
+            t = time.perf_counter()
+            go.touch()
+            outs = [_finish(p) for p in procs]
+            wall = time.perf_counter() - t
+            ms = [x for o in outs for x in o["ms"]]
+            res["sessions"][str(n)] = {
+                "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
+                "calls": len(ms), "errors": sum(o["errors"] for o in outs), "hits": sum(o["hits"] for o in outs),
+                "calls_per_s": len(ms) / wall, "first_error": next((o["first_error"] for o in outs if o["first_error"]), None)}
+        res["healthz_during_call_ms"] = _healthz_during_call(bg, obs[0])
+        if connections:
+            gc.collect()
+            rss = {"start": _rss_mb()}
+            done = 0
+            for target in connections:
+                r = _finish(subprocess.Popen([client_py, script, "127.0.0.1", port, str(calls_dir), "--connections",
+                                              str(target - done)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+                res.setdefault("churn_errors", 0)
+                res["churn_errors"] += r["errors"]
+                done = target
+                _wait_sessions(bg, 0, [])
+                gc.collect()
+                rss[str(target)] = _rss_mb()
+            res["rss_mb"] = rss
+            res["rss_growth_frac"] = (rss[str(connections[-1])] - rss["start"]) / rss["start"] if rss["start"] else None
+        health = _get_healthz(bg)[1]
+        res["server"] = {"sessions_after": health["sessions"], "cache_bytes": health["cache"]["bytes"],
+                         "memory_cap_bytes": health["cache"]["memory_cap_bytes"], "errors": health["errors"]}
+    return res
+
+
+def _finish(proc) -> dict:
+    stdout, stderr = proc.communicate(timeout=3600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"load client failed ({proc.returncode}): {stderr[-2000:]}")
+    return json.loads(stdout.strip().splitlines()[-1])
+
+
+def _get_healthz(bg) -> tuple[float, dict]:
+    import urllib.request
+
+    t = time.perf_counter()
+    with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=60) as r:
+        body = json.loads(r.read())
+    return 1e3 * (time.perf_counter() - t), body
+
+
+def _wait_sessions(bg, n: int, procs, timeout_s: float = 600) -> None:
+    """Until `n` connections are open (the clients have connected), or none when n is 0."""
+    deadline = time.monotonic() + timeout_s
+    while bg.server.stats.active != n:
+        for p in procs:
+            if p.poll() is not None:
+                raise RuntimeError(f"load client exited early: {p.stderr.read()[-2000:]}")
+        if time.monotonic() > deadline:
+            raise RuntimeError(f"{bg.server.stats.active} of {n} load sessions connected after {timeout_s:.0f} s")
+        time.sleep(0.01)
+
+
+def _healthz_during_call(bg, obs) -> dict:
+    """/healthz read repeatedly while one dense call runs on the inference thread."""
+    import threading
+
+    from runtime.client import WebsocketPolicy
+
+    client = WebsocketPolicy(bg.url)
+    client.infer(obs)  # warm
+    t = threading.Thread(target=client.infer, args=(obs,))
+    t0 = time.perf_counter()
+    t.start()
+    ms = []
+    while t.is_alive():
+        dt, _ = _get_healthz(bg)
+        if t.is_alive():
+            ms.append(dt)
+        time.sleep(0.02)
+    call_ms = 1e3 * (time.perf_counter() - t0)
+    t.join()
+    client.close()
+    return {"reads": len(ms), "median": median(ms) if ms else None, "max": max(ms) if ms else None, "call_ms": call_ms}
+
+
+def load_table(r: dict) -> list[tuple[str, str, str]]:
+    rows = []
+    for cfg, res in r["load"].items():
+        for n, s in res["sessions"].items():
+            rows.append((f"{cfg}: {n} session(s) × {res['calls_per_session']} calls",
+                         f"p50 {s['p50_ms']:.0f} / p99 {s['p99_ms']:.0f} ms",
+                         f"errors {s['errors']}, hits {s['hits']}/{s['calls']}, {s['calls_per_s']:.1f} calls/s"))
+        h = res["healthz_during_call_ms"]
+        rows.append((f"{cfg}: /healthz during a {h['call_ms']:.0f} ms call", f"median {h['median'] or 0:.1f} ms",
+                     f"max {h['max'] or 0:.1f} ms over {h['reads']} reads"))
+        if "rss_mb" in res:
+            rss = res["rss_mb"]
+            rows.append((f"{cfg}: server RSS at start / after connections", " / ".join(f"{v:.0f}" for v in rss.values()) + " MB",
+                         f"{', '.join(rss)}; growth {100 * res['rss_growth_frac']:.1f} %"))
+    return rows
