@@ -164,13 +164,13 @@ def table(r: dict) -> list[tuple[str, str, str]]:
 
 def markdown(r: dict) -> str:
     lines = ["| method | success (95 % CI) | vs vanilla, same episodes: lost / gained (p) | calls (successes / all) "
-             "| bench latency / call | speedup (95 % CI) |", "| --- | ---: | ---: | ---: | ---: | ---: |"]
+             "| stalls | bench latency / call | speedup (95 % CI) |", "| --- | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for m, v in r["methods"].items():
         ci, vs = v.get("speedup_ci95"), v.get("vs_vanilla")
         paired = f"{vs['lost']} / {vs['gained']} ({vs['p_value']:.2g})" if vs else ""
         lines.append(f"| {m} | {100 * v['success_rate']:.1f} % ({100 * v['success_ci95'][0]:.0f}–{100 * v['success_ci95'][1]:.0f}) "
                      f"| {paired} "
-                     f"| {_calls(v['avg_calls'])} / {v['avg_calls_all']:.1f} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
+                     f"| {_calls(v['avg_calls'])} / {v['avg_calls_all']:.1f} | {v['stalls']} | {v['latency_ms']:.0f} ms | {v['speedup']:.2f}×"
                      + (f" ({ci[0]:.2f}–{ci[1]:.2f})" if ci and m != "vanilla" else "") + " |")
     tasks = list(r.get("per_task", {}))
     if tasks:  # success per task family: the same seeded episodes for every method
