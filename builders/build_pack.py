@@ -83,18 +83,20 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
                task: str | None = None, storage_options: dict | None = None, history_len: int = HISTORY_LEN,
                on_entry: Callable[[int, int], None] | None = None, ratios: Ratios | None = None,
                source: CallSource | None = None, arms: str | None = None, base: str | None = None,
-               admit: str = "all", max_new_episodes: int | None = None) -> BuildSummary:
+               admit: str = "all", max_new_episodes: int | None = None, overwrite: bool = False) -> BuildSummary:
     """`ratios` (library callers) stand in for a profile or preset; `source` says how to read a dataset
     rMuscle did not record; `arms` (e.g. "6+1,6+1") the state's arm layout. With `base` (a pack of the
     same model) the result is its next version: its entries plus those of the dataset's reference
     episodes, at its ratios; `admit="thin"` keeps only episodes that add coverage to it (scenes it has
-    no reference for, or its thin clusters), best first, at most `max_new_episodes`."""
+    no reference for, or its thin clusters), best first, at most `max_new_episodes`. `out` must be free or
+    hold a pack (replaced only with `overwrite`); anything else there is refused before any compute."""
     import torch
 
     from runtime.observation import Observation
     from runtime.policy import load_bundle, prepare_inputs
 
     t_start = time.perf_counter()
+    pack_writer.check_target(str(out), overwrite, storage_options)
     bundle = load_bundle(model)
     cfg = bundle.cfg
     calls = load_calls(dataset, spec=bundle.spec, source=source, call_every=bundle.call_every)

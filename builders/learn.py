@@ -140,7 +140,7 @@ class Learner:
         staging.mkdir(parents=True, exist_ok=True)
         candidate = staging / name
         build = ["build-pack", str(self.recording), "--out", str(candidate), "--task", instruction,
-                 "--success-episodes", ",".join(map(str, candidates)), *self.model_args, "--json"]
+                 "--success-episodes", ",".join(map(str, candidates)), *self.model_args, "--json", "--overwrite"]
         build += (["--base", str(current.url), "--admit", "thin", "--max-new-episodes", str(self.batch)]
                   if current is not None else ["--preset", self.preset])
         rc, out, err = _run(build)

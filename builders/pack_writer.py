@@ -87,6 +87,37 @@ def stored_bytes(url: str, storage_options: dict | None = None) -> int:
     return sum(f.stat().st_size for f in Path(url).rglob("*") if f.is_file())
 
 
+def check_target(url: str, overwrite: bool, storage_options: dict | None = None) -> None:
+    """Before any compute: refuse an `--out` that holds something other than a pack (a dataset, a
+    file), a pack unless `overwrite`, and a local place that cannot be written."""
+    from runtime.errors import BadInputError
+    from runtime.pack import is_complete_pack, recover_swap
+
+    if _is_url(url):
+        fs, path = _fs(url, storage_options)
+        if fs.exists(path):
+            root = f"{path.rstrip('/')}/zarr.json"
+            is_pack = fs.exists(root) and FORMAT in fs.cat(root).decode("utf-8", "replace")
+            if not is_pack:
+                raise BadInputError(f"{url} exists and is not an rMuscle pack; build-pack never replaces it: choose another --out")
+            if not overwrite:
+                raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
+        return
+    recover_swap(url)
+    p = Path(url.removeprefix("file://"))
+    if p.exists() or p.is_symlink():
+        if not is_complete_pack(p):
+            what = "a LeRobot dataset" if (p / "meta" / "info.json").is_file() else ("a file" if p.is_file() else "not an rMuscle pack")
+            raise BadInputError(f"{url} exists and is {what}; build-pack never replaces it: choose another --out")
+        if not overwrite:
+            raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
+    place = p.parent
+    while not place.exists() and place != place.parent:
+        place = place.parent
+    if not place.is_dir() or not os.access(place, os.W_OK | os.X_OK):
+        raise BadInputError(f"cannot write {url}: {place} is not a writable directory; choose another --out")
+
+
 def remove_stale_temporaries(url: str, storage_options: dict | None = None) -> None:
     if _is_url(url):
         fs, path = _fs(url, storage_options)

@@ -160,7 +160,7 @@ def compare(out: Path, episodes: int, tasks: tuple[str, ...]) -> dict:
                            image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras,
                            n_action_steps=bundle.cfg.chunk_size)
         record(out / f"{task}-record", s, overwrite=True)
-        build_pack(out / f"{task}-record", str(out / f"{task}-record.zarr"), bundle, preset="slow")
+        build_pack(out / f"{task}-record", str(out / f"{task}-record.zarr"), bundle, preset="slow", overwrite=True)
         serving = assemble(ServeOptions(dense=True, record=out / f"{task}-served", seed=s.seed), ServerConfig(port=0))
         with BackgroundServer(serving.server) as bg:
             client = WebsocketPolicy(bg.url)
@@ -170,7 +170,7 @@ def compare(out: Path, episodes: int, tasks: tuple[str, ...]) -> dict:
                 client.end_episode(ep.success)
             client.close()
         serving.close()
-        build_pack(out / f"{task}-served", str(out / f"{task}-served.zarr"), bundle, preset="slow")
+        build_pack(out / f"{task}-served", str(out / f"{task}-served.zarr"), bundle, preset="slow", overwrite=True)
         packs = {"record": open_pack(out / f"{task}-record.zarr"), "served": open_pack(out / f"{task}-served.zarr")}
         runs = {name: sweep(bundle, p, task, episodes, ("rmuscle_default",))["rmuscle_default"] for name, p in packs.items()}
         result[task] = {name: {"success_rate": r.successes / r.episodes, "hit_rate": r.hit_rate,

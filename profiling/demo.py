@@ -93,7 +93,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     write(prof, out / "profile.json")
     timed("profile")
     stage("building the pack")
-    pack_summary = build_pack(out / "episodes", str(out / "pack.zarr"), bundle, preset="default",
+    pack_summary = build_pack(out / "episodes", str(out / "pack.zarr"), bundle, preset="default", overwrite=True,
                               on_entry=lambda j, n: progress("building the pack", j + 1, n) if progress else None)
     timed("build_pack")
     stage("validating the pack")

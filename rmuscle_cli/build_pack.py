@@ -47,6 +47,8 @@ def build_pack(
     profile: Annotated[Optional[Path], typer.Option(help="profile.json from `rmuscle profile` (sets the ratios).")] = None,
     preset: Annotated[Optional[Preset], typer.Option(help="Ratios preset when no profile is given.")] = None,
     task: Annotated[Optional[str], typer.Option(help="Instruction to pack when the dataset holds several.")] = None,
+    overwrite: Annotated[bool, typer.Option(
+        "--overwrite", help="Replace a pack already at --out (anything else there is never replaced).")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Build compact inputs and group-shared neuron masks for every recorded policy call."""
@@ -64,7 +66,8 @@ def build_pack(
         bar = progress.add_task("entries", total=None)
         summary = run(dataset, out, bundle, profile, preset.value if preset else None, task, storage_options(out),
                       on_entry=lambda j, n: progress.update(bar, completed=j + 1, total=n), source=source, arms=arms,
-                      base=base, admit=Admit(admit).value, max_new_episodes=max_new_episodes)
+                      base=base, admit=Admit(admit).value, max_new_episodes=max_new_episodes,
+                      overwrite=overwrite)
     d = summary.as_dict()
     if json_out:
         emit_json(d)

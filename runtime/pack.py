@@ -220,11 +220,60 @@ def _keys(group) -> set[str]:
     return out
 
 
+def is_complete_pack(path) -> bool:
+    """A local directory whose root metadata says it is a finished pack (the writer sets `format` last)."""
+    import json
+    from pathlib import Path
+
+    try:
+        meta = json.loads((Path(path) / "zarr.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and isinstance(meta.get("attributes"), dict) and meta["attributes"].get("format") == FORMAT
+
+
+def recover_swap(url) -> str | None:
+    """Finish or undo a local build killed during its swap (old pack → PACK.old-*, new PACK.tmp-* →
+    PACK) → what was done, or None. With PACK missing, the finished new pack goes into place (else the
+    old one goes back); with PACK in place, the `.old-*` leftovers are removed."""
+    import glob
+    import os
+    import shutil
+    from pathlib import Path
+
+    url = str(url)
+    if "://" in url and not url.startswith("file://"):
+        return None  # object stores have no rename: the writer's copy keeps the root metadata last instead
+    p = Path(url.removeprefix("file://"))
+    if not p.parent.is_dir():
+        return None
+    olds = sorted(p.parent.glob(glob.escape(p.name) + ".old-*"), key=lambda q: q.stat().st_mtime)
+    if not olds:
+        return None
+    done = None
+    if not p.exists():
+        finished = sorted((t for t in p.parent.glob(glob.escape(p.name) + ".tmp-*") if is_complete_pack(t)),
+                          key=lambda q: q.stat().st_mtime)
+        if finished:
+            os.rename(finished[-1], p)
+            done = f"{p.name}: a build was interrupted while swapping packs; its finished new pack was put in place"
+        else:
+            os.rename(olds.pop(), p)
+            done = f"{p.name}: a build was interrupted while swapping packs; the previous pack was put back"
+    if is_complete_pack(p):
+        for old in olds:
+            shutil.rmtree(old, ignore_errors=True) if old.is_dir() else old.unlink(missing_ok=True)
+        done = done or f"{p.name}: removed {len(olds)} leftover(s) of an interrupted swap"
+    return done
+
+
 def open_pack(url, storage_options: dict | None = None) -> Pack:
-    """Open and check format, version and schema; raise `PackError` naming the problem."""
+    """Open and check format, version and schema; raise `PackError` naming the problem. A local pack
+    left half-swapped by a killed build is restored first (`recover_swap`)."""
     import zarr
 
     url = str(url)
+    recover_swap(url)
     try:
         group = zarr.open_group(open_store(url, "r", storage_options), mode="r")
     except (FileNotFoundError, KeyError, ValueError, TypeError) as exc:

@@ -6,10 +6,6 @@ import dataclasses
 import json
 import os
 import shutil
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -160,7 +156,7 @@ def _broken(case: str, pack_copy: Path, episodes: Path, other_task_pack, tmp_pat
     elif case == "ratios far below any preset":
         from runtime.ratios import Ratios
 
-        build_pack(episodes, str(pack_copy), ratios=Ratios(0.05, 0.05))
+        build_pack(episodes, str(pack_copy), ratios=Ratios(0.05, 0.05), overwrite=True)
     else:  # a pack built for other weights of the same shape, its fingerprint forged to this model's
         from runtime.checkpoint import export_checkpoint
         from runtime.model import Pi05
@@ -169,7 +165,7 @@ def _broken(case: str, pack_copy: Path, episodes: Path, other_task_pack, tmp_pat
         ckpt = tmp_path / "other_weights"  # the embedded checkpoint (tokenizer, normaliser) with other weights
         shutil.copytree(EMBEDDED_DIR, ckpt)
         export_checkpoint(Pi05.from_config("tiny", seed=99), ckpt, action_dim=14, state_dim=14, cameras=EMBEDDED_CAMERAS)
-        build_pack(episodes, str(pack_copy), model=str(ckpt))
+        build_pack(episodes, str(pack_copy), model=str(ckpt), overwrite=True)
         _rewrite(pack_copy, {}, model_fingerprint=pack.model_fingerprint)
     return pack_copy
 
@@ -320,24 +316,74 @@ def test_schema_covers_every_array(built):
     assert set(open_pack(built[0]).attrs["manifest"]) == set(SCHEMA)
 
 
-def test_killed_build_leaves_the_old_pack_valid(built, episodes, tmp_path):
+class _Killed(BaseException):
+    """A kill at an injected point: no `except Exception` catches it, so nothing after it runs."""
+
+
+@pytest.mark.parametrize("point,survivor", [("writing arrays", (0.4, 0.5)), ("before the swap", (0.4, 0.5)),
+                                            ("between the renames", (0.2, 0.25)), ("after the swap", (0.2, 0.25))])
+def test_a_build_killed_at_any_point_leaves_a_verifying_pack(built, episodes, tmp_path, monkeypatch, point, survivor):
+    from builders import pack_writer
+
     target = tmp_path / "live.zarr"
     shutil.copytree(built[0], target)
-    cmd = [sys.executable, "-m", "rmuscle_cli.main", "build-pack", str(episodes), "--out", str(target), "--preset", "fast"]
-    for delay in (1.0, 2.5, 4.0):  # kill at different points of the build
-        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-        time.sleep(delay)
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(30)
-        pack = open_pack(target)
-        assert pack.verify() == []
-        if pack.ratios != (0.2, 0.25):  # the build did not get to swap: the old pack stands, untouched
-            assert pack.ratios == (0.4, 0.5)
-        for partial in tmp_path.glob("live.zarr.tmp-*"):
-            with pytest.raises(PackError):
-                open_pack(partial)
+    real_rename, real_write = os.rename, pack_writer.write_arrays
+    renames = []
 
+    def rename(src, dst):
+        real_rename(src, dst)
+        renames.append(dst)
+        if len(renames) == {"between the renames": 1, "after the swap": 2}[point]:
+            raise _Killed
+
+    def write(url, arrays, *a, **k):
+        real_write(url, dict(list(arrays.items())[:3]), *a, **k)
+        raise _Killed
+
+    def replace(*a, **k):
+        raise _Killed
+
+    if point == "writing arrays":
+        monkeypatch.setattr(pack_writer, "write_arrays", write)
+    elif point == "before the swap":
+        monkeypatch.setattr(pack_writer, "replace", replace)
+    else:
+        monkeypatch.setattr(os, "rename", rename)
+    with pytest.raises(_Killed):
+        build_pack(episodes, str(target), preset="fast", overwrite=True)
+    monkeypatch.undo()
+    if point == "between the renames":
+        assert not target.exists()  # the instant the issue found: no pack at the path at all
+    pack = open_pack(target)  # puts the finished pack in place, or the old one back, and clears .old-*
+    assert pack.verify() == [] and pack.ratios == survivor
+    assert not list(tmp_path.glob("live.zarr.old-*"))
+    for partial in tmp_path.glob("live.zarr.tmp-*") if point == "writing arrays" else ():
+        with pytest.raises(PackError):  # a partial write never reads as a pack
+            open_pack(partial)
+    build_pack(episodes, str(target), preset="fast", overwrite=True)  # a later build clears the rest
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["live.zarr"]
+
+
+def test_build_pack_never_replaces_what_is_not_a_pack(built, episodes, tmp_path):
+    from builders.pack_writer import check_target
+
+    dataset = tmp_path / "my_lerobot_dataset"
+    shutil.copytree(episodes, dataset)
+    note = tmp_path / "notes.txt"
+    note.write_text("mine")
+    cases = [(dataset, "exists and is a LeRobot dataset"), (note, "exists and is a file"),
+             (tmp_path / "notes.txt" / "pack.zarr", "is not a writable directory")]
+    for out, message in cases:
+        r = runner.invoke(app, ["build-pack", str(episodes), "--out", str(out)])
+        assert r.exit_code == 2 and message in r.stderr and r.stderr.count("\n") == 1, (out, r.stderr)
+    assert note.read_text() == "mine" and (dataset / "meta" / "info.json").is_file()
+    assert sorted(p.name for p in dataset.rglob("*")) == sorted(p.name for p in episodes.rglob("*"))
+    live = tmp_path / "live.zarr"
+    shutil.copytree(built[0], live)
+    r = runner.invoke(app, ["build-pack", str(episodes), "--out", str(live), "--preset", "fast"])
+    assert r.exit_code == 2 and "already holds a pack; pass --overwrite" in r.stderr
+    assert open_pack(live).ratios == (0.4, 0.5)
+    check_target(str(live), overwrite=True)  # with --overwrite a pack may be replaced
 
 def test_s3_round_trip_validate_and_corruption(built, episodes, s3_server):
     import s3fs
@@ -353,7 +399,7 @@ def test_s3_round_trip_validate_and_corruption(built, episodes, s3_server):
     assert r.exit_code == 0 and json.loads(r.stdout)["entries"] == summary.entries
     assert validate(url, "embedded", LAX, s3_server).ok
     # rebuilding over it replaces it whole
-    build_pack(episodes, url, preset="fast", storage_options=s3_server)
+    build_pack(episodes, url, preset="fast", storage_options=s3_server, overwrite=True)
     assert open_pack(url, s3_server).ratios == (0.2, 0.25)
     fs = s3fs.S3FileSystem(**s3_server)
     assert not [p for p in fs.ls("packs") if ".tmp-" in p]
