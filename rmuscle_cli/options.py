@@ -34,3 +34,20 @@ def source_from(call_every: int | None, success_episodes: str | None, failed_epi
 
     return CallSource(call_every, parse_episode_list(success_episodes, "--success-episodes"),
                       parse_episode_list(failed_episodes, "--failed-episodes"), parse_camera_map(camera_map))
+
+
+def api_key_from(key: str | None, key_file: Path | None) -> str | None:
+    """The server's API key: --api-key (or RMUSCLE_API_KEY), or the first line of --api-key-file."""
+    from runtime.errors import BadInputError
+
+    if key_file is None:
+        return key or None
+    if key:
+        raise BadInputError("--api-key (or RMUSCLE_API_KEY) and --api-key-file exclude each other; pick one")
+    try:
+        lines = key_file.read_text().splitlines()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BadInputError(f"cannot read the API key file {key_file} ({type(exc).__name__})") from exc
+    if not lines or not lines[0].strip():
+        raise BadInputError(f"the API key file {key_file} is empty; put the key on its first line")
+    return lines[0].strip()

@@ -1,7 +1,7 @@
 """`rmuscle serve --pack PACK…`: an openpi-protocol policy server with rMuscle's caches.
 
     rmuscle serve --pack packs/bottle.zarr --preset default
-    rmuscle serve --pack a.zarr --pack b.zarr --host 0.0.0.0 --port 8000 --api-key "$KEY"
+    RMUSCLE_API_KEY=… rmuscle serve --pack a.zarr --pack b.zarr --host 0.0.0.0 --port 8000  # or --api-key-file F
     rmuscle serve --dense                       # the baseline, no pack
     rmuscle serve --dense --record data/served  # every call into a LeRobotDataset
     rmuscle serve --pack-dir packs/ --learn     # successful episodes grow the packs
@@ -46,7 +46,12 @@ def serve(
     learn_batch: Annotated[int, typer.Option(min=1, help="At most this many new episodes per later version.")] = 4,
     host: Annotated[str, typer.Option(help="Address to bind; non-loopback needs --api-key.")] = "127.0.0.1",
     port: Annotated[int, typer.Option(min=0, max=65535, help="Port (0 picks a free one).")] = 8000,
-    api_key: Annotated[Optional[str], typer.Option(help="Require 'Authorization: Api-Key KEY' from clients.")] = None,
+    api_key: Annotated[Optional[str], typer.Option(
+        envvar="RMUSCLE_API_KEY", show_envvar=True,
+        help="Require 'Authorization: Api-Key KEY' from clients. Prefer the environment variable or "
+             "--api-key-file: a command line is visible to every local user.")] = None,
+    api_key_file: Annotated[Optional[Path], typer.Option(
+        help="Read the API key from this file (its first line).")] = None,
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Below this reference cosine an episode runs dense (default: each pack's calibrated threshold).")] = None,
     max_frame_mb: Annotated[float, typer.Option(help="Largest request frame accepted.")] = 16.0,
@@ -65,7 +70,8 @@ def serve(
     from builders.serving import ServeOptions, assemble
     from runtime.server import ServerConfig
 
-    config_ = ServerConfig(host, port, api_key, int(max_frame_mb * (1 << 20)), max_sessions=max_sessions)
+    config_ = ServerConfig(host, port, opt.api_key_from(api_key, api_key_file), int(max_frame_mb * (1 << 20)),
+                           max_sessions=max_sessions)
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
                         seed=seed)

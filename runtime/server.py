@@ -49,7 +49,7 @@ class ServerConfig:
     def __post_init__(self) -> None:
         if not _is_loopback(self.host) and not self.api_key:
             raise BadInputError(f"binding {self.host} exposes the policy beyond this machine; pass --api-key KEY "
-                                "(or bind 127.0.0.1)")
+                                "(better: RMUSCLE_API_KEY or --api-key-file, which ps does not show), or bind 127.0.0.1")
 
 
 def _is_loopback(host: str) -> bool:
@@ -94,22 +94,28 @@ class PolicyServer:
 
     # -- HTTP side: health and authentication --------------------------------------------------
     def _process_request(self, connection, request):
-        if request.path != "/healthz" and self.stats.active >= self.config.max_sessions:
-            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
-                                      f"server busy: {self.stats.active} sessions open (--max-sessions "
-                                      f"{self.config.max_sessions}); try again later\n")
+        authorised = self._authorised(request)
         if request.path == "/healthz":
-            body = {"status": "ok", "server": "rmuscle", "version": __version__, "connections": self.stats.active,
-                    "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()}
+            body = {"status": "ok"}  # without the key (when one is set): alive, nothing more
+            if authorised:
+                body.update({"server": "rmuscle", "version": __version__, "connections": self.stats.active,
+                             "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()})
             resp = connection.respond(http.HTTPStatus.OK, json.dumps(body, default=json_default) + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
-        if self.config.api_key:
-            got = request.headers.get("Authorization", "")
-            want = f"Api-Key {self.config.api_key}"
-            if not hmac.compare_digest(got.encode(), want.encode()):
-                return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        if not authorised:
+            return connection.respond(http.HTTPStatus.UNAUTHORIZED, "missing or wrong API key\n")
+        if self.stats.active >= self.config.max_sessions:
+            return connection.respond(http.HTTPStatus.SERVICE_UNAVAILABLE,
+                                      f"server busy: {self.stats.active} sessions open (--max-sessions "
+                                      f"{self.config.max_sessions}); try again later\n")
         return None
+
+    def _authorised(self, request) -> bool:
+        if not self.config.api_key:
+            return True
+        got = request.headers.get("Authorization", "")
+        return hmac.compare_digest(got.encode(), f"Api-Key {self.config.api_key}".encode())
 
     # -- websocket side ------------------------------------------------------------------------------
     async def _handler(self, ws) -> None:
@@ -232,6 +238,13 @@ def _infer(policy, obs: Observation, start: bool) -> dict:
     return policy.infer(obs, episode_start=start)
 
 
+def _name_only(source) -> str:
+    """A checkpoint's directory name, never its filesystem path (the metadata goes to every client)."""
+    from pathlib import PurePath
+
+    return PurePath(str(source)).name or str(source)
+
+
 def _str_keys(d):
     if not isinstance(d, dict):
         raise ObservationError(f"observation must be a map, got {type(d).__name__}")
@@ -329,7 +342,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     def metadata() -> dict:
         rows, common = packs_metadata()
         return {
-            "server": "rmuscle", "version": __version__, "model": bundle.source, "model_config": cfg.name,
+            "server": "rmuscle", "version": __version__, "model": _name_only(bundle.source), "model_config": cfg.name,
             "model_fingerprint": bundle.fingerprint(),
             "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,
             "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},

@@ -272,6 +272,34 @@ def test_api_key_is_checked_and_required_off_loopback():
         ws, meta = _connect(bg.url, additional_headers={"Authorization": "Api-Key s3cret"})
         assert "observation_spec" in meta
         ws.close()
+        url = f"http://127.0.0.1:{bg.server.bound_port}/healthz"
+        with urllib.request.urlopen(url, timeout=10) as r:  # without the key: alive, and nothing else
+            assert json.loads(r.read()) == {"status": "ok"}
+        req = urllib.request.Request(url, headers={"Authorization": "Api-Key s3cret"})
+        with urllib.request.urlopen(req, timeout=10) as r:
+            assert {"status", "calls", "errors", "connections"} <= set(json.loads(r.read()))
+
+
+def test_the_api_key_comes_from_a_file_or_the_environment(tmp_path):
+    from typer.testing import CliRunner
+
+    from rmuscle_cli.main import app
+    from rmuscle_cli.options import api_key_from
+
+    key = tmp_path / "key"
+    key.write_text("s3cret\n")
+    assert api_key_from(None, key) == "s3cret" and api_key_from("k", None) == "k"
+    (tmp_path / "empty").write_text("")
+    r = CliRunner().invoke(app, ["serve", "--dense", "--api-key-file", str(tmp_path / "empty")])
+    assert r.exit_code == 2 and "is empty; put the key on its first line" in r.stderr
+    r = CliRunner().invoke(app, ["serve", "--dense", "--api-key-file", str(key)], env={"RMUSCLE_API_KEY": "k"})
+    assert r.exit_code == 2 and "exclude each other" in r.stderr  # the variable was read
+
+
+def test_metadata_names_the_model_never_its_path():
+    from runtime.server import _name_only
+
+    assert _name_only("/home/me/ckpts/pi05_pick") == "pi05_pick" and _name_only("embedded") == "embedded"
 
 
 def test_serve_cli_bad_input():
