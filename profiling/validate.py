@@ -74,8 +74,11 @@ class ValidationReport:
 
 
 def integrity(pack: Pack) -> Check:
+    """Every checksum and chunk count against the manifest, then the value ranges serve relies on."""
     problems = pack.verify()
-    return Check("integrity", not problems, "; ".join(problems) or f"{len(pack.attrs['manifest'])} arrays match their checksums")
+    problems = problems or pack.check_values()
+    return Check("integrity", not problems, "; ".join(problems)
+                 or f"{len(pack.attrs['manifest'])} arrays match their checksums; values in range")
 
 
 def coverage(pack: Pack, th: Thresholds) -> list[Check]:

@@ -37,7 +37,7 @@ import torch
 from runtime.caches import CachedPi05, ReferenceEntry, reconstruct_entry
 from runtime.errors import CacheEntryError
 from runtime.observation import Observation
-from runtime.pack import Pack
+from runtime.pack import Pack, PackError
 from runtime.policy import Bundle, PolicyBase, finish_actions, padded_history, prepare_inputs
 from runtime.ratios import Ratios, entry_nbytes
 from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
@@ -83,15 +83,16 @@ class DeployConfig:
 class PackIndex:
     """One pack's retrieval keys, histories and entry coordinates, read once per process."""
 
-    def __init__(self, pack: Pack, ratios: Ratios | None = None):
+    def __init__(self, pack: Pack, ratios: Ratios | None = None, arrays: dict[str, np.ndarray] | None = None):
         self.pack = pack
         self.ratios = ratios or Ratios(*pack.ratios)  # what this pack is served at
         n = pack.num_entries
-        self.keys = normalise_rows(pack.array("entries/features").reshape(n, -1))
-        self.history = pack.array("entries/history")
-        self.episode = pack.array("entries/episode")
-        self.step = pack.array("entries/step")
-        self.initial = pack.array("entries/initial")
+        get = (lambda name: arrays[name]) if arrays is not None else pack.array  # already read by a check
+        self.keys = normalise_rows(get("entries/features").reshape(n, -1))
+        self.history = get("entries/history")
+        self.episode = get("entries/episode")
+        self.step = get("entries/step")
+        self.initial = get("entries/initial")
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
         self.max_calls = int(max(collections.Counter(self.episode.tolist()).values())) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
@@ -166,6 +167,7 @@ class PackStore:
         self.failed: set[int] = set()
         self.prepared: list[int] = []  # entries holding gathered weights, oldest first
         self.reconstructed = 0
+        self.out_of_service: str | None = None  # why the pack no longer serves (it could not be read)
 
     def wanted(self, i: int) -> bool:
         return i in self.pinned or self.holders[i] > 0
@@ -198,7 +200,8 @@ class PackStore:
         return sum(e.nbytes() + _gathered_bytes(e) for e in self.ready.values())
 
     def state(self) -> dict:
-        return {"ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
+        return {"in_service": self.out_of_service is None, "out_of_service": self.out_of_service,
+                "ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
                 "pinned": len(self.pinned), "held": len(self.holders), "prepared": len(self.prepared),
                 "bytes": self.nbytes(), "reconstructed": self.reconstructed}
 
@@ -216,6 +219,7 @@ class Engine:
         self.rec_ms: float | None = None  # T̄_rec, running mean
         self.entry_bytes: int | None = None  # M_entry, measured (estimated before the first reconstruction)
         self.sessions: dict[int, CachedPolicy] = {}
+        self.out_of_service: dict[str, str] = {}  # pack URL → why it no longer serves (read by the metadata)
         self._closed_totals: collections.Counter = collections.Counter()
         self._ids = itertools.count()
         self.threaded = threaded
@@ -226,17 +230,30 @@ class Engine:
         self._idle = threading.Event()
         self._idle.set()
         for p in self.registry.packs():
-            self.store_for(p)
+            self.store_for(p, refuse=True)
         self._snapshot = self._health()
         if self._thread:
             self._thread.start()
 
     # -- stores and budget ------------------------------------------------------------------------
-    def store_for(self, pack: Pack) -> PackStore:
-        """The process's store of `pack` (made once; its initial entries queued for reconstruction)."""
+    def store_for(self, pack: Pack, refuse: bool = False) -> PackStore | None:
+        """The process's store of `pack`, made once after serve's start-up check of the pack (chunks,
+        checksums, value ranges), its initial entries queued for reconstruction. A pack that fails the
+        check raises with `refuse` (at start: the server refuses it); later (a learner's new version) it
+        is taken out of service and its instructions run dense → None."""
+        if pack.url in self.out_of_service:
+            return None
         store = self.stores.get(pack.url)
         if store is None:
-            store = self.stores[pack.url] = PackStore(PackIndex(pack, self.cfg.ratios_for(pack)[0]))
+            problems, arrays = pack.verify_for_serving()
+            if problems:
+                reason = f"failed serve's check: {problems[0]}" + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else "")
+                if refuse:
+                    raise PackError(f"{pack.pack_id} ({pack.url}) {reason}; `rmuscle validate` it, or rebuild it")
+                self._take_out_of_service(pack, None, reason)
+                return None
+            store = self.stores[pack.url] = PackStore(PackIndex(pack, self.cfg.ratios_for(pack)[0], arrays))
+            del arrays
             estimate = entry_nbytes(self.bundle.cfg, 4, store.index.ratios.rho_n) * len(store.pinned)
             if estimate > self.cfg.memory_cap_bytes:
                 raise CacheEntryError(f"{pack.pack_id}'s {len(store.pinned)} initial entries need about {estimate >> 20} MB, "
@@ -297,14 +314,29 @@ class Engine:
             self._idle.set()
         return True
 
+    def _take_out_of_service(self, pack: Pack, store: PackStore | None, reason: str) -> None:
+        """A pack that cannot be read serves no more calls: its instructions run dense, and say why."""
+        self.out_of_service[pack.url] = reason
+        if store is not None:
+            store.out_of_service = reason
+            store.ready.clear()
+            store.queued.clear()
+        log.error("pack %s taken out of service: %s; its instructions run dense", pack.pack_id, reason)
+
     def _reconstruct(self, store: PackStore, i: int) -> None:
         store.queued.discard(i)
-        if not store.wanted(i) or i in store.ready:  # left every window while it waited
+        if not store.wanted(i) or i in store.ready or store.out_of_service:  # left every window while it waited
             return
         t = time.perf_counter()
+        pack = store.index.pack
         try:
-            pack = store.index.pack
-            entry = reconstruct_entry(self.cached.model, pack.compact_inputs(i), pack.masks(i), pack.ratios[1], entry_id=i)
+            inputs, masks = pack.compact_inputs(i), pack.masks(i)
+        except Exception as exc:  # noqa: BLE001 - a damaged chunk or value: the pack can no longer be trusted
+            self._take_out_of_service(pack, store, f"entry {i} cannot be read ({type(exc).__name__}: "
+                                                   f"{str(exc).splitlines()[0][:160] if str(exc) else ''})")
+            return
+        try:
+            entry = reconstruct_entry(self.cached.model, inputs, masks, pack.ratios[1], entry_id=i)
         except Exception as exc:  # noqa: BLE001 - a bad entry must never reach a call: marked, logged, skipped
             store.failed.add(i)
             log.warning("entry %d of %s could not be reconstructed (%s: %s)", i, store.index.id, type(exc).__name__, exc)
@@ -513,7 +545,7 @@ class CachedPolicy(PolicyBase):
 
     @property
     def stores(self) -> list[PackStore]:
-        return [self.engine.store_for(p) for p in self.engine.registry.packs()]
+        return [st for p in self.engine.registry.packs() if (st := self.engine.store_for(p)) is not None]
 
     def warm(self, timeout_s: float | None = None) -> bool:
         """Until the queued work, every pack's initial-state entries first, is done (before episodes start)."""
@@ -542,15 +574,17 @@ class CachedPolicy(PolicyBase):
         chunk's execution time, `t_avl_ms`): the robot executing the chunk."""
         return self.engine.settle(self.cfg.t_avl_ms if timeout_ms is None else timeout_ms)
 
-    def route(self, prompt: str) -> PackStore | None:
-        """The store serving `prompt` in this episode (a newer pack version waits for the next one)."""
+    def route(self, prompt: str) -> tuple[Pack | None, PackStore | None]:
+        """The pack serving `prompt` in this episode (a newer version waits for the next one) and its
+        store; the store is None when the pack is out of service."""
         if self.cfg.dense:
-            return None
+            return None, None
         s = self.session
         if prompt not in s.routes:
             pack = self.engine.registry.for_instruction(prompt)
-            s.routes[prompt] = self.engine.store_for(pack) if pack is not None else None
-        return s.routes[prompt]
+            s.routes[prompt] = (pack, self.engine.store_for(pack) if pack is not None else None)
+        pack, store = s.routes[prompt]
+        return pack, (store if store is not None and store.out_of_service is None else None)
 
     def infer(self, obs: Observation, episode_start: bool = False) -> dict:
         """One call: prepare inputs → choose an entry → run → slide the window → report."""
@@ -560,18 +594,23 @@ class CachedPolicy(PolicyBase):
         s, cfg, model = self.session, self.bundle.cfg, self.bundle.model
         inputs = prepare_inputs(self.bundle, [obs])
         noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
-        store = self.route(obs.prompt)
+        pack, store = self.route(obs.prompt)
         index = store.index if store is not None else None
         s.states = (s.states + [obs.state.astype(np.float32)])[-(index.history_len if index else 1):]
         with torch.inference_mode():
             t1 = time.perf_counter()
             feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
             t_vit = time.perf_counter()
-        report = CallReport(pack=index.id if index else None, hit=False, fallback=None,
+        report = CallReport(pack=pack.pack_id if pack else None, hit=False, fallback=None,
                             ratios=asdict(index.ratios) if index else None)
         choice = None
         if index is None:
-            report.fallback = "dense baseline" if self.cfg.dense else "no pack serves this instruction"
+            if self.cfg.dense:
+                report.fallback = "dense baseline"
+            elif pack is not None:
+                report.fallback = f"pack {pack.pack_id} out of service ({self.engine.out_of_service.get(pack.url)})"
+            else:
+                report.fallback = "no pack serves this instruction"
             self.totals["no_pack"] += not self.cfg.dense
         elif s.fallback is not None:
             report.fallback = s.fallback

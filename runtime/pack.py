@@ -40,6 +40,41 @@ SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
     "masks/indices": ("int32", ("N", "expert_layers", "groups", "mask_k")),
 }
 
+SIZES = ("cameras", "tokens_per_image", "vision_width", "prompt_len", "state_dim", "history_len", "expert_layers",
+         "groups", "mask_k")
+_POS_INT = {"type": "integer", "minimum": 1}
+_RATIO = {"type": "number", "exclusiveMinimum": 0, "maximum": 1}
+# The root attributes a reader relies on (docs/pack_format.md), checked once in `open_pack`.
+ATTRS_SCHEMA = {
+    "type": "object",
+    "required": ["task", "instructions", "num_entries", "num_episodes", "model_fingerprint", "model_config",
+                 "feature_layer", "rho_p", "rho_n", "groups", "cameras", "regions", "sizes", "manifest"],
+    "properties": {
+        "task": {"type": "string", "minLength": 1, "maxLength": 200},
+        "instructions": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
+        "num_entries": _POS_INT, "num_episodes": _POS_INT, "version": _POS_INT,
+        "model_fingerprint": {"type": "string", "minLength": 1},
+        "model_config": {"type": "object"},
+        "feature_layer": {"type": "integer", "minimum": 0},
+        "rho_p": _RATIO, "rho_n": _RATIO,
+        "groups": {"type": "array", "minItems": 1,
+                   "items": {"type": "array", "minItems": 1, "items": {"type": "integer", "minimum": 0}}},
+        "cameras": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
+        "regions": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+        "sizes": {"type": "object", "required": list(SIZES), "properties": {k: _POS_INT for k in SIZES}},
+        "manifest": {"type": "object", "required": list(SCHEMA), "additionalProperties": {
+            "type": "object", "required": ["sha256", "chunks"],
+            "properties": {"sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
+                           "chunks": {"type": "integer", "minimum": 0}}}},
+        "retrieval": {"type": ["object", "null"],
+                      "properties": {"fallback_cosine": {"type": "number", "minimum": -1, "maximum": 1}}},
+        "arm_layout": {"type": ["object", "null"]},
+        "stored_bytes": {"type": "integer", "minimum": 0},
+        "parent": {"type": ["string", "null"]},
+    },
+}
+MAX_POSITION = 1 << 24  # episode ids, steps and frames beyond this are a writer's bug, not a recording
+
 
 class PackError(BadInputError):
     """The pack cannot be read as an rMuscle pack (exit 2)."""
@@ -143,14 +178,29 @@ class Pack:
         from runtime.caches import CompactInputs
 
         e = self.entry(i)
+        vocab = self.model_config.vocab_size
+        if not np.all(np.isfinite(e["features"])):
+            raise PackCorrupt(f"{self.pack_id}: entry {i}'s features hold NaN or inf")
+        if e["tokens"].size and (e["tokens"].min() < 0 or e["tokens"].max() >= vocab):
+            raise PackCorrupt(f"{self.pack_id}: entry {i}'s prompt tokens lie outside the vocabulary 0..{vocab - 1}")
         return CompactInputs(torch.from_numpy(e["features"].astype(np.float32)), torch.from_numpy(e["img_masks"]),
                              torch.from_numpy(e["tokens"].astype(np.int64)), torch.from_numpy(e["token_mask"]))
 
+    @property
+    def model_config(self):
+        from runtime.config import Pi05Config
+
+        return Pi05Config.from_dict(self.attrs["model_config"])
+
     def masks(self, i: int) -> list:
-        """Entry i's ranked masks: [expert layer][group] int64 tensors."""
+        """Entry i's ranked masks: [expert layer][group] int64 tensors (indices outside the expert's neurons
+        are a damaged pack: `PackCorrupt`)."""
         import torch
 
         idx = self.group["masks/indices"][i]  # [layers, groups, K]
+        width = self.model_config.expert.mlp_dim
+        if idx.size and (idx.min() < 0 or idx.max() >= width):
+            raise PackCorrupt(f"{self.pack_id}: entry {i}'s masks hold neuron indices outside 0..{width - 1}")
         return [[torch.from_numpy(g.astype(np.int64)) for g in layer] for layer in idx]
 
     def reconstruct(self, model, i: int):
@@ -189,12 +239,88 @@ class Pack:
         return problems
 
 
+    def check_values(self, arrays: dict[str, np.ndarray] | None = None) -> list[str]:
+        """Ranges of the columns readers index or count with → problems (every array read whole unless given)."""
+        get = (lambda n: arrays[n]) if arrays is not None else self.array
+        problems = []
+        for name in ("entries/episode", "entries/step", "entries/frame"):
+            a = get(name)
+            if a.size and (a.min() < 0 or a.max() >= MAX_POSITION):
+                problems.append(f"{name}: values outside 0..{MAX_POSITION - 1} ({a.min()}..{a.max()})")
+        for name in ("entries/region", "entries/cluster"):
+            a = get(name)
+            if a.size and (a.min() < -1 or a.max() >= 1 << 16):
+                problems.append(f"{name}: values outside -1..65535 ({a.min()}..{a.max()})")
+        if not get("entries/initial").any():
+            problems.append("entries/initial: no entry is an episode's first call")
+        for name in ("entries/state", "entries/history", "entries/features"):
+            if not np.all(np.isfinite(get(name))):
+                problems.append(f"{name}: holds NaN or inf")
+        width, vocab = self.model_config.expert.mlp_dim, self.model_config.vocab_size
+        m, t = get("masks/indices"), get("entries/tokens")
+        if m.size and (m.min() < 0 or m.max() >= width):
+            problems.append(f"masks/indices: neuron indices outside 0..{width - 1} ({m.min()}..{m.max()})")
+        if t.size and (t.min() < 0 or t.max() >= vocab):
+            problems.append(f"entries/tokens: token ids outside 0..{vocab - 1}")
+        return problems
+
+    def verify_for_serving(self) -> tuple[list[str], dict[str, np.ndarray]]:
+        """What `serve` checks at start, in one read of each array → (problems, the arrays): every array's chunk count
+        against the manifest (a missing chunk reads as zeros), every checksum but the features' (each of
+        their chunks carries a CRC-32C that zarr checks on this read), and the value ranges."""
+        problems, arrays = [], {}
+        manifest = self.attrs["manifest"]
+        for name in SCHEMA:
+            try:
+                arr = self.group[name]
+                arrays[name] = arr[...]
+            except Exception as exc:  # noqa: BLE001 - zarr raises codec-specific errors for damaged chunks
+                problems.append(f"{name}: cannot be read ({type(exc).__name__}: {str(exc).splitlines()[0][:120] if str(exc) else ''})")
+                continue
+            stored = _stored_chunks(arr)
+            if stored is not None and stored < manifest[name]["chunks"]:
+                problems.append(f"{name}: {manifest[name]['chunks'] - stored} of {manifest[name]['chunks']} chunks are missing")
+            elif name != "entries/features" and content_hash(arrays[name]) != manifest[name]["sha256"]:
+                problems.append(f"{name}: content checksum does not match the manifest")
+        return (problems or self.check_values(arrays)), arrays
+
+
 def _stored_chunks(arr) -> int | None:
     """Chunks (or shards) actually present in the store; None when the store cannot list."""
     try:
         return int(arr.nchunks_initialized)
     except Exception:  # noqa: BLE001
         return None
+
+
+def _check_attrs(url: str, attrs: dict) -> None:
+    """Types, ranges and required keys of the root attributes, and their agreement with the model config."""
+    import jsonschema
+
+    from runtime.config import Pi05Config
+
+    try:
+        jsonschema.validate(attrs, ATTRS_SCHEMA)
+    except jsonschema.ValidationError as exc:
+        where = "/".join(map(str, exc.absolute_path)) or "the root"
+        raise PackError(f"{url}: attribute {where}: {exc.message[:160]}; rebuild it with `rmuscle build-pack`") from None
+    try:
+        cfg = Pi05Config.from_dict(attrs["model_config"])
+    except Exception as exc:  # noqa: BLE001 - any malformed config reads the same to a user
+        raise PackError(f"{url}: attribute model_config is not a model config ({type(exc).__name__}: "
+                        f"{str(exc)[:120]}); rebuild it with `rmuscle build-pack`") from None
+    sizes = attrs["sizes"]
+    agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "expert_layers": cfg.expert.depth,
+             "vision_width": cfg.vision.width, "prompt_len": cfg.tokenizer_max_length}
+    for key, want in agree.items():
+        if sizes[key] != want:
+            raise PackError(f"{url}: sizes.{key} is {sizes[key]}, its model config and attributes say {want}; "
+                            "rebuild it with `rmuscle build-pack`")
+    if sizes["mask_k"] > cfg.expert.mlp_dim:
+        raise PackError(f"{url}: sizes.mask_k {sizes['mask_k']} exceeds the expert's {cfg.expert.mlp_dim} neurons")
+    steps = [s for g in attrs["groups"] for s in g]
+    if max(steps) >= cfg.num_steps:
+        raise PackError(f"{url}: attribute groups names denoise step {max(steps)}; the model has {cfg.num_steps}")
 
 
 def _check_schema(url: str, group, attrs: dict) -> None:
@@ -290,8 +416,9 @@ def open_pack(url, storage_options: dict | None = None) -> Pack:
     if version not in SUPPORTED_VERSIONS:
         raise PackError(f"{url} has pack format_version {version!r}; this rMuscle reads {list(SUPPORTED_VERSIONS)} "
                         "— upgrade rMuscle or rebuild the pack")
-    if int(attrs.get("num_entries", 0)) <= 0:
+    if attrs.get("num_entries") == 0:
         raise PackError(f"{url} holds no entries; build it from episodes with at least one policy call")
+    _check_attrs(url, attrs)
     _check_schema(url, group, attrs)
     return Pack(url, group, attrs)
 

@@ -325,14 +325,18 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             rows.append({"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions,
                          "entries": p.num_entries,
                          "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
-                         "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source})
+                         "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source,
+                         "in_service": p.url not in engine.out_of_service, "out_of_service": engine.out_of_service.get(p.url)})
         return rows, _common_ratios(served, deploy)
 
     def health() -> dict:
         state = dict(engine.health())  # a copy: the engine's snapshot is shared
-        out = {"packs": [{"id": p.pack_id, "version": p.version} for p in registry.packs()],
+        out = {"packs": [{"id": p.pack_id, "version": p.version, "in_service": p.url not in engine.out_of_service,
+                          "out_of_service": engine.out_of_service.get(p.url)} for p in registry.packs()],
                "sessions": state["sessions"], "live_sessions": state.pop("live_sessions"), "hit_rate": state["hit_rate"],
                "cache": state}
+        if engine.out_of_service:
+            out["status"] = "degraded"  # a pack could not be read and serves no more calls
         if recorder is not None:
             out["recording"] = recorder.health()
         return {**out, **(health_extra() if health_extra else {})}
