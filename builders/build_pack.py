@@ -9,7 +9,6 @@ denoise with a per-entry seeded noise, recorded in the pack). Masks are stored i
 
 from __future__ import annotations
 
-import json
 import time
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
@@ -31,14 +30,9 @@ HISTORY_LEN = 4
 
 def ratios_from(profile: Path | None, preset: str | None, fingerprint: str) -> tuple[Ratios, dict | None]:
     if profile is not None:
-        try:
-            prof = json.loads(Path(profile).read_text())
-        except FileNotFoundError:
-            raise BadInputError(f"profile file {profile} does not exist; run `rmuscle profile` first") from None
-        except json.JSONDecodeError as exc:
-            raise BadInputError(f"{profile} is not valid JSON ({exc})") from exc
-        if "rho_p" not in prof or "rho_n" not in prof:
-            raise BadInputError(f"{profile} has no rho_p/rho_n; it is not a `rmuscle profile` output")
+        from builders.profile_format import read_profile
+
+        prof = read_profile(profile)
         if prof.get("model_fingerprint") not in (None, fingerprint):
             raise BadInputError(f"{profile} was profiled on model {prof['model_fingerprint']}, not {fingerprint}; "
                                 "profile this model or drop --profile")

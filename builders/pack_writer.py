@@ -103,6 +103,10 @@ def check_target(url: str, overwrite: bool, storage_options: dict | None = None)
             if not overwrite:
                 raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
         return
+    from runtime.jsonio import check_writable
+
+    if not url.strip():
+        raise BadInputError("--out is empty; give the pack's path")
     recover_swap(url)
     p = Path(url.removeprefix("file://"))
     if p.exists() or p.is_symlink():
@@ -111,11 +115,9 @@ def check_target(url: str, overwrite: bool, storage_options: dict | None = None)
             raise BadInputError(f"{url} exists and is {what}; build-pack never replaces it: choose another --out")
         if not overwrite:
             raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
-    place = p.parent
-    while not place.exists() and place != place.parent:
-        place = place.parent
-    if not place.is_dir() or not os.access(place, os.W_OK | os.X_OK):
-        raise BadInputError(f"cannot write {url}: {place} is not a writable directory; choose another --out")
+    if p.parent.exists() and not p.parent.is_dir():
+        raise BadInputError(f"cannot write {url}: {p.parent} is not a writable directory; choose another --out")
+    check_writable(p, "pack")  # its parent is made, and probed with a file
 
 
 def remove_stale_temporaries(url: str, storage_options: dict | None = None) -> None:

@@ -1,6 +1,6 @@
 """`rmuscle profile`: measure coverage on recorded calls, choose ρp/ρn, optionally sweep.
 
-Writes `profile.json` (schema: `PROFILE_SCHEMA`, documented in docs/profile_format.md), which
+Writes `profile.json` (schema: `builders.profile_format.PROFILE_SCHEMA`, documented in docs/profile_format.md), which
 `build-pack --profile` consumes, and the figures as PNGs.
 """
 
@@ -15,58 +15,10 @@ import numpy as np
 from profiling import coverage as cov
 from runtime import __version__
 from runtime.errors import BadInputError
+from builders.profile_format import FORMAT, PROFILE_SCHEMA, VERSION, validate_profile  # noqa: F401 - re-exported
 from runtime.jsonio import plain, write_json_atomic
 
-FORMAT = "rmuscle-profile"
-VERSION = 1
 DEFAULT_RATIOS = (0.4, 0.5)
-
-_curve = {"type": "array", "items": {"type": "number", "minimum": 0, "maximum": 1.0000001}}
-_curves = {"type": "object", "required": ["input_ranked", "optimal", "random"],
-           "properties": {k: _curve for k in ("input_ranked", "optimal", "random")}}
-PROFILE_SCHEMA = {
-    "$schema": "https://json-schema.org/draft/2020-12/schema",
-    "type": "object",
-    "required": ["format", "format_version", "model_fingerprint", "model_config", "dataset", "task", "calls", "pairs",
-                 "targets", "rho_p", "rho_n", "fractions", "token_coverage", "neuron_coverage", "overlap",
-                 "group_masks", "coverage_at_chosen", "coverage_at_default", "seconds", "tool_version"],
-    "properties": {
-        "format": {"const": FORMAT}, "format_version": {"const": VERSION},
-        "model_fingerprint": {"type": "string"}, "model_config": {"type": "string"},
-        "dataset": {"type": "string"}, "task": {"type": "string"},
-        "calls": {"type": "integer", "minimum": 1}, "pairs": {"type": "integer", "minimum": 1},
-        "targets": {"type": "object", "required": ["coverage_p", "coverage_n"]},
-        "rho_p": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
-        "rho_n": {"type": "number", "exclusiveMinimum": 0, "maximum": 1},
-        "fractions": _curve,
-        "token_coverage": {"type": "object", "required": ["mean", "per_layer"],
-                           "properties": {"mean": _curves, "per_layer": {"type": "object", "additionalProperties": _curves}}},
-        "neuron_coverage": {"type": "object", "required": ["mean", "per_layer"],
-                            "properties": {"mean": _curve, "per_layer": {"type": "object", "additionalProperties": _curve}}},
-        "overlap": {"type": "object", "required": ["k", "same_task", "different_task"]},
-        "group_masks": {"type": "object", "required": ["step_specific", "one_shared", "two_groups"],
-                        "properties": {k: _curve for k in ("step_specific", "one_shared", "two_groups")}},
-        "coverage_at_chosen": {"type": "object", "required": ["p", "n"]},
-        "coverage_at_default": {"type": "object", "required": ["p", "n"]},
-        "sweep": {"type": ["object", "null"]},
-        "fidelity": {"type": "object", "required": ["calls", "max_error_vs_noise", "ratios"],
-                     "properties": {"ratios": {"type": "array", "items": {
-                         "type": "object", "required": ["name", "rho_p", "rho_n", "ok", "error_vs_noise", "warnings",
-                                                        "token_coverage", "neuron_coverage"]}}}},
-        "choice": {"type": "object", "required": ["rho_p", "rho_n", "by", "ok", "coverage_choice", "reason"]},
-        "plots": {"type": "object"},
-        "seconds": {"type": "number"}, "tool_version": {"type": "string"},
-    },
-}
-
-
-def validate_profile(d: dict) -> None:
-    import jsonschema
-
-    try:
-        jsonschema.validate(d, PROFILE_SCHEMA)
-    except jsonschema.ValidationError as exc:
-        raise BadInputError(f"profile does not match its schema: {exc.message} at {list(exc.absolute_path)}") from exc
 
 
 def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,

@@ -40,7 +40,12 @@ def cluster(
     """Cluster policy calls by visual features; report sizes per region and task."""
     from builders import cluster as lib
 
+    from runtime.jsonio import check_writable
+
     out_console = console(json_out)
+    for path, what in ((out, "report"), (plot, "plot")):
+        if path is not None:
+            check_writable(path, what)
     bundle = opt.bundle_from(model, config, tokenizer) if features == "model" else model
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with out_console.status("clustering policy calls"):

@@ -46,7 +46,12 @@ def profile(
 
     from profiling.profile import profile as run, write
 
+    from runtime.jsonio import check_writable
+
     c = console(json_out)
+    check_writable(out, "profile")  # before the minutes of compute
+    if plots is not None:
+        check_writable(plots, "plots directory", directory=True)
     bundle = opt.bundle_from(model, config, tokenizer)
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:

@@ -25,6 +25,31 @@ def plain(obj):
     return json.loads(json.dumps(obj, default=json_default))
 
 
+def check_writable(path, what: str = "output", directory: bool = False) -> Path:
+    """Before any compute: `path` (a file, or a directory with `directory`) can be written → the path.
+    Makes the missing parent directories; refuses an empty path, or a place that cannot be written."""
+    import os
+    import tempfile
+
+    from runtime.errors import BadInputError
+
+    if not str(path).strip():
+        raise BadInputError(f"the {what} path is empty; give one")
+    path = Path(path)
+    place = path if directory else path.parent
+    try:
+        place.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=place, prefix=".rmuscle-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise BadInputError(f"cannot write the {what} {path} ({exc.strerror or type(exc).__name__}); "
+                            "choose a writable place") from None
+    if not directory and path.is_dir():
+        raise BadInputError(f"the {what} {path} is a directory; give a file path")
+    return path
+
+
 def write_json_atomic(path: Path, obj, indent: int = 2) -> Path:
     """Write JSON beside `path` and rename it into place: readers see the old file or the new one."""
     path = Path(path)

@@ -304,11 +304,14 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     that a learner adds versions to; `recorder`: a `runtime.recorder.Recorder` for `--record`."""
     from runtime.deploy import CachedPolicy, Engine, PackRegistry
     from runtime.observation import FORMS
-    from runtime.pack import check_fingerprint
+    from runtime.pack import FingerprintMismatch, PackError, check_fingerprint
 
     registry = packs if isinstance(packs, PackRegistry) else PackRegistry(packs)
     for p in registry.packs():
-        check_fingerprint(p, bundle.fingerprint())
+        try:
+            check_fingerprint(p, bundle.fingerprint())
+        except FingerprintMismatch as exc:  # to serve, a pack for another model is bad input (exit 2)
+            raise PackError(str(exc)) from None
         deploy.ratios_for(p)  # refuses a ρn above a pack's own before anything serves
     engine = Engine(bundle, deploy, registry, threaded=True)
     if warm:

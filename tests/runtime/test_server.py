@@ -430,3 +430,19 @@ def test_a_connection_beyond_max_sessions_is_refused_and_the_open_ones_keep_work
         ws, _ = _connect(bg.url)  # a freed place is taken again
         ws.close()
         open_[1].close()
+
+
+def test_serving_a_pack_built_for_another_model_is_bad_input(pack, tmp_path):
+    import shutil
+
+    from typer.testing import CliRunner
+
+    from rmuscle_cli.main import app
+
+    other = tmp_path / "other.zarr"
+    shutil.copytree(pack.url, other)
+    meta = json.loads((other / "zarr.json").read_text())
+    meta["attributes"]["model_fingerprint"] = "0123456789abcdef"
+    (other / "zarr.json").write_text(json.dumps(meta))
+    r = CliRunner().invoke(app, ["serve", "--pack", str(other), "--port", "0"])
+    assert r.exit_code == 2 and "was built for model 0123456789abcdef" in r.stderr and r.stderr.count("\n") == 1
