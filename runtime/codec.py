@@ -24,6 +24,12 @@ class CodecError(BadInputError):
     """A frame is not valid msgpack or holds an array that does not add up."""
 
 
+
+def clip(value, limit: int = 80) -> str:
+    """An input's repr for an error message, at most `limit` characters: errors never echo much of the input."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 1] + "…"
+
 def _pack(obj):
     if isinstance(obj, (np.ndarray, np.generic)):
         if obj.dtype.kind not in ALLOWED_KINDS:
@@ -41,7 +47,7 @@ def _dtype(raw) -> np.dtype:
     try:
         dt = np.dtype(str(raw))
     except TypeError:
-        raise CodecError(f"unknown dtype {raw!r}") from None
+        raise CodecError(f"unknown dtype {clip(raw)}") from None
     if dt.kind not in ALLOWED_KINDS:
         raise CodecError(f"dtype {dt} is not accepted (only bool, int, uint, float)")
     return dt
@@ -52,21 +58,21 @@ def _unpack(obj: dict):
         dt = _dtype(obj.get(b"dtype"))
         shape, data = obj.get(b"shape"), obj.get(b"data")
         if not isinstance(shape, (list, tuple)) or not all(isinstance(s, int) and s >= 0 for s in shape):
-            raise CodecError(f"array shape {shape!r} is not a list of non-negative ints")
+            raise CodecError(f"array shape {clip(shape)} is not a list of non-negative ints")
         if not isinstance(data, bytes):
             raise CodecError("array data is not bytes")
         need = math.prod(shape) * dt.itemsize
         if need > MAX_ARRAY_BYTES:
             raise CodecError(f"array of {need} bytes exceeds the {MAX_ARRAY_BYTES}-byte limit")
         if need != len(data):
-            raise CodecError(f"array says shape {list(shape)} {dt} ({need} bytes) but carries {len(data)} bytes")
+            raise CodecError(f"array says shape {clip(list(shape))} {dt} ({need} bytes) but carries {len(data)} bytes")
         return np.frombuffer(data, dtype=dt).reshape(shape).copy()
     if b"__npgeneric__" in obj:
         dt = _dtype(obj.get(b"dtype"))
         try:
             return dt.type(obj.get(b"data"))
         except (TypeError, ValueError, OverflowError) as exc:
-            raise CodecError(f"scalar {obj.get(b'data')!r} does not fit {dt}") from exc
+            raise CodecError(f"scalar {clip(obj.get(b'data'))} does not fit {dt}") from exc
     return obj
 
 

@@ -36,6 +36,7 @@ from runtime.jsonio import json_default
 from runtime.observation import Observation
 
 log = logging.getLogger("rmuscle.server")
+MAX_ERROR_CHARS = 300  # an error frame's message; inputs quoted in it are clipped to ~80 characters
 
 
 @dataclass
@@ -180,8 +181,10 @@ class PolicyServer:
             return out
         except RMuscleError as exc:
             self.stats.errors += 1
-            self.stats.last_error = str(exc)
-            return f"bad request: {exc}"
+            msg = str(exc)
+            msg = msg if len(msg) <= MAX_ERROR_CHARS else msg[: MAX_ERROR_CHARS - 1] + "…"  # never much of the input
+            self.stats.last_error = msg
+            return f"bad request: {msg}"
         except Exception:  # noqa: BLE001 - a bug: log it here, tell the client only that it happened
             self.stats.errors += 1
             log.error("inference failed:\n%s", traceback.format_exc())

@@ -102,7 +102,16 @@ def _hostile(bundle):
     missing = {k: v for k, v in good.items() if k != "observation/state"}
     arr = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "|O", b"shape": [1]}
     lying = {b"__ndarray__": True, b"data": b"\x00" * 3, b"dtype": "<f4", b"shape": [14]}
+    long_dtype = {b"__ndarray__": True, b"data": b"\x00" * 8, b"dtype": "A" * 2029, b"shape": [1]}
+    huge_state = {**good, "observation/state": np.full(14, 1e300)}  # finite in float64, inf in float32
+    array_start = {**good, "episode_start": np.array([1, 0])}
+    long_prompt = {**good, "prompt": "pick " * 20_000}
     return {
+        "attacker text in a dtype": (_frame({"observation/state": long_dtype}), "unknown dtype 'AAAA"),
+        "float64 state beyond float32": (codec.packb(huge_state), "NaN or inf (or values beyond float32)"),
+        "episode_start as an array": (codec.packb(array_start), "episode_start must be true or false"),
+        "episode_end not a map": (codec.packb({**good, "episode_end": 5}), "episode_end must be a map"),
+        "a 100 kB prompt": (codec.packb(long_prompt), "exceeds the 4096-character limit"),
         "malformed msgpack": (b"\xc1\xff\x00", "not valid msgpack"),
         "text frame": ("hello", "binary msgpack"),
         "missing keys": (codec.packb(missing), "missing keys ['observation/state']"),
@@ -124,6 +133,7 @@ def test_hostile_input_gets_one_line_error_frames(server):
         reply = ws.recv()
         assert isinstance(reply, str), name
         assert expect in reply and "\n" not in reply and "Traceback" not in reply, (name, reply)
+        assert len(reply) <= len("bad request: ") + 300 and "A" * 100 not in reply, name  # never echoes much input
     ws.send(codec.packb(_valid(bundle)))  # the same connection still serves
     assert codec.unpackb(ws.recv())["actions"].shape == (10, 14)
     ws.close()
