@@ -193,6 +193,10 @@ def record(out: Path, s: RecordSettings, resume: bool = False, overwrite: bool =
         raise BadInputError(f"cannot write to {out} ({exc.strerror}); choose a writable --out") from exc
 
     done = 0
+    if existing and (resume or append) and (out / "meta" / "info.json").is_file() and dataset.read_meta(out) is None \
+            and dataset.finished_episodes(out) == 0:
+        shutil.rmtree(out)  # killed between LeRobot creating it and its first episode: nothing saved to keep
+        existing = False
     if existing:
         if not (out / "meta" / "info.json").is_file():
             raise BadInputError(f"{out} exists but is not a LeRobotDataset; choose another --out or pass --overwrite")

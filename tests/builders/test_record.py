@@ -127,3 +127,43 @@ def test_a_kill_between_metadata_and_parquet_footers_is_undone(tmp_path):
     assert summary.skipped == 2 and summary.recorded == 2 and summary.episodes == 4
     assert not (out / "data" / "chunk-000" / "file-009.parquet").exists()
     assert len(load_calls(out).episodes()) == 4
+
+
+class _Killed(BaseException):
+    """A kill at an injected point (no `except Exception` catches it)."""
+
+
+@pytest.mark.parametrize("point", ["before LeRobot's metadata", "after LeRobot's metadata, before rMuscle's",
+                                   "with frames staged", "while saving"])
+def test_resume_after_a_kill_during_the_first_episode_works_offline(tmp_path, monkeypatch, point):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from runtime import dataset
+
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")  # LeRobot must never be sent to the Hub for the rest
+    out = tmp_path / "first"
+    s = RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=2, image_size=16, cameras=("cam_high",))
+    real = dataset.append_episode
+
+    def killed(root, features, fps, frames, meta, use_videos=False):
+        if point == "before LeRobot's metadata":
+            root.mkdir(parents=True)
+            raise _Killed
+        ds = LeRobotDataset.create(dataset.REPO_ID, fps=fps, features=features, root=root, use_videos=use_videos)
+        if point != "after LeRobot's metadata, before rMuscle's":
+            dataset.write_json_atomic(root / dataset.META_FILE, meta)
+        for f in frames[:3]:
+            ds.add_frame(f)
+        if point == "while saving":
+            dataset._journal_begin(root)
+            info = json.loads((root / "meta" / "info.json").read_text())
+            (root / "meta" / "info.json").write_text(json.dumps({**info, "total_episodes": 1}))
+        raise _Killed
+
+    monkeypatch.setattr(dataset, "append_episode", killed)
+    with pytest.raises(_Killed):
+        record(out, s)
+    monkeypatch.setattr(dataset, "append_episode", real)
+    summary = record(out, s, resume=True)
+    assert summary.episodes == 2 and summary.recorded == 2 and finished_episodes(out) == 2
+    assert len(load_calls(out).episodes()) == 2
