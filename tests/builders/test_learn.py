@@ -47,7 +47,8 @@ def test_a_new_instruction_runs_dense_then_from_its_learned_pack(tmp_path):
         assert any(i["rmuscle"]["hit"] for ep in later for i in ep.call_info)
         with urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=10) as r:
             health = json.loads(r.read())
-        assert health["packs"] == [{"id": "move_the_bottle_to_the_pad@v1", "version": 1}]
+        assert health["packs"] == [{"id": "move_the_bottle_to_the_pad@v1", "version": 1, "in_service": True,
+                                    "out_of_service": None}]
         assert health["learn"]["events"][0]["version"] == 1 and health["recording"]["episodes_written"] >= 2
         serving.recorder.flush()
         assert serving.learner.idle.wait(300)  # the later episodes may have grown it further
