@@ -189,6 +189,70 @@ def inspect_800() -> dict:
         shutil.rmtree(d, ignore_errors=True)
 
 
+def serve_check(n: int = 800) -> dict:
+    """What serve's start-up verification of an `n`-entry `bench`-sized pack costs (synthetic values in
+    range): serve's start before it (the retrieval index read from the pack) against after it (every
+    array read once, chunk counts, checksums and value ranges, then the index from those arrays),
+    alternating, median of 3."""
+    from builders import pack_writer
+    from runtime.config import from_name
+    from runtime.deploy import PackIndex
+    from runtime.pack import SCHEMA, open_pack
+    from runtime.ratios import top_count
+
+    cfg = from_name("bench")
+    k = top_count(0.75, cfg.expert.mlp_dim)
+    sizes = {"cameras": 3, "tokens_per_image": cfg.vision.tokens_per_image, "vision_width": cfg.vision.width,
+             "prompt_len": cfg.tokenizer_max_length, "state_dim": 14, "history_len": 4, "expert_layers": cfg.expert.depth,
+             "groups": 2, "mask_k": k, "N": n}
+    rng = np.random.default_rng(0)
+    arrays = {}
+    for name, (dtype, dims) in SCHEMA.items():
+        shape = tuple(sizes[d] for d in dims)
+        if name == "masks/indices":
+            a = rng.integers(0, cfg.expert.mlp_dim, shape)
+        elif dtype.startswith("int"):
+            a = rng.integers(0, 4, shape)
+        elif dtype == "bool":
+            a = rng.random(shape) > 0.5
+        else:
+            a = rng.normal(size=shape)
+        arrays[name] = a.astype(dtype)
+    arrays["entries/episode"] = (np.arange(n) // 40).astype(np.int32)
+    arrays["entries/step"] = (np.arange(n) % 40).astype(np.int32)
+    arrays["entries/initial"] = arrays["entries/step"] == 0
+    d = Path(tempfile.mkdtemp(prefix="rmuscle-servecheck-"))
+    try:
+        url = str(d / "p.zarr")
+        manifest = pack_writer.write_arrays(url, arrays)
+        del arrays
+        pack_writer.finish(url, {"task": "bottle_to_pad", "instructions": ["move the bottle to the pad"],
+                                 "model_fingerprint": "synthetic", "model_config": cfg.to_dict(),
+                                 "feature_layer": cfg.feature_layer, "rho_p": 0.6, "rho_n": 0.75,
+                                 "groups": [[0, 1, 2, 3, 4], [5, 6, 7, 8, 9]], "anchors": [0, 5],
+                                 "cameras": ["cam_high", "cam_front", "cam_wrist"], "num_entries": n,
+                                 "num_episodes": n // 40, "regions": [0, 1, 2, 3],
+                                 "sizes": {k_: v for k_, v in sizes.items() if k_ != "N"}, "tool_version": "bench",
+                                 "created": "now", "manifest": manifest, "stored_bytes": pack_writer.stored_bytes(url)})
+        before, after = [], []
+        for _ in range(3):
+            t = time.perf_counter()
+            PackIndex(open_pack(url))
+            before.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            pack = open_pack(url)
+            problems, read = pack.verify_for_serving()
+            assert problems == [], problems
+            PackIndex(pack, arrays=read)
+            after.append(time.perf_counter() - t)
+            del read
+        b, a = float(np.median(before)), float(np.median(after))
+        return {"serve_check_entries": n, "serve_start_before_s": b, "serve_start_after_s": a,
+                "serve_check_s": a - b, "serve_check_pack_bytes": pack_writer.stored_bytes(url)}
+    finally:
+        shutil.rmtree(d, ignore_errors=True)
+
+
 def run(quick: bool = False) -> dict:
     from runtime.config import from_name
     from runtime.ratios import entry_nbytes
@@ -196,7 +260,8 @@ def run(quick: bool = False) -> dict:
     chunks = chunking_study(32 if quick else 128)
     build = build_on_bench(4 if quick else 8)
     insp = inspect_800()
-    out = {"bytes_per_entry": build["bytes_per_entry"], "inspect_s_800": insp["inspect_s_800"],
+    check = serve_check(100 if quick else 800)
+    out = {**check, "bytes_per_entry": build["bytes_per_entry"], "inspect_s_800": insp["inspect_s_800"],
            "build_s_per_entry": build["build_s_per_entry"], "build_entries": build["entries"],
            "fingerprint_s": build["fingerprint_s"],
            "inspect_in_process_s_800": insp["inspect_in_process_s_800"], "chunking": chunks, "machine": machine()}
@@ -211,7 +276,9 @@ def run(quick: bool = False) -> dict:
 def table(r: dict) -> list[tuple[str, str, str]]:
     rows = [("pack bytes per entry (bench)", f"{r['bytes_per_entry'] / 1e6:.2f} MB", f"800: {r['bytes_800_entries'] / 1e9:.2f} GB"),
             ("build s per entry (bench)", f"{r['build_s_per_entry']:.2f}", f"{r['build_entries']} entries"),
-            ("inspect on 800 entries (CLI, s)", f"{r['inspect_s_800']:.2f}", f"in-process {r['inspect_in_process_s_800']:.3f}")]
+            ("inspect on 800 entries (CLI, s)", f"{r['inspect_s_800']:.2f}", f"in-process {r['inspect_in_process_s_800']:.3f}"),
+            (f"serve's start-up check, {r['serve_check_entries']} entries", f"{r['serve_check_s']:.2f} s",
+             f"start {r['serve_start_before_s']:.2f} → {r['serve_start_after_s']:.2f} s")]
     for name, c in r["chunking"].items():
         rows.append((name, f"{c['bytes_per_entry'] / 1e6:.2f} MB/entry, {c['objects']} objects",
                      f"load 800: {c['load_800_s']:.2f} s, one: {c['read_one_ms']:.1f} ms"))
