@@ -292,6 +292,8 @@ def _load_config(name: str, root: Path, client_py: str, calls: int, connections)
                 "calls_per_s": len(ms) / wall, "first_error": next((o["first_error"] for o in outs if o["first_error"]), None)}
         res["healthz_during_call_ms"] = _healthz_during_call(bg, obs[0])
         if connections:
+            res["fuzz"] = _fuzz(bg, obs[0], 1033)
+        if connections:
             gc.collect()
             rss = {"start": _rss_mb()}
             done = 0
@@ -363,6 +365,41 @@ def _healthz_during_call(bg, obs) -> dict:
     return {"reads": len(ms), "median": median(ms) if ms else None, "max": max(ms) if ms else None, "call_ms": call_ms}
 
 
+def _fuzz(bg, obs, n: int) -> dict:
+    """`n` mutated frames through one connection: error frames, accepted calls, crashes (the connection
+    or the server lost), the server's RSS before and after."""
+    from websockets.sync.client import connect
+
+    from profiling.fuzz import mutate
+    from runtime import codec
+
+    rng = np.random.default_rng(0)
+    good = codec.packb(obs.to_wire())
+    rss0 = _rss_mb()
+    errors = accepted = crashes = 0
+    ws = connect(bg.url, compression=None, max_size=None)
+    ws.recv()
+    for i in range(n):
+        try:
+            ws.send(mutate(good, rng, i))
+            reply = ws.recv(timeout=120)
+        except Exception:  # noqa: BLE001 - a dropped connection is a crash here; reconnect and go on
+            crashes += 1
+            ws = connect(bg.url, compression=None, max_size=None)
+            ws.recv()
+            continue
+        if isinstance(reply, str):
+            errors += 1
+            crashes += not reply.startswith("bad request: ")  # an internal error is a bug
+        else:
+            accepted += 1
+    ws.send(good)
+    alive = not isinstance(ws.recv(timeout=120), str)
+    ws.close()
+    return {"frames": n, "error_frames": errors, "accepted": accepted, "crashes": crashes, "serves_after": alive,
+            "rss_before_mb": rss0, "rss_after_mb": _rss_mb()}
+
+
 def load_table(r: dict) -> list[tuple[str, str, str]]:
     rows = []
     for cfg, res in r["load"].items():
@@ -373,6 +410,10 @@ def load_table(r: dict) -> list[tuple[str, str, str]]:
         h = res["healthz_during_call_ms"]
         rows.append((f"{cfg}: /healthz during a {h['call_ms']:.0f} ms call", f"median {h['median'] or 0:.1f} ms",
                      f"max {h['max'] or 0:.1f} ms over {h['reads']} reads"))
+        if "fuzz" in res:
+            f = res["fuzz"]
+            rows.append((f"{cfg}: fuzz, {f['frames']} mutated frames", f"{f['error_frames']} error frames, {f['accepted']} accepted",
+                         f"crashes {f['crashes']}; RSS {f['rss_before_mb']:.0f} → {f['rss_after_mb']:.0f} MB"))
         if "rss_mb" in res:
             rss = res["rss_mb"]
             rows.append((f"{cfg}: server RSS at start / after connections", " / ".join(f"{v:.0f}" for v in rss.values()) + " MB",

@@ -21,6 +21,7 @@ from runtime.observation import fake_observation
 from runtime.policy import PolicyBase, embedded_bundle
 from runtime.ratios import PRESETS
 from runtime.server import BackgroundServer, PolicyServer, ServerConfig, build_server
+from profiling.fuzz import mutate
 from tests.conftest import expert_pack
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -159,19 +160,7 @@ def test_fuzz_mutated_messages_server_keeps_serving(server):
     answered = errors = 0
     for i in range(1000):
         assert time.time() < deadline, "fuzz loop over its time bound"
-        m = bytearray(good)
-        kind = i % 4
-        if kind == 0:  # flip bytes
-            for pos in rng.integers(0, len(m), 4):
-                m[pos] ^= int(rng.integers(1, 256))
-        elif kind == 1:  # truncate
-            m = m[: int(rng.integers(1, len(m)))]
-        elif kind == 2:  # splice garbage into the header region
-            pos = int(rng.integers(0, 200))
-            m[pos:pos] = rng.integers(0, 256, int(rng.integers(1, 16))).astype(np.uint8).tobytes()
-        else:  # random small frame
-            m = bytearray(rng.integers(0, 256, int(rng.integers(1, 64))).astype(np.uint8).tobytes())
-        ws.send(bytes(m))
+        ws.send(mutate(bytes(good), rng, i))
         reply = ws.recv(timeout=30)
         answered += 1
         errors += isinstance(reply, str)
