@@ -117,7 +117,7 @@ def check_target(url: str, overwrite: bool, storage_options: dict | None = None)
             raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
     if p.parent.exists() and not p.parent.is_dir():
         raise BadInputError(f"cannot write {url}: {p.parent} is not a writable directory; choose another --out")
-    check_writable(p, "pack")  # its parent is made, and probed with a file
+    check_writable(p, "pack", replaced_whole=True)  # its parent is made, and probed with a file
 
 
 def remove_stale_temporaries(url: str, storage_options: dict | None = None) -> None:

@@ -25,9 +25,10 @@ def plain(obj):
     return json.loads(json.dumps(obj, default=json_default))
 
 
-def check_writable(path, what: str = "output", directory: bool = False) -> Path:
+def check_writable(path, what: str = "output", directory: bool = False, replaced_whole: bool = False) -> Path:
     """Before any compute: `path` (a file, or a directory with `directory`) can be written → the path.
-    Makes the missing parent directories; refuses an empty path, or a place that cannot be written."""
+    Makes the missing parent directories; refuses an empty path, or a place that cannot be written.
+    `replaced_whole`: `path` is written beside itself and swapped in (a pack), so a directory there is no error."""
     import os
     import tempfile
 
@@ -45,7 +46,7 @@ def check_writable(path, what: str = "output", directory: bool = False) -> Path:
     except OSError as exc:
         raise BadInputError(f"cannot write the {what} {path} ({exc.strerror or type(exc).__name__}); "
                             "choose a writable place") from None
-    if not directory and path.is_dir():
+    if not directory and not replaced_whole and path.is_dir():
         raise BadInputError(f"the {what} {path} is a directory; give a file path")
     return path
 
