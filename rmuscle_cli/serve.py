@@ -103,9 +103,27 @@ def serve(
                       f"pack(s): {mode}{extra}; ws://{host}:{port}  (GET /healthz)", highlight=False)
     try:
         with live:
-            asyncio.run(serving.server.serve())
+            asyncio.run(_serve_until_signalled(serving.server))
     except KeyboardInterrupt:
         pass
     finally:
         serving.close()
         rmuscle_log.removeHandler(handler)
+
+
+async def _serve_until_signalled(server) -> None:
+    """Serve until SIGINT (Ctrl-C) or SIGTERM (`kill`, `docker stop`, systemd), then shut down cleanly
+    (the recording is flushed). Installed here, so a serve started with SIGINT ignored (a background job
+    of a non-interactive shell) still stops on it."""
+    import asyncio
+    import signal
+
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        await server.serve(stop=stop)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)

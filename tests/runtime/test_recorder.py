@@ -234,3 +234,25 @@ def test_a_pack_from_the_recording_alone_gives_hits(tmp_path, client_python):
     assert r.returncode == 0, r.stderr[-2000:]
     second = json.loads(r.stdout.strip().splitlines()[-1])
     assert sum(sum(e["hits"]) for e in second["episodes"]) > 0  # the same scenes, now served from the pack
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT while ignored", "SIGTERM"])
+def test_serve_stops_cleanly_on_a_signal(tmp_path, sig):
+    """`kill`/`docker stop` (SIGTERM), and Ctrl-C even where serve was started with SIGINT ignored (a
+    background job of a non-interactive shell): exit 0, the recording's episode written."""
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", "--dense", "--record",
+                             str(tmp_path / "rec"), "--port", str(port)], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        _wait_healthz(port, proc)
+        ws, _ = _connect(f"ws://127.0.0.1:{port}")
+        _ask(ws, _obs(0, episode_start=True))
+        _ask(ws, _obs(1))
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert _episodes(tmp_path / "rec") == [(2, -1)]  # the episode in progress, flushed at shutdown, outcome unknown
