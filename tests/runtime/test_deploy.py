@@ -258,19 +258,23 @@ def test_many_sessions_with_background_work_for_hundreds_of_calls(pack, bundle):
 
 
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
-    original = pack.compact_inputs
+    """An entry whose reconstruction fails is marked and skipped; the pack stays in service (an entry
+    that cannot be *read* takes the pack out: test_pack_faults)."""
+    from runtime import deploy
+
+    original = deploy.reconstruct_entry
     bad = int(np.flatnonzero(pack.array("entries/initial"))[2])
 
-    def flaky(i):
-        if i == bad:
-            raise OSError("disk error")
-        return original(i)
+    def flaky(model, inputs, masks, rho_n, entry_id):
+        if entry_id == bad:
+            raise RuntimeError("reconstruction failed")
+        return original(model, inputs, masks, rho_n, entry_id=entry_id)
 
-    monkeypatch.setattr(pack, "compact_inputs", flaky)
+    monkeypatch.setattr(deploy, "reconstruct_entry", flaky)
     policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))
     policy.warm()
     store = _store(policy)
-    assert bad in store.failed and bad not in store.ready
+    assert bad in store.failed and bad not in store.ready and store.out_of_service is None
     out = policy.infer(_obs_of_entry(pack, bad), episode_start=True)
     assert not out["rmuscle"]["hit"] or out["rmuscle"]["reference"] != bad  # the failed entry is never used
 
