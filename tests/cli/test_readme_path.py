@@ -68,6 +68,9 @@ def test_the_readme_path_exits_0_at_every_step(tmp_path, monkeypatch):
         client.close()
     finally:
         serve.send_signal(signal.SIGINT)
-        _, err = serve.communicate(timeout=60)
+        try:
+            _, err = serve.communicate(timeout=60)
+        finally:
+            serve.kill()  # never left holding port 8000 for the next run
     assert serve.returncode == 0, err[-2000:]
     assert f"at ρp={prof['rho_p']} ρn={prof['rho_n']} (pack)" in " ".join(err.split())
