@@ -98,10 +98,7 @@ def check_target(url: str, overwrite: bool, storage_options: dict | None = None)
         if fs.exists(path):
             root = f"{path.rstrip('/')}/zarr.json"
             is_pack = fs.exists(root) and FORMAT in fs.cat(root).decode("utf-8", "replace")
-            if not is_pack:
-                raise BadInputError(f"{url} exists and is not an rMuscle pack; build-pack never replaces it: choose another --out")
-            if not overwrite:
-                raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
+            _refuse_existing(url, None if is_pack else "not an rMuscle pack", overwrite)
         return
     from runtime.jsonio import check_writable
 
@@ -110,14 +107,22 @@ def check_target(url: str, overwrite: bool, storage_options: dict | None = None)
     recover_swap(url)
     p = Path(url.removeprefix("file://"))
     if p.exists() or p.is_symlink():
-        if not is_complete_pack(p):
-            what = "a LeRobot dataset" if (p / "meta" / "info.json").is_file() else ("a file" if p.is_file() else "not an rMuscle pack")
-            raise BadInputError(f"{url} exists and is {what}; build-pack never replaces it: choose another --out")
-        if not overwrite:
-            raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
+        what = None if is_complete_pack(p) else (
+            "a LeRobot dataset" if (p / "meta" / "info.json").is_file() else ("a file" if p.is_file() else "not an rMuscle pack"))
+        _refuse_existing(url, what, overwrite)
     if p.parent.exists() and not p.parent.is_dir():
         raise BadInputError(f"cannot write {url}: {p.parent} is not a writable directory; choose another --out")
     check_writable(p, "pack", replaced_whole=True)  # its parent is made, and probed with a file
+
+
+def _refuse_existing(url: str, not_a_pack: str | None, overwrite: bool) -> None:
+    """`--out` exists: what is not a pack is never replaced, a pack only with `overwrite`."""
+    from runtime.errors import BadInputError
+
+    if not_a_pack is not None:
+        raise BadInputError(f"{url} exists and is {not_a_pack}; build-pack never replaces it: choose another --out")
+    if not overwrite:
+        raise BadInputError(f"{url} already holds a pack; pass --overwrite to replace it, or choose another --out")
 
 
 def remove_stale_temporaries(url: str, storage_options: dict | None = None) -> None:
