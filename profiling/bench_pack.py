@@ -234,6 +234,7 @@ def serve_check(n: int = 800) -> dict:
                                  "num_episodes": n // 40, "regions": [0, 1, 2, 3],
                                  "sizes": {k_: v for k_, v in sizes.items() if k_ != "N"}, "tool_version": "bench",
                                  "created": "now", "manifest": manifest, "stored_bytes": pack_writer.stored_bytes(url)})
+        PackIndex(open_pack(url))  # untimed: the first read pays lazy imports and a cold page cache
         before, after = [], []
         for _ in range(3):
             t = time.perf_counter()

@@ -88,7 +88,7 @@ class PackIndex:
         self.ratios = ratios or Ratios(*pack.ratios)  # what this pack is served at
         n = pack.num_entries
         get = (lambda name: arrays[name]) if arrays is not None else pack.array  # already read by a check
-        self.keys = normalise_rows(get("entries/features").reshape(n, -1))
+        self.keys = arrays["retrieval_keys"] if arrays and "retrieval_keys" in arrays else normalise_rows(get("entries/features"))
         self.history = get("entries/history")
         self.episode = get("entries/episode")
         self.step = get("entries/step")

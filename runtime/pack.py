@@ -240,7 +240,8 @@ class Pack:
 
 
     def check_values(self, arrays: dict[str, np.ndarray] | None = None) -> list[str]:
-        """Ranges of the columns readers index or count with → problems (every array read whole unless given)."""
+        """Ranges of the columns readers index or count with → problems (every array read whole unless given;
+        given arrays may hold the features' row norms, "features_norms", in place of the features)."""
         get = (lambda n: arrays[n]) if arrays is not None else self.array
         problems = []
         for name in ("entries/episode", "entries/step", "entries/frame"):
@@ -254,7 +255,8 @@ class Pack:
         if not get("entries/initial").any():
             problems.append("entries/initial: no entry is an episode's first call")
         for name in ("entries/state", "entries/history", "entries/features"):
-            if not np.all(np.isfinite(get(name))):
+            a = arrays["features_norms"] if name == "entries/features" and arrays and "features_norms" in arrays else get(name)
+            if not np.all(np.isfinite(a)):
                 problems.append(f"{name}: holds NaN or inf")
         width, vocab = self.model_config.expert.mlp_dim, self.model_config.vocab_size
         m, t = get("masks/indices"), get("entries/tokens")
@@ -267,7 +269,11 @@ class Pack:
     def verify_for_serving(self) -> tuple[list[str], dict[str, np.ndarray]]:
         """What `serve` checks at start, in one read of each array → (problems, the arrays): every array's chunk count
         against the manifest (a missing chunk reads as zeros), every checksum but the features' (each of
-        their chunks carries a CRC-32C that zarr checks on this read), and the value ranges."""
+        their chunks carries a CRC-32C that zarr checks on this read), and the value ranges. The features
+        come back as the retrieval index's unit rows ("retrieval_keys"): their norms, which the index needs
+        anyway, are the finiteness check, so it costs no extra pass over the largest array."""
+        from runtime.retrieval import unit_rows
+
         problems, arrays = [], {}
         manifest = self.attrs["manifest"]
         for name in SCHEMA:
@@ -282,7 +288,10 @@ class Pack:
                 problems.append(f"{name}: {manifest[name]['chunks'] - stored} of {manifest[name]['chunks']} chunks are missing")
             elif name != "entries/features" and content_hash(arrays[name]) != manifest[name]["sha256"]:
                 problems.append(f"{name}: content checksum does not match the manifest")
-        return (problems or self.check_values(arrays)), arrays
+        if problems:
+            return problems, arrays
+        arrays["retrieval_keys"], arrays["features_norms"] = unit_rows(arrays.pop("entries/features"))
+        return self.check_values(arrays), arrays
 
 
 def _stored_chunks(arr) -> int | None:

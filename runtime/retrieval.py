@@ -71,10 +71,26 @@ class ArmLayout:
         return cls(arms, tuple(int(a) for a in d["active"]) if d.get("active") is not None else None)
 
 
+def unit_rows(x: np.ndarray, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
+    """[N, ...] → (unit rows [N, F] float32, their norms [N]), a block of rows at a time so no full-size
+    temporary is made. A row holding NaN or inf has a non-finite norm; for float16 rows (the pack's
+    features) the converse holds too, since their squares cannot overflow a float32 sum."""
+    import torch  # its cast and norm run on every core: 1.8× numpy's on an 800-entry pack's features
+
+    x = torch.from_numpy(np.ascontiguousarray(x).reshape(len(x), -1))
+    out = torch.empty(x.shape, dtype=torch.float32)
+    norms = torch.empty(len(x), dtype=torch.float32)
+    for s in range(0, len(x), block):
+        b = out[s:s + block]
+        b.copy_(x[s:s + block])
+        norms[s:s + block] = torch.linalg.vector_norm(b, dim=1)
+        b.div_(norms[s:s + block, None].clamp_min(1e-12))
+    return out.numpy(), norms.numpy()
+
+
 def normalise_rows(x: np.ndarray) -> np.ndarray:
     """[N, F] → unit rows (float32), for cosine by dot product."""
-    x = np.asarray(x, dtype=np.float32).reshape(len(x), -1)
-    return x / np.maximum(np.linalg.norm(x, axis=1, keepdims=True), 1e-12)
+    return unit_rows(x)[0]
 
 
 def cosine_topk(query: np.ndarray, keys_unit: np.ndarray, k: int, allowed: np.ndarray | None = None

@@ -117,10 +117,17 @@ FAULTS = {
     "negative steps": lambda p: _rewrite(p, "entries/step", lambda a: a - 1000),
     "mask indices out of range": lambda p: _rewrite(p, "masks/indices", lambda a: a + 10_000),
     "NaN features": lambda p: _rewrite(p, "entries/features", lambda a: np.full_like(a, np.nan)),
+    "one inf feature value": lambda p: _rewrite(p, "entries/features", lambda a: _set_last(a, np.inf)),
     "NaN states": lambda p: _rewrite(p, "entries/state", lambda a: np.full_like(a, np.nan)),
     "tokens outside the vocabulary": lambda p: _rewrite(p, "entries/tokens", lambda a: a + 10**6),
     "no initial entry": lambda p: _rewrite(p, "entries/initial", lambda a: np.zeros_like(a)),
 }
+
+
+def _set_last(a: np.ndarray, value) -> np.ndarray:
+    a = a.copy()
+    a.reshape(-1)[-1] = value
+    return a
 
 
 def _serve(url: str, calls) -> str:

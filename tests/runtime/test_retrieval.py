@@ -49,3 +49,18 @@ def test_a_single_arm_task_on_two_arms_compares_the_working_arm():
     d = joint_distance(q, c, layout)
     assert d[0] == 0.0 and d[1] == pytest.approx(0.3)
     assert joint_distance(q, c, ArmLayout.default_for(14))[0] == pytest.approx(0.3)  # both arms count without it
+
+
+def test_unit_rows_match_numpy_and_flag_every_non_finite_row():
+    from runtime.retrieval import unit_rows
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(70, 3, 5)).astype(np.float16)  # more rows than one block
+    x[3, 1, 2], x[40, 0, 0], x[69, 2, 4] = np.inf, np.nan, -np.inf
+    unit, norms = unit_rows(x)
+    finite = np.isfinite(norms)
+    assert finite.tolist() == [i not in (3, 40, 69) for i in range(70)]
+    ref = x.reshape(70, -1).astype(np.float32)
+    ref = ref / np.linalg.norm(ref, axis=1, keepdims=True)
+    np.testing.assert_allclose(unit[finite], ref[finite], rtol=1e-6, atol=1e-6)
+    assert unit.dtype == np.float32 and unit.shape == (70, 15)
