@@ -62,6 +62,7 @@ class BuildSummary:
     arm_layout: str = ""
     notes: list[str] = field(default_factory=list)
     admitted: list[int] = field(default_factory=list)  # dataset episodes this build added
+    dtype: str = "float32"  # the precision the entries were computed in
 
     def as_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -143,7 +144,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
             seed = entry_noise_seed(c.seed, c.call)
             noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
             masks = build_masks(expert_contributions(model_, prefix, noise), ratios.rho_n, groups)
-            arrays["entries/features"][j] = prefix.vit_feature[0].reshape(cams, tok, -1).numpy().astype(np.float16)
+            arrays["entries/features"][j] = prefix.vit_feature[0].reshape(cams, tok, -1).float().numpy().astype(np.float16)
             arrays["entries/img_masks"][j] = [bool(m[0]) for m in inputs.img_masks]
             arrays["entries/tokens"][j] = inputs.tokens[0].numpy()
             arrays["entries/token_mask"][j] = inputs.masks[0].numpy()
@@ -171,11 +172,14 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     retrieval = calibrate_fallback_cosine(arrays["entries/features"].reshape(n, -1), arrays["entries/episode"],
                                           arrays["entries/initial"])
     version = int(prior.attrs.get("version", 1)) + 1 if prior is not None else 1
+    if prior is not None and prior.precision != cfg.dtype:
+        notes.append(f"the base's entries were built in {prior.precision}, the new ones in {cfg.dtype}; the pack says {cfg.dtype}")
     attrs = {
         "retrieval": retrieval,
         "task": prior.task if prior is not None else (calls.task_name or task_slug(instruction)),
         "instructions": [instruction],
         "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
+        "precision": cfg.dtype,
         "feature_layer": cfg.feature_layer, "rho_p": ratios.rho_p, "rho_n": ratios.rho_n,
         "groups": groups, "anchors": [g[0] for g in groups], "mask_order": "rank",
         "cameras": list(bundle.spec.cameras), "num_entries": n,
@@ -199,7 +203,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     pack_writer.finish(tmp, {**attrs, "manifest": manifest, "stored_bytes": size}, storage_options)
     pack_writer.replace(tmp, out, storage_options)
     return BuildSummary(out, attrs["task"], n, attrs["num_episodes"], ratios.rho_p, ratios.rho_n, fingerprint, size,
-                        time.perf_counter() - t_start, version, layout.spec, notes, admitted)
+                        time.perf_counter() - t_start, version, layout.spec, notes, admitted, cfg.dtype)
 
 
 def task_slug(instruction: str) -> str:
@@ -269,7 +273,7 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
             c = calls.calls[i]
             feats = [bundle.model.vision.features(image_batch([c.images[cam]], cfg.vision.image_size), cfg.feature_layer)
                      for cam in bundle.spec.cameras]
-            cos = keys @ normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).numpy())[0]
+            cos = keys @ normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).float().numpy())[0]
             best = int(np.argmax(cos))
             thin.setdefault(c.episode, []).append(c.hit is False or bool(cos[best] < prior.fallback_cosine)
                                                   or sizes.get(int(cluster[best]), 0) < thin_under)

@@ -58,7 +58,7 @@ def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarra
             chunk = calls.calls[start : start + batch]
             feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size),
                                                   cfg.feature_layer).flatten(1) for cam in bundle.spec.cameras]
-            out.append(torch.cat(feats, dim=1).numpy())
+            out.append(torch.cat(feats, dim=1).float().numpy())
     return np.concatenate(out)
 
 

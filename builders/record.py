@@ -46,6 +46,7 @@ class RecordSettings:
     region_list: list[int] | None = None  # explicit regions (cluster --fill); else range(regions)
     config: str | None = None  # a checkpoint policy's named sizes and tokenizer (--config, --tokenizer)
     tokenizer: str | None = None
+    dtype: str | None = None  # a model policy's precision (runtime.precision); not part of the recipe
     tool_version: str = __version__
     extra: dict = field(default_factory=dict)
 
@@ -116,7 +117,7 @@ def make_actor(policy: str, s: RecordSettings) -> Actor:
         return PolicyActor(WebsocketPolicy(policy), name="remote")
     from runtime.policy import DensePolicy, load_bundle
 
-    bundle = load_bundle(policy, config=s.config, tokenizer=s.tokenizer)
+    bundle = load_bundle(policy, config=s.config, tokenizer=s.tokenizer, dtype=s.dtype)
     return PolicyActor(DensePolicy(bundle, seed=s.seed), name="embedded" if policy == "embedded" else "checkpoint")
 
 

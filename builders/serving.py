@@ -28,6 +28,7 @@ class ServeOptions:
     learn_batch: int = 4
     learn_preset: str = "default"
     seed: int = 0
+    dtype: str = "auto"  # runtime.precision: auto | float32 | bfloat16
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -36,7 +37,7 @@ class ServeOptions:
             args += ["--config", self.config]
         if self.tokenizer:
             args += ["--tokenizer", str(self.tokenizer)]
-        return args
+        return args + ["--dtype", self.dtype]
 
 
 @dataclass
@@ -67,7 +68,7 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
         raise BadInputError("give at least one --pack, a --pack-dir, or --dense for the baseline")
     if opts.learn and opts.dense:
         raise BadInputError("--learn builds packs to serve; drop --dense")
-    bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer)
+    bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype)
     packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]
     if opts.pack_dir is not None:
         from builders.learn import pack_dir_packs

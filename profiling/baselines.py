@@ -129,7 +129,7 @@ class NirvanaPolicy(_Base):
         vit_ms = 1e3 * (time.perf_counter() - tv)
         use = None
         if s.fallback is None:
-            query = torch.cat([f.flatten(1) for f in feats], 1)[0].numpy()
+            query = torch.cat([f.flatten(1) for f in feats], 1)[0].float().numpy()
             choice = choose_entry(s, ix, self._ready, query, padded_history(s.states, ix.history_len), self.top_t,
                                   ix.fallback_cosine)
             s.candidates = choice.candidates

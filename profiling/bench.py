@@ -7,6 +7,7 @@ ratios measured side by side in one run on this shared machine; results go to BE
 from __future__ import annotations
 
 import argparse
+import inspect
 import importlib
 import json
 import sys
@@ -21,18 +22,31 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer repetitions (under 2 minutes here)")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.add_argument("--load", action="store_true", help="serve: concurrent openpi-client sessions (latency, errors, RSS)")
+    p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
+                   help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
     if args.load and args.name != "serve":
         p.error("--load applies to the serve benchmark")
     mod = importlib.import_module(BENCHMARKS[args.name])
-    result = mod.run(quick=args.quick, **({"load": True} if args.load else {}))
+    kwargs = {"load": True} if args.load else {}
+    from runtime.precision import resolve
+
+    precision = resolve(args.dtype)
+    if "dtype" in inspect.signature(mod.run).parameters:
+        kwargs["dtype"] = precision.dtype
+    elif precision.dtype != "float32":
+        p.error(f"{args.name} runs in float32 only so far; --dtype {args.dtype} resolves to {precision.dtype} here "
+                "(pass --dtype float32)")
+    result = mod.run(quick=args.quick, **kwargs)
+    result.setdefault("dtype", precision.dtype)
+    result.setdefault("dtype_reason", precision.reason)
     if args.json:
         print(json.dumps(result, indent=2))
         return 0
     from rich.console import Console
     from rich.table import Table
 
-    t = Table(title=f"benchmark {args.name}{' (quick)' if args.quick else ''}")
+    t = Table(title=f"benchmark {args.name}{' (quick)' if args.quick else ''}, {result['dtype']}")
     for col in ("metric", "ours", "reference"):
         t.add_column(col, justify="right" if col != "metric" else "left")
     for row in mod.table(result):

@@ -37,8 +37,8 @@ def amdahl(f: float, r: float) -> float:
     return 1.0 / ((1.0 - f) + f * r)
 
 
-def run(quick: bool = False, config: str = "bench") -> dict:
-    cfg = from_name(config)
+def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> dict:
+    cfg = from_name(config).replace(dtype=dtype)
     calls = 3 if quick else 7
     torch.manual_seed(0)
     model = Pi05.from_config(cfg, seed=0)
@@ -74,7 +74,7 @@ def run(quick: bool = False, config: str = "bench") -> dict:
     dense = med["dense"]
     text_rows = stats["dense"].rows_recomputed[0] - cfg.num_visual_tokens
     anchors = len(groups_for(cfg.num_steps))
-    out: dict = {"config": cfg.name, "calls": calls, "dense_prefill_ms": dense["prefill"],
+    out: dict = {"config": cfg.name, "calls": calls, "dtype": dtype, "dense_prefill_ms": dense["prefill"],
                  "dense_denoise_ms": dense["denoise"], "dense_ms": dense["total"],
                  "ffn_share_prefill": f_p, "ffn_share_denoise": f_d, "machine": machine()}
     ref = actions["dense"]

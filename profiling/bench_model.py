@@ -54,10 +54,11 @@ def ffn_shares(model, args, noise) -> dict[str, float]:
             "ffn_share_vlm_only": timer.totals["vlm_ffn"] / (pre - timer.totals["vision"])}
 
 
-def run(quick: bool = False, config: str = "bench") -> dict:
+def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> dict:
+    """Ours against LeRobot's PI05Pytorch, both in `dtype` (LeRobot casts itself from its config's dtype)."""
     from profiling.lerobot_ref import build_policy
 
-    cfg = from_name(config)
+    cfg = from_name(config).replace(dtype=dtype)
     calls = 5 if quick else 10
     torch.manual_seed(0)
     policy = build_policy(cfg, seed=None)  # LeRobot's own init; values do not change latency
@@ -105,7 +106,7 @@ def run(quick: bool = False, config: str = "bench") -> dict:
             our_total.append(1e3 * (t2 - t))
     theirs.denoise_step = inner
     results.update({
-        "config": cfg.name, "calls": calls,
+        "config": cfg.name, "calls": calls, "dtype": dtype,
         "ours_ms": median(our_total), "ours_prefill_ms": median(our_pre), "ours_denoise_ms": median(our_den),
         "lerobot_ms": median(lr_total), "lerobot_denoise_ms": median(lr_den),
         "lerobot_prefill_ms": median([t - d for t, d in zip(lr_total, lr_den)]),

@@ -36,7 +36,7 @@ def _bench_features(n: int) -> np.ndarray:
         for seed in range(4):
             obs = st.reset(seed, seed % 4)
             imgs = torch.stack([torch.from_numpy(obs["images"][c]) for c in st.config.cameras]).permute(0, 3, 1, 2)
-            base.append(model.vision.features(imgs.float() / 127.5 - 1, cfg.feature_layer).numpy())
+            base.append(model.vision.features(imgs.float() / 127.5 - 1, cfg.feature_layer).float().numpy())
     rng = np.random.default_rng(0)
     return np.stack([base[i % 4] + rng.normal(0, 0.02, base[0].shape) for i in range(n)]).astype(np.float16)
 

@@ -144,7 +144,7 @@ def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) ->
                 prefix = model.prefill(*inputs.as_args(), want_feature=True)
             noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed + int(i)))
             contrib = expert_contributions(model, prefix, noise).numpy()
-            out.append(CallActivations(int(i), c.episode, c.task, prefix.vit_feature[0].flatten().numpy(),
+            out.append(CallActivations(int(i), c.episode, c.task, prefix.vit_feature[0].flatten().float().numpy(),
                                        [r.x[0, :P].numpy().astype(np.float16) for r in recs],
                                        [r.y[0, :P].numpy().astype(np.float16) for r in recs], contrib))
             if on_call:

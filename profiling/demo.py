@@ -53,7 +53,7 @@ def _row(name: str, eps) -> dict:
 
 
 def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 2, eval_episodes: int = 8,
-             seed: int = 0, progress: Progress | None = None, chunk_seconds: float = 0.2) -> dict:
+             seed: int = 0, progress: Progress | None = None, chunk_seconds: float = 0.2, dtype: str = "auto") -> dict:
     from builders import cluster as clustering
     from builders.build_pack import build_pack
     from builders.record import RecordSettings, record
@@ -69,7 +69,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     stage = lambda name: progress(name, 0, 1) if progress else None  # noqa: E731
-    bundle = load_bundle("embedded")
+    bundle = load_bundle("embedded", dtype=dtype)
     timings = {}
 
     def timed(name):
@@ -80,7 +80,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     stage("recording reference episodes")
     settings = RecordSettings(task=task, policy="embedded", episodes_per_region=episodes_per_region, regions=4, seed=seed,
                               image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras,
-                              n_action_steps=bundle.cfg.chunk_size)
+                              n_action_steps=bundle.cfg.chunk_size, dtype=bundle.cfg.dtype)
     rec = record(out / "episodes", settings, overwrite=True,
                  on_episode_start=lambda i, n, r: progress("recording reference episodes", i, n) if progress else None)
     timed("record")
@@ -89,7 +89,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     clustering.write_report(report, out / "clusters.json")
     clustering.plot(x, labels, report, out / "plots" / "clusters.png")
     timed("cluster")
-    prof = profile(out / "episodes", max_calls=80, plots=out / "plots", on_progress=progress)
+    prof = profile(out / "episodes", bundle, max_calls=80, plots=out / "plots", on_progress=progress)
     write(prof, out / "profile.json")
     timed("profile")
     stage("building the pack")
@@ -97,7 +97,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
                               on_entry=lambda j, n: progress("building the pack", j + 1, n) if progress else None)
     timed("build_pack")
     stage("validating the pack")
-    val = validate(str(out / "pack.zarr"), "embedded")
+    val = validate(str(out / "pack.zarr"), bundle)
     (out / "validation.json").write_text(json.dumps(val.as_dict(), indent=2))
     timed("validate")
     pack = open_pack(out / "pack.zarr")
@@ -127,7 +127,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
               "profile": {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "coverage_at_default": prof["coverage_at_default"]},
               "validation": {c.name: c.ok for c in val.checks}, "validation_warnings": val.warnings, "table": rows, "seconds": time.perf_counter() - t0,
               "stage_seconds": timings, "latency_note": "client-side round trip through the websocket server, tiny model",
-              "chunk_seconds": chunk_seconds}
+              "chunk_seconds": chunk_seconds, "dtype": bundle.cfg.dtype, "dtype_reason": bundle.precision.reason}
     (out / "table.json").write_text(json.dumps(result, indent=2))
     (out / "table.md").write_text(markdown(result))
     return result

@@ -24,9 +24,10 @@ DEFAULT_RATIOS = (0.4, 0.5)
 def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
             max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
             on_progress: Callable[[str, int, int], None] | None = None, fidelity_calls: int = 12,
-            max_error_vs_noise: float | None = None, source=None) -> dict:
+            max_error_vs_noise: float | None = None, source=None, dtype: str | None = None) -> dict:
     """`model`: 'embedded', a checkpoint directory or a `Bundle`; `source`: a `CallSource` for
-    datasets rMuscle did not record; `max_error_vs_noise` None: validate's default threshold."""
+    datasets rMuscle did not record; `max_error_vs_noise` None: validate's default threshold; `dtype`
+    the precision to run in (None: the model's as given)."""
     from builders.episodes import load_calls
     from runtime.policy import load_bundle
 
@@ -36,7 +37,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
             raise BadInputError(f"{name} must be in (0, 1], got {v}")
     if max_calls < 1:
         raise BadInputError(f"--max-calls must be at least 1, got {max_calls}")
-    bundle = load_bundle(model)
+    bundle = load_bundle(model, dtype=dtype)
     calls = load_calls(dataset, spec=bundle.spec, source=source, call_every=bundle.call_every)
     tasks = sorted({c.task for c in calls.calls})
     if len(tasks) > 1:
@@ -68,7 +69,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
     groups = cov.group_curves(acts, pairs, rho_n)
     out = {
         "format": FORMAT, "format_version": VERSION, "tool_version": __version__,
-        "model_fingerprint": bundle.fingerprint(), "model_config": bundle.cfg.name, "model_source": bundle.source,
+        "model_fingerprint": bundle.fingerprint(), "dtype": bundle.cfg.dtype, "model_config": bundle.cfg.name, "model_source": bundle.source,
         "dataset": str(dataset), "task": calls.task_name or tasks[0], "instruction": tasks[0], "notes": calls.notes,
         "calls": len(acts), "pairs": len(pairs), "targets": {"coverage_p": coverage_p, "coverage_n": coverage_n},
         "rho_p": rho_p, "rho_n": rho_n, "fractions": f, "token_coverage": tokens, "neuron_coverage": neurons,

@@ -260,8 +260,9 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
 
 
 def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | None = None,
-             storage_options: dict | None = None, pack: Pack | None = None) -> ValidationReport:
-    """Raises PackError (exit 2) when the pack cannot be read at all."""
+             storage_options: dict | None = None, pack: Pack | None = None, dtype: str | None = None) -> ValidationReport:
+    """Raises PackError (exit 2) when the pack cannot be read at all. `dtype`: the precision to check
+    the pack's fidelity in (the one it will be served in; None: the model's as given)."""
     th = thresholds or Thresholds()
     pack = pack or open_pack(url, storage_options)
     checks = [integrity(pack)]
@@ -272,10 +273,11 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
         from runtime.pack import check_fingerprint
         from runtime.policy import load_bundle
 
-        bundle = load_bundle(model)
+        bundle = load_bundle(model, dtype=dtype)
         try:
             check_fingerprint(pack, bundle.fingerprint())
-            checks.append(Check("compatibility", True, f"built for this model ({pack.model_fingerprint})"))
+            checks.append(Check("compatibility", True, f"built for this model ({pack.model_fingerprint}) in "
+                                f"{pack.precision}, checked in {bundle.cfg.dtype}"))
         except FingerprintMismatch as exc:
             checks.append(Check("compatibility", False, str(exc)))
             bundle = None

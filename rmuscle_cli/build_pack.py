@@ -32,6 +32,7 @@ def build_pack(
     model: opt.Model = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
     failed_episodes: opt.FailedEpisodes = None,
@@ -59,7 +60,7 @@ def build_pack(
     from builders.build_pack import build_pack as run
 
     out_console = console(json_out)
-    bundle = opt.bundle_from(model, config, tokenizer)
+    bundle = opt.bundle_from(model, config, tokenizer, dtype)
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("building pack"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=out_console, transient=True) as progress:
@@ -76,4 +77,4 @@ def build_pack(
         out_console.print(f"[dim]{note}[/]", highlight=False)
     out_console.print(f"pack [bold]{d['pack']}[/] (v{d['version']}, arms {d['arm_layout']}): {d['entries']} entries from {d['episodes']} episodes of "
                       f"{d['task']}, ρp={d['rho_p']} ρn={d['rho_n']}, {d['bytes'] / 1e6:.2f} MB "
-                      f"({d['s_per_entry'] * 1e3:.0f} ms per entry)")
+                      f"({d['s_per_entry'] * 1e3:.0f} ms per entry, {d['dtype']})")

@@ -23,6 +23,7 @@ def cluster(
     model: Annotated[str, typer.Option(help="Model whose ViT features to cluster ('embedded' or a checkpoint).")] = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
     failed_episodes: opt.FailedEpisodes = None,
@@ -46,7 +47,7 @@ def cluster(
     for path, what in ((out, "report"), (plot, "plot")):
         if path is not None:
             check_writable(path, what)
-    bundle = opt.bundle_from(model, config, tokenizer) if features == "model" else model
+    bundle = opt.bundle_from(model, config, tokenizer, dtype) if features == "model" else model
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with out_console.status("clustering policy calls"):
         report, calls, x, labels = lib.analyse(dataset, k, features, bundle, seed, min_size, source)

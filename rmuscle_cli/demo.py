@@ -15,6 +15,7 @@ from typing import Annotated
 
 import typer
 
+from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
 from runtime.errors import BadInputError
 
@@ -31,6 +32,7 @@ def demo(
     chunk_seconds: Annotated[float, typer.Option(
         help="Seconds the simulated robot takes to execute each chunk (a real one: chunk/fps), in which the "
              "server's background work fills its window.")] = 0.2,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Run record → cluster → profile → build-pack → validate → serve → evaluate on the embedded policy."""
@@ -54,7 +56,8 @@ def demo(
                 bars[what] = p.add_task(what, total=n)
             p.update(bars[what], completed=i, total=n)
 
-        result = run_demo(out, task, episodes_per_region, eval_episodes, seed, progress, chunk_seconds)
+        result = run_demo(out, task, episodes_per_region, eval_episodes, seed, progress, chunk_seconds,
+                          opt.DtypeChoice(dtype).value)
     if json_out:
         emit_json(result)
         return
@@ -75,4 +78,5 @@ def demo(
     for w in result["validation_warnings"]:
         c.print(f"[yellow]validation warning[/] ({w}); the table above is the closed-loop answer", highlight=False)
     c.print("tiny-model latency is dominated by per-op overheads; 'bench' columns replay calls at real π0.5 layer widths")
+    c.print(f"model precision: {result['dtype']} ({result['dtype_reason']})", highlight=False)
     c.print(f"report: {result['report']}/ (table.md, table.json, profile.json, plots/) in {result['seconds']:.0f} s")

@@ -3,6 +3,7 @@ and the two helpers that turn them into library arguments."""
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -13,6 +14,17 @@ Config = Annotated[Optional[str], typer.Option(
     help="Named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants.")]
 Tokenizer = Annotated[Optional[Path], typer.Option(
     help="PaliGemma's SentencePiece tokenizer.model, for a checkpoint saved without one (LeRobot saves none).")]
+
+
+class DtypeChoice(str, Enum):
+    auto = "auto"
+    float32 = "float32"
+    bfloat16 = "bfloat16"
+
+
+Dtype = Annotated[DtypeChoice, typer.Option(
+    "--dtype", help="Precision the model runs in: auto = bfloat16 where the CPU multiplies bf16 natively "
+                    "(AMX-BF16/AVX512-BF16), else float32. Norms, softmax and the flow update stay float32.")]
 CallEvery = Annotated[Optional[int], typer.Option(
     min=1, help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
 SuccessEpisodes = Annotated[Optional[str], typer.Option(
@@ -22,10 +34,10 @@ CameraMap = Annotated[Optional[list[str]], typer.Option(
     help="DATASET_CAMERA=CHECKPOINT_CAMERA when the dataset names a camera differently; repeat per camera.")]
 
 
-def bundle_from(model: str, config: str | None, tokenizer: Path | None):
+def bundle_from(model: str, config: str | None, tokenizer: Path | None, dtype: DtypeChoice | str = "auto"):
     from runtime.policy import load_bundle
 
-    return load_bundle(model, config=config, tokenizer=tokenizer)
+    return load_bundle(model, config=config, tokenizer=tokenizer, dtype=DtypeChoice(dtype).value)
 
 
 def source_from(call_every: int | None, success_episodes: str | None, failed_episodes: str | None,

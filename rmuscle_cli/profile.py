@@ -23,6 +23,7 @@ def profile(
     model: opt.Model = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
     failed_episodes: opt.FailedEpisodes = None,
@@ -52,7 +53,7 @@ def profile(
     check_writable(out, "profile")  # before the minutes of compute
     if plots is not None:
         check_writable(plots, "plots directory", directory=True)
-    bundle = opt.bundle_from(model, config, tokenizer)
+    bundle = opt.bundle_from(model, config, tokenizer, dtype)
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:
         bars: dict[str, int] = {}

@@ -28,6 +28,7 @@ def record(
     policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     seed: Annotated[int, typer.Option(help="Base seed; episode seeds derive from it.")] = 0,
     arms: Annotated[int, typer.Option(help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted recording.")] = False,
@@ -57,7 +58,8 @@ def record(
     from builders.record import record as run_record, settings_for_policy
 
     settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
-                                   seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None)
+                                   seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
+                                   dtype=opt.DtypeChoice(dtype).value)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=out_console,
                   transient=True) as progress:
         bar = progress.add_task("episode", total=settings.max_steps)

@@ -32,6 +32,7 @@ def serve(
     model: opt.Model = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     preset: Annotated[Optional[Preset], typer.Option(
         help="Ratios preset for every pack (default: each pack's own, those it was built with).")] = None,
     rho_p: Annotated[Optional[float], typer.Option(help="Explicit visual-row ratio (overrides the preset or the pack's).")] = None,
@@ -74,7 +75,7 @@ def serve(
                            max_sessions=max_sessions)
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
-                        seed=seed)
+                        seed=seed, dtype=opt.DtypeChoice(dtype).value)
     live = Live(Text("waiting for clients"), console=err_console, refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 
@@ -99,7 +100,7 @@ def serve(
         mode = "; ".join(f"{p['id']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
                          for p in meta["packs"]) or "no pack yet (every instruction runs dense)"
     extra = (f"; recording into {record or opts.record}" if serving.recorder else "") + ("; learning" if learn else "")
-    err_console.print(f"rmuscle serve: {serving.bundle.source} ({serving.bundle.cfg.name}), {len(meta['packs'])} "
+    err_console.print(f"rmuscle serve: {serving.bundle.source} ({serving.bundle.cfg.name}, {serving.bundle.precision.describe()}), {len(meta['packs'])} "
                       f"pack(s): {mode}{extra}; ws://{host}:{port}  (GET /healthz)", highlight=False)
     try:
         with live:

@@ -26,6 +26,7 @@ def validate(
     model: Annotated[str, typer.Option(help="Model the pack must match ('embedded' or a checkpoint).")] = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    dtype: opt.Dtype = opt.DtypeChoice.auto,
     min_entries: Annotated[int, typer.Option(help="Entries needed per region and per cluster.")] = 2,
     fallback_cosine: Annotated[Optional[float], typer.Option(
         help="Cosine below which deploy falls back to dense (default: the pack's calibrated threshold).")] = None,
@@ -52,7 +53,7 @@ def validate(
                     min_token_coverage=min_token_coverage, min_neuron_coverage=min_neuron_coverage, strict=strict)
     out = console(json_out)
     with out.status("validating pack"):
-        report = run(pack, opt.bundle_from(model, config, tokenizer), th, storage_options(pack))
+        report = run(pack, opt.bundle_from(model, config, tokenizer, dtype), th, storage_options(pack))
     if json_out:
         emit_json(report.as_dict())
     else:

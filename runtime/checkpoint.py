@@ -20,7 +20,7 @@ import torch
 
 from runtime.config import Pi05Config, from_name, resolve
 from runtime.errors import CheckpointError
-from runtime.model import Pi05
+from runtime.model import Pi05, param_dtype
 
 PALI = "paligemma_with_expert.paligemma.model."
 VIS = PALI + "vision_tower.vision_model."
@@ -168,8 +168,7 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     if problems:
         raise CheckpointError(f"{where}: {'; '.join(problems)} — is this checkpoint of config "
                               f"{cfg.name!r}? pass config=NAME (one of tiny, bench, pi05) or re-export it")
-    dtype = torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
-    return {o: theirs[t].to(dtype) for o, t in wanted.items()}  # mixed bf16/fp32 → one policy dtype
+    return {o: theirs[t].to(param_dtype(o, cfg)) for o, t in wanted.items()}  # mixed bf16/fp32 → the policy's
 
 
 def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:

@@ -616,7 +616,7 @@ class CachedPolicy(PolicyBase):
             report.fallback = s.fallback
         else:
             tr = time.perf_counter()
-            query = torch.cat([f.flatten(1) for f in feats], dim=1)[0].numpy()
+            query = torch.cat([f.flatten(1) for f in feats], dim=1)[0].float().numpy()
             threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
             choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len),
                                   self.cfg.top_t, threshold)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import re
 from dataclasses import dataclass
 from typing import Callable, Iterator
 
@@ -71,8 +72,7 @@ class SiglipTower(nn.Module):
 
     def forward(self, images: Tensor, feature_layer: int | None = None) -> tuple[Tensor, Tensor | None]:
         """images [B, 3, H, W] in [-1, 1] → (tokens [B, N, D], features after `feature_layer` or None)."""
-        x = self.patch_embed(images.to(self.patch_embed.weight.dtype)).flatten(2).transpose(1, 2)  # [B, N, D]
-        x = x + self.pos_embed
+        x = self.embed(images)  # [B, N, D]
         feature = None
         for i, layer in enumerate(self.layers, start=1):
             x = layer(x)
@@ -80,16 +80,21 @@ class SiglipTower(nn.Module):
                 feature = x
         return self.post_norm(x), feature
 
+    def embed(self, images: Tensor) -> Tensor:
+        """Patch + position embeddings (fp32 weights in a bf16 model, as LeRobot keeps them) → [B, N, D] in the layers' dtype."""
+        x = self.patch_embed(images.to(self.patch_embed.weight.dtype)).flatten(2).transpose(1, 2) + self.pos_embed
+        return x.to(self.post_norm.weight.dtype)
+
     def features(self, images: Tensor, feature_layer: int) -> Tensor:
         """Only as far as the retrieval layer: [B, 3, H, W] → [B, N, D] (what retrieval compares)."""
-        x = self.patch_embed(images.to(self.patch_embed.weight.dtype)).flatten(2).transpose(1, 2) + self.pos_embed
+        x = self.embed(images)
         for layer in self.layers[:feature_layer]:
             x = layer(x)
         return x
 
     def resume(self, feature: Tensor, feature_layer: int) -> Tensor:
         """Continue from the output of layer `feature_layer` ([B, N, D]) to the final tokens."""
-        x = feature.to(self.patch_embed.weight.dtype)
+        x = feature.to(self.post_norm.weight.dtype)  # the layers' dtype
         for layer in self.layers[feature_layer:]:
             x = layer(x)
         return self.post_norm(x)
@@ -122,7 +127,7 @@ class AdaRMSNorm(nn.Module):
         self.dense = nn.Linear(cond_dim, 3 * dim)
 
     def modulation(self, cond: Tensor) -> Tensor:
-        return self.dense(cond)  # [..., 3D]
+        return self.dense(cond.to(self.dense.weight.dtype))  # [..., 3D]
 
     def forward(self, x: Tensor, modulation: Tensor) -> tuple[Tensor, Tensor]:
         scale, shift, gate = modulation.unsqueeze(-2).chunk(3, dim=-1)  # each [B, 1, D]
@@ -284,7 +289,16 @@ class Pi05(nn.Module):
                 norm.dense.weight.mul_(0.1)
                 norm.dense.bias.zero_()
                 norm.dense.bias[2 * cfg.expert.width:] = 1.0
-        return model.to(_dtype(cfg)).eval()
+        return model.to_precision(cfg.dtype).eval()
+
+    def to_precision(self, dtype: str) -> Pi05:
+        """Run in `dtype` ("float32" | "bfloat16") from now on, in place: every weight cast to it
+        except those `param_dtype` keeps in fp32."""
+        self.cfg = self.cfg.replace(dtype=dtype)
+        with torch.no_grad():
+            for name, p in self.named_parameters():
+                p.data = p.data.to(param_dtype(name, self.cfg))
+        return self
 
     @classmethod
     def from_checkpoint(cls, path, config: str | Pi05Config | None = None) -> Pi05:
@@ -365,7 +379,7 @@ class Pi05(nn.Module):
         `ada_norms()` order; kv: per layer preallocated [B, Hkv, S+C, Dh] buffers holding the
         prefix K/V; mask [B, 1, C, S+C]. → v_t [B, C, A] in fp32."""
         S = prefix.pad_mask.shape[1]
-        x = self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype))  # [B, C, We]
+        x = self.action_in_proj(x_t.to(self.action_in_proj.weight.dtype)).to(_dtype(self.cfg))  # [B, C, We]
         for i, layer in enumerate(self.expert_layers):
             h, gate = layer.attn_norm(x, mods[2 * i])
             q, k, v = layer.attn.qkv(h, cos, sin)
@@ -376,7 +390,7 @@ class Pi05(nn.Module):
             h, gate = layer.ffn_norm(x, mods[2 * i + 1])
             x = x + layer.ffn(h) * gate  # [B, C, We]
         x, _ = self.expert_norm(x, mods[-1])
-        return self.action_out_proj(x).float()
+        return self.action_out_proj(x.to(self.action_out_proj.weight.dtype)).float()
 
     def denoise(self, prefix: Prefix, noise: Tensor, num_steps: int | None = None, start_step: int = 0,
                 step_hook: Callable[[int, Tensor, Callable[[], Tensor]], Tensor] | None = None) -> Tensor:
@@ -464,6 +478,18 @@ def trim_padding(tokens: Tensor, masks: Tensor) -> tuple[Tensor, Tensor]:
 
 def _dtype(cfg: Pi05Config) -> torch.dtype:
     return torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32
+
+
+# Weights kept fp32 in a bf16 model, as in LeRobot's bf16 π0.5: `to_bfloat16_for_selected_params`
+# keeps the Gemma norms (adaRMS included) and SigLIP's patch/position embeddings, and the
+# action/time projections lie outside what it casts.
+_FP32_IN_BF16 = re.compile(r"(^|\.)(attn_norm|ffn_norm|vlm_norm|expert_norm)\.|^(action_in_proj|action_out_proj|time_mlp_in"
+                           r"|time_mlp_out)\.|^vision\.(patch_embed|pos_embed)")
+
+
+def param_dtype(name: str, cfg: Pi05Config) -> torch.dtype:
+    """The dtype of parameter `name` (ours, e.g. "expert_layers.0.ffn_norm.dense.weight") under `cfg.dtype`."""
+    return torch.float32 if _FP32_IN_BF16.search(name) else _dtype(cfg)
 
 
 # ----------------------------------------------------------------------------- capture

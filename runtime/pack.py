@@ -70,6 +70,7 @@ ATTRS_SCHEMA = {
                       "properties": {"fallback_cosine": {"type": "number", "minimum": -1, "maximum": 1}}},
         "arm_layout": {"type": ["object", "null"]},
         "stored_bytes": {"type": "integer", "minimum": 0},
+        "precision": {"enum": ["float32", "bfloat16"]},
         "parent": {"type": ["string", "null"]},
     },
 }
@@ -133,6 +134,11 @@ class Pack:
     def pack_id(self) -> str:
         """Name and version, as the server and `inspect` show a pack (never a filesystem path)."""
         return f"{self.task}@v{self.version}"
+
+    @property
+    def precision(self) -> str:
+        """The precision its entries (features, masks) were computed in; packs older than the attribute: float32."""
+        return str(self.attrs.get("precision", "float32"))
 
     @property
     def model_fingerprint(self) -> str:
@@ -478,6 +484,7 @@ def pack_summary(pack: Pack, window: int = 20) -> dict:
         "clusters": {int(c): int((clusters == c).sum()) for c in np.unique(clusters)},
         "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a["feature_layer"],
         "model_fingerprint": a["model_fingerprint"], "model_config": cfg.name, "cameras": a["cameras"],
+        "precision": pack.precision,
         "bytes": pack.nbytes_stored(), "bytes_per_entry": pack.nbytes_stored() / pack.num_entries,
         "entry_bytes_reconstructed_fp32": m_fp32, "entry_bytes_reconstructed_bf16": m_bf16,
         "window_entries": window, "window_bytes_fp32": window * m_fp32, "window_bytes_bf16": window * m_bf16,

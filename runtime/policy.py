@@ -41,6 +41,13 @@ class Bundle:
         return self.model.cfg
 
     @property
+    def precision(self):
+        """How the model runs (runtime.precision.Precision): as cast by `with_precision`, else as loaded."""
+        from runtime.precision import Precision
+
+        return self.meta.get("precision") or Precision(self.cfg.dtype, self.cfg.dtype, "the checkpoint's")
+
+    @property
     def call_every(self) -> int:
         """Frames between policy calls when the robot executes `n_action_steps` of each chunk."""
         return int(self.n_action_steps or self.cfg.chunk_size)
@@ -66,21 +73,25 @@ class ModelInputs:
 
 
 def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = None,
-                tokenizer: str | Path | None = None) -> Bundle:
+                tokenizer: str | Path | None = None, dtype: str | None = None) -> Bundle:
     """`"embedded"` → the model shipped with rMuscle; else a LeRobot pi05 checkpoint directory.
 
-    Nothing falls back silently: a checkpoint without a tokenizer needs `tokenizer` (PaliGemma's
-    SentencePiece `tokenizer.model`), and one whose config normalises state or actions needs the
-    statistics LeRobot saves beside it (`policy_preprocessor*`)."""
+    `dtype` ("auto", "float32", "bfloat16"; runtime/precision.py) casts the loaded model to run in
+    that precision; None keeps the checkpoint's. Nothing falls back silently: a checkpoint without
+    a tokenizer needs `tokenizer` (PaliGemma's SentencePiece `tokenizer.model`), and one whose
+    config normalises state or actions needs the statistics LeRobot saves beside it
+    (`policy_preprocessor*`)."""
     if isinstance(source, Bundle):
-        return source
+        return source if dtype is None else with_precision(source, dtype)
     if str(source) == EMBEDDED:
         if config is not None or tokenizer is not None:
             from runtime.errors import BadInputError
 
             raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
                                 "or pass --model CHECKPOINT_DIR")
-        return embedded_bundle()
+        return embedded_bundle() if dtype is None else with_precision(embedded_bundle(), dtype)
+    if dtype is not None:
+        return with_precision(load_bundle(source, config, tokenizer), dtype)
     from runtime.checkpoint import read_lerobot_config
     from runtime.preprocess import load_normalizer
 
@@ -94,6 +105,20 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
                   ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path),
                   n_action_steps=conf.get("n_action_steps"))
+
+
+def with_precision(bundle: Bundle, dtype: str) -> Bundle:
+    """`bundle` run in `dtype` (resolved by runtime.precision; "auto" included), in place. The
+    fingerprint stays the checkpoint's: it is taken before a cast, so a pack names the model it
+    was built from whatever precision either side runs in (the pack records its own)."""
+    from runtime.precision import resolve
+
+    precision = resolve(dtype)
+    if precision.dtype != bundle.cfg.dtype:
+        bundle.fingerprint()
+        bundle.model.to_precision(precision.dtype)
+    bundle.meta["precision"] = precision
+    return bundle
 
 
 def checkpoint_tokenizer(path: Path, explicit: str | Path | None, vocab_size: int) -> Tokenizer:

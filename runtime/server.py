@@ -329,7 +329,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             r, source = deploy.ratios_for(p)
             served.append((r, source))
             rows.append({"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions,
-                         "entries": p.num_entries,
+                         "entries": p.num_entries, "built_dtype": p.precision,
                          "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
                          "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source,
                          "in_service": p.url not in engine.out_of_service, "out_of_service": engine.out_of_service.get(p.url)})
@@ -354,6 +354,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
         return {
             "server": "rmuscle", "version": __version__, "model": _name_only(bundle.source), "model_config": cfg.name,
             "model_fingerprint": bundle.fingerprint(),
+            "dtype": bundle.precision.dtype, "dtype_reason": bundle.precision.reason,
             "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,
             "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
             "packs": rows,

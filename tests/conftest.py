@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,10 @@ import pytest
 import torch
 
 from runtime.config import from_name
+
+# `--dtype auto` must not depend on the CPU the suite runs on (AMX machines would pick bf16): tests
+# that mean bf16 ask for it, and tests/runtime/test_precision.py exercises the detection itself.
+os.environ.setdefault("RMUSCLE_NATIVE_BF16", "0")
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_VENV = ROOT / ".venv-client"

@@ -407,3 +407,19 @@ def test_s3_round_trip_validate_and_corruption(built, episodes, s3_server):
     chunk = sorted(p for p in fs.find("packs/bottle.zarr/entries/region") if "/c/" in p)[0]
     fs.rm(chunk)
     assert not validate(url, "embedded", LAX, s3_server).checks[0].ok
+
+
+def test_precision_is_recorded_and_a_float32_pack_is_checked_in_bf16(built, episodes, tmp_path):
+    """A pack says what precision built it; a float32 pack serves a bf16 model, and validate shows
+    its fidelity in the precision it will be served in."""
+    assert open_pack(built[0]).precision == "float32"
+    out = tmp_path / "bf16.zarr"
+    r = runner.invoke(app, ["build-pack", str(episodes), "--out", str(out), "--dtype", "bfloat16", "--json"])
+    assert r.exit_code == 0, r.output
+    assert json.loads(r.stdout)["dtype"] == "bfloat16"
+    d = json.loads(runner.invoke(app, ["inspect", str(out), "--json"]).stdout)
+    assert d["precision"] == "bfloat16" and d["model_fingerprint"] == built[1].model_fingerprint
+    report = validate(str(built[0]), "embedded", LAX, dtype="bfloat16")
+    checks = {c.name: c for c in report.checks}
+    assert checks["compatibility"].ok and "in float32, checked in bfloat16" in checks["compatibility"].detail
+    assert checks["fidelity"].ok, checks["fidelity"].detail

@@ -103,3 +103,14 @@ def test_record_refuses_a_checkpoint_for_another_robot(tmp_path):
     r = runner.invoke(app, ["record", "--task", "bottle_to_pad", "--out", str(tmp_path / "o"), "--policy", str(ckpt)])
     assert r.exit_code == 2 and "takes 8-D states; the synthetic workstation's robot has 7" in r.stderr
     assert "Traceback" not in r.output
+
+
+@pytest.mark.parametrize("command", ["record", "cluster", "profile", "build-pack", "validate", "serve", "demo"])
+def test_every_command_that_runs_a_model_takes_dtype(command):
+    r = runner.invoke(app, [command, "--help"])
+    assert "--dtype" in r.output and "bfloat16" in r.output
+
+
+def test_a_bad_dtype_is_exit_2():
+    r = runner.invoke(app, ["validate", "x.zarr", "--dtype", "float16"])
+    assert r.exit_code == 2

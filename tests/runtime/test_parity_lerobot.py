@@ -135,3 +135,57 @@ def test_training_loss_matches_lerobot_forward(pair):
         mine = ours.flow_loss(images, img_masks, tokens, masks, actions, noise, time)
     assert theirs.shape == mine.shape
     assert _max_diff(theirs, mine) < TOL
+
+
+# bf16: our model against LeRobot's own bf16 π0.5 (config.json "dtype": "bfloat16", so LeRobot casts it
+# itself). bf16 rounds differently at every cast point, so exact agreement is not expected; the
+# tolerance is relative to LeRobot's own fp32-vs-bf16 spread: ours must sit well inside it.
+BF16_SPREAD_FRACTION = 0.5
+
+
+@pytest.fixture(scope="module")
+def bf16_trio(pair, tmp_path_factory):
+    import json
+    import shutil
+
+    cfg, policy32, _ = pair
+    src = tmp_path_factory.mktemp("lerobot_ckpt_bf16")
+    policy32.save_pretrained(src)
+    conf = json.loads((src / "config.json").read_text())
+    conf["dtype"] = "bfloat16"
+    (src / "config.json").write_text(json.dumps(conf))
+    policy16 = load_policy(src, cfg)
+    assert policy16.model.paligemma_with_expert.paligemma.model.language_model.layers[0].mlp.up_proj.weight.dtype == torch.bfloat16
+    ours16 = load_checkpoint(src, config="tiny").to_precision("bfloat16")
+    shutil.rmtree(src)
+    return cfg, policy32, policy16, ours16
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_bf16_actions_sit_inside_lerobots_own_bf16_spread(bf16_trio, seed):
+    cfg, policy32, policy16, ours16 = bf16_trio
+    assert ours16.expert_layers[0].ffn.up_proj.weight.dtype == torch.bfloat16
+    assert ours16.expert_layers[0].ffn_norm.dense.weight.dtype == torch.float32  # kept fp32, as LeRobot keeps it
+    images, img_masks, tokens, masks, noise = make_inputs(cfg, seed=seed)
+    with torch.no_grad():
+        theirs32 = policy32.model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+        theirs16 = policy16.model.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    mine16 = ours16.sample_actions(images, img_masks, tokens, masks, noise=noise.clone())
+    spread = _max_diff(theirs32, theirs16)
+    assert spread > 1e-4  # bf16 really ran on both sides
+    assert mine16.dtype == torch.float32  # the flow update stays fp32
+    assert _max_diff(mine16, theirs16) <= BF16_SPREAD_FRACTION * spread, (_max_diff(mine16, theirs16), spread)
+
+
+def test_bf16_vision_features_sit_inside_lerobots_own_bf16_spread(bf16_trio):
+    cfg, policy32, policy16, ours16 = bf16_trio
+    images, *_ = make_inputs(cfg)
+    with torch.no_grad():
+        t32 = policy32.model.paligemma_with_expert.embed_image(images[0])
+        t16 = policy16.model.paligemma_with_expert.embed_image(images[0].to(torch.bfloat16))
+        m16 = ours16.projector(ours16.vision(images[0])[0])
+    spread = _max_diff(t32, t16.float())
+    assert spread > 1e-4
+    # Both are bf16 tensors here: one ulp at their scale (~1e-3) already parts them, so the bound is
+    # the whole spread: ours is no further from LeRobot's bf16 than LeRobot's own fp32 is.
+    assert _max_diff(m16.float(), t16.float()) <= spread
