@@ -13,7 +13,8 @@ import json
 import sys
 
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
-              "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate"}
+              "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate",
+              "precision": "profiling.bench_precision"}
 
 
 def main(argv: list[str] | None = None) -> int:

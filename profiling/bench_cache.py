@@ -4,10 +4,14 @@ Each speedup is compared with its Amdahl bound from the measured FFN share f of 
 prefill `1/((1−f)+f·r)` with r the fraction of VLM FFN rows actually recomputed (visual rows
 at ρp plus every text row), denoise likewise with r = (anchors + other steps·ρn)/steps, and the
 end-to-end bound from both phases' dense times. The weights are random (seeded): the action
-errors say how the approximation behaves on this model, not on a trained policy.
+errors say how the approximation behaves on this model, not on a trained policy. LeRobot's
+PI05Pytorch, in the same precision, is timed in the same rounds: the dense model a user would
+otherwise deploy (its weights are its own init; values do not change latency).
 """
 
 from __future__ import annotations
+
+import time
 
 import torch
 
@@ -55,13 +59,43 @@ def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> d
     shares = ffn_shares(model, cur_args, noise)
     f_p, f_d = shares["ffn_share_prefill"], shares["ffn_share_denoise"]
 
+    from profiling.lerobot_ref import build_policy
+
+    lerobot = build_policy(cfg, seed=None).model
     cached = CachedPi05(model)
     gather_ms = {name: cached.prepare(entry, r.rho_n) for name, r in PRESETS.items()}  # off the critical path
 
+    out: dict = {}
+    for attempt in range(1, MAX_ATTEMPTS + 1):
+        out = _measure(cfg, cached, entry, cur_args, noise, lerobot, calls, f_p, f_d)
+        out.update({"gather_ms": gather_ms, "attempts": attempt, "machine": machine(), "dtype": dtype})
+        over = [f"{name} {phase} {p[phase + '_speedup']:.2f}x > bound {p[phase + '_bound']:.2f}x"
+                for name in PRESETS for phase in ("prefill", "denoise", "e2e") if (p := out[name])
+                and p[phase + "_speedup"] > DISTURBED * p[phase + "_bound"]]
+        out["disturbed"] = over
+        if not over:
+            break  # else: the run was disturbed (a speedup above its own bound); measure again
+    for name in PRESETS:
+        out[name]["gather_ms"] = gather_ms[name]
+    return out
+
+
+MAX_ATTEMPTS = 3
+DISTURBED = 1.05  # a speedup more than 5 % above its Amdahl bound means the machine was disturbed
+
+
+def _measure(cfg, cached: CachedPi05, entry, cur_args, noise, lerobot, calls: int, f_p: float, f_d: float) -> dict:
+    """One interleaved run of LeRobot dense, our dense and every preset → medians, speedups and bounds."""
     times: dict[str, dict[str, list[float]]] = {m: {"prefill": [], "denoise": [], "total": []} for m in ["dense", *PRESETS]}
+    lerobot_ms: list[float] = []
     actions: dict[str, torch.Tensor] = {}
     stats = {}
     for i in range(calls + 1):  # interleaved, first round is warm-up
+        t = time.perf_counter()
+        with torch.inference_mode():
+            lerobot.sample_actions(*cur_args, noise=noise.clone())
+        if i:
+            lerobot_ms.append(1e3 * (time.perf_counter() - t))
         for method in times:
             a, st = cached.run(cur_args, None if method == "dense" else entry,
                                PRESETS.get(method, PRESETS["default"]), noise)
@@ -74,9 +108,9 @@ def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> d
     dense = med["dense"]
     text_rows = stats["dense"].rows_recomputed[0] - cfg.num_visual_tokens
     anchors = len(groups_for(cfg.num_steps))
-    out: dict = {"config": cfg.name, "calls": calls, "dtype": dtype, "dense_prefill_ms": dense["prefill"],
+    out: dict = {"config": cfg.name, "calls": calls, "dense_prefill_ms": dense["prefill"],
                  "dense_denoise_ms": dense["denoise"], "dense_ms": dense["total"],
-                 "ffn_share_prefill": f_p, "ffn_share_denoise": f_d, "machine": machine()}
+                 "ffn_share_prefill": f_p, "ffn_share_denoise": f_d, "lerobot_ms": median(lerobot_ms)}
     ref = actions["dense"]
     for name, r in PRESETS.items():
         rows = stats[name].rows_recomputed
@@ -94,15 +128,15 @@ def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> d
             "prefill_frac_of_bound": dense["prefill"] / m["prefill"] / pb,
             "denoise_frac_of_bound": dense["denoise"] / m["denoise"] / db,
             "rows_fraction": r_p, "neuron_fraction": k / cfg.expert.mlp_dim,
-            "gather_ms": gather_ms[name],
             "action_rel_l2": ((actions[name] - ref).norm() / ref.norm()).item(),
+            "speedup_vs_lerobot": median(lerobot_ms) / m["total"],
         }
     return out
 
 
 def table(r: dict) -> list[tuple[str, str, str]]:
     rows = [("dense ms (prefill / denoise / total)",
-             f"{r['dense_prefill_ms']:.0f} / {r['dense_denoise_ms']:.0f} / {r['dense_ms']:.0f}", ""),
+             f"{r['dense_prefill_ms']:.0f} / {r['dense_denoise_ms']:.0f} / {r['dense_ms']:.0f}", f"LeRobot {r['lerobot_ms']:.0f}"),
             ("FFN share (prefill / denoise)", f"{100 * r['ffn_share_prefill']:.1f} % / {100 * r['ffn_share_denoise']:.1f} %", "")]
     for name in PRESETS:
         p = r[name]
@@ -111,5 +145,8 @@ def table(r: dict) -> list[tuple[str, str, str]]:
             (f"{name}: denoise speedup (bound)", f"{p['denoise_speedup']:.2f}x", f"{p['denoise_bound']:.2f}x"),
             (f"{name}: end-to-end speedup (bound)", f"{p['e2e_speedup']:.2f}x", f"{p['e2e_bound']:.2f}x"),
             (f"{name}: action rel. L2 error", f"{p['action_rel_l2']:.4f}", ""),
+            (f"{name}: speedup over LeRobot dense", f"{p['speedup_vs_lerobot']:.2f}x", ""),
         ]
+    if r.get("disturbed"):
+        rows.append(("DISTURBED (speedup above its bound)", f"after {r['attempts']} runs", "; ".join(r["disturbed"])[:120]))
     return rows

@@ -32,18 +32,21 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REF
 
     record(root / f"{task}-refs", RecordSettings(task=task, policy=str(bundle.source), episodes_per_region=episodes_per_region,
                                                   regions=4, seed=7, image_size=bundle.cfg.vision.image_size,
-                                                  cameras=bundle.spec.cameras, n_action_steps=bundle.cfg.chunk_size))
+                                                  cameras=bundle.spec.cameras, n_action_steps=bundle.cfg.chunk_size,
+                                                  dtype=bundle.cfg.dtype))
     build_pack(root / f"{task}-refs", str(root / f"{task}.zarr"), bundle, preset="slow")
     return root / f"{task}.zarr"
 
 
 def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
-                 refs_per_region: int = REFS_PER_REGION) -> dict:
+                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None) -> dict:
+    """Closed-loop success of `methods` with the embedded policy run in `dtype` (None: as shipped, float32);
+    the episodes' seeds do not depend on it, so two precisions pair episode by episode."""
     from profiling.sweep import sweep
     from runtime.pack import open_pack
     from runtime.policy import load_bundle
 
-    bundle = load_bundle("embedded")
+    bundle = load_bundle("embedded", dtype=dtype)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-eval-"))
     out = {}
     try:

@@ -57,5 +57,15 @@ class ModuleTimer:
 
 
 def machine() -> dict:
-    return {"cpu": platform.processor() or platform.machine(), "cores": torch.get_num_threads(),
-            "torch": torch.__version__, "python": platform.python_version()}
+    from runtime.precision import native_bf16
+
+    return {"cpu": platform.processor() or platform.machine(), "cpu_model": _cpu_model(), "cores": torch.get_num_threads(),
+            "native_bf16": native_bf16(), "torch": torch.__version__, "python": platform.python_version()}
+
+
+def _cpu_model() -> str | None:
+    try:
+        with open("/proc/cpuinfo") as f:
+            return next((ln.partition(":")[2].strip() for ln in f if ln.startswith("model name")), None)
+    except OSError:
+        return None

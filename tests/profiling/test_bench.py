@@ -43,3 +43,41 @@ def test_evaluation_gives_the_window_the_chunks_execution_time(tmp_path):
         assert not policy.engine.jobs and set(info["rmuscle"]["window"]["entering"]) <= set(store.ready)  # ... done
     finally:
         policy.close()
+
+
+def test_cache_bench_runs_in_bf16_keeping_its_keys_and_flags_disturbed_runs():
+    from profiling import bench_cache
+
+    r = bench_cache.run(quick=True, config="tiny", dtype="bfloat16")
+    assert r["dtype"] == "bfloat16" and r["lerobot_ms"] > 0 and 1 <= r["attempts"] <= bench_cache.MAX_ATTEMPTS
+    for name in ("fast", "default", "slow"):
+        p = r[name]
+        for key in ("prefill_speedup", "prefill_bound", "denoise_speedup", "denoise_bound", "e2e_speedup",
+                    "e2e_bound", "action_rel_l2", "gather_ms", "speedup_vs_lerobot"):
+            assert key in p, (name, key)
+    # `disturbed` lists exactly the speedups more than 5 % above their bounds in the run reported
+    over = {f"{n} {ph}" for n in ("fast", "default", "slow") for ph in ("prefill", "denoise", "e2e")
+            if r[n][ph + "_speedup"] > bench_cache.DISTURBED * r[n][ph + "_bound"]}
+    assert {" ".join(d.split()[:2]) for d in r["disturbed"]} == over
+
+
+def test_benchmarks_without_a_precision_option_refuse_bf16():
+    import pytest
+
+    from profiling.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["env", "--dtype", "bfloat16"])
+    assert exc.value.code == 2
+
+
+def test_precision_bench_compares_both_models_in_both_precisions():
+    from profiling import bench_precision
+
+    r = bench_precision.run(quick=True, config="tiny")
+    for k in ("ours_float32_ms", "ours_bfloat16_ms", "lerobot_float32_ms", "lerobot_bfloat16_ms"):
+        assert r[k] > 0
+    assert r["actions_gap_ours_vs_lerobot_fp32"] < 1e-4  # same weights in both models
+    assert 0 < r["actions_gap_ours_fp32_bf16"]  # bf16 really ran
+    assert r["actions_gap_ours_vs_lerobot_bf16"] <= r["actions_gap_lerobot_fp32_bf16"]
+    assert r["auto_picks"] == "float32"  # the suite pins the detection off (tests/conftest.py)
