@@ -85,6 +85,7 @@ def run(quick: bool = False, config: str = "bench") -> dict:
         "actions_gap_ours_vs_lerobot_fp32": gap("ours_float32", "lerobot_float32"),
         "gemm_ms": gemm_ms(968, base.vlm.width, base.vlm.mlp_dim, 2 if quick else 3),
         "auto_picks": auto.dtype, "auto_reason": auto.reason, "machine": machine(),
+        "dtype": "float32 and bfloat16", "dtype_reason": "this benchmark runs both",
     }
 
 
