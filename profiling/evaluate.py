@@ -60,7 +60,7 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     return out
 
 
-def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3) -> dict:
+def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3, dtype: str | None = None) -> dict:
     """Per-call latency of each method on `bench`, replaying `episodes` held-out episodes.
 
     Every method replays each call before the next call is replayed (the order rotates per call),
@@ -68,7 +68,8 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
     Each episode builds its policies afresh (warm-up and NIRVANA's offline reference states
     untimed); after each call the method's background work finishes (the robot executes the
     chunk) before another method runs, so no method's work runs beside another's calls.
-    Speedup: ratio of medians over every call, with a 95 % interval from resampling calls."""
+    Speedup: ratio of medians over every call, with a 95 % interval from resampling calls. `dtype`:
+    the precision the calls run in (the pack is built in fp32 and serves either)."""
     from profiling.baselines import make_policy
     from profiling.bench_pack import bench_replay_setup
 
@@ -76,6 +77,10 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
         bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes)
+        if dtype is not None:
+            from runtime.policy import with_precision
+
+            with_precision(bundle, dtype)
         make_policy("vanilla", bundle).infer(held[0][0], episode_start=True)  # the process's first call warms torch
         ms: dict[str, list[float]] = {m: [] for m in methods}
         phases: dict[str, dict[str, list[float]]] = {m: {"prefill_ms": [], "denoise_ms": []} for m in methods}
@@ -137,20 +142,20 @@ def pooled(per_task: dict) -> dict:
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
-        refs_per_region: int = REFS_PER_REGION) -> dict:
+        refs_per_region: int = REFS_PER_REGION, dtype: str = "float32") -> dict:
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region)
+    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype)
     by_method = pooled(per_task)
-    bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3))
+    bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype)
     for m, r in by_method.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
         r["speedup_ci95"] = bench[m]["speedup_ci95"]
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes, "reference_episodes_per_region": refs_per_region,
-            "seconds": time.perf_counter() - t0, "machine": machine()}
+            "seconds": time.perf_counter() - t0, "machine": machine(), "dtype": dtype}
 
 
 def _calls(v: float | None) -> str:
