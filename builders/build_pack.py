@@ -260,7 +260,7 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
     import torch
 
     from runtime.policy import image_batch
-    from runtime.retrieval import normalise_rows
+    from runtime.retrieval import normalise_rows, query_features
 
     cfg = bundle.cfg
     keys = normalise_rows(prior.array("entries/features").reshape(prior.num_entries, -1))
@@ -273,7 +273,7 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
             c = calls.calls[i]
             feats = [bundle.model.vision.features(image_batch([c.images[cam]], cfg.vision.image_size), cfg.feature_layer)
                      for cam in bundle.spec.cameras]
-            cos = keys @ normalise_rows(torch.cat([f.flatten(1) for f in feats], 1).float().numpy())[0]
+            cos = keys @ normalise_rows(query_features(feats)[None])[0]
             best = int(np.argmax(cos))
             thin.setdefault(c.episode, []).append(c.hit is False or bool(cos[best] < prior.fallback_cosine)
                                                   or sizes.get(int(cluster[best]), 0) < thin_under)

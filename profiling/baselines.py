@@ -30,6 +30,7 @@ from runtime.caches import (CachedPi05, build_masks, compact_args, compact_from_
 from runtime.deploy import CachedPolicy, DeployConfig, PackIndex, Session, choose_entry
 from runtime.policy import Bundle, DensePolicy, PolicyBase, finish_actions, padded_history, prepare_inputs
 from runtime.ratios import PRESETS, Ratios, groups_for
+from runtime.retrieval import query_features
 
 METHODS = ("vanilla", "dp_cache", "nirvana", "rmuscle_fast", "rmuscle_default", "rmuscle_slow", "rmuscle_no_repo")
 # Ablations of Default: the same deploy runtime with one of the two caches switched off on hits.
@@ -129,7 +130,7 @@ class NirvanaPolicy(_Base):
         vit_ms = 1e3 * (time.perf_counter() - tv)
         use = None
         if s.fallback is None:
-            query = torch.cat([f.flatten(1) for f in feats], 1)[0].float().numpy()
+            query = query_features(feats)
             choice = choose_entry(s, ix, self._ready, query, padded_history(s.states, ix.history_len), self.top_t,
                                   ix.fallback_cosine)
             s.candidates = choice.candidates

@@ -68,7 +68,7 @@ def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> d
     out: dict = {}
     for attempt in range(1, MAX_ATTEMPTS + 1):
         out = _measure(cfg, cached, entry, cur_args, noise, lerobot, calls, f_p, f_d)
-        out.update({"gather_ms": gather_ms, "attempts": attempt, "machine": machine(), "dtype": dtype})
+        out.update({"attempts": attempt, "machine": machine(), "dtype": dtype})
         over = [f"{name} {phase} {p[phase + '_speedup']:.2f}x > bound {p[phase + '_bound']:.2f}x"
                 for name in PRESETS for phase in ("prefill", "denoise", "e2e") if (p := out[name])
                 and p[phase + "_speedup"] > DISTURBED * p[phase + "_bound"]]

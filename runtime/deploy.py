@@ -40,7 +40,7 @@ from runtime.observation import Observation
 from runtime.pack import Pack, PackError
 from runtime.policy import Bundle, PolicyBase, finish_actions, padded_history, prepare_inputs
 from runtime.ratios import Ratios, entry_nbytes
-from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
+from runtime.retrieval import Match, cosine_topk, normalise_rows, query_features, rerank
 
 log = logging.getLogger("rmuscle.deploy")
 
@@ -616,7 +616,7 @@ class CachedPolicy(PolicyBase):
             report.fallback = s.fallback
         else:
             tr = time.perf_counter()
-            query = torch.cat([f.flatten(1) for f in feats], dim=1)[0].float().numpy()
+            query = query_features(feats)
             threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
             choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len),
                                   self.cfg.top_t, threshold)

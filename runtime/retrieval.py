@@ -88,6 +88,13 @@ def unit_rows(x: np.ndarray, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
     return out.numpy(), norms.numpy()
 
 
+def query_features(feats) -> np.ndarray:
+    """Per-camera retrieval features of one call (each [1, N, D], any precision) → the query row [P·D] in float32."""
+    import torch
+
+    return torch.cat([f.flatten(1) for f in feats], dim=1)[0].float().numpy()
+
+
 def normalise_rows(x: np.ndarray) -> np.ndarray:
     """[N, F] → unit rows (float32), for cosine by dot product."""
     return unit_rows(x)[0]
