@@ -75,7 +75,7 @@ def unit_rows(x: np.ndarray, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
     """[N, ...] → (unit rows [N, F] float32, their norms [N]), a block of rows at a time so no full-size
     temporary is made. A row holding NaN or inf has a non-finite norm; for float16 rows (the pack's
     features) the converse holds too, since their squares cannot overflow a float32 sum."""
-    import torch  # its cast and norm run on every core: 1.8× numpy's on an 800-entry pack's features
+    import torch  # its cast and norm use every core (faster than numpy here: BENCHMARKS.md, pack)
 
     x = torch.from_numpy(np.ascontiguousarray(x).reshape(len(x), -1))
     out = torch.empty(x.shape, dtype=torch.float32)
