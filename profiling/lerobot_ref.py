@@ -103,3 +103,48 @@ def load_policy(path, cfg: Pi05Config):
 
 def as_dataclass_dict(obj) -> dict:
     return dataclasses.asdict(obj)
+
+
+# ----------------------------------------------------------------------------- X-VLA
+def build_xvla_policy(cfg, seed: int | None = 0, state_dim: int | None = None):
+    """LeRobot's `XVLAPolicy` at the sizes of our `runtime.xvla.XVLAConfig` (its config.json can
+    express every size, so nothing is patched). With `seed`, every parameter is randomised
+    (X-VLA zero-inits biases and the DomainAware biases, which would hide them from parity)."""
+    from lerobot.configs.types import FeatureType, PolicyFeature
+
+    from runtime.xvla import _lerobot_xvla, lerobot_xvla_config
+
+    _lerobot_xvla()
+    from lerobot.policies.xvla.configuration_xvla import XVLAConfig
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    conf = lerobot_xvla_config(cfg, state_dim)
+    feats = lambda d: {k: PolicyFeature(type=FeatureType[f["type"]], shape=tuple(f["shape"])) for k, f in d.items()}  # noqa: E731
+    kwargs = {k: v for k, v in conf.items() if k not in ("type", "input_features", "output_features",
+                                                           "normalization_mapping", "resize_imgs_with_padding")}
+    lconf = XVLAConfig(input_features=feats(conf["input_features"]), output_features=feats(conf["output_features"]),
+                       resize_imgs_with_padding=tuple(conf["resize_imgs_with_padding"]), **kwargs)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed or 0)
+        policy = XVLAPolicy(lconf)
+    if seed is not None:
+        gen = torch.Generator().manual_seed(seed)
+        with torch.no_grad():
+            for _, p in sorted(policy.named_parameters()):
+                if p.dtype.is_floating_point:
+                    p.copy_(torch.randn(p.shape, generator=gen, dtype=torch.float32).to(p.dtype)
+                            * (1.0 / max(1, p.shape[-1]) ** 0.5))
+            for m in policy.modules():  # LayerNorms near identity, so signals keep their scale through depth
+                if isinstance(m, torch.nn.LayerNorm):
+                    m.weight.add_(1.0)
+    return policy.eval()
+
+
+def load_xvla_policy(path):
+    """LeRobot's own `XVLAPolicy.from_pretrained` (strict) on a directory."""
+    from runtime.xvla import _lerobot_xvla
+
+    _lerobot_xvla()
+    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+
+    return XVLAPolicy.from_pretrained(str(path), local_files_only=True).eval()

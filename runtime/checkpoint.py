@@ -95,6 +95,10 @@ def read_lerobot_config(path: Path) -> dict[str, Any]:
         conf = json.loads(f.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+    if conf.get("type") == "xvla":
+        raise CheckpointError(f"{f} is an X-VLA checkpoint: load it with runtime.xvla.XVLA.from_checkpoint and benchmark "
+                              "it with `python -m profiling.bench model|cache --config xvla_bench`; record, build-pack "
+                              "and serve run π0.5 checkpoints only so far")
     if conf.get("type") != "pi05":
         raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'pi05'; "
                               "rMuscle runs π0.5 checkpoints only")
@@ -140,7 +144,7 @@ def read_safetensors(f: Path) -> dict[str, torch.Tensor]:
                               "copy or download it again") from exc
 
 
-def _listing(keys: list[str], limit: int = 10) -> str:
+def listing(keys: list[str], limit: int = 10) -> str:
     shown = ", ".join(keys[:limit])
     return shown + (f" (+{len(keys) - limit} more)" if len(keys) > limit else "")
 
@@ -160,11 +164,11 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
                   for o, t in wanted.items() if t in theirs and theirs[t].shape != reference[o].shape]
     problems = []
     if missing:
-        problems.append(f"missing keys: {_listing(missing)}")
+        problems.append(f"missing keys: {listing(missing)}")
     if unexpected:
-        problems.append(f"unexpected keys: {_listing(unexpected)}")
+        problems.append(f"unexpected keys: {listing(unexpected)}")
     if mismatched:
-        problems.append(f"wrong shapes: {_listing(mismatched)}")
+        problems.append(f"wrong shapes: {listing(mismatched)}")
     if problems:
         raise CheckpointError(f"{where}: {'; '.join(problems)} — is this checkpoint of config "
                               f"{cfg.name!r}? pass config=NAME (one of tiny, bench, pi05) or re-export it")
@@ -183,7 +187,7 @@ def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
     model.load_state_dict(weights, strict=True, assign=True)
     left = [n for n, p in model.named_parameters() if p.is_meta]
     if left:
-        raise CheckpointError(f"{path}: parameters left unloaded: {_listing(left)}")
+        raise CheckpointError(f"{path}: parameters left unloaded: {listing(left)}")
     model.checkpoint_path = str(path)
     return model.eval()
 

@@ -1,0 +1,609 @@
+"""Native X-VLA (the paper's second model family) in plain torch, read top to bottom.
+
+Florence-2 runs once per call: DaViT encodes every camera view; the main view's image tokens
+and the prompt go through the BART encoder → `vlm_features` [B, Tv, Dp]; the other views'
+image tokens are `aux_visual_inputs` [B, Ta, Dp]. Then the soft-prompted transformer runs at
+each of the T flow steps over one sequence
+
+    [ action tokens C | projected VLM tokens Tv | projected aux tokens Ta | soft prompts Ls ]
+
+and decodes the action rows. That transformer is where an X-VLA call spends its time, so it
+is ours (below, with the parameter names of LeRobot's `SoftPromptedTransformer`, so a
+LeRobot checkpoint loads by name). Two parts are LeRobot 0.4.4's own modules, imported:
+
+* Florence-2 (`lerobot.policies.xvla.modeling_florence2`): run once per call, it is a small
+  share of the call; reusing it keeps parity exact by construction and its speed is LeRobot's.
+* the action spaces (`action_hub.build_action_space`, `action_mode`): the pre-processing that
+  zeroes gripper channels, the post-processing (sigmoid, trimming), and the training loss.
+
+Tensor letters: B batch, V views, C action chunk, A model action dim, Tv/Ta VLM/aux rows,
+N = C + Tv + Ta + Ls sequence, D hidden, F FFN hidden (D·mlp_ratio), T flow steps.
+
+Every block's FFN is its own module (`XFFN`) so the caches can wrap it; `capture_xffn` records
+what each FFN sees per step (post-norm input x, post-GELU activation h, output y).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from runtime.errors import CheckpointError, ConfigError
+from runtime.model import FlowState
+
+
+# ----------------------------------------------------------------------------- config
+@dataclass(frozen=True)
+class XVLAConfig:
+    """Every size an X-VLA checkpoint's config.json records (LeRobot's XVLAConfig names)."""
+
+    name: str
+    florence: dict[str, Any]  # LeRobot's `florence_config`: vision_config (DaViT), text_config (BART), projection_dim
+    hidden_size: int = 1024
+    depth: int = 24
+    num_heads: int = 16
+    mlp_ratio: float = 4.0
+    num_domains: int = 30
+    len_soft_prompts: int = 32
+    dim_time: int = 32
+    max_len_seq: int = 512
+    use_hetero_proj: bool = False
+    action_mode: str = "ee6d"
+    action_dim: int | None = None  # the robot's, for action_mode "auto" (None: max_action_dim)
+    max_action_dim: int = 20
+    chunk_size: int = 32
+    num_steps: int = 10
+    use_proprio: bool = True
+    max_state_dim: int = 32
+    tokenizer_max_length: int = 64
+    num_image_views: int = 3
+    image_size: int = 224  # views reach the model at image_size x image_size (resize_imgs_with_padding)
+    dtype: str = "float32"
+
+    def __post_init__(self) -> None:
+        for n in ("hidden_size", "depth", "num_heads", "num_domains", "dim_time", "max_len_seq", "chunk_size",
+                  "num_steps", "max_state_dim", "tokenizer_max_length", "num_image_views", "image_size"):
+            v = getattr(self, n)
+            if not isinstance(v, int) or v <= 0:
+                raise ConfigError(f"XVLAConfig.{n} must be a positive int, got {v!r}")
+        if self.hidden_size % self.num_heads:
+            raise ConfigError(f"{self.name}: hidden_size {self.hidden_size} is not divisible by num_heads {self.num_heads}")
+        if not {"vision_config", "text_config"} <= set(self.florence):
+            raise ConfigError(f"{self.name}: florence_config needs vision_config and text_config")
+        if self.dtype not in ("float32", "bfloat16"):
+            raise ConfigError(f"{self.name}: dtype {self.dtype!r} is not float32 or bfloat16")
+
+    @property
+    def mlp_dim(self) -> int:  # F
+        return int(self.hidden_size * self.mlp_ratio)
+
+    @property
+    def projection_dim(self) -> int:  # Dp
+        return int(self.florence.get("projection_dim", 1024))
+
+    @property
+    def dim_proprio(self) -> int:
+        return self.max_state_dim if self.use_proprio else 0
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> XVLAConfig:
+        try:
+            return cls(**d)
+        except TypeError as exc:
+            raise ConfigError(f"config dict is not an XVLAConfig ({exc}); write it with XVLAConfig.to_dict()") from exc
+
+    def fingerprint(self) -> str:
+        """Stable hash of the architecture (not the weights)."""
+        return hashlib.sha256(json.dumps(self.to_dict(), sort_keys=True).encode()).hexdigest()[:16]
+
+    def replace(self, **overrides: Any) -> XVLAConfig:
+        return dataclasses.replace(self, **overrides)
+
+    @classmethod
+    def from_lerobot(cls, conf: dict[str, Any], name: str = "checkpoint") -> XVLAConfig:
+        """LeRobot's XVLAPolicy `config.json` → our config (every size is in it)."""
+        feats = conf.get("input_features") or {}
+        views = sum(1 for f in feats.values() if f.get("type") == "VISUAL")
+        views = max(conf.get("num_image_views") or 0, views + int(conf.get("empty_cameras") or 0))
+        action = (conf.get("output_features") or {}).get("action") or {}
+        sizes = conf.get("resize_imgs_with_padding")
+        if sizes is None:  # views are used at their recorded size: all must share one square size
+            shapes = {tuple(f["shape"][1:]) for f in feats.values() if f.get("type") == "VISUAL"}
+            if len(shapes) != 1 or len(set(next(iter(shapes)))) != 1:
+                raise CheckpointError(f"{name}: camera shapes {sorted(shapes)} without resize_imgs_with_padding; "
+                                      "rMuscle runs X-VLA on square views of one size: set resize_imgs_with_padding")
+            sizes = next(iter(shapes))
+        if int(sizes[0]) != int(sizes[1]):
+            raise CheckpointError(f"{name}: resize_imgs_with_padding {sizes} is not square; Florence-2's image "
+                                  "position embedding needs square feature maps")
+        keys = {f.name for f in dataclasses.fields(cls)} - {"name", "florence", "action_dim", "num_steps",
+                                                              "num_image_views", "image_size"}
+        try:
+            return cls(name=name, florence=conf["florence_config"], num_steps=conf.get("num_denoising_steps", 10),
+                       action_dim=action.get("shape", [None])[-1], num_image_views=views or 1, image_size=int(sizes[0]),
+                       **{k: conf[k] for k in keys if k in conf})
+        except KeyError as exc:
+            raise CheckpointError(f"{name}: config.json lacks {exc}; it is not an XVLAPolicy config") from exc
+
+
+# Real sizes. Sources: the released X-VLA-0.9B config (huggingface.co/2toINF/X-VLA-WidowX,
+# config.json: hidden 1024, depth 24, 16 heads, mlp_ratio 4, 30 domains, 32 soft prompts,
+# dim_time 32, max_len_seq 512, ee6d), its Florence-2-large backbone (microsoft/Florence-2-large
+# config.json: DaViT dim_embed 256/512/1024/2048, heads = groups 8/16/32/64, depths 1/1/9/1,
+# window 12, projection 1024; BART-large encoder 12 x 1024, FFN 4096, 16 heads, vocab 51289),
+# LeRobot 0.4.4's XVLAConfig defaults (chunk 32, 10 steps, max_state_dim 32, tokenizer 64).
+_DAVIT_LARGE = {
+    "model_type": "davit", "drop_path_rate": 0.1, "patch_size": [7, 3, 3, 3], "patch_stride": [4, 2, 2, 2],
+    "patch_padding": [3, 1, 1, 1], "patch_prenorm": [False, True, True, True], "dim_embed": [256, 512, 1024, 2048],
+    "num_heads": [8, 16, 32, 64], "num_groups": [8, 16, 32, 64], "depths": [1, 1, 9, 1], "window_size": 12,
+    "projection_dim": 1024, "visual_temporal_embedding": {"type": "COSINE", "max_temporal_embeddings": 100},
+    "image_pos_embed": {"type": "learned_abs_2d", "max_pos_embeddings": 50},
+    "image_feature_source": ["spatial_avg_pool", "temporal_avg_pool"],
+}
+_BART_LARGE = {"vocab_size": 51289, "d_model": 1024, "encoder_layers": 12, "decoder_layers": 12, "encoder_ffn_dim": 4096,
+               "decoder_ffn_dim": 4096, "encoder_attention_heads": 16, "decoder_attention_heads": 16,
+               "max_position_embeddings": 4096, "activation_function": "gelu"}
+_FLORENCE_LARGE = {"projection_dim": 1024, "vocab_size": 51289, "vision_config": _DAVIT_LARGE, "text_config": _BART_LARGE}
+
+_TINY_FLORENCE = {
+    "projection_dim": 32, "vocab_size": 1024,
+    "vision_config": {**_DAVIT_LARGE, "drop_path_rate": 0.0, "dim_embed": [8, 16, 32, 32], "num_heads": [1, 2, 4, 4],
+                      "num_groups": [1, 2, 4, 4], "depths": [1, 1, 1, 1], "window_size": 2, "projection_dim": 32},
+    "text_config": {**_BART_LARGE, "vocab_size": 1024, "d_model": 32, "encoder_layers": 1, "decoder_layers": 1,
+                    "encoder_ffn_dim": 64, "decoder_ffn_dim": 64, "encoder_attention_heads": 2,
+                    "decoder_attention_heads": 2, "max_position_embeddings": 128},
+}
+
+XVLA_CONFIGS: dict[str, XVLAConfig] = {
+    "xvla": XVLAConfig(name="xvla", florence=_FLORENCE_LARGE),
+    # Real per-layer widths, few layers: DaViT-large one block per stage, one BART encoder layer,
+    # two transformer blocks (1024 wide, 16 heads, FFN 4096) over the real sequence.
+    "xvla_bench": XVLAConfig(
+        name="xvla_bench", depth=2,
+        florence={**_FLORENCE_LARGE, "vision_config": {**_DAVIT_LARGE, "depths": [1, 1, 1, 1]},
+                  "text_config": {**_BART_LARGE, "encoder_layers": 1, "decoder_layers": 1}}),
+    # Tests: a second on CPU, every stage present (2 views, soft prompts, proprio, auto action space).
+    "xvla_tiny": XVLAConfig(
+        name="xvla_tiny", florence=_TINY_FLORENCE, hidden_size=32, depth=2, num_heads=2, num_domains=3,
+        len_soft_prompts=4, max_len_seq=128, action_mode="auto", action_dim=6, max_action_dim=20, chunk_size=8,
+        max_state_dim=8, tokenizer_max_length=12, num_image_views=2, image_size=64),
+}
+
+
+def xvla_config(name_or_config: str | XVLAConfig) -> XVLAConfig:
+    if isinstance(name_or_config, XVLAConfig):
+        return name_or_config
+    try:
+        return XVLA_CONFIGS[name_or_config]
+    except KeyError:
+        raise ConfigError(f"unknown X-VLA config {name_or_config!r}; choose one of {sorted(XVLA_CONFIGS)}") from None
+
+
+# ----------------------------------------------------------------------------- LeRobot's parts
+def _lerobot_xvla():
+    """LeRobot's X-VLA package. Its transformers check misses the `transformers-openpi` fork
+    this project pins, which leaves its Florence2Config unset; that flag is set first."""
+    import lerobot.utils.import_utils as iu
+
+    iu._transformers_available = True
+    from lerobot.policies.xvla import action_hub, configuration_florence2, modeling_florence2
+
+    return action_hub, configuration_florence2, modeling_florence2
+
+
+def build_florence(cfg: XVLAConfig) -> nn.Module:
+    """LeRobot's Florence-2 without the text decoder and LM head (X-VLA never decodes text)."""
+    _, conf, model = _lerobot_xvla()
+    vlm = model.Florence2ForConditionalGeneration(conf.Florence2Config(**copy.deepcopy(cfg.florence)))
+    del vlm.language_model.model.decoder
+    del vlm.language_model.lm_head
+    return vlm
+
+
+def build_action_space(cfg: XVLAConfig):
+    hub = _lerobot_xvla()[0]
+    if cfg.action_mode.lower() == "auto":
+        return hub.build_action_space("auto", real_dim=cfg.action_dim or cfg.max_action_dim, max_dim=cfg.max_action_dim)
+    return hub.build_action_space(cfg.action_mode.lower())
+
+
+# ----------------------------------------------------------------------------- transformer
+def timestep_embedding(t: Tensor, dim: int, max_period: float = 100.0) -> Tensor:
+    """t [B] → [B, dim] (cos | sin), in t's dtype, as X-VLA's."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(max_period) * torch.arange(half, dtype=t.dtype, device=t.device) / half)
+    args = t[:, None] * freqs[None]
+    emb = torch.cat([torch.cos(args), torch.sin(args)], dim=-1)
+    return torch.cat([emb, torch.zeros_like(emb[:, :1])], dim=-1) if dim % 2 else emb
+
+
+class DomainAwareLinear(nn.Module):
+    """A linear layer whose weight and bias are looked up per sample by domain id."""
+
+    def __init__(self, d_in: int, d_out: int, num_domains: int):
+        super().__init__()
+        self.d_in, self.d_out = d_in, d_out
+        self.fc = nn.Embedding(num_domains, d_in * d_out)
+        self.bias = nn.Embedding(num_domains, d_out)
+
+    def forward(self, x: Tensor, domain_id: Tensor) -> Tensor:  # x [B, R, d_in] → [B, R, d_out]
+        B = domain_id.shape[0]
+        w = self.fc(domain_id).view(B, self.d_in, self.d_out)
+        return torch.matmul(x, w) + self.bias(domain_id).view(B, 1, self.d_out)
+
+
+class XFFN(nn.Module):
+    """The block FFN: fc1 → GELU(tanh) → fc2. `recorder(module, x, h, y)` sees every call."""
+
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, mlp_dim)
+        self.fc2 = nn.Linear(mlp_dim, width)
+        self.recorder = None
+
+    def activation(self, x: Tensor) -> Tensor:  # [..., D] → [..., F]
+        return F.gelu(self.fc1(x), approximate="tanh")
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = self.activation(x)
+        y = self.fc2(h)
+        if self.recorder is not None:
+            self.recorder(self, x, h, y)
+        return y
+
+
+class XAttention(nn.Module):
+    def __init__(self, width: int, num_heads: int):
+        super().__init__()
+        self.num_heads = num_heads
+        self.qkv = nn.Linear(width, 3 * width)
+        self.proj = nn.Linear(width, width)
+
+    def forward(self, x: Tensor) -> Tensor:  # [B, N, D]
+        B, N, D = x.shape
+        q, k, v = self.qkv(x).view(B, N, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)  # [B, H, N, Dh]
+        a = F.scaled_dot_product_attention(q, k, v)
+        return self.proj(a.transpose(1, 2).reshape(B, N, D))
+
+
+class XBlock(nn.Module):
+    """Pre-LN block: x + attn(LN(x)), then x + mlp(LN(x)); every row attends to every row."""
+
+    def __init__(self, cfg: XVLAConfig):
+        super().__init__()
+        self.norm1 = nn.LayerNorm(cfg.hidden_size)
+        self.attn = XAttention(cfg.hidden_size, cfg.num_heads)
+        self.norm2 = nn.LayerNorm(cfg.hidden_size)
+        self.mlp = XFFN(cfg.hidden_size, cfg.mlp_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = x + self.attn(self.norm1(x))
+        return x + self.mlp(self.norm2(x))
+
+
+class SoftPromptedTransformer(nn.Module):
+    def __init__(self, cfg: XVLAConfig, dim_action: int):
+        super().__init__()
+        D, nd = cfg.hidden_size, cfg.num_domains
+        self.cfg = cfg
+        self.blocks = nn.ModuleList(XBlock(cfg) for _ in range(cfg.depth))
+        if cfg.use_hetero_proj:
+            self.vlm_proj = DomainAwareLinear(cfg.projection_dim, D, nd)
+            self.aux_visual_proj = DomainAwareLinear(cfg.projection_dim, D, nd)
+        else:
+            self.vlm_proj = nn.Linear(cfg.projection_dim, D)
+            self.aux_visual_proj = nn.Linear(cfg.projection_dim, D)
+        self.pos_emb = nn.Parameter(torch.zeros(1, cfg.max_len_seq, D))
+        self.norm = nn.LayerNorm(D)
+        self.action_encoder = DomainAwareLinear(dim_action + cfg.dim_time + cfg.dim_proprio, D, nd)
+        self.action_decoder = DomainAwareLinear(D, dim_action, nd)
+        if cfg.len_soft_prompts > 0:
+            self.soft_prompt_hub = nn.Embedding(nd, cfg.len_soft_prompts * D)
+
+    def project_context(self, ctx: Context, domain_id: Tensor) -> Tensor:
+        """VLM + aux rows in the transformer's width: [B, Tv + Ta, D] (the same at every step)."""
+        if self.cfg.use_hetero_proj:
+            parts = [self.vlm_proj(ctx.vlm_features, domain_id), self.aux_visual_proj(ctx.aux_visual_inputs, domain_id)]
+        else:
+            parts = [self.vlm_proj(ctx.vlm_features), self.aux_visual_proj(ctx.aux_visual_inputs)]
+        return torch.cat(parts, dim=1)
+
+    def forward(self, context_rows: Tensor, x_t: Tensor, proprio: Tensor, t: Tensor, domain_id: Tensor) -> Tensor:
+        """One flow step. context_rows [B, Tv+Ta, D], x_t [B, C, A], proprio [B, dim_proprio], t [B]
+        → predicted clean actions [B, C, A] (before the action space's post-processing)."""
+        B, C = x_t.shape[:2]
+        time = timestep_embedding(t, self.cfg.dim_time)[:, None].expand(B, C, -1)  # [B, C, dim_time]
+        tokens = torch.cat([x_t, proprio[:, None].expand(B, C, proprio.shape[-1]), time], dim=-1)
+        x = torch.cat([self.action_encoder(tokens, domain_id), context_rows], dim=1)  # [B, C + Tv + Ta, D]
+        if x.shape[1] > self.pos_emb.shape[1]:
+            raise ConfigError(f"sequence of {x.shape[1]} rows exceeds max_len_seq={self.pos_emb.shape[1]}")
+        x = x + self.pos_emb[:, : x.shape[1]]
+        if self.cfg.len_soft_prompts > 0:
+            x = torch.cat([x, self.soft_prompt_hub(domain_id).view(B, self.cfg.len_soft_prompts, -1)], dim=1)  # [B, N, D]
+        for block in self.blocks:
+            x = block(x)
+        return self.action_decoder(self.norm(x[:, :C]), domain_id)
+
+
+# ----------------------------------------------------------------------------- model
+@dataclass
+class Context:
+    """Florence-2's output for one call: what every flow step attends to."""
+
+    vlm_features: Tensor  # [B, Tv, Dp]: the main view's image tokens, then the prompt's
+    aux_visual_inputs: Tensor  # [B, Ta, Dp]: the other views' image tokens
+
+
+class XVLA(nn.Module):
+    def __init__(self, cfg: XVLAConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.vlm = build_florence(cfg)
+        self.action_space = build_action_space(cfg)
+        self.transformer = SoftPromptedTransformer(cfg, self.action_space.dim_action)
+        self.flow = FlowState()
+
+    @property
+    def dim_action(self) -> int:  # A, the model-facing action width
+        return self.action_space.dim_action
+
+    # -- construction ----------------------------------------------------------------------
+    @classmethod
+    def from_config(cls, name_or_config: str | XVLAConfig, seed: int = 0) -> XVLA:
+        """A randomly initialised model (deterministic in `seed`, X-VLA's own init), in eval mode."""
+        cfg = xvla_config(name_or_config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = cls(cfg)
+            tr = model.transformer
+            for m in tr.modules():
+                if isinstance(m, nn.Linear):
+                    nn.init.xavier_uniform_(m.weight)
+                    nn.init.zeros_(m.bias)
+                elif isinstance(m, DomainAwareLinear):
+                    nn.init.xavier_uniform_(m.fc.weight)
+                    nn.init.zeros_(m.bias.weight)
+            # LeRobot's Florence-2 allocates `image_projection` with torch.empty and never initialises
+            # it (a checkpoint overwrites it): left alone it is whatever memory held, sometimes 1e15.
+            proj = model.vlm.image_projection
+            nn.init.normal_(proj, std=proj.shape[0] ** -0.5)
+            nn.init.normal_(tr.pos_emb, std=0.02)
+            if cfg.len_soft_prompts > 0:
+                nn.init.normal_(tr.soft_prompt_hub.weight, std=0.02)
+        return model.to_precision(cfg.dtype).eval()
+
+    @classmethod
+    def from_checkpoint(cls, path) -> XVLA:
+        """A LeRobot 0.4.4 XVLAPolicy checkpoint directory (config.json + model.safetensors)."""
+        return load_xvla_checkpoint(path)
+
+    def to_precision(self, dtype: str) -> XVLA:
+        """Run in `dtype` from now on, in place. Like LeRobot's XVLA, every weight is cast (its
+        `_apply_dtype`); LayerNorm, softmax and the flow update then run in that dtype too."""
+        self.cfg = self.cfg.replace(dtype=dtype)
+        return self.to(torch.bfloat16 if dtype == "bfloat16" else torch.float32)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return torch.bfloat16 if self.cfg.dtype == "bfloat16" else torch.float32
+
+    # -- the call --------------------------------------------------------------------------
+    def encode(self, input_ids: Tensor, image_input: Tensor, image_mask: Tensor) -> Context:
+        """input_ids [B, L], image_input [B, V, 3, H, W] (ImageNet-normalised), image_mask [B, V]
+        → Florence-2's context. Masked-out views contribute zero tokens, as in LeRobot."""
+        B, V = image_input.shape[:2]
+        valid = image_mask.reshape(-1).bool()
+        if not bool(valid.any()):
+            raise ValueError("at least one image view must be valid per batch")
+        feats = self.vlm._encode_image(image_input.flatten(0, 1)[valid].to(self.dtype))  # [n_valid, Tview, Dp]
+        views = feats.new_zeros(B * V, *feats.shape[1:])
+        views[valid] = feats
+        views = views.view(B, V, *feats.shape[1:])  # [B, V, Tview, Dp]
+        embeds, mask = self.vlm._merge_input_ids_with_image_features(views[:, 0], self.vlm.get_input_embeddings()(input_ids))
+        enc = self.vlm.language_model.model.encoder(attention_mask=mask, inputs_embeds=embeds)[0]  # [B, Tv, Dp]
+        return Context(enc, views[:, 1:].reshape(B, -1, feats.shape[-1]))
+
+    def denoise(self, ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor, steps: int | None = None) -> Tensor:
+        """The flow sampler from x1 = noise [B, C, A] at t = 1 down to t = 1/T; returns the last
+        prediction [B, C, A] before post-processing. `self.flow.step` counts 0..T-1 for wrappers."""
+        steps = max(1, int(steps or self.cfg.num_steps))
+        B = noise.shape[0]
+        rows = self.transformer.project_context(ctx, domain_id)  # [B, Tv + Ta, D]
+        action = torch.zeros_like(noise)
+        self.flow.num_steps = steps
+        try:
+            for s, i in enumerate(range(steps, 0, -1)):
+                self.flow.step = s
+                t = torch.full((B,), i / steps, dtype=noise.dtype)
+                x_t = noise * t.view(-1, 1, 1) + action * (1 - t).view(-1, 1, 1)
+                proprio_m, x_t_m = self.action_space.preprocess(proprio, x_t)
+                action = self.transformer(rows, x_t_m, proprio_m, t, domain_id)
+        finally:
+            self.flow.step = -1
+        return action
+
+    def draw_noise(self, batch: int, generator: torch.Generator | None = None) -> Tensor:
+        """x1 [B, C, A], drawn as LeRobot's `generate_actions` draws it (torch.randn in the model dtype)."""
+        return torch.randn(batch, self.cfg.chunk_size, self.dim_action, dtype=self.dtype, generator=generator)
+
+    @torch.no_grad()
+    def generate_actions(self, input_ids: Tensor, image_input: Tensor, image_mask: Tensor, domain_id: Tensor,
+                         proprio: Tensor, steps: int | None = None, noise: Tensor | None = None) -> Tensor:
+        """LeRobot's `XVLAModel.generate_actions`: the same inputs, the same post-processed
+        [B, C, dim_action]. `noise` is the x1 LeRobot draws inside; None draws it the same way."""
+        proprio = proprio.to(self.dtype)
+        ctx = self.encode(input_ids, image_input, image_mask)
+        x1 = self.draw_noise(input_ids.shape[0]) if noise is None else noise.to(self.dtype)
+        return self.action_space.postprocess(self.denoise(ctx, proprio, domain_id, x1, steps))
+
+    def loss(self, input_ids: Tensor, image_input: Tensor, image_mask: Tensor, domain_id: Tensor, proprio: Tensor,
+             action: Tensor, t: Tensor | None = None, noise: Tensor | None = None) -> dict[str, Tensor]:
+        """The flow-matching training loss per term (LeRobot's `XVLAModel.forward`): predict the
+        clean `action` [B, C, A] from a noisy one at time t. t and noise default to LeRobot's draws,
+        in its order: t = (U + b/B) mod (1 − 1e-5) for sample b, then the Gaussian noise."""
+        proprio, action = proprio.to(self.dtype), action.to(self.dtype)
+        ctx = self.encode(input_ids, image_input, image_mask)
+        B = input_ids.shape[0]
+        if t is None:
+            t = (torch.rand(1, dtype=self.dtype) + torch.arange(B, dtype=self.dtype) / B) % (1 - 1e-5)
+        if noise is None:
+            noise = torch.randn_like(action)
+        noisy = noise * t.view(-1, 1, 1) + action * (1 - t).view(-1, 1, 1)
+        proprio_m, noisy_m = self.action_space.preprocess(proprio, noisy)
+        rows = self.transformer.project_context(ctx, domain_id)
+        return self.action_space.compute_loss(self.transformer(rows, noisy_m, proprio_m, t, domain_id), action)
+
+
+# ----------------------------------------------------------------------------- capture
+@dataclass
+class XFFNRecord:
+    block: int
+    step: int
+    x: Tensor  # post-norm input [B, N, D]
+    h: Tensor  # post-GELU activation [B, N, F]
+    y: Tensor  # output [B, N, D]
+
+
+def base_xffn(m: nn.Module) -> XFFN:
+    while not isinstance(m, XFFN):
+        m = m.inner  # cache wrappers keep the original module as `.inner`
+    return m
+
+
+@contextlib.contextmanager
+def capture_xffn(model: XVLA) -> Iterator[list[XFFNRecord]]:
+    """Record every block FFN's dense calls (through cache wrappers) while the block runs."""
+    records: list[XFFNRecord] = []
+    ffns = [base_xffn(b.mlp) for b in model.transformer.blocks]
+    for i, ffn in enumerate(ffns):
+        ffn.recorder = lambda _m, x, h, y, i=i: records.append(XFFNRecord(i, model.flow.step, x.detach(), h.detach(), y.detach()))
+    try:
+        yield records
+    finally:
+        for ffn in ffns:
+            ffn.recorder = None
+
+
+# ----------------------------------------------------------------------------- checkpoints
+CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
+# LeRobot's Florence-2 ties the BART encoder's token embedding to `shared`; its loader copies one to the other.
+_ENCODER_EMBED = "vlm.language_model.model.encoder.embed_tokens.weight"
+_SHARED = "vlm.language_model.model.shared.weight"
+
+
+def checkpoint_type(path: Path) -> str | None:
+    """The `type` in a LeRobot checkpoint's config.json ("pi05", "xvla", ...), or None if unreadable."""
+    try:
+        return json.loads((Path(path) / CONFIG_FILE).read_text()).get("type")
+    except (OSError, ValueError, AttributeError):
+        return None
+
+
+def load_xvla_checkpoint(path) -> XVLA:
+    """LeRobot XVLAPolicy `save_pretrained` directory → our model, every key and shape checked."""
+    from runtime.checkpoint import listing, read_safetensors
+
+    path = Path(path)
+    f = path / CONFIG_FILE
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing: an X-VLA checkpoint directory holds {CONFIG_FILE} and {WEIGHTS_FILE} "
+                              "(save one with policy.save_pretrained(dir))")
+    try:
+        conf = json.loads(f.read_text())
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+    if conf.get("type") != "xvla":
+        raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'xvla'; load π0.5 checkpoints "
+                              "with Pi05.from_checkpoint (rmuscle picks the family from config.json's type)")
+    cfg = XVLAConfig.from_lerobot(conf, name=str(path))
+    theirs = {k.removeprefix("model."): v for k, v in read_safetensors(path / WEIGHTS_FILE).items()}
+    if _ENCODER_EMBED in theirs and _SHARED not in theirs:
+        theirs[_SHARED] = theirs[_ENCODER_EMBED]
+    model = XVLA(cfg)
+    ours = model.state_dict()
+    missing = [k for k in ours if k not in theirs]
+    unexpected = sorted(k for k in theirs if k not in ours)
+    wrong = [f"{k} (expected {tuple(ours[k].shape)}, got {tuple(theirs[k].shape)})"
+             for k in ours if k in theirs and theirs[k].shape != ours[k].shape]
+    problems = [f"{what}: {listing(keys)}" for what, keys in
+                (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", wrong)) if keys]
+    if problems:
+        raise CheckpointError(f"{path / WEIGHTS_FILE}: {'; '.join(problems)} — it does not match its own config.json; "
+                              "re-export it with XVLAPolicy.save_pretrained or runtime.xvla.export_xvla_checkpoint")
+    model.load_state_dict({k: theirs[k].to(ours[k].dtype) for k in ours}, strict=True)
+    model.checkpoint_path = str(path)
+    return model.to_precision(conf.get("dtype", "float32")).eval()
+
+
+def lerobot_xvla_config(cfg: XVLAConfig, state_dim: int | None = None, cameras: tuple[str, ...] | None = None) -> dict:
+    """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our X-VLA."""
+    cameras = cameras or tuple(f"cam{i}" for i in range(cfg.num_image_views))
+    size = [3, cfg.image_size, cfg.image_size]
+    features = {f"observation.images.{c}": {"type": "VISUAL", "shape": size} for c in cameras}
+    if cfg.use_proprio:
+        features["observation.state"] = {"type": "STATE", "shape": [state_dim or cfg.max_state_dim]}
+    out = {k: v for k, v in cfg.to_dict().items()
+           if k not in ("name", "florence", "action_dim", "num_steps", "image_size")}
+    return {"type": "xvla", "n_obs_steps": 1, "input_features": features, "device": "cpu", "use_amp": False,
+            "output_features": {"action": {"type": "ACTION", "shape": [cfg.action_dim or cfg.max_action_dim]}},
+            "n_action_steps": cfg.chunk_size, "florence_config": copy.deepcopy(cfg.florence),
+            "num_denoising_steps": cfg.num_steps, "resize_imgs_with_padding": [cfg.image_size, cfg.image_size],
+            "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "IDENTITY"}, **out}
+
+
+def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, cameras: tuple[str, ...] | None = None) -> Path:
+    """Write `model` in LeRobot's XVLAPolicy layout; `XVLAPolicy.from_pretrained` loads it strictly."""
+    from safetensors.torch import save_file
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    tensors = {"model." + k: v.contiguous() for k, v in model.state_dict().items() if k != _SHARED}
+    tensors["model." + _SHARED] = model.state_dict()[_SHARED].clone()  # both names, as LeRobot saves them
+    tmp = out / (WEIGHTS_FILE + ".tmp")
+    save_file(tensors, str(tmp), metadata={"format": "pt"})
+    tmp.replace(out / WEIGHTS_FILE)
+    (out / CONFIG_FILE).write_text(json.dumps(lerobot_xvla_config(model.cfg, state_dim, cameras), indent=2))
+    return out
+
+
+# ----------------------------------------------------------------------------- tokenizer
+def load_bart_tokenizer(path) -> Any:
+    """X-VLA's prompt tokenizer (BART's byte-level BPE): a directory or files holding `vocab.json` +
+    `merges.txt`, or a `tokenizer.json`. Nothing is downloaded and nothing stands in for it."""
+    from transformers import BartTokenizerFast, PreTrainedTokenizerFast
+
+    p = Path(path)
+    d = p if p.is_dir() else p.parent
+    named = p.is_dir() or (p.is_file() and p.name in ("tokenizer.json", "vocab.json", "merges.txt"))
+    if named and (d / "tokenizer.json").is_file() and (p.is_dir() or p.name == "tokenizer.json"):
+        return PreTrainedTokenizerFast(tokenizer_file=str(d / "tokenizer.json"), bos_token="<s>", eos_token="</s>",
+                                       pad_token="<pad>", unk_token="<unk>")
+    if named and (d / "vocab.json").is_file() and (d / "merges.txt").is_file():
+        return BartTokenizerFast(vocab_file=str(d / "vocab.json"), merges_file=str(d / "merges.txt"))
+    raise CheckpointError(f"{path}: no BART tokenizer there (vocab.json + merges.txt, or tokenizer.json); X-VLA's "
+                          "checkpoints do not include it: pass --tokenizer PATH to facebook/bart-large's files")
+
+
+def tokenize_prompts(tokenizer, prompts: list[str], max_length: int) -> Tensor:
+    """Prompts → input_ids [B, max_length], padded on the right to max_length, as LeRobot's XVLA
+    processor does (`pad_language_to="max_length"`, `tokenizer_padding_side="right"`)."""
+    enc = tokenizer(prompts, max_length=max_length, padding="max_length", truncation=True, return_tensors="pt")
+    return enc["input_ids"].long()
+
+
+__all__ = ["XVLA", "XVLAConfig", "XVLA_CONFIGS", "Context", "capture_xffn", "export_xvla_checkpoint",
+           "load_bart_tokenizer", "load_xvla_checkpoint", "tokenize_prompts", "xvla_config"]

@@ -1,0 +1,97 @@
+"""Both caches inside X-VLA's denoising loop: exact at ratio 1, the row and neuron counts the
+ratios ask for, and refusals of entries that do not fit the call."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from runtime.errors import CacheEntryError
+from runtime.ratios import PRESETS, Ratios, top_count
+from runtime.xvla import XVLA, xvla_config
+from runtime.xvla_caches import CachedXVLA, compact_from_call, compact_call, reconstruct_xvla_entry
+from tests.runtime.test_xvla import xvla_inputs
+
+
+@pytest.fixture(scope="module")
+def setup():
+    model = XVLA.from_config("xvla_tiny", seed=0)
+    ids, images, mask, domain, proprio = xvla_inputs(model.cfg, batch=1)
+    with torch.no_grad():
+        ref_ctx = model.encode(ids, images, mask)
+        ref = compact_from_call(ref_ctx, proprio, domain, model.draw_noise(1, torch.Generator().manual_seed(2)))
+        # the current call: the same scene a little moved, fresh noise
+        moved = images + 0.1 * torch.randn(images.shape, generator=torch.Generator().manual_seed(3))
+        ctx = model.encode(ids, moved, mask)
+    noise = model.draw_noise(1, torch.Generator().manual_seed(4))
+    cached = CachedXVLA(model)
+    return model, cached, ref, (ctx, proprio, domain, noise)
+
+
+def test_ratio_one_is_the_dense_call(setup):
+    model, cached, ref, call = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=1.0)
+    dense = model.denoise(*call)
+    out, stats = cached.denoise(*call, entry, Ratios(1.0, 1.0))
+    assert (out - dense).abs().max().item() < 1e-5
+    V = stats.context_rows
+    assert all(r == {s: V for s in range(10)} for r in stats.rows_recomputed)
+
+
+def test_each_cache_alone_at_ratio_one_is_exact(setup):
+    model, cached, ref, call = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=1.0)
+    dense = model.denoise(*call)
+    for ctx_on, act_on in ((True, False), (False, True)):
+        out, _ = cached.denoise(*call, entry, Ratios(1.0, 1.0), use_context=ctx_on, use_action=act_on)
+        assert (out - dense).abs().max().item() < 1e-5, (ctx_on, act_on)
+
+
+def test_presets_recompute_what_their_ratios_ask(setup):
+    model, cached, ref, call = setup
+    cfg = model.cfg
+    entry = reconstruct_xvla_entry(model, ref, rho_n=0.75)
+    dense = model.denoise(*call)
+    for name, r in PRESETS.items():
+        out, stats = cached.denoise(*call, entry, r)
+        k, kn = top_count(r.rho_p, stats.context_rows), top_count(r.rho_n, cfg.mlp_dim)
+        for rows, neurons in zip(stats.rows_recomputed, stats.neurons_used):
+            assert set(rows.values()) == {k}
+            assert neurons[0] == neurons[5] == cfg.mlp_dim  # the groups' dense anchors
+            assert {neurons[s] for s in (1, 2, 3, 4, 6, 7, 8, 9)} == {kn}
+        assert torch.isfinite(out).all() and out.shape == dense.shape
+        assert (out - dense).abs().max().item() > 0  # something was reused, so the path ran
+    assert not any(w.state for w in cached.wrappers)  # calls leave the model dense
+
+
+def test_reference_call_itself_is_reproduced_at_any_ratio(setup):
+    """Against its own reference, drift is zero where rows are reused: the context cache alone is exact."""
+    model, cached, ref, _ = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=0.5)
+    ctx, proprio, domain, noise = compact_call(model, ref)
+    dense = model.denoise(ctx, proprio, domain, noise)
+    out, _ = cached.denoise(ctx, proprio, domain, noise, entry, Ratios(0.2, 0.5), use_action=False)
+    assert (out - dense).abs().max().item() < 1e-5
+
+
+def test_entries_that_do_not_fit_are_refused(setup):
+    model, cached, ref, call = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=0.5)
+    with pytest.raises(CacheEntryError, match="exceeds the 0.5"):
+        cached.denoise(*call, entry, Ratios(0.4, 0.75))
+    with pytest.raises(CacheEntryError, match="steps"):
+        cached.denoise(*call, entry, Ratios(0.4, 0.5), steps=4)
+    other = XVLA.from_config(xvla_config("xvla_tiny").replace(depth=3), seed=0)
+    with pytest.raises(CacheEntryError, match="rebuild the entry"):
+        CachedXVLA(other).denoise(*call, entry, Ratios(0.4, 0.5))
+    with pytest.raises(CacheEntryError, match="batch 1"):
+        cached.denoise(call[0], call[1], call[2], torch.cat([call[3]] * 2), entry, Ratios(0.4, 0.5))
+
+
+def test_compact_entry_is_small_and_sixteen_bit(setup):
+    model, _, ref, _ = setup
+    small = ref.half()
+    assert small.vlm_features.dtype == torch.float16
+    assert small.nbytes() < ref.nbytes()
+    rebuilt = reconstruct_xvla_entry(model, small, rho_n=0.5)
+    assert rebuilt.x_ref.shape[:2] == (model.cfg.depth, model.cfg.num_steps)
