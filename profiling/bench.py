@@ -23,13 +23,25 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--quick", action="store_true", help="fewer repetitions (under 2 minutes here)")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.add_argument("--load", action="store_true", help="serve: concurrent openpi-client sessions (latency, errors, RSS)")
+    p.add_argument("--config", default=None,
+                   help="model size (model/cache: π0.5 `bench` by default; `xvla_bench` runs X-VLA's benchmarks)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
     if args.load and args.name != "serve":
         p.error("--load applies to the serve benchmark")
-    mod = importlib.import_module(BENCHMARKS[args.name])
     kwargs = {"load": True} if args.load else {}
+    if args.config is not None and args.config.startswith("xvla"):
+        if args.name not in ("model", "cache"):
+            p.error(f"--config {args.config}: X-VLA has the model and cache benchmarks")
+        mod = importlib.import_module("profiling.bench_xvla")
+        kwargs["kind"] = args.name
+    else:
+        mod = importlib.import_module(BENCHMARKS[args.name])
+    if args.config is not None:
+        if "config" not in inspect.signature(mod.run).parameters:
+            p.error(f"{args.name} has no --config option")
+        kwargs["config"] = args.config
     from runtime.precision import resolve
 
     precision = resolve(args.dtype)

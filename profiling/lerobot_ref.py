@@ -127,6 +127,11 @@ def build_xvla_policy(cfg, seed: int | None = 0, state_dim: int | None = None):
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed or 0)
         policy = XVLAPolicy(lconf)
+        # LeRobot's Florence-2 allocates `image_projection` with torch.empty and never initialises it
+        # (checkpoints overwrite it): left alone it holds whatever memory did, NaN included.
+        proj = policy.model.vlm.image_projection
+        with torch.no_grad():
+            proj.normal_(std=proj.shape[0] ** -0.5)
     if seed is not None:
         gen = torch.Generator().manual_seed(seed)
         with torch.no_grad():

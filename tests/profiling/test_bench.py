@@ -81,3 +81,39 @@ def test_precision_bench_compares_both_models_in_both_precisions():
     assert 0 < r["actions_gap_ours_fp32_bf16"]  # bf16 really ran
     assert r["actions_gap_ours_vs_lerobot_bf16"] <= r["actions_gap_lerobot_fp32_bf16"]
     assert r["auto_picks"] == "float32"  # the suite pins the detection off (tests/conftest.py)
+
+
+def test_xvla_model_bench_compares_the_same_weights_with_lerobot():
+    from profiling import bench_xvla
+
+    r = bench_xvla.run(quick=True, config="xvla_tiny", kind="model", compile=False)
+    assert r["actions_max_abs_diff"] < 1e-4  # LeRobot's weights loaded into ours
+    for k in ("ours_ms", "ours_prefill_ms", "ours_denoise_ms", "lerobot_ms", "lerobot_prefill_ms", "lerobot_denoise_ms"):
+        assert r[k] > 0, k
+    assert 0 < r["ffn_share_denoise"] < 1 and r["kind"] == "model" and r["dtype"] == "float32"
+
+
+def test_xvla_cache_bench_bounds_follow_the_work_the_ratios_leave():
+    from profiling import bench_cache, bench_xvla
+
+    r = bench_xvla.run(quick=True, config="xvla_tiny", kind="cache")
+    fracs = [r[n]["work_fraction"] for n in ("fast", "default", "slow")]
+    assert 0 < fracs[0] < fracs[1] < fracs[2] < 1
+    for n in ("fast", "default", "slow"):
+        p = r[n]
+        assert p["denoise_bound"] == bench_cache.amdahl(r["ffn_share_denoise"], p["work_fraction"])
+        assert 1 < p["e2e_bound"] < p["denoise_bound"]  # the encode is not cached
+    over = {f"{n} {ph}" for n in ("fast", "default", "slow") for ph in ("denoise", "e2e")
+            if r[n][ph + "_speedup"] > bench_cache.DISTURBED * r[n][ph + "_bound"]}
+    assert {" ".join(d.split()[:2]) for d in r["disturbed"]} == over
+    assert r["entry_compact_bytes"] < r["entry_reconstructed_bytes"]
+
+
+def test_bench_config_option_picks_the_xvla_benchmarks():
+    import pytest
+
+    from profiling.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["serve", "--config", "xvla_tiny"])
+    assert exc.value.code == 2
