@@ -29,6 +29,7 @@ class ServeOptions:
     learn_preset: str = "default"
     seed: int = 0
     dtype: str = "auto"  # runtime.precision: auto | float32 | bfloat16
+    calibrate: str = "auto"  # runtime.deploy.DeployConfig.calibrate: auto | on | off
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -85,7 +86,7 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
 
     # Packs a learner adds later are served at the preset when one was given, else at their own ratios.
     deploy = DeployConfig(fallback_cosine=opts.fallback_cosine, dense=opts.dense, ratios=base,
-                          pack_ratios={p.url: served(p) for p in packs}, ratios_source=source)
+                          pack_ratios={p.url: served(p) for p in packs}, ratios_source=source, calibrate=opts.calibrate)
     registry = PackRegistry(packs)
     recorder = learner = None
     if opts.learn and opts.record is None:

@@ -12,6 +12,7 @@ answers on the same port.
 
 from __future__ import annotations
 
+from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
@@ -22,6 +23,12 @@ from rmuscle_cli.output import err_console, storage_options
 from rmuscle_cli.presets import Preset
 
 app = typer.Typer()
+
+
+class Calibrate(str, Enum):
+    auto = "auto"
+    on = "on"
+    off = "off"
 
 
 @app.command()
@@ -38,6 +45,9 @@ def serve(
     rho_p: Annotated[Optional[float], typer.Option(help="Explicit visual-row ratio (overrides the preset or the pack's).")] = None,
     rho_n: Annotated[Optional[float], typer.Option(help="Explicit neuron ratio (overrides the preset or the pack's).")] = None,
     dense: Annotated[bool, typer.Option("--dense", help="Serve the plain dense model (baseline).")] = False,
+    calibrate: Annotated[Calibrate, typer.Option(
+        help="Time each cache against dense at the served ratios at start-up and run dense where it does not pay "
+             "(auto: in bfloat16).")] = Calibrate.auto,
     record: Annotated[Optional[Path], typer.Option(
         help="Append every served call to a LeRobotDataset v3 here (one episode per robot episode).")] = None,
     record_fps: Annotated[int, typer.Option(min=1, help="The recording's frame rate (policy calls per second).")] = 10,
@@ -75,7 +85,7 @@ def serve(
                            max_sessions=max_sessions)
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
-                        seed=seed, dtype=opt.DtypeChoice(dtype).value)
+                        seed=seed, dtype=opt.DtypeChoice(dtype).value, calibrate=Calibrate(calibrate).value)
     live = Live(Text("waiting for clients"), console=err_console, refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 
@@ -100,6 +110,9 @@ def serve(
         mode = "; ".join(f"{p['id']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
                          for p in meta["packs"]) or "no pack yet (every instruction runs dense)"
     extra = (f"; recording into {record or opts.record}" if serving.recorder else "") + ("; learning" if learn else "")
+    extra += "".join(f"; {p['id']}: {n} cache off, slower than dense here (FFN {c[n]['cached_ms']:.1f} vs "
+                     f"{c[n]['dense_ms']:.1f} ms)" for p in meta["packs"] if (c := p.get("calibration"))
+                     for n in ("context", "action") if not c[n]["on"])
     err_console.print(f"rmuscle serve: {serving.bundle.source} ({serving.bundle.cfg.name}, {serving.bundle.precision.describe()}), {len(meta['packs'])} "
                       f"pack(s): {mode}{extra}; ws://{host}:{port}  (GET /healthz)", highlight=False)
     try:

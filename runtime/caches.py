@@ -387,3 +387,75 @@ class CachedPi05:
         for li, w in enumerate(self.wrappers["expert"]):
             w.state = {s: (g, entry._gathered[(li, g, k)]) for g, steps in enumerate(groups) for s in steps}
             w.anchors = {steps[0] for steps in groups}
+
+
+# ----------------------------------------------------------------------------- calibration
+@dataclass(frozen=True)
+class PhaseCheck:
+    """One cache's FFN at the served shapes: cached against dense, median ms of a few runs."""
+
+    cached_ms: float
+    dense_ms: float
+
+    @property
+    def pays(self) -> bool:
+        return self.cached_ms < self.dense_ms
+
+    def as_dict(self) -> dict:
+        return {"cached_ms": self.cached_ms, "dense_ms": self.dense_ms, "on": self.pays}
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """Whether each cache is faster than dense at `ratios` on this machine, in this precision; a cache
+    that is not runs dense for calls at those ratios (a bf16 GEMM oneDNN emulates can be slower masked)."""
+
+    ratios: Ratios
+    context: PhaseCheck
+    action: PhaseCheck
+
+    def as_dict(self) -> dict:
+        return {"rho_p": self.ratios.rho_p, "rho_n": self.ratios.rho_n, "context": self.context.as_dict(),
+                "action": self.action.as_dict()}
+
+    def describe(self) -> str:
+        off = [f"{name} cache off (cached {c.cached_ms:.2f} ms ≥ dense {c.dense_ms:.2f} ms per FFN)"
+               for name, c in (("context", self.context), ("action", self.action)) if not c.pays]
+        return f"at rho_p {self.ratios.rho_p}, rho_n {self.ratios.rho_n}: " + ("; ".join(off) if off else "both caches pay")
+
+
+def median_ms(fn, reps: int = 3) -> float:
+    """Median wall ms of `reps` runs of `fn` after one warm-up."""
+    fn()
+    times = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        times.append(1e3 * (time.perf_counter() - t))
+    return sorted(times)[len(times) // 2]
+
+
+@torch.no_grad()
+def calibrate(model: Pi05, ratios: Ratios, timer=median_ms, seed: int = 0) -> Calibration:
+    """Time one VLM FFN (prefill shape: P visual + L text rows) and one expert FFN at a masked step
+    (C action rows), dense and through the cache wrappers at `ratios`, on synthetic rows of the model's
+    dtype. The layers of a tower share shapes, so one of each decides. `timer(fn) → ms` (tests inject one)."""
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    dt = _inner(model.vlm_layers[0].ffn).gate_proj.weight.dtype
+    P, S, C = cfg.num_visual_tokens, cfg.prefix_len, cfg.chunk_size
+    rand = lambda *shape: torch.randn(*shape, generator=g).to(dt)  # noqa: E731
+    vlm = ContextCacheFFN(_inner(model.vlm_layers[0].ffn), P)
+    x = rand(1, S, cfg.vlm.width)
+    vlm.state = (rand(P, cfg.vlm.width), rand(P, cfg.vlm.width), top_count(ratios.rho_p, P))
+    context = PhaseCheck(timer(lambda: vlm(x)), timer(lambda: vlm.inner(x)))
+    inner = _inner(model.expert_layers[0].ffn)
+    flow = FlowState(step=1, num_steps=cfg.num_steps)
+    expert = ActionCacheFFN(inner, flow)
+    k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
+    idx = torch.randperm(cfg.expert.mlp_dim, generator=g)[:k].sort().values
+    expert.state = {1: (0, GatheredWeights.gather(inner, idx))}
+    xa = rand(1, C, cfg.expert.width)
+    expert._anchor[0] = (rand(1, C, cfg.expert.width), None)
+    action = PhaseCheck(timer(lambda: expert(xa)), timer(lambda: inner(xa)))
+    return Calibration(ratios, context, action)

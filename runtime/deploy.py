@@ -34,7 +34,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from runtime.caches import CachedPi05, ReferenceEntry, reconstruct_entry
+from runtime.caches import CachedPi05, Calibration, ReferenceEntry, calibrate, reconstruct_entry
 from runtime.errors import CacheEntryError
 from runtime.observation import Observation
 from runtime.pack import Pack, PackError
@@ -65,6 +65,14 @@ class DeployConfig:
     max_prepared: int = 2  # entries per pack holding gathered expert weights (large: ~100 MB each on `bench`)
     pack_ratios: dict[str, Ratios] = field(default_factory=dict)  # per pack URL; before `ratios`
     ratios_source: str = "given"  # where `ratios`/`pack_ratios` came from, for the startup line and metadata
+    # Time each cache's FFN against dense at each served ratio set, once, and run dense whichever does
+    # not pay ("on" | "off" | "auto": on in bfloat16, where emulated GEMMs can make the masked path slower).
+    calibrate: str = "auto"
+
+    def calibrating(self, precision: str) -> bool:
+        if self.calibrate not in ("auto", "on", "off"):
+            raise CacheEntryError(f"calibrate {self.calibrate!r}: choose auto, on or off")
+        return self.calibrate == "on" or (self.calibrate == "auto" and precision == "bfloat16")
 
     def ratios_for(self, pack: Pack) -> tuple[Ratios, str]:
         """The ratios `pack` is served at and where they come from; refuses a ρn above the pack's own
@@ -220,6 +228,7 @@ class Engine:
         self.entry_bytes: int | None = None  # M_entry, measured (estimated before the first reconstruction)
         self.sessions: dict[int, CachedPolicy] = {}
         self.out_of_service: dict[str, str] = {}  # pack URL → why it no longer serves (read by the metadata)
+        self.calibrations: dict[Ratios, Calibration] = {}  # per served ratio set, when cfg.calibrating
         self._closed_totals: collections.Counter = collections.Counter()
         self._ids = itertools.count()
         self.threaded = threaded
@@ -254,12 +263,22 @@ class Engine:
                 return None
             store = self.stores[pack.url] = PackStore(PackIndex(pack, self.cfg.ratios_for(pack)[0], arrays))
             del arrays
+            self.calibration_for(store.index.ratios)
             estimate = entry_nbytes(self.bundle.cfg, 4, store.index.ratios.rho_n) * len(store.pinned)
             if estimate > self.cfg.memory_cap_bytes:
                 raise CacheEntryError(f"{pack.pack_id}'s {len(store.pinned)} initial entries need about {estimate >> 20} MB, "
                                       f"over the {self.cfg.memory_cap_bytes >> 20} MB memory cap; raise the cap")
             self._queue(store, sorted(store.pinned), budgeted=False)
         return store
+
+    def calibration_for(self, ratios: Ratios) -> Calibration | None:
+        """Whether each cache pays at `ratios` here (measured once per ratio set), or None when not calibrating."""
+        if not self.cfg.calibrating(self.bundle.precision.dtype):
+            return None
+        if ratios not in self.calibrations:
+            self.calibrations[ratios] = calibrate(self.bundle.model, ratios)
+            log.info("cache calibration %s", self.calibrations[ratios].describe())
+        return self.calibrations[ratios]
 
     def prune(self) -> None:
         """Drop the stores of packs no longer served (a learner put in a newer version) once no window holds them."""
@@ -517,6 +536,7 @@ class CallReport:
     stalled: bool = False
     window: dict | None = None
     cache: dict | None = None
+    caches_off: list[str] = field(default_factory=list)  # caches calibration found slower than dense here
 
     def as_wire(self) -> dict:
         return asdict(self)
@@ -631,8 +651,11 @@ class CachedPolicy(PolicyBase):
                 s.fallback = choice.reason
                 self.totals["fallbacks"] += 1
         entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
+        calib = self.engine.calibration_for(index.ratios) if entry is not None else None
+        use_context = self.cfg.use_context and (calib is None or calib.context.pays)
+        use_action = self.cfg.use_action and (calib is None or calib.action.pays)
         actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
-                                      self.cfg.use_context, self.cfg.use_action, features=feats)
+                                      use_context, use_action, features=feats)
         if entry is not None:
             ref = choice.use.index
             s.hits += 1
@@ -655,6 +678,8 @@ class CachedPolicy(PolicyBase):
             self.reset()
             self.session.stall_resets = stalls
         report.hit = entry is not None
+        report.caches_off = [n for n, on in (("context", use_context), ("action", use_action)) if entry is not None and not on
+                             and getattr(self.cfg, "use_" + n)]
         report.rows_recomputed, report.visual_rows = st.rows_recomputed, st.visual_rows
         report.neurons_used = [min(d.values(), default=0) for d in st.neurons_used]  # per layer, masked steps
         report.gather_ms, report.stall_resets = st.gather_ms, self.session.stall_resets

@@ -332,6 +332,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
                          "entries": p.num_entries, "built_dtype": p.precision,
                          "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
                          "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source,
+                         "calibration": c.as_dict() if (c := engine.calibrations.get(r)) is not None else None,
                          "in_service": p.url not in engine.out_of_service, "out_of_service": engine.out_of_service.get(p.url)})
         return rows, _common_ratios(served, deploy)
 

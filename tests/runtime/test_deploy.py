@@ -343,3 +343,63 @@ def test_settle_runs_queued_reconstructions_and_gathers(pack, bundle):
         assert store.prepared  # the prefetched gather ran too
     finally:
         policy.close()
+
+
+class _ScriptedTimer:
+    """A `calibrate` timer that runs each timed function once (so the timed path must work) and
+    answers the given ms in call order: context cached, context dense, action cached, action dense."""
+
+    def __init__(self, *ms):
+        self.ms, self.outputs = list(ms), []
+
+    def __call__(self, fn):
+        out = fn()
+        self.outputs.append(out)
+        return self.ms.pop(0)
+
+
+def test_calibration_times_both_caches_on_the_served_shapes(bundle):
+    from runtime.caches import calibrate
+
+    cfg = bundle.cfg
+    timer = _ScriptedTimer(2.0, 1.0, 0.5, 1.0)
+    c = calibrate(bundle.model, PRESETS["default"], timer=timer)
+    assert not c.context.pays and c.action.pays
+    assert "context cache off (cached 2.00 ms ≥ dense 1.00 ms per FFN)" in c.describe() and "action" not in c.describe()
+    ctx_cached, ctx_dense, act_cached, act_dense = timer.outputs
+    assert ctx_cached.shape == ctx_dense.shape == (1, cfg.prefix_len, cfg.vlm.width)
+    assert act_cached.shape == act_dense.shape == (1, cfg.chunk_size, cfg.expert.width)
+    assert c.as_dict()["context"] == {"cached_ms": 2.0, "dense_ms": 1.0, "on": False}
+    real = calibrate(bundle.model, PRESETS["fast"])  # the default timer: real medians
+    assert real.context.cached_ms > 0 and real.action.dense_ms > 0
+
+
+def test_a_cache_slower_than_dense_here_is_not_used(pack, bundle, monkeypatch):
+    import runtime.deploy as deploy
+    from runtime.caches import Calibration, PhaseCheck
+
+    obs = _obs_of_entry(pack, int(np.flatnonzero(pack.array("entries/initial"))[0]))
+    monkeypatch.setattr(deploy, "calibrate", lambda model, ratios: Calibration(
+        ratios, PhaseCheck(cached_ms=3.0, dense_ms=1.0), PhaseCheck(cached_ms=0.5, dense_ms=1.0)))
+    outs = {}
+    for mode in ("on", "off"):
+        policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"], calibrate=mode))
+        policy.warm()
+        outs[mode] = policy.infer(obs, episode_start=True)["rmuscle"]
+        assert set(policy.engine.calibrations) == ({PRESETS["default"]} if mode == "on" else set())
+        policy.close()
+    on, off = outs["on"], outs["off"]
+    assert on["hit"] and off["hit"]
+    assert on["caches_off"] == ["context"] and off["caches_off"] == []
+    S = on["rows_recomputed"][0]  # every prefix row (the prompt's padding trimmed)
+    assert set(on["rows_recomputed"]) == {S} and S > on["visual_rows"]  # the context cache ran dense ...
+    assert all(r < S for r in off["rows_recomputed"])
+    assert on["neurons_used"] == off["neurons_used"] < [bundle.cfg.expert.mlp_dim] * bundle.cfg.expert.depth  # ... not the action cache
+
+
+def test_calibration_is_on_in_bf16_by_default_only():
+    cfg = DeployConfig()
+    assert cfg.calibrating("bfloat16") and not cfg.calibrating("float32")
+    assert DeployConfig(calibrate="on").calibrating("float32") and not DeployConfig(calibrate="off").calibrating("bfloat16")
+    with pytest.raises(Exception, match="auto, on or off"):
+        DeployConfig(calibrate="sometimes").calibrating("float32")
