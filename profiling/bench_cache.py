@@ -17,7 +17,7 @@ import torch
 
 from profiling.bench_model import bench_inputs, ffn_shares
 from profiling.timing import machine, median
-from runtime.caches import (PRESETS, CachedPi05, build_masks, compact_from_features, expert_contributions,
+from runtime.caches import (PRESETS, CachedPi05, build_masks, calibrate, compact_from_features, expert_contributions,
                             groups_for, reconstruct_entry, top_count)
 from runtime.config import from_name
 from runtime.model import Pi05
@@ -75,8 +75,9 @@ def run(quick: bool = False, config: str = "bench", dtype: str = "float32") -> d
         out["disturbed"] = over
         if not over:
             break  # else: the run was disturbed (a speedup above its own bound); measure again
-    for name in PRESETS:
+    for name, r in PRESETS.items():
         out[name]["gather_ms"] = gather_ms[name]
+        out[name]["calibration"] = calibrate(model, r).as_dict()  # what serve --calibrate would decide here
     return out
 
 
@@ -144,6 +145,8 @@ def table(r: dict) -> list[tuple[str, str, str]]:
             (f"{name}: prefill speedup (bound)", f"{p['prefill_speedup']:.2f}x", f"{p['prefill_bound']:.2f}x"),
             (f"{name}: denoise speedup (bound)", f"{p['denoise_speedup']:.2f}x", f"{p['denoise_bound']:.2f}x"),
             (f"{name}: end-to-end speedup (bound)", f"{p['e2e_speedup']:.2f}x", f"{p['e2e_bound']:.2f}x"),
+            (f"{name}: calibration (context, action)", ", ".join(
+                "on" if p["calibration"][c]["on"] else "OFF" for c in ("context", "action")), ""),
             (f"{name}: action rel. L2 error", f"{p['action_rel_l2']:.4f}", ""),
             (f"{name}: speedup over LeRobot dense", f"{p['speedup_vs_lerobot']:.2f}x", ""),
         ]

@@ -419,7 +419,7 @@ class Calibration:
                 "action": self.action.as_dict()}
 
     def describe(self) -> str:
-        off = [f"{name} cache off (cached {c.cached_ms:.2f} ms ≥ dense {c.dense_ms:.2f} ms per FFN)"
+        off = [f"{name} cache off (cached {c.cached_ms:.2f} ms ≥ dense {c.dense_ms:.2f} ms)"
                for name, c in (("context", self.context), ("action", self.action)) if not c.pays]
         return f"at rho_p {self.ratios.rho_p}, rho_n {self.ratios.rho_n}: " + ("; ".join(off) if off else "both caches pay")
 
@@ -437,9 +437,10 @@ def median_ms(fn, reps: int = 3) -> float:
 
 @torch.no_grad()
 def calibrate(model: Pi05, ratios: Ratios, timer=median_ms, seed: int = 0) -> Calibration:
-    """Time one VLM FFN (prefill shape: P visual + L text rows) and one expert FFN at a masked step
-    (C action rows), dense and through the cache wrappers at `ratios`, on synthetic rows of the model's
-    dtype. The layers of a tower share shapes, so one of each decides. `timer(fn) → ms` (tests inject one)."""
+    """Time one VLM FFN (prefill shape: P visual + L text rows) and one expert FFN over a step group
+    (its dense anchor, then the masked steps; C action rows), dense and through the cache wrappers at
+    `ratios`, on synthetic rows of the model's dtype. The layers of a tower share shapes, so one of each
+    decides. `timer(fn) → ms` (tests inject one)."""
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
     dt = _inner(model.vlm_layers[0].ffn).gate_proj.weight.dtype
@@ -450,12 +451,22 @@ def calibrate(model: Pi05, ratios: Ratios, timer=median_ms, seed: int = 0) -> Ca
     vlm.state = (rand(P, cfg.vlm.width), rand(P, cfg.vlm.width), top_count(ratios.rho_p, P))
     context = PhaseCheck(timer(lambda: vlm(x)), timer(lambda: vlm.inner(x)))
     inner = _inner(model.expert_layers[0].ffn)
-    flow = FlowState(step=1, num_steps=cfg.num_steps)
+    flow = FlowState(num_steps=cfg.num_steps)
     expert = ActionCacheFFN(inner, flow)
     k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
-    idx = torch.randperm(cfg.expert.mlp_dim, generator=g)[:k].sort().values
-    expert.state = {1: (0, GatheredWeights.gather(inner, idx))}
+    w = GatheredWeights.gather(inner, torch.randperm(cfg.expert.mlp_dim, generator=g)[:k].sort().values)
+    group = groups_for(cfg.num_steps)[0]  # its dense anchor (which also sets up the masked steps) and the rest
+    expert.state, expert.anchors = {s: (0, w) for s in group}, {group[0]}
     xa = rand(1, C, cfg.expert.width)
-    expert._anchor[0] = (rand(1, C, cfg.expert.width), None)
-    action = PhaseCheck(timer(lambda: expert(xa)), timer(lambda: inner(xa)))
+
+    def steps(ffn):
+        def run():
+            out = []
+            for s in group:
+                flow.step = s
+                out.append(ffn(xa))
+            return torch.stack(out)
+        return run
+
+    action = PhaseCheck(timer(steps(expert)), timer(steps(inner)))
     return Calibration(ratios, context, action)

@@ -53,7 +53,7 @@ def test_cache_bench_runs_in_bf16_keeping_its_keys_and_flags_disturbed_runs():
     for name in ("fast", "default", "slow"):
         p = r[name]
         for key in ("prefill_speedup", "prefill_bound", "denoise_speedup", "denoise_bound", "e2e_speedup",
-                    "e2e_bound", "action_rel_l2", "gather_ms", "speedup_vs_lerobot"):
+                    "e2e_bound", "action_rel_l2", "gather_ms", "speedup_vs_lerobot", "calibration"):
             assert key in p, (name, key)
     # `disturbed` lists exactly the speedups more than 5 % above their bounds in the run reported
     over = {f"{n} {ph}" for n in ("fast", "default", "slow") for ph in ("prefill", "denoise", "e2e")

@@ -359,16 +359,21 @@ class _ScriptedTimer:
 
 
 def test_calibration_times_both_caches_on_the_served_shapes(bundle):
+    import torch
+
     from runtime.caches import calibrate
+    from runtime.ratios import groups_for
 
     cfg = bundle.cfg
     timer = _ScriptedTimer(2.0, 1.0, 0.5, 1.0)
     c = calibrate(bundle.model, PRESETS["default"], timer=timer)
     assert not c.context.pays and c.action.pays
-    assert "context cache off (cached 2.00 ms ≥ dense 1.00 ms per FFN)" in c.describe() and "action" not in c.describe()
+    assert "context cache off (cached 2.00 ms ≥ dense 1.00 ms)" in c.describe() and "action" not in c.describe()
     ctx_cached, ctx_dense, act_cached, act_dense = timer.outputs
     assert ctx_cached.shape == ctx_dense.shape == (1, cfg.prefix_len, cfg.vlm.width)
-    assert act_cached.shape == act_dense.shape == (1, cfg.chunk_size, cfg.expert.width)
+    group = len(groups_for(cfg.num_steps)[0])  # the anchor and the group's masked steps, in order
+    assert act_cached.shape == act_dense.shape == (group, 1, cfg.chunk_size, cfg.expert.width)
+    assert torch.allclose(act_cached[0], act_dense[0])  # the anchor step is the dense FFN
     assert c.as_dict()["context"] == {"cached_ms": 2.0, "dense_ms": 1.0, "on": False}
     real = calibrate(bundle.model, PRESETS["fast"])  # the default timer: real medians
     assert real.context.cached_ms > 0 and real.action.dense_ms > 0
