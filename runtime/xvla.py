@@ -580,6 +580,54 @@ def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, camer
     return out
 
 
+# ----------------------------------------------------------------------------- observations
+IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+
+
+def resize_with_pad(img: Tensor, size: int) -> Tensor:
+    """[B, 3, h, w] → [B, 3, size, size]: bilinear, aspect kept, zero padding on the left and top, as
+    LeRobot's XVLAPolicy does it (after the ImageNet normalisation, so padding is the mean colour's 0)."""
+    h, w = img.shape[2:]
+    if (h, w) == (size, size):
+        return img
+    ratio = max(w / size, h / size)
+    rh, rw = int(h / ratio), int(w / ratio)
+    out = F.interpolate(img, size=(rh, rw), mode="bilinear", align_corners=False)
+    return F.pad(out, (max(0, size - rw), 0, max(0, size - rh), 0), value=0.0)
+
+
+def image_input(cfg: XVLAConfig, views: list[Tensor | None]) -> tuple[Tensor, Tensor]:
+    """Per camera uint8 [B, H, W, 3] (None: absent) → (image_input [B, V, 3, S, S], image_mask [B, V]),
+    LeRobot's X-VLA pre-processing: ÷255, ImageNet normalisation, resize with padding, absent and
+    missing views zero with a False mask, up to `num_image_views`."""
+    mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
+    present = [v for v in views if v is not None]
+    if not present:
+        raise ValueError("X-VLA needs at least one camera view")
+    B, S = present[0].shape[0], cfg.image_size
+    imgs, masks = [], []
+    for v in views[: cfg.num_image_views]:
+        if v is None:
+            imgs.append(torch.zeros(B, 3, S, S))
+            masks.append(torch.zeros(B, dtype=torch.bool))
+            continue
+        x = (v.permute(0, 3, 1, 2).float() / 255.0 - mean) / std  # [B, 3, H, W]
+        imgs.append(resize_with_pad(x, S))
+        masks.append(torch.ones(B, dtype=torch.bool))
+    while len(imgs) < cfg.num_image_views:
+        imgs.append(torch.zeros(B, 3, S, S))
+        masks.append(torch.zeros(B, dtype=torch.bool))
+    return torch.stack(imgs, dim=1), torch.stack(masks, dim=1)
+
+
+def proprio_input(cfg: XVLAConfig, state: Tensor) -> Tensor:
+    """Normalised state [B, Ds] → proprio [B, dim_proprio]: zero-padded or cut, as LeRobot's `pad_vector`."""
+    out = state.new_zeros(state.shape[0], cfg.dim_proprio)
+    n = min(state.shape[-1], cfg.dim_proprio)
+    out[:, :n] = state[:, :n]
+    return out
+
+
 # ----------------------------------------------------------------------------- tokenizer
 def load_bart_tokenizer(path) -> Any:
     """X-VLA's prompt tokenizer (BART's byte-level BPE): a directory or files holding `vocab.json` +

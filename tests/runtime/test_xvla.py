@@ -185,3 +185,69 @@ def test_from_config_is_deterministic_and_finite():
     for (name, p), q in zip(a.state_dict().items(), b.state_dict().values()):
         assert torch.isfinite(p).all() and torch.equal(p, q), name
     assert a.vlm.image_projection.abs().max() < 5
+
+
+def _tiny_bart(path):
+    words = ["pick", "the", "cup", "put", "on", "plate"]
+    vocab = {"<s>": 0, "<pad>": 1, "</s>": 2, "<unk>": 3, "Ġ": 4}
+    merges = []
+    for w in words:  # byte-level BPE: every letter, then merge each word left to right (Ġ marks a leading space)
+        for piece in (w, "Ġ" + w):
+            for ch in piece:
+                vocab.setdefault(ch, len(vocab))
+            cur = piece[0]
+            for ch in piece[1:]:
+                merges.append(f"{cur} {ch}")
+                cur += ch
+                vocab.setdefault(cur, len(vocab))
+    (path / "vocab.json").write_text(json.dumps(vocab))
+    (path / "merges.txt").write_text("#version: 0.2\n" + "\n".join(dict.fromkeys(merges)) + "\n")
+    return load_bart_tokenizer(path)
+
+
+def test_robot_observation_to_actions_matches_lerobots_own_pipeline(tmp_path, monkeypatch):
+    """Camera frames at their native size, a raw state and a prompt, through LeRobot's X-VLA
+    pre-processor steps and XVLAPolicy.predict_action_chunk, against ours."""
+    import numpy as np
+    from lerobot.processor import AddBatchDimensionProcessorStep, PolicyProcessorPipeline, TokenizerProcessorStep
+    from lerobot.processor import tokenizer_processor
+
+    # its transformers check misses the transformers-openpi fork (read once, at import); given a tokenizer
+    # object it needs nothing else from transformers
+    monkeypatch.setattr(tokenizer_processor, "_transformers_available", True)
+
+    from runtime.xvla import _lerobot_xvla, image_input, proprio_input
+
+    _lerobot_xvla()
+    from lerobot.policies.xvla.processor_xvla import (XVLAAddDomainIdProcessorStep, XVLAImageNetNormalizeProcessorStep,
+                                                      XVLAImageToFloatProcessorStep)
+
+    cfg = xvla_config("xvla_tiny")
+    tok = _tiny_bart(tmp_path)
+    policy = build_xvla_policy(cfg, seed=0)
+    policy.save_pretrained(tmp_path / "ckpt")
+    ours = XVLA.from_checkpoint(tmp_path / "ckpt")
+    pre = PolicyProcessorPipeline(steps=[
+        AddBatchDimensionProcessorStep(),
+        TokenizerProcessorStep(tokenizer=tok, max_length=cfg.tokenizer_max_length, padding="max_length", padding_side="right"),
+        XVLAImageToFloatProcessorStep(), XVLAImageNetNormalizeProcessorStep(), XVLAAddDomainIdProcessorStep(domain_id=2)])
+    rng = np.random.default_rng(0)
+    frames = [rng.integers(0, 256, (48, 80, 3), dtype=np.uint8) for _ in range(cfg.num_image_views)]  # not square
+    state = rng.normal(size=cfg.max_state_dim - 2).astype(np.float32)  # shorter than max_state_dim: padded
+    raw = {f"observation.images.cam{i}": torch.from_numpy(f).permute(2, 0, 1).float() for i, f in enumerate(frames)}
+    raw["observation.state"] = torch.from_numpy(state)
+    raw["task"] = "pick the cup"
+    batch = pre(raw)
+    ids = tokenize_prompts(tok, ["pick the cup"], cfg.tokenizer_max_length)
+    assert torch.equal(batch["observation.language.tokens"], ids)
+    images, mask = image_input(cfg, [torch.from_numpy(f)[None] for f in frames])
+    proprio = proprio_input(cfg, torch.from_numpy(state)[None])
+    with torch.no_grad():
+        torch.manual_seed(5)
+        theirs = policy.predict_action_chunk(batch)
+        torch.manual_seed(5)
+        mine = ours.generate_actions(ids, images, mask, torch.tensor([2]), proprio)
+    assert theirs.shape == mine.shape == (1, cfg.chunk_size, cfg.action_dim)
+    assert _diff(theirs, mine) < TOL
+    one_view, one_mask = image_input(cfg, [torch.from_numpy(frames[0])[None], None])  # a camera missing
+    assert one_mask.tolist() == [[True, False]] and one_view[0, 1].abs().max() == 0
