@@ -117,3 +117,12 @@ def test_bench_config_option_picks_the_xvla_benchmarks():
     with pytest.raises(SystemExit) as exc:
         main(["serve", "--config", "xvla_tiny"])
     assert exc.value.code == 2
+
+
+def test_depth_bench_times_one_dense_and_one_default_call_with_peak_rss():
+    from profiling import bench_depth
+
+    r = bench_depth.run(quick=True, config="tiny")
+    assert r["dense_ms"] > 0 and r["default_ms"] > 0 and r["entry_bytes"] > 0
+    assert r["peak_rss_gb"] >= r["rss_after_model_gb"] > 0
+    assert 0 < r["action_rel_l2"] < 1  # Default really ran its caches, and stayed near dense
