@@ -27,12 +27,19 @@ def peak_rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / (1 << 20)  # Linux: KiB
 
 
+def rss_gb() -> float:
+    """Resident set now (Linux), in GiB; the peak includes the fp32 random init before a bf16 cast."""
+    with open("/proc/self/status") as f:
+        kib = next(int(line.split()[1]) for line in f if line.startswith("VmRSS:"))
+    return kib / (1 << 20)
+
+
 def run(quick: bool = False, config: str = "pi05", dtype: str = "float32") -> dict:
     cfg = from_name(config).replace(dtype=dtype)
     t = time.perf_counter()
     model = Pi05.from_config(cfg, seed=0)
     build_s = time.perf_counter() - t
-    rss_model = peak_rss_gb()
+    rss_model, rss_model_now = peak_rss_gb(), rss_gb()
     images, img_masks, tokens, masks, noise = bench_inputs(cfg)
     ref_args = (images, img_masks, tokens, masks)
     cur_args = (perturbed(images, 1), img_masks, tokens, masks)
@@ -48,7 +55,8 @@ def run(quick: bool = False, config: str = "pi05", dtype: str = "float32") -> di
     cached = CachedPi05(model)
     gather_ms = cached.prepare(entry, r.rho_n)
     out = {"config": cfg.name, "dtype": dtype, "model_build_s": build_s, "entry_build_s": entry_s,
-           "entry_bytes": entry.nbytes(), "gather_ms": gather_ms, "rss_after_model_gb": rss_model}
+           "entry_bytes": entry.nbytes(), "gather_ms": gather_ms, "rss_after_model_gb": rss_model,
+           "rss_model_resident_gb": rss_model_now}
     rounds = 1 if quick else 2  # the first is untimed (warm-up)
     for i in range(rounds):
         dense_a, dense = cached.run(cur_args, None, None, noise)
@@ -60,7 +68,7 @@ def run(quick: bool = False, config: str = "pi05", dtype: str = "float32") -> di
                 "denoise_speedup": dense.denoise_ms / default.denoise_ms,
                 "e2e_speedup": dense.total_ms / default.total_ms,
                 "action_rel_l2": ((default_a - dense_a).norm() / dense_a.norm()).item(),
-                "peak_rss_gb": peak_rss_gb(), "machine": machine()})
+                "peak_rss_gb": peak_rss_gb(), "rss_after_calls_gb": rss_gb(), "machine": machine()})
     return out
 
 
@@ -69,5 +77,6 @@ def table(r: dict) -> list[tuple[str, str, str]]:
             ("denoise ms (Default / dense)", f"{r['default_denoise_ms']:.0f}", f"{r['dense_denoise_ms']:.0f}"),
             ("call ms (Default / dense)", f"{r['default_ms']:.0f}", f"{r['dense_ms']:.0f}"),
             ("end-to-end speedup", f"{r['e2e_speedup']:.2f}x", ""),
-            ("peak RSS", f"{r['peak_rss_gb']:.1f} GB", f"after model {r['rss_after_model_gb']:.1f} GB"),
+            ("RSS: peak / resident after the calls", f"{r['peak_rss_gb']:.1f} / {r['rss_after_calls_gb']:.1f} GB",
+             f"model alone {r['rss_model_resident_gb']:.1f} GB"),
             ("entry", f"{r['entry_bytes'] / 1e6:.0f} MB", f"built in {r['entry_build_s']:.0f} s")]

@@ -112,11 +112,9 @@ def build_xvla_policy(cfg, seed: int | None = 0, state_dim: int | None = None):
     (X-VLA zero-inits biases and the DomainAware biases, which would hide them from parity)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    from runtime.xvla import _lerobot_xvla, lerobot_xvla_config
+    from runtime.xvla import lerobot_xvla_config
 
-    _lerobot_xvla()
-    from lerobot.policies.xvla.configuration_xvla import XVLAConfig
-    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
+    XVLAConfig, XVLAPolicy = _import_xvla()
 
     conf = lerobot_xvla_config(cfg, state_dim)
     feats = lambda d: {k: PolicyFeature(type=FeatureType[f["type"]], shape=tuple(f["shape"])) for k, f in d.items()}  # noqa: E731
@@ -147,9 +145,17 @@ def build_xvla_policy(cfg, seed: int | None = 0, state_dim: int | None = None):
 
 def load_xvla_policy(path):
     """LeRobot's own `XVLAPolicy.from_pretrained` (strict) on a directory."""
-    from runtime.xvla import _lerobot_xvla
+    return _import_xvla()[1].from_pretrained(str(path), local_files_only=True).eval()
 
-    _lerobot_xvla()
-    from lerobot.policies.xvla.modeling_xvla import XVLAPolicy
 
-    return XVLAPolicy.from_pretrained(str(path), local_files_only=True).eval()
+def _import_xvla():
+    """LeRobot's XVLAConfig and XVLAPolicy. Its transformers check misses the `transformers-openpi` fork,
+    which leaves XVLAConfig's Florence2Config unset (read once, when the module is first imported)."""
+    import lerobot.utils.import_utils as iu
+
+    iu._transformers_available = True
+    from lerobot.policies.xvla import configuration_florence2, configuration_xvla, modeling_xvla
+
+    if configuration_xvla.Florence2Config is None:  # first imported before the flag was set
+        configuration_xvla.Florence2Config = configuration_florence2.Florence2Config
+    return configuration_xvla.XVLAConfig, modeling_xvla.XVLAPolicy

@@ -229,12 +229,11 @@ def remove_caches(model: Pi05) -> dict[str, list[nn.Module]]:
     return removed
 
 
-class _dense:
-    """Context manager: cache wrappers pass through (used to reconstruct entries)."""
+class PassThrough:
+    """Context manager: these cache wrappers pass through (their call state set aside, then restored)."""
 
-    def __init__(self, model: Pi05):
-        self.wrappers = [l.ffn for l in (*model.vlm_layers, *model.expert_layers)
-                         if isinstance(l.ffn, (ContextCacheFFN, ActionCacheFFN))]
+    def __init__(self, wrappers: list[nn.Module]):
+        self.wrappers = wrappers
 
     def __enter__(self):
         self.saved = [w.state for w in self.wrappers]
@@ -244,6 +243,12 @@ class _dense:
     def __exit__(self, *exc):
         for w, s in zip(self.wrappers, self.saved):
             w.state = s
+
+
+def _dense(model: Pi05) -> PassThrough:
+    """Every cache wrapper of `model` passes through (used to reconstruct entries)."""
+    return PassThrough([l.ffn for l in (*model.vlm_layers, *model.expert_layers)
+                        if isinstance(l.ffn, (ContextCacheFFN, ActionCacheFFN))])
 
 
 # ----------------------------------------------------------------------------- masks

@@ -195,11 +195,8 @@ def xvla_config(name_or_config: str | XVLAConfig) -> XVLAConfig:
 
 # ----------------------------------------------------------------------------- LeRobot's parts
 def _lerobot_xvla():
-    """LeRobot's X-VLA package. Its transformers check misses the `transformers-openpi` fork
-    this project pins, which leaves its Florence2Config unset; that flag is set first."""
-    import lerobot.utils.import_utils as iu
-
-    iu._transformers_available = True
+    """The parts of LeRobot's X-VLA package we run (they import transformers directly, so its
+    availability flag, which misses the `transformers-openpi` fork, does not matter here)."""
     from lerobot.policies.xvla import action_hub, configuration_florence2, modeling_florence2
 
     return action_hub, configuration_florence2, modeling_florence2

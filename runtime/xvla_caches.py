@@ -25,7 +25,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.caches import build_masks, contributions, drift, select_rows
+from runtime.caches import PassThrough, build_masks, contributions, drift, select_rows
 from runtime.errors import CacheEntryError
 from runtime.model import FlowState
 from runtime.ratios import Ratios, groups_for, top_count
@@ -193,20 +193,9 @@ def install_xvla_caches(model: XVLA) -> list[XVLACacheFFN]:
     return [b.mlp for b in model.transformer.blocks]
 
 
-class _dense:
-    """Context manager: cache wrappers pass through (to reconstruct entries)."""
-
-    def __init__(self, model: XVLA):
-        self.wrappers = [b.mlp for b in model.transformer.blocks if isinstance(b.mlp, XVLACacheFFN)]
-
-    def __enter__(self):
-        self.saved = [w.state for w in self.wrappers]
-        for w in self.wrappers:
-            w.state = None
-
-    def __exit__(self, *exc):
-        for w, s in zip(self.wrappers, self.saved):
-            w.state = s
+def _dense(model: XVLA) -> PassThrough:
+    """Every cache wrapper of `model` passes through (to reconstruct entries)."""
+    return PassThrough([b.mlp for b in model.transformer.blocks if isinstance(b.mlp, XVLACacheFFN)])
 
 
 @dataclass

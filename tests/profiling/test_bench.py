@@ -124,5 +124,5 @@ def test_depth_bench_times_one_dense_and_one_default_call_with_peak_rss():
 
     r = bench_depth.run(quick=True, config="tiny")
     assert r["dense_ms"] > 0 and r["default_ms"] > 0 and r["entry_bytes"] > 0
-    assert r["peak_rss_gb"] >= r["rss_after_model_gb"] > 0
+    assert r["peak_rss_gb"] >= r["rss_after_model_gb"] > 0 and r["rss_after_calls_gb"] > 0 and r["rss_model_resident_gb"] > 0
     assert 0 < r["action_rel_l2"] < 1  # Default really ran its caches, and stayed near dense

@@ -216,9 +216,7 @@ def test_robot_observation_to_actions_matches_lerobots_own_pipeline(tmp_path, mo
     # object it needs nothing else from transformers
     monkeypatch.setattr(tokenizer_processor, "_transformers_available", True)
 
-    from runtime.xvla import _lerobot_xvla, image_input, proprio_input
-
-    _lerobot_xvla()
+    from runtime.xvla import image_input, proprio_input
     from lerobot.policies.xvla.processor_xvla import (XVLAAddDomainIdProcessorStep, XVLAImageNetNormalizeProcessorStep,
                                                       XVLAImageToFloatProcessorStep)
 
