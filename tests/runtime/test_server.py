@@ -445,3 +445,19 @@ def test_serving_a_pack_built_for_another_model_is_bad_input(pack, tmp_path):
     (other / "zarr.json").write_text(json.dumps(meta))
     r = CliRunner().invoke(app, ["serve", "--pack", str(other), "--port", "0"])
     assert r.exit_code == 2 and "was built for model 0123456789abcdef" in r.stderr and r.stderr.count("\n") == 1
+
+
+def test_serve_calibrate_on_reports_each_packs_calibration_and_off_reports_none(pack):
+    from builders.serving import ServeOptions, assemble
+
+    metas = {}
+    for mode in ("on", "off", "auto"):  # auto: off in the suite's float32
+        serving = assemble(ServeOptions(packs=[str(pack.url)], calibrate=mode), ServerConfig(port=0))
+        metas[mode] = serving.server.metadata()["packs"][0]["calibration"]
+        serving.close()
+    c = metas["on"]
+    assert (c["rho_p"], c["rho_n"]) == (0.4, 0.5)
+    for phase in ("context", "action"):
+        assert c[phase]["cached_ms"] > 0 and c[phase]["dense_ms"] > 0
+        assert c[phase]["on"] == (c[phase]["cached_ms"] < c[phase]["dense_ms"])
+    assert metas["off"] is None and metas["auto"] is None
