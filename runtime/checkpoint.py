@@ -86,15 +86,22 @@ def _expand(cfg: Pi05Config) -> dict[str, str]:
 
 
 # ----------------------------------------------------------------------------- load
-def read_lerobot_config(path: Path) -> dict[str, Any]:
-    f = path / CONFIG_FILE
+def read_config(path: Path) -> dict[str, Any]:
+    """A LeRobot checkpoint directory's `config.json`, of any policy type."""
+    f = Path(path) / CONFIG_FILE
     if not f.is_file():
         raise CheckpointError(f"{f} is missing: a LeRobot checkpoint directory holds {CONFIG_FILE} and "
                               f"{WEIGHTS_FILE} (save one with policy.save_pretrained(dir))")
     try:
-        conf = json.loads(f.read_text())
+        return json.loads(f.read_text())
     except json.JSONDecodeError as exc:
         raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+
+
+def read_lerobot_config(path: Path) -> dict[str, Any]:
+    """A π0.5 checkpoint's `config.json`; other policy types are refused naming what runs them."""
+    conf = read_config(path)
+    f = path / CONFIG_FILE
     if conf.get("type") == "xvla":
         raise CheckpointError(f"{f} is an X-VLA checkpoint: load it with runtime.xvla.XVLA.from_checkpoint and benchmark "
                               "it with `python -m profiling.bench model|cache --config xvla_bench`; record, build-pack "
@@ -149,6 +156,12 @@ def listing(keys: list[str], limit: int = 10) -> str:
     return shown + (f" (+{len(keys) - limit} more)" if len(keys) > limit else "")
 
 
+def key_problems(missing: list[str], unexpected: list[str], mismatched: list[str]) -> list[str]:
+    """What a strict load found wrong, one phrase per kind that occurred."""
+    return [f"{what}: {listing(keys)}" for what, keys in
+            (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", mismatched)) if keys]
+
+
 def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -> dict[str, torch.Tensor]:
     """LeRobot state dict → ours, checking every key and shape and reporting all problems at once."""
     theirs = {k.removeprefix("model."): v for k, v in raw.items()}
@@ -162,13 +175,7 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     unexpected = sorted(k for k in theirs if k not in known)
     mismatched = [f"{t} (expected {tuple(reference[o].shape)}, got {tuple(theirs[t].shape)})"
                   for o, t in wanted.items() if t in theirs and theirs[t].shape != reference[o].shape]
-    problems = []
-    if missing:
-        problems.append(f"missing keys: {listing(missing)}")
-    if unexpected:
-        problems.append(f"unexpected keys: {listing(unexpected)}")
-    if mismatched:
-        problems.append(f"wrong shapes: {listing(mismatched)}")
+    problems = key_problems(missing, unexpected, mismatched)
     if problems:
         raise CheckpointError(f"{where}: {'; '.join(problems)} — is this checkpoint of config "
                               f"{cfg.name!r}? pass config=NAME (one of tiny, bench, pi05) or re-export it")

@@ -652,8 +652,11 @@ class CachedPolicy(PolicyBase):
                 self.totals["fallbacks"] += 1
         entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
         calib = self.engine.calibration_for(index.ratios) if entry is not None else None
-        use_context = self.cfg.use_context and (calib is None or calib.context.pays)
-        use_action = self.cfg.use_action and (calib is None or calib.action.pays)
+        caches_off = [] if calib is None else [name for name, check, asked in (
+            ("context", calib.context, self.cfg.use_context), ("action", calib.action, self.cfg.use_action))
+            if asked and not check.pays]
+        use_context = self.cfg.use_context and "context" not in caches_off
+        use_action = self.cfg.use_action and "action" not in caches_off
         actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
                                       use_context, use_action, features=feats)
         if entry is not None:
@@ -678,8 +681,7 @@ class CachedPolicy(PolicyBase):
             self.reset()
             self.session.stall_resets = stalls
         report.hit = entry is not None
-        report.caches_off = [n for n, on in (("context", use_context), ("action", use_action)) if entry is not None and not on
-                             and getattr(self.cfg, "use_" + n)]
+        report.caches_off = caches_off
         report.rows_recomputed, report.visual_rows = st.rows_recomputed, st.visual_rows
         report.neurons_used = [min(d.values(), default=0) for d in st.neurons_used]  # per layer, masked steps
         report.gather_ms, report.stall_resets = st.gather_ms, self.session.stall_resets

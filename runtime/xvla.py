@@ -502,29 +502,14 @@ _ENCODER_EMBED = "vlm.language_model.model.encoder.embed_tokens.weight"
 _SHARED = "vlm.language_model.model.shared.weight"
 
 
-def checkpoint_type(path: Path) -> str | None:
-    """The `type` in a LeRobot checkpoint's config.json ("pi05", "xvla", ...), or None if unreadable."""
-    try:
-        return json.loads((Path(path) / CONFIG_FILE).read_text()).get("type")
-    except (OSError, ValueError, AttributeError):
-        return None
-
-
 def load_xvla_checkpoint(path) -> XVLA:
     """LeRobot XVLAPolicy `save_pretrained` directory → our model, every key and shape checked."""
-    from runtime.checkpoint import listing, read_safetensors
+    from runtime.checkpoint import key_problems, read_config, read_safetensors
 
     path = Path(path)
-    f = path / CONFIG_FILE
-    if not f.is_file():
-        raise CheckpointError(f"{f} is missing: an X-VLA checkpoint directory holds {CONFIG_FILE} and {WEIGHTS_FILE} "
-                              "(save one with policy.save_pretrained(dir))")
-    try:
-        conf = json.loads(f.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+    conf = read_config(path)
     if conf.get("type") != "xvla":
-        raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'xvla'; load π0.5 checkpoints "
+        raise CheckpointError(f"{path / CONFIG_FILE} describes a {conf.get('type')!r} policy, not 'xvla'; load π0.5 checkpoints "
                               "with Pi05.from_checkpoint (rmuscle picks the family from config.json's type)")
     cfg = XVLAConfig.from_lerobot(conf, name=str(path))
     theirs = {k.removeprefix("model."): v for k, v in read_safetensors(path / WEIGHTS_FILE).items()}
@@ -536,8 +521,7 @@ def load_xvla_checkpoint(path) -> XVLA:
     unexpected = sorted(k for k in theirs if k not in ours)
     wrong = [f"{k} (expected {tuple(ours[k].shape)}, got {tuple(theirs[k].shape)})"
              for k in ours if k in theirs and theirs[k].shape != ours[k].shape]
-    problems = [f"{what}: {listing(keys)}" for what, keys in
-                (("missing keys", missing), ("unexpected keys", unexpected), ("wrong shapes", wrong)) if keys]
+    problems = key_problems(missing, unexpected, wrong)
     if problems:
         raise CheckpointError(f"{path / WEIGHTS_FILE}: {'; '.join(problems)} — it does not match its own config.json; "
                               "re-export it with XVLAPolicy.save_pretrained or runtime.xvla.export_xvla_checkpoint")
