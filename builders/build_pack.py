@@ -23,6 +23,7 @@ from runtime import __version__
 from runtime.caches import build_masks, expert_contributions
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
 from runtime.errors import BadInputError, CheckFailedError
+from runtime.pack import XVLA
 from runtime.retrieval import ArmLayout, calibrate_fallback_cosine
 
 HISTORY_LEN = 4
@@ -85,10 +86,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
     episodes, at its ratios; `admit="thin"` keeps only episodes that add coverage to it (scenes it has
     no reference for, or its thin clusters), best first, at most `max_new_episodes`. `out` must be free or
     hold a pack (replaced only with `overwrite`); anything else there is refused before any compute."""
-    import torch
-
-    from runtime.observation import Observation
-    from runtime.policy import load_bundle, prepare_inputs
+    from runtime.policy import load_bundle
 
     t_start = time.perf_counter()
     pack_writer.check_target(str(out), overwrite, storage_options)
@@ -104,59 +102,23 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         raise BadInputError(f"{dataset} has no policy calls for task {instruction!r}; its tasks are {tasks}")
     state_dim = len(calls.calls[0].state)
     fingerprint = bundle.fingerprint()
-    prior = _base_pack(base, storage_options, fingerprint, history_len, state_dim) if base else None
+    prior = _base_pack(base, storage_options, fingerprint, history_len, state_dim, bundle.family) if base else None
     if prior is not None:
         if profile is not None or preset is not None or ratios is not None:
             raise BadInputError("a new version keeps its base pack's ratios: drop --profile/--preset with --base")
         ratios, prof = Ratios(*prior.ratios), None
     else:
         ratios, prof = (ratios, None) if ratios is not None else ratios_from(profile, preset, fingerprint)
-    groups = groups_for(cfg.num_steps)
-    k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
-    cams, tok = len(bundle.spec.cameras), cfg.vision.tokens_per_image
     notes = list(calls.notes)
-    model_ = bundle.model
     admitted = sorted({calls.calls[i].episode for i in selected})
     if prior is not None and admit == "thin":
         selected, admitted = _admit_thin(bundle, calls, selected, prior, max_new_episodes, notes)
     elif max_new_episodes is not None:
         admitted = admitted[:max_new_episodes]
         selected = [i for i in selected if calls.calls[i].episode in admitted]
-    n = len(selected)
-    arrays = {
-        "entries/features": np.zeros((n, cams, tok, cfg.vision.width), np.float16),
-        "entries/img_masks": np.ones((n, cams), bool),
-        "entries/tokens": np.zeros((n, cfg.tokenizer_max_length), np.int32),
-        "entries/token_mask": np.zeros((n, cfg.tokenizer_max_length), bool),
-        "entries/state": np.zeros((n, state_dim), np.float32),
-        "entries/history": np.zeros((n, history_len, state_dim), np.float32),
-        "entries/episode": np.zeros(n, np.int32), "entries/step": np.zeros(n, np.int32),
-        "entries/frame": np.zeros(n, np.int32), "entries/region": np.zeros(n, np.int32),
-        "entries/cluster": np.full(n, -1, np.int32), "entries/initial": np.zeros(n, bool),
-        "entries/noise_seed": np.zeros(n, np.int64),
-        "masks/indices": np.zeros((n, cfg.expert.depth, len(groups), k), np.int32),
-    }
-    with torch.inference_mode():
-        for j, i in enumerate(selected):
-            c = calls.calls[i]
-            inputs = prepare_inputs(bundle, [Observation(c.images, c.state, c.task)])
-            prefix = model_.prefill(*inputs.as_args(), want_feature=True)
-            seed = entry_noise_seed(c.seed, c.call)
-            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
-            masks = build_masks(expert_contributions(model_, prefix, noise), ratios.rho_n, groups)
-            arrays["entries/features"][j] = prefix.vit_feature[0].reshape(cams, tok, -1).float().numpy().astype(np.float16)
-            arrays["entries/img_masks"][j] = [bool(m[0]) for m in inputs.img_masks]
-            arrays["entries/tokens"][j] = inputs.tokens[0].numpy()
-            arrays["entries/token_mask"][j] = inputs.masks[0].numpy()
-            arrays["entries/state"][j] = c.state
-            arrays["entries/history"][j] = calls.history(i, history_len)
-            arrays["entries/episode"][j], arrays["entries/step"][j] = c.episode, c.call
-            arrays["entries/frame"][j], arrays["entries/region"][j] = c.frame, c.region
-            arrays["entries/initial"][j] = c.call == 0
-            arrays["entries/noise_seed"][j] = seed
-            arrays["masks/indices"][j] = torch.stack([torch.stack(g) for g in masks]).numpy()
-            if on_entry:
-                on_entry(j, n)
+    groups = groups_for(cfg.num_steps)
+    entries = _xvla_entries if bundle.family == XVLA else _pi05_entries
+    arrays, family_attrs = entries(bundle, calls, selected, ratios, groups, history_len, on_entry)
     if prior is not None:
         arrays = _merge(prior, arrays, notes)
     n = len(arrays["entries/episode"])
@@ -180,15 +142,11 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "instructions": [instruction],
         "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
         "precision": cfg.dtype,
-        "feature_layer": cfg.feature_layer, "rho_p": ratios.rho_p, "rho_n": ratios.rho_n,
-        "groups": groups, "anchors": [g[0] for g in groups], "mask_order": "rank",
+        "rho_p": ratios.rho_p, "rho_n": ratios.rho_n, "groups": groups, "anchors": [g[0] for g in groups],
         "cameras": list(bundle.spec.cameras), "num_entries": n,
         "num_episodes": len({int(e) for e in arrays["entries/episode"]}),
         "regions": sorted({int(r) for r in arrays["entries/region"] if r >= 0}),
-        "arm_layout": layout.to_dict(),
-        "sizes": {"cameras": cams, "tokens_per_image": tok, "vision_width": cfg.vision.width,
-                  "prompt_len": cfg.tokenizer_max_length, "state_dim": state_dim, "history_len": history_len,
-                  "expert_layers": cfg.expert.depth, "groups": len(groups), "mask_k": k},
+        "arm_layout": layout.to_dict(), **family_attrs,
         "tool_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source_dataset": str(dataset), "profile": _profile_summary(prof) if prior is None else prior.attrs.get("profile"),
         "version": version, "parent": prior.pack_id if prior is not None else None,
@@ -206,6 +164,102 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
                         time.perf_counter() - t_start, version, layout.spec, notes, admitted, cfg.dtype)
 
 
+def _common_columns(n: int, state_dim: int, history_len: int) -> dict[str, np.ndarray]:
+    return {
+        "entries/state": np.zeros((n, state_dim), np.float32),
+        "entries/history": np.zeros((n, history_len, state_dim), np.float32),
+        "entries/episode": np.zeros(n, np.int32), "entries/step": np.zeros(n, np.int32),
+        "entries/frame": np.zeros(n, np.int32), "entries/region": np.zeros(n, np.int32),
+        "entries/cluster": np.full(n, -1, np.int32), "entries/initial": np.zeros(n, bool),
+        "entries/noise_seed": np.zeros(n, np.int64),
+    }
+
+
+def _fill_common(arrays: dict, j: int, calls, i: int, history_len: int) -> int:
+    """Entry j's common columns from call i → its noise seed."""
+    c = calls.calls[i]
+    seed = entry_noise_seed(c.seed, c.call)
+    arrays["entries/state"][j] = c.state
+    arrays["entries/history"][j] = calls.history(i, history_len)
+    arrays["entries/episode"][j], arrays["entries/step"][j] = c.episode, c.call
+    arrays["entries/frame"][j], arrays["entries/region"][j] = c.frame, c.region
+    arrays["entries/initial"][j] = c.call == 0
+    arrays["entries/noise_seed"][j] = seed
+    return seed
+
+
+def _pi05_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, on_entry):
+    """π0.5: per call the SigLIP features at the retrieval layer, the prompt tokens, and the ranked masks
+    of a dense denoise from the entry's seeded noise."""
+    import torch
+
+    from runtime.observation import Observation
+    from runtime.policy import prepare_inputs
+
+    cfg, model = bundle.cfg, bundle.model
+    n, state_dim = len(selected), len(calls.calls[0].state)
+    k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
+    cams, tok = len(bundle.spec.cameras), cfg.vision.tokens_per_image
+    arrays = {
+        "entries/features": np.zeros((n, cams, tok, cfg.vision.width), np.float16),
+        "entries/img_masks": np.ones((n, cams), bool),
+        "entries/tokens": np.zeros((n, cfg.tokenizer_max_length), np.int32),
+        "entries/token_mask": np.zeros((n, cfg.tokenizer_max_length), bool),
+        **_common_columns(n, state_dim, history_len),
+        "masks/indices": np.zeros((n, cfg.expert.depth, len(groups), k), np.int32),
+    }
+    with torch.inference_mode():
+        for j, i in enumerate(selected):
+            c = calls.calls[i]
+            inputs = prepare_inputs(bundle, [Observation(c.images, c.state, c.task)])
+            prefix = model.prefill(*inputs.as_args(), want_feature=True)
+            seed = _fill_common(arrays, j, calls, i, history_len)
+            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
+            masks = build_masks(expert_contributions(model, prefix, noise), ratios.rho_n, groups)
+            arrays["entries/features"][j] = prefix.vit_feature[0].reshape(cams, tok, -1).float().numpy().astype(np.float16)
+            arrays["entries/img_masks"][j] = [bool(m[0]) for m in inputs.img_masks]
+            arrays["entries/tokens"][j] = inputs.tokens[0].numpy()
+            arrays["entries/token_mask"][j] = inputs.masks[0].numpy()
+            arrays["masks/indices"][j] = torch.stack([torch.stack(g) for g in masks]).numpy()
+            if on_entry:
+                on_entry(j, n)
+    sizes = {"cameras": cams, "tokens_per_image": tok, "vision_width": cfg.vision.width,
+             "prompt_len": cfg.tokenizer_max_length, "state_dim": state_dim, "history_len": history_len,
+             "expert_layers": cfg.expert.depth, "groups": len(groups), "mask_k": k}
+    return arrays, {"feature_layer": cfg.feature_layer, "mask_order": "rank", "sizes": sizes}
+
+
+def _xvla_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, on_entry):
+    """X-VLA: per call Florence-2's context (its retrieval key and compact input), proprio and domain;
+    a replay of the denoising loop from the entry's seeded noise rebuilds x̄, ȳ and the masks at deploy."""
+    from runtime.family import runner_for
+    from runtime.observation import Observation
+
+    cfg, runner = bundle.cfg, runner_for(bundle)
+    n, state_dim = len(selected), len(calls.calls[0].state)
+    arrays: dict[str, np.ndarray] = {}
+    vlm_rows = 0
+    for j, i in enumerate(selected):
+        c = calls.calls[i]
+        front = runner.front(Observation(c.images, c.state, c.task))
+        inputs, ctx = front.inputs
+        if not arrays:  # the context's row count follows from the views and the prompt length
+            vlm_rows, rows = ctx.vlm_features.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
+            arrays = {"entries/features": np.zeros((n, rows, cfg.projection_dim), np.float16),
+                      "entries/proprio": np.zeros((n, cfg.dim_proprio), np.float32),
+                      "entries/domain": np.zeros(n, np.int32), **_common_columns(n, state_dim, history_len)}
+        _fill_common(arrays, j, calls, i, history_len)
+        arrays["entries/features"][j] = front.key.reshape(-1, cfg.projection_dim).astype(np.float16)
+        arrays["entries/proprio"][j] = inputs.proprio[0].float().numpy()
+        arrays["entries/domain"][j] = int(inputs.domain_id[0])
+        if on_entry:
+            on_entry(j, n)
+    sizes = {"cameras": len(bundle.spec.cameras), "context_rows": int(arrays["entries/features"].shape[1]),
+             "vlm_rows": int(vlm_rows), "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio,
+             "state_dim": state_dim, "history_len": history_len, "depth": cfg.depth, "groups": len(groups)}
+    return arrays, {"model_family": XVLA, "domain_id": int(bundle.meta.get("domain_id", 0)), "sizes": sizes}
+
+
 def task_slug(instruction: str) -> str:
     """A pack's task name from its instruction, for datasets that record none: 'Pick the cube!' → 'pick_the_cube'."""
     import re
@@ -213,12 +267,12 @@ def task_slug(instruction: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", instruction.lower()).strip("_")[:64] or "task"
 
 
-def _base_pack(url: str, storage_options, fingerprint: str, history_len: int, state_dim: int):
+def _base_pack(url: str, storage_options, fingerprint: str, history_len: int, state_dim: int, family: str):
     from runtime.pack import check_fingerprint, open_pack
 
     prior = open_pack(url, storage_options)
     try:
-        check_fingerprint(prior, fingerprint)
+        check_fingerprint(prior, fingerprint, family)
     except CheckFailedError as exc:
         raise BadInputError(f"--base {url}: {exc}") from exc
     sizes = prior.attrs["sizes"]
@@ -231,10 +285,9 @@ def _base_pack(url: str, storage_options, fingerprint: str, history_len: int, st
 def _merge(prior, arrays: dict[str, np.ndarray], notes: list[str]) -> dict[str, np.ndarray]:
     """The base pack's entries, then the new ones, with episode ids moved past the base's; new
     episodes without a recorded region take the region of the base start they look most like."""
-    from runtime.pack import SCHEMA
     from runtime.retrieval import normalise_rows
 
-    old = {name: prior.array(name) for name in SCHEMA}
+    old = {name: prior.array(name) for name in prior.schema}
     new = dict(arrays)
     offset = int(old["entries/episode"].max()) + 1
     new["entries/episode"] = new["entries/episode"] + offset
@@ -247,7 +300,7 @@ def _merge(prior, arrays: dict[str, np.ndarray], notes: list[str]) -> dict[str, 
             first = rows[np.argmin(new["entries/step"][rows])]
             new["entries/region"][rows] = old["entries/region"][starts[int(np.argmax(keys @ query[first]))]]
         notes.append("regions of the new episodes: those of the base pack's most similar starts")
-    return {name: np.concatenate([old[name], new[name]]) for name in SCHEMA}
+    return {name: np.concatenate([old[name], new[name]]) for name in prior.schema}
 
 
 def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, notes: list[str]):
@@ -257,26 +310,22 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
     most calls thin are admitted, the thinnest first."""
     import math
 
-    import torch
+    from runtime.family import runner_for
+    from runtime.observation import Observation
+    from runtime.retrieval import normalise_rows
 
-    from runtime.policy import image_batch
-    from runtime.retrieval import normalise_rows, query_features
-
-    cfg = bundle.cfg
+    runner = runner_for(bundle)
     keys = normalise_rows(prior.array("entries/features").reshape(prior.num_entries, -1))
     cluster = prior.array("entries/cluster")
     sizes = {int(c): int((cluster == c).sum()) for c in np.unique(cluster)}
     thin_under = max(2, math.ceil(0.5 * prior.num_entries / max(1, len(sizes))))
     thin: dict[int, list[bool]] = {}
-    with torch.inference_mode():
-        for i in selected:
-            c = calls.calls[i]
-            feats = [bundle.model.vision.features(image_batch([c.images[cam]], cfg.vision.image_size), cfg.feature_layer)
-                     for cam in bundle.spec.cameras]
-            cos = keys @ normalise_rows(query_features(feats)[None])[0]
-            best = int(np.argmax(cos))
-            thin.setdefault(c.episode, []).append(c.hit is False or bool(cos[best] < prior.fallback_cosine)
-                                                  or sizes.get(int(cluster[best]), 0) < thin_under)
+    for i in selected:
+        c = calls.calls[i]
+        cos = keys @ normalise_rows(runner.front(Observation(c.images, c.state, c.task)).key[None])[0]
+        best = int(np.argmax(cos))
+        thin.setdefault(c.episode, []).append(c.hit is False or bool(cos[best] < prior.fallback_cosine)
+                                              or sizes.get(int(cluster[best]), 0) < thin_under)
     share = {e: float(np.mean(v)) for e, v in thin.items()}
     ranked = sorted((e for e in share if share[e] > 0.5), key=lambda e: (-share[e], e))
     admitted = sorted(ranked[:max_new] if max_new is not None else ranked)

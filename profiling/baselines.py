@@ -4,15 +4,16 @@
 * `dp_cache` — DP-Cache: only the listed denoise steps are computed ({0,1,2,6,8,9} by default);
   each other step reuses the latest computed velocity.
 * `nirvana` — NIRVANA: dense prefill, then resume from the reference's flow state after its first 5
-  denoise steps (computed offline, with the same noise) and run the last 5; the reference chosen by
-  rMuscle's retrieval (candidate episodes, joint rerank, fallback).
+  denoise steps (4 for X-VLA, paper §6.1; computed offline, with the same noise) and run the rest;
+  the reference chosen by rMuscle's retrieval (candidate episodes, joint rerank, fallback).
 * `rmuscle_fast|default|slow` — the deploy runtime (`CachedPolicy`) at each preset.
 * `rmuscle_no_repo` — rMuscle without the cache repository: the reference of each call is the
   previous call of the same episode (its prefill states and its own masks); the first call is dense.
 * `rmuscle_context_only|action_only` (ablations, not in `METHODS`) — Default with only one cache on hits;
   `rmuscle_fallback_0.8` — Default at the paper's fallback threshold, 0.8, not the pack's calibrated one.
 
-All return `{"actions", "policy_timing", ...}` from `infer(obs, episode_start)`. Work a real
+Every method runs on either model family through its runner (runtime/family.py). All return
+`{"actions", "policy_timing", ...}` from `infer(obs, episode_start)`. Work a real
 deployment would have done offline or between calls (NIRVANA's reference trajectories, no-repo's
 masks of the previous call) is kept out of `infer_ms`.
 """
@@ -22,15 +23,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
-from runtime.caches import (CachedPi05, build_masks, compact_args, compact_from_features, expert_contributions,
-                            reconstruct_entry)
 from runtime.deploy import CachedPolicy, DeployConfig, PackIndex, Session, choose_entry
-from runtime.policy import Bundle, DensePolicy, PolicyBase, finish_actions, padded_history, prepare_inputs
-from runtime.ratios import PRESETS, Ratios, groups_for
-from runtime.retrieval import query_features
+from runtime.family import runner_for
+from runtime.policy import Bundle, DensePolicy, PolicyBase, padded_history
+from runtime.ratios import PRESETS, Ratios
 
 METHODS = ("vanilla", "dp_cache", "nirvana", "rmuscle_fast", "rmuscle_default", "rmuscle_slow", "rmuscle_no_repo")
 # Ablations of Default: the same deploy runtime with one of the two caches switched off on hits.
@@ -44,24 +42,21 @@ DP_CACHE_STEPS = frozenset({0, 1, 2, 6, 8, 9})
 class _Base(PolicyBase):
     def __init__(self, bundle: Bundle, seed: int = 0):
         self.bundle, self.seed = bundle, seed
+        self.runner = runner_for(bundle)  # the model family's calls (runtime/family.py)
         self.reset()
 
     def reset(self) -> None:
         self._gen = torch.Generator().manual_seed(self.seed)
 
-    def _noise(self) -> torch.Tensor:
-        cfg = self.bundle.cfg
-        return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
-
     def _begin(self, obs, episode_start: bool):
-        """Per-call prologue: new episode → reseed; → (start time, model inputs, flow noise)."""
+        """Per-call prologue: new episode → reseed; → (start time, the call's front, flow noise)."""
         if episode_start:
             self.reset()
         t0 = time.perf_counter()
-        return t0, prepare_inputs(self.bundle, [obs]), self._noise()
+        return t0, self.runner.front(obs), self.runner.noise(self._gen)
 
     def _reply(self, actions, t0: float, **extra) -> dict:
-        return {"actions": finish_actions(self.bundle, actions)[0],
+        return {"actions": self.runner.finish(actions)[0],
                 "policy_timing": {"infer_ms": 1e3 * (time.perf_counter() - t0), **extra}}
 
 
@@ -79,59 +74,41 @@ class DPCacheSteps:
         return self._last
 
 
-class _Trajectory:
-    """A sampler hook that keeps x before each step (NIRVANA's offline reference states)."""
-
-    def __init__(self):
-        self.x: list[torch.Tensor] = []
-
-    def __call__(self, step: int, x_t: torch.Tensor, velocity) -> torch.Tensor:
-        self.x.append(x_t)
-        return velocity()
-
-
 class NirvanaPolicy(_Base):
-    """NIRVANA: dense prefill, then resume from the chosen reference's flow state after its first
-    `skip` steps (its own flow with this call's noise, an offline cache) and run the rest. The reference
-    is chosen as rMuscle chooses it (`choose_entry`: candidate episodes, joint rerank, fallback below
-    the pack's threshold); its states need no reconstruction, so every entry is ready."""
+    """NIRVANA: dense prefill (π0.5; Florence-2 for X-VLA), then resume from the chosen reference's flow
+    state after its first `skip` steps (its own flow with this call's noise, an offline cache) and run
+    the rest; `skip` defaults to the paper's prefix for the family (5 for π0.5, 4 for X-VLA). The
+    reference is chosen as rMuscle chooses it (`choose_entry`: candidate episodes, joint rerank,
+    fallback below the pack's threshold); its states need no reconstruction, so every entry is ready."""
 
     name = "nirvana"
 
-    def __init__(self, bundle: Bundle, pack, skip: int = 5, top_t: int = 4, seed: int = 0):
-        self.index, self.skip, self.top_t = PackIndex(pack), skip, top_t
+    def __init__(self, bundle: Bundle, pack, skip: int | None = None, top_t: int = 4, seed: int = 0):
+        self.index, self.top_t = PackIndex(pack), top_t
         self._ready = set(range(pack.num_entries))
         self._ref_states: dict[tuple[int, bytes], torch.Tensor] = {}
         super().__init__(bundle, seed)
+        self.skip = self.runner.nirvana_prefix if skip is None else skip
 
     def reset(self) -> None:
         super().reset()
         self.session = Session()
 
     def _reference_state(self, i: int, noise: torch.Tensor) -> torch.Tensor:
-        """x after `skip` steps of the reference's own flow with this noise (an offline cache)."""
+        """The reference's flow state after `skip` steps with this noise (an offline cache)."""
         key = (i, noise.numpy().tobytes()[:64])
         if key not in self._ref_states:
-            model, traj = self.bundle.model, _Trajectory()
-            args, feats = compact_args(self.index.pack.compact_inputs(i))
-            with torch.inference_mode():
-                model.denoise(model.prefill(*args, features=feats), noise, step_hook=traj)
-            self._ref_states[key] = traj.x[self.skip]
+            self._ref_states[key] = self.runner.flow_state(self.index.pack, i, noise, self.skip)
         return self._ref_states[key]
 
     def infer(self, obs, episode_start: bool = False) -> dict:
-        cfg, model, s, ix = self.bundle.cfg, self.bundle.model, None, self.index
-        t0, inputs, noise = self._begin(obs, episode_start)
+        ix = self.index
+        t0, front, noise = self._begin(obs, episode_start)
         s = self.session
         s.states = (s.states + [obs.state])[-ix.history_len:]
-        tv = time.perf_counter()
-        with torch.inference_mode():
-            feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
-        vit_ms = 1e3 * (time.perf_counter() - tv)
         use = None
         if s.fallback is None:
-            query = query_features(feats)
-            choice = choose_entry(s, ix, self._ready, query, padded_history(s.states, ix.history_len), self.top_t,
+            choice = choose_entry(s, ix, self._ready, front.key, padded_history(s.states, ix.history_len), self.top_t,
                                   ix.fallback_cosine)
             s.candidates = choice.candidates
             s.fallback = choice.reason if choice.dissimilar else None
@@ -142,13 +119,8 @@ class NirvanaPolicy(_Base):
             t_off = time.perf_counter()
             x_ref = self._reference_state(use.index, noise)  # offline work in a deployment: not timed
             t0 += time.perf_counter() - t_off
-        with torch.inference_mode():
-            t1 = time.perf_counter()
-            prefix = model.prefill(None, inputs.img_masks, inputs.tokens, inputs.masks, features=feats)
-            t2 = time.perf_counter()
-            actions = (model.denoise(prefix, x_ref.clone(), start_step=self.skip) if x_ref is not None
-                       else model.denoise(prefix, noise))
-        reply = self._reply(actions, t0, vit_ms=vit_ms, prefill_ms=1e3 * (t2 - t1), denoise_ms=1e3 * (time.perf_counter() - t2))
+        actions, prefill_ms, denoise_ms = self.runner.resume(front, x_ref, noise, self.skip)
+        reply = self._reply(actions, t0, vit_ms=front.front_ms, prefill_ms=prefill_ms, denoise_ms=denoise_ms)
         reply["rmuscle"] = {"hit": use is not None, "reference": use.index if use is not None else None,
                             "fallback": s.fallback}
         return reply
@@ -161,7 +133,6 @@ class NoRepoPolicy(_Base):
 
     def __init__(self, bundle: Bundle, ratios: Ratios = PRESETS["default"], seed: int = 0):
         self.ratios = ratios
-        self.cached = CachedPi05(bundle.model)
         super().__init__(bundle, seed)
 
     def reset(self) -> None:
@@ -169,23 +140,13 @@ class NoRepoPolicy(_Base):
         self._entry = None
 
     def infer(self, obs, episode_start: bool = False) -> dict:
-        cfg, model = self.bundle.cfg, self.bundle.model
-        t0, inputs, noise = self._begin(obs, episode_start)
-        t1 = time.perf_counter()
-        with torch.inference_mode():
-            feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
-        vit_ms = 1e3 * (time.perf_counter() - t1)
-        actions, stats = self.cached.run(inputs.as_args(), self._entry, self.ratios, noise, features=feats)
-        reply = self._reply(actions, t0, vit_ms=vit_ms, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
+        t0, front, noise = self._begin(obs, episode_start)
+        actions, stats = self.runner.run(front, self._entry, self.ratios, noise)
+        reply = self._reply(actions, t0, vit_ms=front.front_ms, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
         reply["rmuscle"] = {"hit": self._entry is not None, "rows_recomputed": stats.rows_recomputed}
         # Between calls (not timed): this call becomes the next call's reference.
-        with torch.inference_mode():
-            compact = compact_from_features(torch.cat([f for f in feats], 1), inputs.img_masks, inputs.tokens,
-                                            inputs.masks, cfg.num_cameras)
-            prefix = model.prefill(None, inputs.img_masks, inputs.tokens, inputs.masks, features=feats)
-            masks = build_masks(expert_contributions(model, prefix, noise), self.ratios.rho_n, groups_for(cfg.num_steps))
-            self._entry = reconstruct_entry(model, compact, masks, self.ratios.rho_n)
-            self.cached.prepare(self._entry, self.ratios.rho_n)
+        self._entry = self.runner.entry_from_call(front, noise, self.ratios.rho_n)
+        self.runner.prepare(self._entry, self.ratios.rho_n)
         return reply
 
 

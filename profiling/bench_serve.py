@@ -30,7 +30,7 @@ def run(quick: bool = False, load: bool = False) -> dict:
     if load:
         return run_load(quick)
     from runtime.client import WebsocketPolicy
-    from runtime.deploy import CachedPolicy, DeployConfig, _gathered_bytes
+    from runtime.deploy import CachedPolicy, DeployConfig
     from runtime.ratios import PRESETS, entry_nbytes
     from runtime.server import BackgroundServer, ServerConfig, build_server
 
@@ -45,8 +45,9 @@ def run(quick: bool = False, load: bool = False) -> dict:
         t = time.perf_counter()
         entry = pack.reconstruct(bundle.model, 0)
         reconstruct_ms = 1e3 * (time.perf_counter() - t)
-        gather_ms = policy.cached.prepare(entry, deploy.ratios.rho_n)
-        entry_bytes, gathered_bytes = entry.nbytes(), _gathered_bytes(entry)
+        gather_ms = policy.runner.prepare(entry, deploy.ratios.rho_n)
+        entry_bytes = entry.nbytes()
+        gathered_bytes = policy.runner.held_bytes(entry) - entry_bytes
         in_proc, overhead_frac, hits = [], [], 0
         for i, o in enumerate(obs):
             out = policy.infer(o, episode_start=(i == 0))

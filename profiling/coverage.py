@@ -125,6 +125,10 @@ class Collected:
 
 
 def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) -> list[CallActivations]:
+    """Up to `max_calls` calls spread over the dataset, each run densely with its FFNs captured. X-VLA's
+    "layers" are its (block, step) pairs, block-major: its context rows pass every block at every step."""
+    if bundle.family == "xvla":
+        return _collect_xvla(calls, bundle, max_calls, seed, on_call)
     import torch
 
     from runtime.caches import expert_contributions
@@ -149,6 +153,30 @@ def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) ->
                                        [r.y[0, :P].numpy().astype(np.float16) for r in recs], contrib))
             if on_call:
                 on_call(j + 1, len(picks))
+    return out
+
+
+def _collect_xvla(calls, bundle, max_calls: int, seed: int, on_call) -> list[CallActivations]:
+    import torch
+
+    from runtime.family import runner_for
+    from runtime.observation import Observation
+    from runtime.xvla_caches import compact_from_call, dense_capture
+
+    runner = runner_for(bundle)
+    picks = np.unique(np.linspace(0, len(calls.calls) - 1, min(max_calls, len(calls.calls))).astype(int))
+    out = []
+    for j, i in enumerate(picks):
+        c = calls.calls[i]
+        front = runner.front(Observation(c.images, c.state, c.task))
+        inputs, ctx = front.inputs
+        noise = runner.noise(torch.Generator().manual_seed(seed + int(i)))
+        _, x, y, contrib = dense_capture(bundle.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
+        out.append(CallActivations(int(i), c.episode, c.task, front.key,
+                                   [v.float().numpy().astype(np.float16) for v in x.flatten(0, 1)],
+                                   [v.float().numpy().astype(np.float16) for v in y.flatten(0, 1)], contrib.numpy()))
+        if on_call:
+            on_call(j + 1, len(picks))
     return out
 
 

@@ -31,7 +31,7 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REF
     from builders.record import RecordSettings, record
 
     record(root / f"{task}-refs", RecordSettings(task=task, policy=str(bundle.source), episodes_per_region=episodes_per_region,
-                                                  regions=4, seed=7, image_size=bundle.cfg.vision.image_size,
+                                                  regions=4, seed=7, image_size=bundle.spec.image_size,
                                                   cameras=bundle.spec.cameras, n_action_steps=bundle.cfg.chunk_size,
                                                   dtype=bundle.cfg.dtype))
     build_pack(root / f"{task}-refs", str(root / f"{task}.zarr"), bundle, preset="slow")

@@ -146,6 +146,14 @@ def consistency(pack: Pack, bundle, entries) -> dict:
     made, made_mask = prompt_tokens(bundle, list(state[entries]), [pack.instructions[0]] * len(entries))
     token_ok = [bool(np.array_equal(made_mask[r], mask[j]) and np.array_equal(made[r][mask[j]], tokens[j][mask[j]]))
                 for r, j in enumerate(entries)]
+    return {"entries": [int(j) for j in entries], "mask_overlap": float(np.mean(overlaps)) if overlaps else 1.0,
+            "mask_overlap_per_entry": overlaps, "tokens_match": float(np.mean(token_ok)) if token_ok else 1.0,
+            "histories_match": _histories_match(pack)}
+
+
+def _histories_match(pack: Pack) -> float:
+    """The share of joint histories that end in their entry's state and continue its episode's previous one."""
+    state = pack.array("entries/state")
     history, episode, step = pack.array("entries/history"), pack.array("entries/episode"), pack.array("entries/step")
     at = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode, step))}
     history_ok = []
@@ -155,34 +163,39 @@ def consistency(pack: Pack, bundle, entries) -> dict:
         if prev is not None and history.shape[1] > 1:
             ok = ok and np.array_equal(history[i, -2], state[prev])
         history_ok.append(bool(ok))
-    return {"entries": [int(j) for j in entries], "mask_overlap": float(np.mean(overlaps)) if overlaps else 1.0,
-            "mask_overlap_per_entry": overlaps, "tokens_match": float(np.mean(token_ok)) if token_ok else 1.0,
-            "histories_match": float(np.mean(history_ok))}
+    return float(np.mean(history_ok))
 
 
 def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | None = None) -> Check:
     """Held-out calls cached (at `ratios`, default the pack's) against dense; see the module doc."""
+    episode = pack.array("entries/episode")
+    if len(np.unique(episode)) < 2:
+        return Check("fidelity", False, "needs entries from at least two episodes")
+    rho_p, rho_n = ratios or pack.ratios
+    measure = _measure_xvla if bundle.family == "xvla" else _measure_pi05
+    m, cons, failed = measure(pack, bundle, th, rho_p, rho_n)
+    return _judge(m, cons, failed, th, rho_p, rho_n)
+
+
+def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
     import torch
 
     from profiling.coverage import mask_coverage, token_coverage
     from runtime.caches import CachedPi05, Ratios, compact_args, dense_denoise_with_contributions, drift
     from runtime.model import capture_ffn
-    from runtime.policy import finish_actions
     from runtime.ratios import top_count
     from runtime.retrieval import normalise_rows, retrieve
 
     model, cfg = bundle.model, bundle.cfg
     episode = pack.array("entries/episode")
-    if len(np.unique(episode)) < 2:
-        return Check("fidelity", False, "needs entries from at least two episodes")
     keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
     hist = pack.array("entries/history")
     seeds = pack.array("entries/noise_seed")
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     cached = CachedPi05(model)
-    rho_p, rho_n = ratios or pack.ratios
     groups, k_n, P = pack.attrs["groups"], top_count(rho_n, cfg.expert.mlp_dim), cfg.num_visual_tokens
-    tokens_cov, neurons_cov, cosines, errors, grip, vs_noise, refs = [], [], [], [], [], [], []
+    m = Measured()
+    tokens_cov, neurons_cov, refs = m.tokens_cov, m.neurons_cov, m.refs
     layout = pack.arm_layout
     gripper_cols = layout.grippers if bundle.action_dim == int(pack.attrs["sizes"]["state_dim"]) else []
     for i in picks:
@@ -202,16 +215,8 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
                            [rho_p])["input_ranked"][0] for r, xr, yr in zip(recs, entry.x_ref, entry.y_ref)])))
         neurons_cov.append(mask_coverage(contrib.numpy(), [[m.numpy() for m in ms] for ms in entry.masks], groups, k_n))
         approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
-        d = bundle.action_dim
-        vs_noise.append(error_vs_noise(dense[0, :, :d].numpy(), resampled[0, :, :d].numpy(), approx[0, :, :d].numpy()))
-        a, b = finish_actions(bundle, dense)[0], finish_actions(bundle, approx)[0]
-        cosines.append(float(np.dot(a.ravel(), b.ravel()) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)))
-        errors.append(float(np.abs(a - b).max()))
-        if gripper_cols:
-            grip.append(float(np.mean((a[:, gripper_cols] > 0.5) == (b[:, gripper_cols] > 0.5))))
+        m.compare(bundle, dense, resampled, approx, gripper_cols)
     cons = consistency(pack, bundle, sorted(set(refs)))
-    c, g, r = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0, float(np.median(vs_noise))
-    tok, neu = float(np.mean(tokens_cov)), float(np.mean(neurons_cov))
     failed = []
     if cons["mask_overlap"] < th.min_consistency:
         failed.append(f"the stored masks are not what this model builds from the stored inputs (overlap "
@@ -222,8 +227,114 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
                       "this model's tokenizer and normaliser make of their state and instruction; rebuild the pack with "
                       "this checkpoint directory")
     if cons["histories_match"] < 1.0:
-        failed.append(f"{100 * (1 - cons['histories_match']):.0f} % of the joint histories do not follow their entries' "
-                      "states: the entries are mixed up; rebuild the pack")
+        failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
+    return m, cons, failed
+
+
+_HISTORY_FAIL = ("{:.0f} % of the joint histories do not follow their entries' states: the entries are mixed up; "
+                 "rebuild the pack")
+
+
+@dataclass
+class Measured:
+    """Per held-out call: what the caches recompute of the change, and how far they move the chunk."""
+
+    tokens_cov: list = field(default_factory=list)
+    neurons_cov: list = field(default_factory=list)
+    cosines: list = field(default_factory=list)
+    errors: list = field(default_factory=list)
+    grip: list = field(default_factory=list)
+    vs_noise: list = field(default_factory=list)
+    refs: list = field(default_factory=list)
+
+    def compare(self, bundle, dense, resampled, approx, gripper_cols) -> None:
+        """Model-space chunks [1, C, ≥A]: error against resampling, then raw-action cosine, error, grippers."""
+        from runtime.policy import finish_actions
+
+        d = bundle.action_dim
+        self.vs_noise.append(error_vs_noise(*(t[0, :, :d].float().numpy() for t in (dense, resampled, approx))))
+        a, b = finish_actions(bundle, dense)[0], finish_actions(bundle, approx)[0]
+        self.cosines.append(float(np.dot(a.ravel(), b.ravel()) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)))
+        self.errors.append(float(np.abs(a - b).max()))
+        if gripper_cols:
+            self.grip.append(float(np.mean((a[:, gripper_cols] > 0.5) == (b[:, gripper_cols] > 0.5))))
+
+
+def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
+    """X-VLA: per held-out entry, a reference from another episode replayed into an entry; per block and
+    step the share of the context rows' FFN-output change its drift ranking recomputes, the share of the
+    action rows' contribution its masks hold; then the cached loop against dense and resampled."""
+    import torch
+
+    from profiling.coverage import mask_coverage, token_coverage
+    from runtime.caches import drift
+    from runtime.family import runner_for
+    from runtime.ratios import Ratios, top_count
+    from runtime.retrieval import normalise_rows, retrieve
+    from runtime.xvla_caches import compact_call, dense_capture
+
+    model, cfg, runner = bundle.model, bundle.cfg, runner_for(bundle)
+    episode, hist = pack.array("entries/episode"), pack.array("entries/history")
+    keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
+    picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
+    groups, k_n = pack.attrs["groups"], top_count(rho_n, cfg.mlp_dim)
+    layout = pack.arm_layout
+    gripper_cols = layout.grippers if bundle.action_dim == int(pack.attrs["sizes"]["state_dim"]) else []
+    m = Measured()
+    for i in picks:
+        match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i], layout=layout)
+        ref = runner.rebuild(pack.compact_inputs(match.index), pack.ratios[1], match.index)
+        m.refs.append(match.index)
+        cur = pack.compact_inputs(int(i))
+        other = torch.randn(cur.noise.shape, generator=torch.Generator().manual_seed(int(i) + 1))
+        with torch.inference_mode():
+            dense, x, y, c = dense_capture(model, cur)
+            resampled = dense_capture(model, cur, noise=other[None])[0]
+            ctx, proprio, domain, noise = compact_call(model, cur)
+            approx, _ = runner.cached.denoise(ctx, proprio, domain, noise, ref, Ratios(rho_p, rho_n))
+        m.tokens_cov.append(float(np.mean([
+            token_coverage(drift(x[b, t], ref.x_ref[b, t]).float().numpy(),
+                           (y[b, t] - ref.y_ref[b, t]).float().square().sum(-1).numpy(), [rho_p])["input_ranked"][0]
+            for b in range(x.shape[0]) for t in range(x.shape[1])])))
+        m.neurons_cov.append(mask_coverage(c.numpy(), [[g.numpy() for g in ms] for ms in ref.masks], groups, k_n))
+        post = model.action_space.postprocess
+        m.compare(bundle, post(dense), post(resampled), post(approx), gripper_cols)
+    cons = xvla_consistency(pack, bundle)
+    failed = []
+    if cons["proprio_match"] < 1.0:
+        failed.append(f"the proprio of {100 * (1 - cons['proprio_match']):.0f} % of the entries differs from what this "
+                      "model's normaliser makes of their state; rebuild the pack with this checkpoint directory")
+    if cons["domain_match"] < 1.0:
+        failed.append(f"{100 * (1 - cons['domain_match']):.0f} % of the entries were built for another domain id than "
+                      f"this checkpoint's {bundle.meta.get('domain_id', 0)}; rebuild the pack with it")
+    if cons["histories_match"] < 1.0:
+        failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
+    return m, cons, failed
+
+
+def xvla_consistency(pack: Pack, bundle) -> dict:
+    """X-VLA entries against this checkpoint: proprio re-made from the stored states (its normaliser), the
+    domain id its pre-processor adds, and the joint histories. The stored context cannot be re-made
+    without the frames; the fingerprint vouches for the weights that made it."""
+    import torch
+
+    from runtime.observation import STATE_KEY
+    from runtime.xvla import proprio_input
+
+    state, proprio, domain = (pack.array(f"entries/{a}") for a in ("state", "proprio", "domain"))
+    norm = np.stack([bundle.normalizer.normalize(STATE_KEY.replace("/", "."), s) for s in state]).astype(np.float32)
+    made = proprio_input(bundle.cfg, torch.from_numpy(norm)).numpy()
+    return {"proprio_match": float(np.mean(np.all(np.isclose(made, proprio, atol=1e-6), axis=1))),
+            "domain_match": float(np.mean(domain == int(bundle.meta.get("domain_id", 0)))),
+            "histories_match": _histories_match(pack)}
+
+
+def _judge(m: Measured, cons: dict, failed: list[str], th: Thresholds, rho_p: float, rho_n: float) -> Check:
+    cosines, errors, grip, vs_noise = m.cosines, m.errors, m.grip, m.vs_noise
+    tokens_cov, neurons_cov = m.tokens_cov, m.neurons_cov
+    c, g, r = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0, float(np.median(vs_noise))
+    tok, neu = float(np.mean(tokens_cov)), float(np.mean(neurons_cov))
+    n = len(tokens_cov)
     if tok < th.min_token_coverage or neu < th.min_neuron_coverage:
         failed.append(f"at ρp={rho_p}, ρn={rho_n} the caches recompute too little: the recomputed rows hold {100 * tok:.0f} % "
                       f"of the visual FFN-output change (need {100 * th.min_token_coverage:.0f} %), the masks "
@@ -244,14 +355,15 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
         failed += [f"(strict) {w}" for w in warnings]
         warnings = []
     if failed:
-        detail = "; ".join(failed) + f" [{len(picks)} held-out calls; {measured}]"
+        detail = "; ".join(failed) + f" [{n} held-out calls; {measured}]"
     else:
-        detail = (f"{len(picks)} held-out calls: consistent with this model (masks {100 * cons['mask_overlap']:.0f} %, "
-                  f"prompt tokens and histories 100 %); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
+        what = (f"masks {100 * cons['mask_overlap']:.0f} %, prompt tokens and histories 100 %" if "mask_overlap" in cons
+                else "proprio, domain and histories 100 %")
+        detail = (f"{n} held-out calls: consistent with this model ({what}); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
                   f"{100 * tok:.0f} % of the visual FFN-output change, the masks {100 * neu:.0f} % of the expert "
                   f"contribution; measured: {measured}")
     return Check("fidelity", not failed, detail,
-                 {"calls": len(picks), "rho_p": rho_p, "rho_n": rho_n, "consistency": cons,
+                 {"calls": n, "rho_p": rho_p, "rho_n": rho_n, "consistency": cons,
                   "token_coverage": tok, "neuron_coverage": neu,
                   "token_coverage_per_call": tokens_cov, "neuron_coverage_per_call": neurons_cov,
                   "min_cosine": c, "mean_cosine": float(np.mean(cosines)), "max_error": float(max(errors)),
@@ -275,7 +387,7 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
 
         bundle = load_bundle(model, dtype=dtype)
         try:
-            check_fingerprint(pack, bundle.fingerprint())
+            check_fingerprint(pack, bundle.fingerprint(), bundle.family)
             checks.append(Check("compatibility", True, f"built for this model ({pack.model_fingerprint}) in "
                                 f"{pack.precision}, checked in {bundle.cfg.dtype}"))
         except FingerprintMismatch as exc:

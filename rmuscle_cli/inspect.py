@@ -39,7 +39,9 @@ def inspect(
         ("regions", ", ".join(f"{r}: {n}" for r, n in s["regions"].items())),
         ("clusters", ", ".join(f"{c}: {n}" for c, n in s["clusters"].items())),
         ("ratios", f"ρp = {s['rho_p']}, ρn = {s['rho_n']}, groups {s['groups']}"),
-        ("model", f"{s['model_config']} ({s['model_fingerprint']}), feature layer {s['feature_layer']}, built in {s['precision']}"),
+        ("model", f"{s['model_family']} {s['model_config']} ({s['model_fingerprint']})"
+                  + (f", feature layer {s['feature_layer']}" if s["feature_layer"] is not None else "")
+                  + f", built in {s['precision']}"),
         ("size on disk", f"{mb(s['bytes'])} ({s['bytes_per_entry'] / 1e3:.1f} kB per entry)"),
         ("deploy window", f"{s['window_entries']} entries ≈ {mb(s['window_bytes_fp32'])} fp32 / {mb(s['window_bytes_bf16'])} bf16"),
         ("created", f"{s['created']} by rmuscle {s['tool_version']}"),

@@ -103,12 +103,11 @@ def read_lerobot_config(path: Path) -> dict[str, Any]:
     conf = read_config(path)
     f = path / CONFIG_FILE
     if conf.get("type") == "xvla":
-        raise CheckpointError(f"{f} is an X-VLA checkpoint: load it with runtime.xvla.XVLA.from_checkpoint and benchmark "
-                              "it with `python -m profiling.bench model|cache --config xvla_bench`; record, build-pack "
-                              "and serve run π0.5 checkpoints only so far")
+        raise CheckpointError(f"{f} is an X-VLA checkpoint, not π0.5: load it with runtime.xvla.XVLA.from_checkpoint, "
+                              "or runtime.policy.load_bundle (every rmuscle command's --model DIR)")
     if conf.get("type") != "pi05":
-        raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'pi05'; "
-                              "rMuscle runs π0.5 checkpoints only")
+        raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'pi05' or 'xvla'; "
+                              "rMuscle runs π0.5 and X-VLA checkpoints")
     return conf
 
 
@@ -249,13 +248,13 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
     (out / OURS_FILE).write_text(json.dumps(cfg.to_dict(), indent=2))
     if normalizer_stats is not None:
-        _write_processors(out, normalizer_stats, action_dim, state_dim)
+        write_processors(out, normalizer_stats, action_dim, state_dim)
     if tokenizer is not None:
         shutil.copy(tokenizer, out / ("tokenizer.model" if str(tokenizer).endswith(".model") else "tokenizer.json"))
     return out
 
 
-def _write_processors(out: Path, stats: dict, action_dim: int, state_dim: int) -> None:
+def write_processors(out: Path, stats: dict, action_dim: int, state_dim: int) -> None:
     """LeRobot's own processor pipelines (normaliser in, unnormaliser out), saved with its code."""
     from lerobot.configs.types import FeatureType, NormalizationMode, PolicyFeature
     from lerobot.processor import NormalizerProcessorStep, PolicyProcessorPipeline, UnnormalizerProcessorStep

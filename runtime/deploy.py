@@ -34,13 +34,14 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 import torch
 
-from runtime.caches import CachedPi05, Calibration, ReferenceEntry, calibrate, reconstruct_entry
+from runtime.caches import Calibration
 from runtime.errors import CacheEntryError
+from runtime.family import runner_for
 from runtime.observation import Observation
-from runtime.pack import Pack, PackError
-from runtime.policy import Bundle, PolicyBase, finish_actions, padded_history, prepare_inputs
-from runtime.ratios import Ratios, entry_nbytes
-from runtime.retrieval import Match, cosine_topk, normalise_rows, query_features, rerank
+from runtime.pack import FAMILY_NAMES, FamilyMismatch, Pack, PackError
+from runtime.policy import Bundle, PolicyBase, padded_history
+from runtime.ratios import Ratios
+from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
 
 log = logging.getLogger("rmuscle.deploy")
 
@@ -158,17 +159,14 @@ class PackRegistry:
 
 
 # ----------------------------------------------------------------------------- the shared store
-def _gathered_bytes(e: ReferenceEntry) -> int:
-    """Gathered expert weights an entry holds (at most `max_prepared` entries per pack do)."""
-    return sum((w.gate.numel() + w.up.numel() + w.down.numel()) * w.gate.element_size() for w in e._gathered.values())
-
-
 class PackStore:
-    """One pack's reconstructed entries in this process, shared by every session's window."""
+    """One pack's reconstructed entries in this process, shared by every session's window. `held_bytes`
+    (the family runner's) counts an entry with the gathered weights it holds (at most `max_prepared` do)."""
 
-    def __init__(self, index: PackIndex):
+    def __init__(self, index: PackIndex, held_bytes):
         self.index = index
-        self.ready: dict[int, ReferenceEntry] = {}
+        self.held_bytes = held_bytes
+        self.ready: dict = {}  # entry → its reconstructed ReferenceEntry (π0.5) or XVLAEntry
         self.holders: collections.Counter[int] = collections.Counter()  # entry → windows holding it
         self.pinned = {int(i) for i in np.flatnonzero(index.initial)}
         self.queued: set[int] = set()
@@ -205,7 +203,7 @@ class PackStore:
                 old._gathered.clear()
 
     def nbytes(self) -> int:
-        return sum(e.nbytes() + _gathered_bytes(e) for e in self.ready.values())
+        return sum(self.held_bytes(e) for e in self.ready.values())
 
     def state(self) -> dict:
         return {"in_service": self.out_of_service is None, "out_of_service": self.out_of_service,
@@ -220,7 +218,7 @@ class Engine:
 
     def __init__(self, bundle: Bundle, cfg: DeployConfig, packs: list[Pack] | PackRegistry = (), threaded: bool = False):
         self.bundle, self.cfg = bundle, cfg
-        self.cached = CachedPi05(bundle.model)
+        self.runner = runner_for(bundle)  # the family's calls, reconstructions and gathers
         self.registry = packs if isinstance(packs, PackRegistry) else PackRegistry(list(packs))
         self.stores: dict[str, PackStore] = {}
         self.jobs: collections.deque[tuple[str, PackStore, int]] = collections.deque()
@@ -253,6 +251,13 @@ class Engine:
         if pack.url in self.out_of_service:
             return None
         store = self.stores.get(pack.url)
+        if store is None and pack.family != self.bundle.family:
+            reason = (f"is a {FAMILY_NAMES[pack.family]} pack and this model is {FAMILY_NAMES[self.bundle.family]}; "
+                      "build a pack for it with `rmuscle build-pack --model` that checkpoint")
+            if refuse:
+                raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) {reason}")
+            self._take_out_of_service(pack, None, reason)
+            return None
         if store is None:
             problems, arrays = pack.verify_for_serving()
             if problems:
@@ -261,22 +266,24 @@ class Engine:
                     raise PackError(f"{pack.pack_id} ({pack.url}) {reason}; `rmuscle validate` it, or rebuild it")
                 self._take_out_of_service(pack, None, reason)
                 return None
-            store = self.stores[pack.url] = PackStore(PackIndex(pack, self.cfg.ratios_for(pack)[0], arrays))
+            index = PackIndex(pack, self.cfg.ratios_for(pack)[0], arrays)
+            store = self.stores[pack.url] = PackStore(index, self.runner.held_bytes)
             del arrays
-            self.calibration_for(store.index.ratios)
-            estimate = entry_nbytes(self.bundle.cfg, 4, store.index.ratios.rho_n) * len(store.pinned)
+            self.calibration_for(store.index.ratios, pack)
+            estimate = pack.entry_nbytes(4) * len(store.pinned)
             if estimate > self.cfg.memory_cap_bytes:
                 raise CacheEntryError(f"{pack.pack_id}'s {len(store.pinned)} initial entries need about {estimate >> 20} MB, "
                                       f"over the {self.cfg.memory_cap_bytes >> 20} MB memory cap; raise the cap")
             self._queue(store, sorted(store.pinned), budgeted=False)
         return store
 
-    def calibration_for(self, ratios: Ratios) -> Calibration | None:
-        """Whether each cache pays at `ratios` here (measured once per ratio set), or None when not calibrating."""
+    def calibration_for(self, ratios: Ratios, pack: Pack) -> Calibration | None:
+        """Whether each cache pays at `ratios` here (measured once per ratio set: one model's packs share
+        their shapes), or None when not calibrating."""
         if not self.cfg.calibrating(self.bundle.precision.dtype):
             return None
         if ratios not in self.calibrations:
-            self.calibrations[ratios] = calibrate(self.bundle.model, ratios)
+            self.calibrations[ratios] = self.runner.calibrate(ratios, pack)
             log.info("cache calibration %s", self.calibrations[ratios].describe())
         return self.calibrations[ratios]
 
@@ -327,7 +334,7 @@ class Engine:
         else:
             entry = store.ready.get(i)
             if entry is not None and i not in store.prepared:
-                self.cached.prepare(entry, store.index.ratios.rho_n)
+                self.runner.prepare(entry, store.index.ratios.rho_n)
                 store.note_prepared(i, self.cfg.max_prepared)
         if not self.jobs:
             self._idle.set()
@@ -349,13 +356,13 @@ class Engine:
         t = time.perf_counter()
         pack = store.index.pack
         try:
-            inputs, masks = pack.compact_inputs(i), pack.masks(i)
+            stored = self.runner.read(pack, i)
         except Exception as exc:  # noqa: BLE001 - a damaged chunk or value: the pack can no longer be trusted
             self._take_out_of_service(pack, store, f"entry {i} cannot be read ({type(exc).__name__}: "
                                                    f"{str(exc).splitlines()[0][:160] if str(exc) else ''})")
             return
         try:
-            entry = reconstruct_entry(self.cached.model, inputs, masks, pack.ratios[1], entry_id=i)
+            entry = self.runner.rebuild(stored, pack.ratios[1], i)
         except Exception as exc:  # noqa: BLE001 - a bad entry must never reach a call: marked, logged, skipped
             store.failed.add(i)
             log.warning("entry %d of %s could not be reconstructed (%s: %s)", i, store.index.id, type(exc).__name__, exc)
@@ -557,7 +564,7 @@ class CachedPolicy(PolicyBase):
         self.engine = engine or Engine(bundle, cfg or DeployConfig(), packs)
         self._own_engine = engine is None
         self.cfg = self.engine.cfg
-        self.cached = self.engine.cached
+        self.runner = self.engine.runner
         self.sid = self.engine.open_session(self)
         self.totals = {"calls": 0, "hits": 0, "fallbacks": 0, "no_pack": 0, "stall_resets": 0}
         self.session = Session()
@@ -611,16 +618,12 @@ class CachedPolicy(PolicyBase):
         if episode_start:
             self.reset()
         t0 = time.perf_counter()
-        s, cfg, model = self.session, self.bundle.cfg, self.bundle.model
-        inputs = prepare_inputs(self.bundle, [obs])
-        noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
+        s = self.session
+        front = self.runner.front(obs)  # SigLIP to the retrieval layer (π0.5) or Florence-2 (X-VLA)
+        noise = self.runner.noise(self._gen)
         pack, store = self.route(obs.prompt)
         index = store.index if store is not None else None
         s.states = (s.states + [obs.state.astype(np.float32)])[-(index.history_len if index else 1):]
-        with torch.inference_mode():
-            t1 = time.perf_counter()
-            feats = [model.vision.features(img, cfg.feature_layer) for img in inputs.images]
-            t_vit = time.perf_counter()
         report = CallReport(pack=pack.pack_id if pack else None, hit=False, fallback=None,
                             ratios=asdict(index.ratios) if index else None)
         choice = None
@@ -636,7 +639,7 @@ class CachedPolicy(PolicyBase):
             report.fallback = s.fallback
         else:
             tr = time.perf_counter()
-            query = query_features(feats)
+            query = front.key
             threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
             choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len),
                                   self.cfg.top_t, threshold)
@@ -651,14 +654,13 @@ class CachedPolicy(PolicyBase):
                 s.fallback = choice.reason
                 self.totals["fallbacks"] += 1
         entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
-        calib = self.engine.calibration_for(index.ratios) if entry is not None else None
+        calib = self.engine.calibration_for(index.ratios, index.pack) if entry is not None else None
         caches_off = [] if calib is None else [name for name, check, asked in (
             ("context", calib.context, self.cfg.use_context), ("action", calib.action, self.cfg.use_action))
             if asked and not check.pays]
         use_context = self.cfg.use_context and "context" not in caches_off
         use_action = self.cfg.use_action and "action" not in caches_off
-        actions, st = self.cached.run(inputs.as_args(), entry, index.ratios if index else None, noise,
-                                      use_context, use_action, features=feats)
+        actions, st = self.runner.run(front, entry, index.ratios if index else None, noise, use_context, use_action)
         if entry is not None:
             ref = choice.use.index
             s.hits += 1
@@ -683,12 +685,12 @@ class CachedPolicy(PolicyBase):
         report.hit = entry is not None
         report.caches_off = caches_off
         report.rows_recomputed, report.visual_rows = st.rows_recomputed, st.visual_rows
-        report.neurons_used = [min(d.values(), default=0) for d in st.neurons_used]  # per layer, masked steps
+        report.neurons_used = st.neurons_used  # per layer or block: the fewest at a step
         report.gather_ms, report.stall_resets = st.gather_ms, self.session.stall_resets
         report.cache = store.state() if store is not None else None
-        timing = {"vit_ms": 1e3 * (t_vit - t1), "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
+        timing = {"vit_ms": front.front_ms, "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
                   "infer_ms": 1e3 * (time.perf_counter() - t0)}
-        return {"actions": finish_actions(self.bundle, actions)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
+        return {"actions": self.runner.finish(actions)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
 
     def _slide(self, store: PackStore, ref: int) -> dict:
         """Window: for each candidate episode, its position aligned with the match and the next L; the

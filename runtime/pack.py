@@ -22,12 +22,11 @@ FORMAT = "rmuscle-pack"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
 
-# array → (dtype, shape as attribute names / literals); N = entries
-SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
-    "entries/features": ("float16", ("N", "cameras", "tokens_per_image", "vision_width")),
-    "entries/img_masks": ("bool", ("N", "cameras")),
-    "entries/tokens": ("int32", ("N", "prompt_len")),
-    "entries/token_mask": ("bool", ("N", "prompt_len")),
+PI05, XVLA = "pi05", "xvla"  # model families (`model_family`; packs older than the attribute are π0.5's)
+FAMILIES = (PI05, XVLA)
+
+# array → (dtype, shape as attribute names / literals); N = entries. Columns every family stores:
+_COMMON: dict[str, tuple[str, tuple[str, ...]]] = {
     "entries/state": ("float32", ("N", "state_dim")),
     "entries/history": ("float32", ("N", "history_len", "state_dim")),
     "entries/episode": ("int32", ("N",)),
@@ -37,43 +36,71 @@ SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
     "entries/cluster": ("int32", ("N",)),
     "entries/initial": ("bool", ("N",)),
     "entries/noise_seed": ("int64", ("N",)),
+}
+# π0.5: SigLIP features at the retrieval layer + prompt tokens (a prefill rebuilds x̄, ȳ), ranked masks.
+SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
+    "entries/features": ("float16", ("N", "cameras", "tokens_per_image", "vision_width")),
+    "entries/img_masks": ("bool", ("N", "cameras")),
+    "entries/tokens": ("int32", ("N", "prompt_len")),
+    "entries/token_mask": ("bool", ("N", "prompt_len")),
+    **_COMMON,
     "masks/indices": ("int32", ("N", "expert_layers", "groups", "mask_k")),
 }
+# X-VLA: Florence-2's context (encoder rows, then the other views' image rows), proprio and domain;
+# a replay of the reference's denoising loop rebuilds x̄, ȳ and the masks (runtime.xvla_caches).
+XVLA_SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
+    "entries/features": ("float16", ("N", "context_rows", "projection_dim")),
+    "entries/proprio": ("float32", ("N", "proprio_dim")),
+    "entries/domain": ("int32", ("N",)),
+    **_COMMON,
+}
+SCHEMAS = {PI05: SCHEMA, XVLA: XVLA_SCHEMA}
 
 SIZES = ("cameras", "tokens_per_image", "vision_width", "prompt_len", "state_dim", "history_len", "expert_layers",
          "groups", "mask_k")
+XVLA_SIZES = ("cameras", "context_rows", "vlm_rows", "projection_dim", "proprio_dim", "state_dim", "history_len",
+              "depth", "groups")
 _POS_INT = {"type": "integer", "minimum": 1}
 _RATIO = {"type": "number", "exclusiveMinimum": 0, "maximum": 1}
-# The root attributes a reader relies on (docs/pack_format.md), checked once in `open_pack`.
-ATTRS_SCHEMA = {
-    "type": "object",
-    "required": ["task", "instructions", "num_entries", "num_episodes", "model_fingerprint", "model_config",
-                 "feature_layer", "rho_p", "rho_n", "groups", "cameras", "regions", "sizes", "manifest"],
-    "properties": {
-        "task": {"type": "string", "minLength": 1, "maxLength": 200},
-        "instructions": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
-        "num_entries": _POS_INT, "num_episodes": _POS_INT, "version": _POS_INT,
-        "model_fingerprint": {"type": "string", "minLength": 1},
-        "model_config": {"type": "object"},
-        "feature_layer": {"type": "integer", "minimum": 0},
-        "rho_p": _RATIO, "rho_n": _RATIO,
-        "groups": {"type": "array", "minItems": 1,
-                   "items": {"type": "array", "minItems": 1, "items": {"type": "integer", "minimum": 0}}},
-        "cameras": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
-        "regions": {"type": "array", "items": {"type": "integer", "minimum": 0}},
-        "sizes": {"type": "object", "required": list(SIZES), "properties": {k: _POS_INT for k in SIZES}},
-        "manifest": {"type": "object", "required": list(SCHEMA), "additionalProperties": {
-            "type": "object", "required": ["sha256", "chunks"],
-            "properties": {"sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
-                           "chunks": {"type": "integer", "minimum": 0}}}},
-        "retrieval": {"type": ["object", "null"],
-                      "properties": {"fallback_cosine": {"type": "number", "minimum": -1, "maximum": 1}}},
-        "arm_layout": {"type": ["object", "null"]},
-        "stored_bytes": {"type": "integer", "minimum": 0},
-        "precision": {"enum": ["float32", "bfloat16"]},
-        "parent": {"type": ["string", "null"]},
-    },
-}
+
+
+def attrs_schema(family: str = PI05) -> dict:
+    """The root attributes a reader relies on (docs/pack_format.md), checked once in `open_pack`."""
+    sizes = SIZES if family == PI05 else XVLA_SIZES
+    return {
+        "type": "object",
+        "required": ["task", "instructions", "num_entries", "num_episodes", "model_fingerprint", "model_config",
+                     "rho_p", "rho_n", "groups", "cameras", "regions", "sizes", "manifest"]
+                    + (["feature_layer"] if family == PI05 else ["model_family"]),
+        "properties": {
+            "task": {"type": "string", "minLength": 1, "maxLength": 200},
+            "instructions": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
+            "num_entries": _POS_INT, "num_episodes": _POS_INT, "version": _POS_INT,
+            "model_family": {"enum": list(FAMILIES)},
+            "model_fingerprint": {"type": "string", "minLength": 1},
+            "model_config": {"type": "object"},
+            "feature_layer": {"type": "integer", "minimum": 0},
+            "rho_p": _RATIO, "rho_n": _RATIO,
+            "groups": {"type": "array", "minItems": 1,
+                       "items": {"type": "array", "minItems": 1, "items": {"type": "integer", "minimum": 0}}},
+            "cameras": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
+            "regions": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+            "sizes": {"type": "object", "required": list(sizes), "properties": {k: _POS_INT for k in sizes}},
+            "manifest": {"type": "object", "required": list(SCHEMAS[family]), "additionalProperties": {
+                "type": "object", "required": ["sha256", "chunks"],
+                "properties": {"sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
+                               "chunks": {"type": "integer", "minimum": 0}}}},
+            "retrieval": {"type": ["object", "null"],
+                          "properties": {"fallback_cosine": {"type": "number", "minimum": -1, "maximum": 1}}},
+            "arm_layout": {"type": ["object", "null"]},
+            "stored_bytes": {"type": "integer", "minimum": 0},
+            "precision": {"enum": ["float32", "bfloat16"]},
+            "parent": {"type": ["string", "null"]},
+        },
+    }
+
+
+ATTRS_SCHEMA = attrs_schema(PI05)
 MAX_POSITION = 1 << 24  # episode ids, steps and frames beyond this are a writer's bug, not a recording
 
 
@@ -87,6 +114,10 @@ class PackCorrupt(CheckFailedError):
 
 class FingerprintMismatch(CheckFailedError):
     """The pack was built for another model."""
+
+
+class FamilyMismatch(FingerprintMismatch):
+    """The pack was built for another model family (π0.5 vs X-VLA)."""
 
 
 def content_hash(a: np.ndarray) -> str:
@@ -145,6 +176,15 @@ class Pack:
         return self.attrs["model_fingerprint"]
 
     @property
+    def family(self) -> str:
+        """The model family it was built for (`model_family`; packs older than the attribute: π0.5)."""
+        return str(self.attrs.get("model_family", PI05))
+
+    @property
+    def schema(self) -> dict[str, tuple[str, tuple[str, ...]]]:
+        return SCHEMAS[self.family]
+
+    @property
     def ratios(self) -> tuple[float, float]:
         return float(self.attrs["rho_p"]), float(self.attrs["rho_n"])
 
@@ -175,15 +215,18 @@ class Pack:
         """Everything stored for entry i (one chunk read per array)."""
         if not 0 <= i < self.num_entries:
             raise PackError(f"entry {i} outside 0..{self.num_entries - 1} in {self.url}")
-        return {name.split("/", 1)[1] if name.startswith("entries/") else name: self.group[name][i] for name in SCHEMA}
+        return {name.split("/", 1)[1] if name.startswith("entries/") else name: self.group[name][i] for name in self.schema}
 
     def compact_inputs(self, i: int):
-        """Entry i's compact inputs as tensors (what reconstruction needs)."""
+        """Entry i's compact inputs as tensors (what reconstruction needs): π0.5's `CompactInputs`, X-VLA's
+        `XVLACompact` (its reference noise drawn again from the entry's seed)."""
         import torch
 
         from runtime.caches import CompactInputs
 
         e = self.entry(i)
+        if self.family == XVLA:
+            return self._xvla_compact(i, e)
         vocab = self.model_config.vocab_size
         if not np.all(np.isfinite(e["features"])):
             raise PackCorrupt(f"{self.pack_id}: entry {i}'s features hold NaN or inf")
@@ -192,16 +235,32 @@ class Pack:
         return CompactInputs(torch.from_numpy(e["features"].astype(np.float32)), torch.from_numpy(e["img_masks"]),
                              torch.from_numpy(e["tokens"].astype(np.int64)), torch.from_numpy(e["token_mask"]))
 
+    def _xvla_compact(self, i: int, e: dict):
+        import torch
+
+        from runtime.xvla_caches import XVLACompact, reference_noise
+
+        cfg, vlm_rows = self.model_config, int(self.attrs["sizes"]["vlm_rows"])
+        if not np.all(np.isfinite(e["features"])) or not np.all(np.isfinite(e["proprio"])):
+            raise PackCorrupt(f"{self.pack_id}: entry {i}'s context or proprio holds NaN or inf")
+        if not 0 <= int(e["domain"]) < cfg.num_domains:
+            raise PackCorrupt(f"{self.pack_id}: entry {i}'s domain {int(e['domain'])} lies outside 0..{cfg.num_domains - 1}")
+        ctx = torch.from_numpy(e["features"].astype(np.float32))
+        return XVLACompact(ctx[:vlm_rows], ctx[vlm_rows:], torch.from_numpy(e["proprio"]), int(e["domain"]),
+                           reference_noise(cfg, int(e["noise_seed"])))
+
     @property
     def model_config(self):
-        from runtime.config import Pi05Config
-
-        return Pi05Config.from_dict(self.attrs["model_config"])
+        """The config the pack was built for: a `Pi05Config` or an `XVLAConfig`."""
+        return config_from_dict(self.family, self.attrs["model_config"])
 
     def masks(self, i: int) -> list:
         """Entry i's ranked masks: [expert layer][group] int64 tensors (indices outside the expert's neurons
-        are a damaged pack: `PackCorrupt`)."""
+        are a damaged pack: `PackCorrupt`). π0.5 packs only: X-VLA's replay rebuilds its masks."""
         import torch
+
+        if self.family != PI05:
+            raise PackError(f"{self.pack_id} is an {self.family} pack: its masks are rebuilt on reconstruction")
 
         idx = self.group["masks/indices"][i]  # [layers, groups, K]
         width = self.model_config.expert.mlp_dim
@@ -210,10 +269,26 @@ class Pack:
         return [[torch.from_numpy(g.astype(np.int64)) for g in layer] for layer in idx]
 
     def reconstruct(self, model, i: int):
-        """Entry i expanded into a full `ReferenceEntry` by a dense prefill on its compact inputs."""
+        """Entry i expanded into a full reference entry: a dense prefill on its compact inputs (π0.5), a
+        dense replay of its denoising loop (X-VLA)."""
         from runtime.caches import reconstruct_entry
 
+        if self.family == XVLA:
+            from runtime.xvla_caches import reconstruct_xvla_entry
+
+            return reconstruct_xvla_entry(model, self.compact_inputs(i), float(self.attrs["rho_n"]))
         return reconstruct_entry(model, self.compact_inputs(i), self.masks(i), float(self.attrs["rho_n"]), entry_id=i)
+
+    def entry_nbytes(self, bytes_per_value: int = 4) -> int:
+        """M_entry: one reconstructed entry's bytes at this pack's ρn, in a precision of `bytes_per_value`."""
+        if self.family == XVLA:
+            from runtime.xvla_caches import xvla_entry_nbytes
+
+            return xvla_entry_nbytes(self.model_config, int(self.attrs["sizes"]["context_rows"]), bytes_per_value,
+                                     self.ratios[1], len(self.attrs["groups"]))
+        from runtime.ratios import entry_nbytes
+
+        return entry_nbytes(self.model_config, bytes_per_value, self.ratios[1])
 
     def nbytes_stored(self) -> int:
         return int(self.attrs.get("stored_bytes", 0))
@@ -223,7 +298,7 @@ class Pack:
         """Recompute every array's checksum and chunk count against the manifest → problems."""
         problems = []
         manifest = self.attrs["manifest"]
-        for name in SCHEMA:
+        for name in self.schema:
             entry = manifest.get(name)
             if entry is None:
                 problems.append(f"{name}: not in the manifest")
@@ -264,6 +339,13 @@ class Pack:
             a = arrays["features_norms"] if name == "entries/features" and arrays and "features_norms" in arrays else get(name)
             if not np.all(np.isfinite(a)):
                 problems.append(f"{name}: holds NaN or inf")
+        if self.family == XVLA:
+            d, n_dom = get("entries/domain"), self.model_config.num_domains
+            if d.size and (d.min() < 0 or d.max() >= n_dom):
+                problems.append(f"entries/domain: domain ids outside 0..{n_dom - 1} ({d.min()}..{d.max()})")
+            if not np.all(np.isfinite(get("entries/proprio"))):
+                problems.append("entries/proprio: holds NaN or inf")
+            return problems
         width, vocab = self.model_config.expert.mlp_dim, self.model_config.vocab_size
         m, t = get("masks/indices"), get("entries/tokens")
         if m.size and (m.min() < 0 or m.max() >= width):
@@ -282,7 +364,7 @@ class Pack:
 
         problems, arrays = [], {}
         manifest = self.attrs["manifest"]
-        for name in SCHEMA:
+        for name in self.schema:
             try:
                 arr = self.group[name]
                 arrays[name] = arr[...]
@@ -312,26 +394,34 @@ def _check_attrs(url: str, attrs: dict) -> None:
     """Types, ranges and required keys of the root attributes, and their agreement with the model config."""
     import jsonschema
 
-    from runtime.config import Pi05Config
-
+    family = attrs.get("model_family", PI05)
+    if family not in FAMILIES:
+        raise PackError(f"{url}: attribute model_family {family!r} is not one of {list(FAMILIES)}; rebuild it with "
+                        "`rmuscle build-pack`")
     try:
-        jsonschema.validate(attrs, ATTRS_SCHEMA)
+        jsonschema.validate(attrs, attrs_schema(family))
     except jsonschema.ValidationError as exc:
         where = "/".join(map(str, exc.absolute_path)) or "the root"
         raise PackError(f"{url}: attribute {where}: {exc.message[:160]}; rebuild it with `rmuscle build-pack`") from None
     try:
-        cfg = Pi05Config.from_dict(attrs["model_config"])
+        cfg = config_from_dict(family, attrs["model_config"])
     except Exception as exc:  # noqa: BLE001 - any malformed config reads the same to a user
         raise PackError(f"{url}: attribute model_config is not a model config ({type(exc).__name__}: "
                         f"{str(exc)[:120]}); rebuild it with `rmuscle build-pack`") from None
     sizes = attrs["sizes"]
-    agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "expert_layers": cfg.expert.depth,
-             "vision_width": cfg.vision.width, "prompt_len": cfg.tokenizer_max_length}
+    if family == XVLA:
+        agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "depth": cfg.depth,
+                 "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio}
+        if sizes["vlm_rows"] > sizes["context_rows"]:
+            raise PackError(f"{url}: sizes.vlm_rows {sizes['vlm_rows']} exceeds context_rows {sizes['context_rows']}")
+    else:
+        agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "expert_layers": cfg.expert.depth,
+                 "vision_width": cfg.vision.width, "prompt_len": cfg.tokenizer_max_length}
     for key, want in agree.items():
         if sizes[key] != want:
             raise PackError(f"{url}: sizes.{key} is {sizes[key]}, its model config and attributes say {want}; "
                             "rebuild it with `rmuscle build-pack`")
-    if sizes["mask_k"] > cfg.expert.mlp_dim:
+    if family == PI05 and sizes["mask_k"] > cfg.expert.mlp_dim:
         raise PackError(f"{url}: sizes.mask_k {sizes['mask_k']} exceeds the expert's {cfg.expert.mlp_dim} neurons")
     steps = [s for g in attrs["groups"] for s in g]
     if max(steps) >= cfg.num_steps:
@@ -340,11 +430,12 @@ def _check_attrs(url: str, attrs: dict) -> None:
 
 def _check_schema(url: str, group, attrs: dict) -> None:
     sizes = attrs.get("sizes") or {}
-    missing = [n for n in SCHEMA if n not in _keys(group)]
+    schema = SCHEMAS[attrs.get("model_family", PI05)]
+    missing = [n for n in schema if n not in _keys(group)]
     if missing:
         raise PackError(f"{url} is missing arrays {missing}; rebuild it with `rmuscle build-pack`")
     n = int(attrs.get("num_entries", -1))
-    for name, (dtype, dims) in SCHEMA.items():
+    for name, (dtype, dims) in schema.items():
         arr = group[name]
         want = tuple(n if d == "N" else int(sizes[d]) for d in dims)
         if str(arr.dtype) != dtype or tuple(arr.shape) != want:
@@ -438,7 +529,26 @@ def open_pack(url, storage_options: dict | None = None) -> Pack:
     return Pack(url, group, attrs)
 
 
-def check_fingerprint(pack: Pack, fingerprint: str) -> None:
+def config_from_dict(family: str, d: dict):
+    """A pack's `model_config` attribute → the family's config."""
+    if family == XVLA:
+        from runtime.xvla import XVLAConfig
+
+        return XVLAConfig.from_dict(d)
+    from runtime.config import Pi05Config
+
+    return Pi05Config.from_dict(d)
+
+
+FAMILY_NAMES = {PI05: "π0.5", XVLA: "X-VLA"}
+
+
+def check_fingerprint(pack: Pack, fingerprint: str, family: str | None = None) -> None:
+    """The pack was built for this model: its family first (one line naming both), then its weights."""
+    if family is not None and pack.family != family:
+        raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) is a {FAMILY_NAMES[pack.family]} pack, the model given is "
+                             f"{FAMILY_NAMES.get(family, family)}; build a pack for it with `rmuscle build-pack --model` "
+                             "that checkpoint")
     if pack.model_fingerprint != fingerprint:
         raise FingerprintMismatch(f"{pack.url} was built for model {pack.model_fingerprint}, the model given is "
                                   f"{fingerprint}; rebuild the pack with this model (`rmuscle build-pack --model`)")
@@ -468,21 +578,18 @@ def pack_versions(pack: Pack) -> list[dict]:
 
 def pack_summary(pack: Pack, window: int = 20) -> dict:
     """What `rmuscle inspect` shows: identity, contents, ratios, and memory estimates."""
-    from runtime.ratios import entry_nbytes
-    from runtime.config import Pi05Config
-
     a = pack.attrs
     regions = np.bincount(pack.array("entries/region"), minlength=max(a["regions"]) + 1 if a["regions"] else 0)
     clusters = pack.array("entries/cluster")
-    cfg = Pi05Config.from_dict(a["model_config"])
-    m_fp32, m_bf16 = entry_nbytes(cfg, 4, a["rho_n"]), entry_nbytes(cfg, 2, a["rho_n"])
-    return {
+    cfg = pack.model_config
+    m_fp32, m_bf16 = pack.entry_nbytes(4), pack.entry_nbytes(2)
+    return {"model_family": pack.family,
         "pack": pack.url, "format": a["format"], "format_version": a["format_version"], "task": a["task"],
         "instructions": a["instructions"], "entries": pack.num_entries, "episodes": a["num_episodes"],
         "initial_entries": int(pack.array("entries/initial").sum()),
         "regions": {int(r): int(c) for r, c in enumerate(regions) if c},
         "clusters": {int(c): int((clusters == c).sum()) for c in np.unique(clusters)},
-        "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a["feature_layer"],
+        "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a.get("feature_layer"),
         "model_fingerprint": a["model_fingerprint"], "model_config": cfg.name, "cameras": a["cameras"],
         "precision": pack.precision,
         "bytes": pack.nbytes_stored(), "bytes_per_entry": pack.nbytes_stored() / pack.num_entries,

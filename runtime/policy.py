@@ -27,8 +27,8 @@ EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the em
 
 @dataclass
 class Bundle:
-    model: Pi05
-    tokenizer: Tokenizer
+    model: Pi05  # or runtime.xvla.XVLA (`family` says which)
+    tokenizer: Tokenizer  # X-VLA: BART's (a transformers tokenizer)
     normalizer: Normalizer
     spec: ObservationSpec
     action_dim: int
@@ -39,6 +39,11 @@ class Bundle:
     @property
     def cfg(self):
         return self.model.cfg
+
+    @property
+    def family(self) -> str:
+        """"pi05" or "xvla" (runtime.pack's names), as packs record it."""
+        return "pi05" if isinstance(self.model, Pi05) else "xvla"
 
     @property
     def precision(self):
@@ -92,10 +97,12 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
         return embedded_bundle() if dtype is None else with_precision(embedded_bundle(), dtype)
     if dtype is not None:
         return with_precision(load_bundle(source, config, tokenizer), dtype)
-    from runtime.checkpoint import read_lerobot_config
+    from runtime.checkpoint import read_config, read_lerobot_config
     from runtime.preprocess import load_normalizer
 
     path = Path(source)
+    if (path / "config.json").is_file() and read_config(path).get("type") == "xvla":
+        return xvla_bundle(path, config, tokenizer)
     model = Pi05.from_checkpoint(path, config=config)
     conf = read_lerobot_config(path)
     cams = tuple(k.removeprefix("observation.images.") for k, f in conf.get("input_features", {}).items()
@@ -105,6 +112,59 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
                   ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path),
                   n_action_steps=conf.get("n_action_steps"))
+
+
+def xvla_bundle(path: Path, config: str | None, tokenizer: str | Path | None) -> Bundle:
+    """A LeRobot XVLAPolicy checkpoint: the model, BART's tokenizer (`tokenizer`, else the checkpoint's own
+    tokenizer.json or vocab.json + merges.txt; never downloaded), the normaliser and the domain id its
+    `policy_preprocessor.json` holds (LeRobot's default 0 when it names none)."""
+    from runtime.checkpoint import read_config
+    from runtime.errors import BadInputError, CheckpointError
+    from runtime.preprocess import load_normalizer
+    from runtime.xvla import XVLA, load_bart_tokenizer
+
+    if config is not None:
+        raise BadInputError(f"{path} is an X-VLA checkpoint: its config.json records every size; drop --config")
+    model = XVLA.from_checkpoint(path)
+    conf = read_config(path)
+    tok = load_bart_tokenizer(tokenizer if tokenizer is not None else path)
+    vocab = int(model.cfg.florence["text_config"]["vocab_size"])
+    if len(tok) > vocab:
+        raise CheckpointError(f"tokenizer {tokenizer or path} has {len(tok)} ids, the model's vocabulary {vocab}: it is "
+                              "not this checkpoint's tokenizer; pass the one it was trained with (--tokenizer)")
+    cams = tuple(k.removeprefix("observation.images.") for k, f in conf.get("input_features", {}).items()
+                 if f.get("type") == "VISUAL")
+    if not cams:
+        raise CheckpointError(f"{path / 'config.json'} names no VISUAL input feature; X-VLA needs at least one camera")
+    state_dim = (conf.get("input_features", {}).get("observation.state") or {}).get("shape", [model.cfg.max_state_dim])[0]
+    action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [model.dim_action])[0]
+    spec = ObservationSpec(cams, model.cfg.image_size, int(state_dim))
+    return Bundle(model, tok, load_normalizer(path, conf), spec, int(action_dim), source=str(path),
+                  meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
+                  n_action_steps=conf.get("n_action_steps"))
+
+
+def preprocessor_domain_id(path: Path, num_domains: int) -> int:
+    """The domain id LeRobot's `xvla_add_domain_id` step in `policy_preprocessor.json` adds (0, its default,
+    when the file or step is absent); one outside the model's domains is refused."""
+    import json
+
+    from runtime.errors import CheckpointError
+
+    pipe = path / "policy_preprocessor.json"
+    domain = 0
+    if pipe.is_file():
+        try:
+            steps = json.loads(pipe.read_text()).get("steps", [])
+        except json.JSONDecodeError as exc:
+            raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
+        for step in steps:
+            if step.get("registry_name") == "xvla_add_domain_id":
+                domain = int((step.get("config") or {}).get("domain_id", 0))
+    if not 0 <= domain < num_domains:
+        raise CheckpointError(f"{pipe}: domain_id {domain} outside the model's 0..{num_domains - 1}; fix the "
+                              "xvla_add_domain_id step")
+    return domain
 
 
 def with_precision(bundle: Bundle, dtype: str) -> Bundle:
@@ -241,7 +301,9 @@ class PolicyBase:
 class DensePolicy(PolicyBase):
     """The plain model: every call computes the full prefill and all denoise steps (Vanilla).
 
-    `step_hook` (the baselines' way in) is handed to the sampler: see `Pi05.denoise`."""
+    `step_hook` (the baselines' way in) is handed to the sampler: see `Pi05.denoise`, `XVLA.denoise`. An X-VLA
+    bundle runs Florence-2 and the full denoising loop (`encode_ms` is Florence-2's time; X-VLA has
+    no prefill)."""
 
     name = "vanilla"
 
@@ -250,16 +312,25 @@ class DensePolicy(PolicyBase):
         self.seed = seed
         self.step_hook = step_hook
         self.name = name or self.name
+        self._runner = None
+        if bundle.family != "pi05":
+            from runtime.family import runner_for
+
+            self._runner = runner_for(bundle)
         self.reset()
 
     def noise(self) -> torch.Tensor:
         """Fresh flow noise each call, from a generator that `reset()` reseeds (reproducible episodes)."""
+        if self._runner is not None:
+            return self._runner.noise(self._gen)
         cfg = self.bundle.cfg
         return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
 
     def infer(self, obs: Observation, episode_start: bool = False) -> dict:
         if episode_start:
             self.reset()
+        if self._runner is not None:
+            return self._infer_with_runner(obs)
         t0 = time.perf_counter()
         inputs = prepare_inputs(self.bundle, [obs])
         with torch.inference_mode():
@@ -272,6 +343,15 @@ class DensePolicy(PolicyBase):
         return {"actions": out, "policy_timing": {
             "preprocess_ms": 1e3 * (t1 - t0), "prefill_ms": 1e3 * (t2 - t1), "denoise_ms": 1e3 * (t3 - t2),
             "infer_ms": 1e3 * (time.perf_counter() - t0)}}
+
+    def _infer_with_runner(self, obs: Observation) -> dict:
+        t0 = time.perf_counter()
+        front = self._runner.front(obs)
+        actions, denoise_ms = self._runner.dense(front, self.noise(), self.step_hook)
+        infer_ms = 1e3 * (time.perf_counter() - t0)
+        return {"actions": self._runner.finish(actions)[0], "policy_timing": {
+            "preprocess_ms": infer_ms - front.front_ms - denoise_ms, "encode_ms": front.front_ms,
+            "prefill_ms": 0.0, "denoise_ms": denoise_ms, "infer_ms": infer_ms}}
 
     def reset(self) -> None:
         self._gen = torch.Generator().manual_seed(self.seed)

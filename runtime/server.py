@@ -312,7 +312,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     registry = packs if isinstance(packs, PackRegistry) else PackRegistry(packs)
     for p in registry.packs():
         try:
-            check_fingerprint(p, bundle.fingerprint())
+            check_fingerprint(p, bundle.fingerprint(), bundle.family)
         except FingerprintMismatch as exc:  # to serve, a pack for another model is bad input (exit 2)
             raise PackError(str(exc)) from None
         deploy.ratios_for(p)  # refuses a ρn above a pack's own before anything serves
@@ -353,7 +353,8 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     def metadata() -> dict:
         rows, common = packs_metadata()
         return {
-            "server": "rmuscle", "version": __version__, "model": _name_only(bundle.source), "model_config": cfg.name,
+            "server": "rmuscle", "version": __version__, "model": _name_only(bundle.source), "model_family": bundle.family,
+            "model_config": cfg.name,
             "model_fingerprint": bundle.fingerprint(),
             "dtype": bundle.precision.dtype, "dtype_reason": bundle.precision.reason,
             "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,

@@ -181,6 +181,17 @@ XVLA_CONFIGS: dict[str, XVLAConfig] = {
         name="xvla_tiny", florence=_TINY_FLORENCE, hidden_size=32, depth=2, num_heads=2, num_domains=3,
         len_soft_prompts=4, max_len_seq=128, action_mode="auto", action_dim=6, max_action_dim=20, chunk_size=8,
         max_state_dim=8, tokenizer_max_length=12, num_image_views=2, image_size=64),
+    # The embedded X-VLA (examples/train_embedded.py --family xvla): the workstation's two 56-px
+    # cameras and 14 joints, a 10-step chunk as the embedded π0.5's; small enough to train on 2 cores.
+    "xvla_embedded": XVLAConfig(
+        name="xvla_embedded", hidden_size=64, depth=4, num_heads=4, num_domains=3, len_soft_prompts=8,
+        max_len_seq=128, action_mode="auto", action_dim=14, max_action_dim=20, chunk_size=10, max_state_dim=16,
+        tokenizer_max_length=16, num_image_views=2, image_size=56,
+        florence={**_TINY_FLORENCE, "projection_dim": 64,
+                  "vision_config": {**_TINY_FLORENCE["vision_config"], "dim_embed": [16, 32, 64, 64],
+                                    "num_heads": [1, 2, 4, 4], "num_groups": [1, 2, 4, 4], "projection_dim": 64},
+                  "text_config": {**_TINY_FLORENCE["text_config"], "vocab_size": 512, "d_model": 64,
+                                  "encoder_ffn_dim": 128, "decoder_ffn_dim": 128}, "vocab_size": 512}),
 }
 
 
@@ -414,21 +425,33 @@ class XVLA(nn.Module):
         enc = self.vlm.language_model.model.encoder(attention_mask=mask, inputs_embeds=embeds)[0]  # [B, Tv, Dp]
         return Context(enc, views[:, 1:].reshape(B, -1, feats.shape[-1]))
 
-    def denoise(self, ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor, steps: int | None = None) -> Tensor:
+    def denoise(self, ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor, steps: int | None = None,
+                step_hook=None, start_step: int = 0, start_action: Tensor | None = None) -> Tensor:
         """The flow sampler from x1 = noise [B, C, A] at t = 1 down to t = 1/T; returns the last
-        prediction [B, C, A] before post-processing. `self.flow.step` counts 0..T-1 for wrappers."""
+        prediction [B, C, A] before post-processing. `self.flow.step` counts 0..T-1 for wrappers.
+
+        X-VLA predicts the clean action at each step, and x_t mixes the noise with the latest prediction.
+        `step_hook(step, x_t, predict) → prediction` may skip `predict()` (the baselines' way in, as
+        `Pi05.denoise`'s); `start_step` with `start_action` resumes after that many steps from the
+        prediction the last of them made (NIRVANA)."""
         steps = max(1, int(steps or self.cfg.num_steps))
         B = noise.shape[0]
         rows = self.transformer.project_context(ctx, domain_id)  # [B, Tv + Ta, D]
-        action = torch.zeros_like(noise)
+        action = torch.zeros_like(noise) if start_action is None else start_action.to(noise.dtype)
         self.flow.num_steps = steps
         try:
             for s, i in enumerate(range(steps, 0, -1)):
+                if s < start_step:
+                    continue
                 self.flow.step = s
                 t = torch.full((B,), i / steps, dtype=noise.dtype)
                 x_t = noise * t.view(-1, 1, 1) + action * (1 - t).view(-1, 1, 1)
                 proprio_m, x_t_m = self.action_space.preprocess(proprio, x_t)
-                action = self.transformer(rows, x_t_m, proprio_m, t, domain_id)
+
+                def predict(x_t_m=x_t_m, proprio_m=proprio_m, t=t):
+                    return self.transformer(rows, x_t_m, proprio_m, t, domain_id)
+
+                action = predict() if step_hook is None else step_hook(s, x_t, predict)
         finally:
             self.flow.step = -1
         return action
@@ -511,7 +534,8 @@ def load_xvla_checkpoint(path) -> XVLA:
     if conf.get("type") != "xvla":
         raise CheckpointError(f"{path / CONFIG_FILE} describes a {conf.get('type')!r} policy, not 'xvla'; load π0.5 checkpoints "
                               "with Pi05.from_checkpoint (rmuscle picks the family from config.json's type)")
-    cfg = XVLAConfig.from_lerobot(conf, name=str(path))
+    # Named by what it is, not where it lies: the name is part of the fingerprint packs record.
+    cfg = XVLAConfig.from_lerobot(conf, name=str(path)).replace(name="xvla_checkpoint")
     theirs = {k.removeprefix("model."): v for k, v in read_safetensors(path / WEIGHTS_FILE).items()}
     if _ENCODER_EMBED in theirs and _SHARED not in theirs:
         theirs[_SHARED] = theirs[_ENCODER_EMBED]
@@ -530,8 +554,10 @@ def load_xvla_checkpoint(path) -> XVLA:
     return model.to_precision(conf.get("dtype", "float32")).eval()
 
 
-def lerobot_xvla_config(cfg: XVLAConfig, state_dim: int | None = None, cameras: tuple[str, ...] | None = None) -> dict:
-    """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our X-VLA."""
+def lerobot_xvla_config(cfg: XVLAConfig, state_dim: int | None = None, cameras: tuple[str, ...] | None = None,
+                        normalized: bool = False) -> dict:
+    """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our X-VLA; `normalized`:
+    state and actions in QUANTILES (statistics in the processor files), else IDENTITY, X-VLA's default."""
     cameras = cameras or tuple(f"cam{i}" for i in range(cfg.num_image_views))
     size = [3, cfg.image_size, cfg.image_size]
     features = {f"observation.images.{c}": {"type": "VISUAL", "shape": size} for c in cameras}
@@ -543,12 +569,18 @@ def lerobot_xvla_config(cfg: XVLAConfig, state_dim: int | None = None, cameras: 
             "output_features": {"action": {"type": "ACTION", "shape": [cfg.action_dim or cfg.max_action_dim]}},
             "n_action_steps": cfg.chunk_size, "florence_config": copy.deepcopy(cfg.florence),
             "num_denoising_steps": cfg.num_steps, "resize_imgs_with_padding": [cfg.image_size, cfg.image_size],
-            "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "IDENTITY", "ACTION": "IDENTITY"}, **out}
+            "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "QUANTILES" if normalized else "IDENTITY",
+                                      "ACTION": "QUANTILES" if normalized else "IDENTITY"}, **out}
 
 
-def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, cameras: tuple[str, ...] | None = None) -> Path:
-    """Write `model` in LeRobot's XVLAPolicy layout; `XVLAPolicy.from_pretrained` loads it strictly."""
+def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, cameras: tuple[str, ...] | None = None,
+                           normalizer_stats: dict | None = None) -> Path:
+    """Write `model` in LeRobot's XVLAPolicy layout; `XVLAPolicy.from_pretrained` loads it strictly.
+    `normalizer_stats` ({"observation.state" | "action": {stat: tensor}}) go into LeRobot's normaliser
+    processor files, as `runtime.checkpoint.export_checkpoint` writes them."""
     from safetensors.torch import save_file
+
+    from runtime.checkpoint import write_processors
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -557,7 +589,11 @@ def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, camer
     tmp = out / (WEIGHTS_FILE + ".tmp")
     save_file(tensors, str(tmp), metadata={"format": "pt"})
     tmp.replace(out / WEIGHTS_FILE)
-    (out / CONFIG_FILE).write_text(json.dumps(lerobot_xvla_config(model.cfg, state_dim, cameras), indent=2))
+    conf = lerobot_xvla_config(model.cfg, state_dim, cameras, normalized=normalizer_stats is not None)
+    (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
+    if normalizer_stats is not None:
+        write_processors(out, normalizer_stats, conf["output_features"]["action"]["shape"][0],
+                         conf["input_features"]["observation.state"]["shape"][0])
     return out
 
 

@@ -78,6 +78,21 @@ class XVLAEntry:
                                   "(blocks, steps, context rows, width): the views, prompt length or steps differ")
 
 
+def reference_noise(cfg: XVLAConfig, seed: int) -> Tensor:
+    """A pack entry's x1 [C, A], drawn again from its seed (float32; cast to the model's dtype on use)."""
+    from runtime.xvla import build_action_space
+
+    dim = build_action_space(cfg).dim_action
+    return torch.randn(cfg.chunk_size, dim, generator=torch.Generator().manual_seed(int(seed)))
+
+
+def xvla_entry_nbytes(cfg: XVLAConfig, context_rows: int, bytes_per_value: int = 4, rho_n: float = 0.5,
+                      num_groups: int = 2) -> int:
+    """M_entry of X-VLA: x̄ and ȳ of the context rows per block and step, plus int64 masks per block/group."""
+    states = 2 * cfg.depth * cfg.num_steps * context_rows * cfg.hidden_size * bytes_per_value
+    return states + cfg.depth * num_groups * top_count(rho_n, cfg.mlp_dim) * 8
+
+
 def compact_from_call(ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor) -> XVLACompact:
     """Batch-1 call inputs → compact inputs."""
     return XVLACompact(ctx.vlm_features[0].clone(), ctx.aux_visual_inputs[0].clone(), proprio[0].clone(),
@@ -92,25 +107,34 @@ def compact_call(model: XVLA, compact: XVLACompact) -> tuple[Context, Tensor, Te
 
 
 @torch.no_grad()
-def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5, num_groups: int = 2,
-                           steps: int | None = None) -> XVLAEntry:
-    """Replay the reference densely, capturing every block FFN at every step."""
+def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None, noise: Tensor | None = None
+                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Replay a call densely (its own x1, or `noise`) → (prediction [1, C, A], context rows' FFN inputs x
+    and outputs y [depth, T, V, D], action rows' contributions [T, depth, F])."""
     cfg = model.cfg
-    ctx, proprio, domain_id, noise = compact_call(model, compact)
-    C, V = noise.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
+    ctx, proprio, domain_id, x1 = compact_call(model, compact)
+    x1 = x1 if noise is None else noise.to(x1.dtype)
+    C, V = x1.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
     with _dense(model), capture_xffn(model) as records:
-        model.denoise(ctx, proprio, domain_id, noise, steps)
+        pred = model.denoise(ctx, proprio, domain_id, x1, steps)
     T = model.flow.num_steps
-    x_ref = torch.empty(cfg.depth, T, V, cfg.hidden_size, dtype=model.dtype)
-    y_ref = torch.empty_like(x_ref)
+    x = torch.empty(cfg.depth, T, V, cfg.hidden_size, dtype=model.dtype)
+    y = torch.empty_like(x)
     c = torch.zeros(T, cfg.depth, cfg.mlp_dim)
     w2 = [base_xffn(b.mlp).fc2.weight.float() for b in model.transformer.blocks]
     for r in records:
-        x_ref[r.block, r.step] = r.x[0, C:C + V]
-        y_ref[r.block, r.step] = r.y[0, C:C + V]
+        x[r.block, r.step] = r.x[0, C:C + V]
+        y[r.block, r.step] = r.y[0, C:C + V]
         c[r.step, r.block] = contributions(r.h[:, :C].float(), w2[r.block]).sum(0)
-    masks = build_masks(c, rho_n, groups_for(T, num_groups))
-    return XVLAEntry(cfg.fingerprint(), x_ref, y_ref, masks, rho_n)
+    return pred, x, y, c
+
+
+def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5, num_groups: int = 2,
+                           steps: int | None = None) -> XVLAEntry:
+    """Replay the reference densely, capturing every block FFN at every step."""
+    _, x_ref, y_ref, c = dense_capture(model, compact, steps)
+    masks = build_masks(c, rho_n, groups_for(x_ref.shape[1], num_groups))
+    return XVLAEntry(model.cfg.fingerprint(), x_ref, y_ref, masks, rho_n)
 
 
 @dataclass
@@ -270,3 +294,45 @@ class CachedXVLA:
                 w.rows_recomputed.clear()
                 w.neurons_used.clear()
         return out, XVLACallStats(rows, V, neurons, 1e3 * (time.perf_counter() - t0), gather_ms)
+
+
+@torch.no_grad()
+def calibrate_xvla(model: XVLA, ratios: Ratios, context_rows: int, timer=None, seed: int = 0):
+    """X-VLA's `runtime.caches.calibrate`: one block FFN over a step group (its anchor, then the masked
+    steps) at the served sequence [C action | V context | Ls prompts], each cache alone through the
+    wrapper against the dense FFN, on synthetic rows of the model's dtype."""
+    from runtime.caches import Calibration, PhaseCheck, median_ms
+
+    timer = timer or median_ms
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    inner = base_xffn(model.transformer.blocks[0].mlp)
+    dt = inner.fc1.weight.dtype
+    C, V, T = cfg.chunk_size, context_rows, cfg.num_steps
+    rand = lambda *shape: torch.randn(*shape, generator=g).to(dt)  # noqa: E731
+    x = rand(1, C + V + cfg.len_soft_prompts, cfg.hidden_size)
+    flow = FlowState(num_steps=T)
+    group = groups_for(T)[0]
+    k = top_count(ratios.rho_n, cfg.mlp_dim)
+    w = GatheredFFN.gather(inner, torch.randperm(cfg.mlp_dim, generator=g)[:k].sort().values)
+
+    def steps(ffn, state):
+        def run():
+            out = []
+            for s in group:
+                flow.step = s
+                ffn.state = state
+                out.append(ffn(x))
+            ffn._anchor.clear()
+            return out
+        return run
+
+    def dense():
+        return [inner(x) for _ in group]
+
+    wrapper = XVLACacheFFN(inner, flow, C)
+    ref = rand(T, V, cfg.hidden_size)
+    context = _CallState(ref, ref, top_count(ratios.rho_p, V), None, {group[0]})
+    action = _CallState(None, None, 0, {s: (0, w) for s in group}, {group[0]})
+    return Calibration(ratios, PhaseCheck(timer(steps(wrapper, context)), timer(dense)),
+                       PhaseCheck(timer(steps(wrapper, action)), timer(dense)))

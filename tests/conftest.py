@@ -134,3 +134,21 @@ def client_python() -> Path:
         # openpi-client 0.1.2 imports typing_extensions without declaring it
         subprocess.run([str(py), "-m", "pip", "install", "-q", "openpi-client==0.1.2", "typing_extensions"], check=True)
     return py
+
+
+def xvla_checkpoint(root, seed: int = 0, domain_id: int | None = None):
+    """A tiny random X-VLA for the synthetic workstation (its two cameras, 14-D state and action), saved in
+    LeRobot's XVLAPolicy layout with a small BART-layout tokenizer of the workstation's instructions."""
+    import json
+
+    from builders.workstation import TASKS
+    from builders.xvla_tokenizer import write_bart_tokenizer
+    from runtime.xvla import XVLA, export_xvla_checkpoint, xvla_config
+
+    cfg = xvla_config("xvla_tiny").replace(action_dim=14, max_state_dim=16)
+    export_xvla_checkpoint(XVLA.from_config(cfg, seed=seed), root, state_dim=14, cameras=("cam_high", "cam_wrist"))
+    write_bart_tokenizer(root, [t.instruction for t in TASKS.values()])
+    if domain_id is not None:
+        (root / "policy_preprocessor.json").write_text(json.dumps({"steps": [
+            {"registry_name": "xvla_add_domain_id", "config": {"domain_id": domain_id}}]}))
+    return root

@@ -37,7 +37,7 @@ def user(tmp_path_factory):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     from profiling.lerobot_ref import build_policy
-    from runtime.checkpoint import _write_processors
+    from runtime.checkpoint import write_processors
     from runtime.config import from_name
 
     d = tmp_path_factory.mktemp("user")
@@ -45,7 +45,7 @@ def user(tmp_path_factory):
     policy = build_policy(from_name("tiny"), seed=0, action_dim=14, state_dim=14)
     policy.save_pretrained(d / "ckpt")  # LeRobot's own save: config.json + model.safetensors, no tokenizer
     stats = LeRobotDataset("user/robot", root=ds).meta.stats
-    _write_processors(d / "ckpt", {k: {s: np.asarray(v, np.float32) for s, v in stats[k].items()}
+    write_processors(d / "ckpt", {k: {s: np.asarray(v, np.float32) for s, v in stats[k].items()}
                                    for k in ("observation.state", "action")}, 14, 14)
     return ds, d / "ckpt", _sentencepiece(d / "tok.model"), d
 

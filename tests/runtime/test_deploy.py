@@ -194,16 +194,16 @@ def test_a_stall_resets_the_episode_and_is_reported(pack, bundle):
 
 
 def test_every_call_and_reconstruction_of_a_server_runs_on_its_one_thread(pack, bundle, monkeypatch):
-    import runtime.deploy as deploy
+    from runtime.family import Pi05Runner
 
     ran_in = []
-    original = deploy.reconstruct_entry
+    original = Pi05Runner.rebuild
 
     def recording(*args, **kwargs):
         ran_in.append(threading.current_thread())
         return original(*args, **kwargs)
 
-    monkeypatch.setattr(deploy, "reconstruct_entry", recording)
+    monkeypatch.setattr(Pi05Runner, "rebuild", recording)
     engine = Engine(bundle, DeployConfig(PRESETS["default"], t_avl_ms=1e9), [pack], threaded=True)
     try:
         sessions = [engine.submit(CachedPolicy, bundle, (), None, k, engine).result(60) for k in range(3)]
@@ -260,17 +260,17 @@ def test_many_sessions_with_background_work_for_hundreds_of_calls(pack, bundle):
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
     """An entry whose reconstruction fails is marked and skipped; the pack stays in service (an entry
     that cannot be *read* takes the pack out: test_pack_faults)."""
-    from runtime import deploy
+    from runtime.family import Pi05Runner
 
-    original = deploy.reconstruct_entry
+    original = Pi05Runner.rebuild
     bad = int(np.flatnonzero(pack.array("entries/initial"))[2])
 
-    def flaky(model, inputs, masks, rho_n, entry_id):
+    def flaky(self, stored, rho_n, entry_id):
         if entry_id == bad:
             raise RuntimeError("reconstruction failed")
-        return original(model, inputs, masks, rho_n, entry_id=entry_id)
+        return original(self, stored, rho_n, entry_id)
 
-    monkeypatch.setattr(deploy, "reconstruct_entry", flaky)
+    monkeypatch.setattr(Pi05Runner, "rebuild", flaky)
     policy = CachedPolicy(bundle, [pack], DeployConfig(PRESETS["default"]))
     policy.warm()
     store = _store(policy)
@@ -380,11 +380,11 @@ def test_calibration_times_both_caches_on_the_served_shapes(bundle):
 
 
 def test_a_cache_slower_than_dense_here_is_not_used(pack, bundle, monkeypatch):
-    import runtime.deploy as deploy
     from runtime.caches import Calibration, PhaseCheck
+    from runtime.family import Pi05Runner
 
     obs = _obs_of_entry(pack, int(np.flatnonzero(pack.array("entries/initial"))[0]))
-    monkeypatch.setattr(deploy, "calibrate", lambda model, ratios: Calibration(
+    monkeypatch.setattr(Pi05Runner, "calibrate", lambda self, ratios, pack: Calibration(
         ratios, PhaseCheck(cached_ms=3.0, dense_ms=1.0), PhaseCheck(cached_ms=0.5, dense_ms=1.0)))
     outs = {}
     for mode in ("on", "off"):
