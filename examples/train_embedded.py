@@ -2,6 +2,10 @@
 
     python examples/train_embedded.py                      # ≈ 28 min on 2 cores, writes runtime/assets/embedded
     python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
+    python examples/train_embedded.py --family xvla        # the embedded X-VLA (`xvla_embedded`), assets/embedded_xvla
+
+`--family xvla` trains X-VLA instead, with the same recipe (demonstrations, schedule, DAgger) and
+X-VLA's own loss; its checkpoint is LeRobot's XVLAPolicy layout with a BART-layout tokenizer.
 
 First it trains the policy from scratch on DART demonstrations (12,000 steps, ≈ 14 min with the
 demonstrations). Fixed seeds throughout (demonstrations, initialisation, batches, noise). The time
@@ -46,14 +50,36 @@ from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer, TinyTokenizer
 
 TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
-OUT = Path(__file__).resolve().parents[1] / "runtime" / "assets" / "embedded"
+ASSETS = Path(__file__).resolve().parents[1] / "runtime" / "assets"
+FAMILIES = {"pi05": ("tiny", ASSETS / "embedded"), "xvla": ("xvla_embedded", ASSETS / "embedded_xvla")}
+
+
+def new_model(family: str, config: str, seed: int):
+    if family == "xvla":
+        from runtime.xvla import XVLA
+
+        return XVLA.from_config(config, seed=seed)
+    return Pi05.from_config(config, seed=seed)
+
+
+def tokenizer_for(model):
+    if isinstance(model, Pi05):
+        return TinyTokenizer.load()
+    from builders.train import XVLA_TOKENIZER
+    from runtime.xvla import load_bart_tokenizer
+
+    return load_bart_tokenizer(XVLA_TOKENIZER)
+
+
+def image_size(model) -> int:
+    return model.cfg.vision.image_size if isinstance(model, Pi05) else model.cfg.image_size
 
 
 def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
     bundle = load_bundle(path)
     out = {}
     for name in TASKS:
-        cfg = StationConfig(task=name, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras)
+        cfg = StationConfig(task=name, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras)
         wins = [run_episode(cfg, PolicyActor(DensePolicy(bundle, seed=s)), seed + s, s % 4, bundle.cfg.chunk_size,
                             keep_frames=False).success for s in range(episodes)]
         out[name] = sum(wins) / len(wins)
@@ -67,14 +93,14 @@ def base_training(args, model, demos, norm, log) -> dict:
     steps = args.steps
     # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
     stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
-    train(Pi05.from_config(args.config, seed=args.seed), demos, norm, TinyTokenizer.load(), steps=60, batch=args.batch,
+    train(new_model(args.family, args.config, args.seed), demos, norm, tokenizer_for(model), steps=60, batch=args.batch,
           lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
     per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
     cut = args.stop_after is not None
     if not cut:
         steps = min(steps, int(budget / per_step))
     print(f"training {steps} steps" + (f", stopping after {args.stop_after}" if cut else ""), flush=True)
-    result = train(model, demos, norm, TinyTokenizer.load(), steps=steps, batch=args.batch, lr=args.lr,
+    result = train(model, demos, norm, tokenizer_for(model), steps=steps, batch=args.batch, lr=args.lr,
                    seed=args.seed, time_budget_s=None if cut else budget, on_step=log,
                    stop_after=args.stop_after)
     return {"steps": result.steps, "schedule_steps": steps, "batch": args.batch, "lr": args.lr,
@@ -100,12 +126,12 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
                 bundle = load_bundle(ckpt)
                 packs = tuple((t, str(reference_pack(t, bundle, Path(tmp)))) for t in TASKS)
             fresh = collect_on_policy(PolicyFactory(method, str(ckpt), packs, seed=r), TASKS, args.dagger_episodes,
-                                      model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS, seed=args.seed + r,
+                                      model.cfg.chunk_size, image_size(model), EMBEDDED_CAMERAS, seed=args.seed + r,
                                       chunk_offset=args.chunk_offset, expert_share=args.expert_share, workers=args.workers,
                                       on_episode=lambda i, n: print(f"\rdagger round {r + 1}: episodes {i}/{n}", end="", flush=True))
         demos = concat_demos(demos, fresh)
         print(f"\n{len(fresh.state)} new frames, {len(demos.state)} in all ({time.time() - t0:.0f} s)", flush=True)
-        result = train(model, demos, norm, TinyTokenizer.load(), steps=args.dagger_steps, batch=args.batch,
+        result = train(model, demos, norm, tokenizer_for(model), steps=args.dagger_steps, batch=args.batch,
                        lr=args.dagger_lr, seed=args.seed + 1 + r, on_step=log)
         rounds.append({"policy": method, "episodes_per_task": args.dagger_episodes, "new_frames": int(len(fresh.state)),
                        "frames": int(len(demos.state)), "steps": result.steps, "lr": args.dagger_lr,
@@ -137,7 +163,9 @@ def main() -> None:
                    help="stop after this many steps, with --steps as the schedule and no time budget")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--config", default="tiny", help="named model config (runtime/config.py)")
+    p.add_argument("--family", choices=sorted(FAMILIES), default="pi05", help="the model family to train")
+    p.add_argument("--config", default=None,
+                   help="named model config (runtime/config.py, runtime/xvla.py; default: tiny, xvla_embedded)")
     p.add_argument("--chunk-offset", type=float, default=CHUNK_OFFSET,
                    help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
     p.add_argument("--init", type=Path, default=None,
@@ -152,8 +180,10 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes that collect episodes (one torch thread each; the same episodes for any number)")
-    p.add_argument("--out", type=Path, default=OUT)
+    p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla")
     args = p.parse_args()
+    args.config = args.config or FAMILIES[args.family][0]
+    args.out = args.out or FAMILIES[args.family][1]
     if args.chunk_offset < 0:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:
@@ -164,8 +194,8 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     t0 = time.time()
     init = load_bundle(args.init) if args.init else None
-    model = init.model if init else Pi05.from_config(args.config, seed=args.seed)
-    demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, model.cfg.vision.image_size, EMBEDDED_CAMERAS,
+    model = init.model if init else new_model(args.family, args.config, args.seed)
+    demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, image_size(model), EMBEDDED_CAMERAS,
                           seed=args.seed, chunk_offset=args.chunk_offset, workers=args.workers, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
     if init:  # keep the checkpoint's normaliser: its weights were trained in those units

@@ -194,3 +194,26 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
     subprocess.run([sys.executable, str(script), *small, "--init", str(tmp_path / "base"), "--dagger-rounds", "0",
                     "--out", str(tmp_path / "bare")], check=True, env=env, capture_output=True)
     assert json.loads((tmp_path / "bare" / "training.json").read_text())["base"] is None
+
+
+def test_xvla_trains_on_its_own_loss_and_exports_a_checkpoint_that_acts_the_same(tmp_path):
+    from builders.train import XVLA_TOKENIZER
+    from runtime.xvla import XVLA, load_bart_tokenizer, xvla_config
+
+    torch.manual_seed(0)
+    cfg = xvla_config("xvla_embedded")
+    model = XVLA.from_config(cfg, seed=0)
+    demos = collect_demos(["bottle_to_pad"], 1, cfg.chunk_size, cfg.image_size)
+    stats = {"observation.state": quantile_stats(demos.state), "action": quantile_stats(demos.actions)}
+    norm = Normalizer(stats, {"observation.state": "QUANTILES", "action": "QUANTILES"})
+    tok = load_bart_tokenizer(XVLA_TOKENIZER)
+    result = train(model, demos, norm, tok, steps=40, batch=16, lr=3e-3)
+    assert np.mean(result.losses[-5:]) < 0.7 * np.mean(result.losses[:5])
+    stats_t = {k: {s: torch.from_numpy(v) for s, v in d.items()} for k, d in stats.items()}
+    bundle = load_bundle(export_embedded(model, stats_t, tmp_path / "policy", action_dim=14, state_dim=14, meta={}))
+    assert bundle.family == "xvla" and bundle.normalizer.modes["action"] == "QUANTILES"
+    i = len(demos.state) // 2
+    obs = Observation({c: demos.images[c][i] for c in EMBEDDED_CAMERAS}, demos.state[i], demos.instructions[0])
+    actions = DensePolicy(bundle).infer(obs)["actions"]
+    in_memory = Bundle(model, tok, norm, bundle.spec, action_dim=14)
+    assert actions.shape == (cfg.chunk_size, 14) and np.allclose(DensePolicy(in_memory).infer(obs)["actions"], actions, atol=1e-5)
