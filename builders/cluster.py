@@ -41,7 +41,7 @@ def image_embedding(calls: Calls) -> np.ndarray:
 
 def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarray:
     """Flattened intermediate ViT features at the model's retrieval layer → [N, P·Dv] (images resized
-    with padding to the model's input, as in every call)."""
+    with padding to the model's input, as in every call); for X-VLA its packs' retrieval key."""
     import torch
 
     from runtime.policy import image_batch, load_bundle
@@ -52,6 +52,12 @@ def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarra
     if missing:
         raise BadInputError(f"the model sees cameras {sorted(bundle.spec.cameras)} but {calls.root} has "
                             f"{sorted(calls.cameras)}; record with this model's cameras or pass --features image")
+    if bundle.family != "pi05":  # X-VLA: the retrieval key its packs store, Florence-2's context, call by call
+        from runtime.family import runner_for
+        from runtime.observation import Observation
+
+        runner = runner_for(bundle)
+        return np.stack([runner.front(Observation(c.images, c.state, c.task)).key for c in calls.calls])
     out = []
     with torch.inference_mode():
         for start in range(0, len(calls.calls), batch):

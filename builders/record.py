@@ -148,7 +148,7 @@ def settings_for_policy(policy: str, **kw) -> RecordSettings:
                                 "on its own robot (`rmuscle serve --model CKPT --record DIR`)")
         kw["arms"] = arms
         kw.setdefault("cameras", b.spec.cameras)
-        kw.setdefault("image_size", b.cfg.vision.image_size)
+        kw.setdefault("image_size", b.spec.image_size)
         kw.setdefault("n_action_steps", b.call_every)
     return RecordSettings(policy=policy, **kw)
 

@@ -24,16 +24,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.add_argument("--load", action="store_true", help="serve: concurrent openpi-client sessions (latency, errors, RSS)")
     p.add_argument("--config", default=None,
-                   help="model size (model/cache: π0.5 `bench` by default; `xvla_bench` runs X-VLA's benchmarks)")
+                   help="model size (model/cache/e2e: π0.5 `bench` by default; `xvla_bench` runs X-VLA's benchmarks, "
+                        "e2e with the embedded X-VLA)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
     if args.load and args.name != "serve":
         p.error("--load applies to the serve benchmark")
     kwargs = {"load": True} if args.load else {}
-    if args.config is not None and args.config.startswith("xvla"):
+    if args.config is not None and args.config.startswith("xvla") and args.name != "e2e":
         if args.name not in ("model", "cache"):
-            p.error(f"--config {args.config}: X-VLA has the model and cache benchmarks")
+            p.error(f"--config {args.config}: X-VLA has the model, cache and e2e benchmarks")
         mod = importlib.import_module("profiling.bench_xvla")
         kwargs["kind"] = args.name
     else:

@@ -81,15 +81,23 @@ def chunking_study(n: int) -> dict:
 BENCH_CAMERAS = ("cam_high", "cam_front", "cam_wrist")
 
 
-def bench_bundle():
-    """The `bench` config with seeded random weights, seeing the workstation's three cameras."""
+def bench_bundle(config: str = "bench"):
+    """The `bench` config (or X-VLA's `xvla_bench`) with seeded random weights, seeing the workstation's
+    three cameras (X-VLA: with the workstation's BART-layout tokenizer)."""
     from runtime.config import from_name
     from runtime.model import Pi05
     from runtime.observation import ObservationSpec
     from runtime.policy import Bundle
     from runtime.preprocess import Normalizer, load_tokenizer
 
-    cfg = from_name("bench")
+    if config.startswith("xvla"):
+        from builders.train import XVLA_TOKENIZER
+        from runtime.xvla import XVLA, load_bart_tokenizer, xvla_config
+
+        xcfg = xvla_config(config).replace(num_image_views=len(BENCH_CAMERAS))
+        return Bundle(XVLA.from_config(xcfg, seed=0), load_bart_tokenizer(XVLA_TOKENIZER), Normalizer.identity(),
+                      ObservationSpec(BENCH_CAMERAS, xcfg.image_size, 14), 14, source=f"{config} (random weights)")
+    cfg = from_name(config)
     return Bundle(Pi05.from_config(cfg, seed=0), load_tokenizer(None), Normalizer.identity(),
                   ObservationSpec.for_model(cfg, 14, BENCH_CAMERAS), 14, source="bench (random weights)")
 
@@ -117,13 +125,14 @@ def record_replay_episodes(root: Path, calls_per_episode: int, held_out: int = 1
     return refs, episodes
 
 
-def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1):
-    """`bench` bundle, a pack from two recorded 224² expert episodes, and the calls of `held_out`
-    other episodes → (bundle, pack, [[Observation]])."""
+def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1,
+                       config: str = "bench"):
+    """`bench` (or `config`'s) bundle, a pack from two recorded 224² expert episodes, and the calls of
+    `held_out` other episodes → (bundle, pack, [[Observation]])."""
     from builders.build_pack import build_pack
     from runtime.pack import open_pack
 
-    bundle = bench_bundle()
+    bundle = bench_bundle(config)
     refs, episodes = record_replay_episodes(root, calls_per_episode, held_out)
     build_pack(refs, str(root / "pack.zarr"), bundle, preset=preset)
     return bundle, open_pack(root / "pack.zarr"), episodes

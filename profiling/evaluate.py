@@ -23,6 +23,7 @@ from profiling.timing import machine, median
 
 TASKS = ("bottle_to_pad", "stack_blocks", "handover")
 REFS_PER_REGION = 2  # reference episodes per workspace region (4 regions) in each family's pack
+EMBEDDED_XVLA = Path(__file__).resolve().parents[1] / "runtime" / "assets" / "embedded_xvla"
 
 
 def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REFS_PER_REGION) -> Path:
@@ -39,14 +40,15 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REF
 
 
 def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
-                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None) -> dict:
-    """Closed-loop success of `methods` with the embedded policy run in `dtype` (None: as shipped, float32);
-    the episodes' seeds do not depend on it, so two precisions pair episode by episode."""
+                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None, model: str = "embedded") -> dict:
+    """Closed-loop success of `methods` with the embedded policy (or `model`) run in `dtype` (None: as
+    shipped, float32); the episodes' seeds depend on neither, so two precisions or two model families
+    pair episode by episode."""
     from profiling.sweep import sweep
     from runtime.pack import open_pack
     from runtime.policy import load_bundle
 
-    bundle = load_bundle("embedded", dtype=dtype)
+    bundle = load_bundle(model, dtype=dtype)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-eval-"))
     out = {}
     try:
@@ -60,8 +62,9 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     return out
 
 
-def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3, dtype: str | None = None) -> dict:
-    """Per-call latency of each method on `bench`, replaying `episodes` held-out episodes.
+def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3, dtype: str | None = None,
+                  config: str = "bench") -> dict:
+    """Per-call latency of each method on `bench` (`xvla_bench` for X-VLA), replaying `episodes` held-out episodes.
 
     Every method replays each call before the next call is replayed (the order rotates per call),
     so a shared machine's load falls on all methods alike and each call is a paired comparison.
@@ -76,7 +79,7 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
     methods = list(methods)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
-        bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes)
+        bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes, config=config)
         if dtype is not None:
             from runtime.policy import with_precision
 
@@ -142,20 +145,25 @@ def pooled(per_task: dict) -> dict:
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
-        refs_per_region: int = REFS_PER_REGION, dtype: str = "float32") -> dict:
+        refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench") -> dict:
+    """`config` "xvla_bench": the embedded X-VLA's closed-loop table, latency on `xvla_bench`."""
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype)
+    model = EMBEDDED_XVLA if config.startswith("xvla") else "embedded"
+    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype,
+                            model=model)
     by_method = pooled(per_task)
-    bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype)
+    bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype,
+                          config=config)
     for m, r in by_method.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
         r["speedup_ci95"] = bench[m]["speedup_ci95"]
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes, "reference_episodes_per_region": refs_per_region,
-            "seconds": time.perf_counter() - t0, "machine": machine(), "dtype": dtype}
+            "seconds": time.perf_counter() - t0, "machine": machine(), "dtype": dtype, "model": str(model),
+            "bench_config": config}
 
 
 def _calls(v: float | None) -> str:

@@ -60,7 +60,7 @@ class MethodResult:
 
 def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int = 220,
           on_episode: Callable[[str, int, int], None] | None = None) -> dict[str, MethodResult]:
-    cfg = StationConfig(task=task, image_size=bundle.cfg.vision.image_size, cameras=bundle.spec.cameras, max_steps=max_steps)
+    cfg = StationConfig(task=task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras, max_steps=max_steps)
     out = {}
     for method in methods:
         policy = make_policy(method, bundle, pack)

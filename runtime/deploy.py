@@ -6,7 +6,8 @@ with the window's entries reconstructed in the gaps between calls.
 * `PackStore`: one pack's reconstructed entries, shared by every session of the process. An entry is
   reconstructed once (a dense prefill on its compact inputs) and kept while a session's window holds
   it; the initial-state entries are pinned for every episode's first call.
-* `Engine`: everything that runs the model, on one thread. Calls go first; reconstruction and
+* `Engine`: everything that runs the model (through its family's runner, runtime/family.py: π0.5
+  or X-VLA), on one thread. Calls go first; reconstruction and
   weight-gather jobs wait in a queue and run in the gaps, within the budget
   `N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}` (memory over the whole
   process, pinned entries included). A server's engine has its own thread (`submit`); elsewhere

@@ -231,3 +231,18 @@ def test_xvla_calibration_times_its_ffn_and_a_slower_cache_runs_dense(station, m
     assert out["hit"] and out["caches_off"] == ["context"]
     assert out["rows_recomputed"] == [out["visual_rows"]] * b.cfg.depth  # context rows dense ...
     assert out["neurons_used"] == [int(np.ceil(0.5 * b.cfg.mlp_dim))] * b.cfg.depth  # ... the action cache on
+
+
+def test_record_and_cluster_take_an_xvla_checkpoint(station, tmp_path):
+    d, ckpt, pack = station
+    r = cli.invoke(app, ["record", "--task", "bottle_to_pad", "--policy", str(ckpt), "--episodes-per-region", "1",
+                         "--regions", "1", "--out", str(tmp_path / "run"), "--json"])
+    assert r.exit_code == 0, r.stderr
+    meta = json.loads((tmp_path / "run" / "meta" / "rmuscle.json").read_text())
+    b = load_bundle(str(ckpt))
+    assert meta["settings"]["cameras"] == ["cam_high", "cam_wrist"] and meta["settings"]["image_size"] == 64 == b.cfg.image_size
+    assert meta["settings"]["n_action_steps"] == b.cfg.chunk_size  # a chunk per call
+    r = cli.invoke(app, ["cluster", str(d / "eps"), "--model", str(ckpt), "--k", "2", "--json"])
+    assert r.exit_code == 0, r.stderr
+    out = json.loads(r.stdout)
+    assert out["k"] == 2 and out["features"] == "model" and sum(c["size"] for c in out["clusters"]) == out["calls"] > 0
