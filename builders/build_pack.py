@@ -140,7 +140,8 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "retrieval": retrieval,
         "task": prior.task if prior is not None else (calls.task_name or task_slug(instruction)),
         "instructions": [instruction],
-        "model_fingerprint": fingerprint, "model_config": cfg.to_dict(), "model_source": bundle.source,
+        "model_family": bundle.family, "model_fingerprint": fingerprint, "model_config": cfg.to_dict(),
+        "model_source": bundle.source,
         "precision": cfg.dtype,
         "rho_p": ratios.rho_p, "rho_n": ratios.rho_n, "groups": groups, "anchors": [g[0] for g in groups],
         "cameras": list(bundle.spec.cameras), "num_entries": n,
@@ -257,7 +258,7 @@ def _xvla_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: 
     sizes = {"cameras": len(bundle.spec.cameras), "context_rows": int(arrays["entries/features"].shape[1]),
              "vlm_rows": int(vlm_rows), "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio,
              "state_dim": state_dim, "history_len": history_len, "depth": cfg.depth, "groups": len(groups)}
-    return arrays, {"model_family": XVLA, "domain_id": int(bundle.meta.get("domain_id", 0)), "sizes": sizes}
+    return arrays, {"domain_id": int(bundle.meta.get("domain_id", 0)), "sizes": sizes}
 
 
 def task_slug(instruction: str) -> str:

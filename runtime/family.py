@@ -48,14 +48,32 @@ def _tensor_bytes(tensors) -> int:
     return sum(t.numel() * t.element_size() for t in tensors)
 
 
-class Pi05Runner:
+class _Runner:
+    """What both families' runners share: the bundle, its model, the cache driver over it."""
+
+    family: str
+
+    def __init__(self, bundle, cached):
+        self.bundle, self.model, self.cached = bundle, bundle.model, cached
+
+    def prepare(self, entry, rho_n: float) -> float:
+        """Gather an entry's masked weights (idempotent, in a gap) → ms spent."""
+        return self.cached.prepare(entry, rho_n)
+
+    def finish(self, actions: torch.Tensor) -> np.ndarray:
+        """Model-space chunk → the robot's actions (its dims, unnormalised)."""
+        from runtime.policy import finish_actions
+
+        return finish_actions(self.bundle, actions)
+
+
+class Pi05Runner(_Runner):
     family = PI05
 
     def __init__(self, bundle):
         from runtime.caches import CachedPi05
 
-        self.bundle, self.model = bundle, bundle.model
-        self.cached = CachedPi05(bundle.model)
+        super().__init__(bundle, CachedPi05(bundle.model))
 
     def front(self, obs: Observation) -> Front:
         from runtime.policy import prepare_inputs
@@ -89,9 +107,6 @@ class Pi05Runner:
         compact, masks = stored
         return reconstruct_entry(self.model, compact, masks, rho_n, entry_id=i)
 
-    def prepare(self, entry, rho_n: float) -> float:
-        return self.cached.prepare(entry, rho_n)
-
     def held_bytes(self, entry) -> int:
         """An entry's bytes in memory, gathered weights included."""
         return entry.nbytes() + _tensor_bytes(t for w in entry._gathered.values() for t in (w.gate, w.up, w.down))
@@ -100,11 +115,6 @@ class Pi05Runner:
         from runtime.caches import calibrate
 
         return calibrate(self.model, ratios)
-
-    def finish(self, actions: torch.Tensor) -> np.ndarray:
-        from runtime.policy import finish_actions
-
-        return finish_actions(self.bundle, actions)
 
     # -- the baselines (profiling/baselines.py) ---------------------------------------------------
     nirvana_prefix = 5  # NIRVANA's reused denoise steps (paper §6.1)
@@ -175,14 +185,13 @@ def xvla_inputs(bundle, observations: list[Observation]) -> XVLAInputs:
     return XVLAInputs(ids, images, mask, domain, proprio)
 
 
-class XVLARunner:
+class XVLARunner(_Runner):
     family = XVLA
 
     def __init__(self, bundle):
         from runtime.xvla_caches import CachedXVLA
 
-        self.bundle, self.model = bundle, bundle.model
-        self.cached = CachedXVLA(bundle.model)
+        super().__init__(bundle, CachedXVLA(bundle.model))
 
     def front(self, obs: Observation) -> Front:
         inputs = xvla_inputs(self.bundle, [obs])
@@ -213,9 +222,6 @@ class XVLARunner:
 
         return reconstruct_xvla_entry(self.model, stored, rho_n)
 
-    def prepare(self, entry, rho_n: float) -> float:
-        return self.cached.prepare(entry, rho_n)
-
     def held_bytes(self, entry) -> int:
         return entry.nbytes() + _tensor_bytes(t for w in entry._gathered.values() for t in (w.w1, w.b1, w.w2))
 
@@ -223,11 +229,6 @@ class XVLARunner:
         from runtime.xvla_caches import calibrate_xvla
 
         return calibrate_xvla(self.model, ratios, int(pack.attrs["sizes"]["context_rows"]))
-
-    def finish(self, actions: torch.Tensor) -> np.ndarray:
-        from runtime.policy import finish_actions
-
-        return finish_actions(self.bundle, actions)
 
     # -- the baselines (profiling/baselines.py) ---------------------------------------------------
     nirvana_prefix = 4  # NIRVANA's reused denoise steps for X-VLA (paper §6.1)

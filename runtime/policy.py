@@ -22,6 +22,7 @@ from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_s
 
 ACTION_KEY = "action"
 EMBEDDED = "embedded"
+EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
 EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded model sees
 
 
@@ -79,7 +80,8 @@ class ModelInputs:
 
 def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = None,
                 tokenizer: str | Path | None = None, dtype: str | None = None) -> Bundle:
-    """`"embedded"` → the model shipped with rMuscle; else a LeRobot pi05 checkpoint directory.
+    """`"embedded"` → the π0.5 shipped with rMuscle, `"embedded-xvla"` → its X-VLA; else a LeRobot pi05
+    or xvla checkpoint directory (the family from its config.json's `type`).
 
     `dtype` ("auto", "float32", "bfloat16"; runtime/precision.py) casts the loaded model to run in
     that precision; None keeps the checkpoint's. Nothing falls back silently: a checkpoint without
@@ -88,13 +90,14 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     (`policy_preprocessor*`)."""
     if isinstance(source, Bundle):
         return source if dtype is None else with_precision(source, dtype)
-    if str(source) == EMBEDDED:
+    if str(source) in (EMBEDDED, EMBEDDED_XVLA):
         if config is not None or tokenizer is not None:
             from runtime.errors import BadInputError
 
             raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
                                 "or pass --model CHECKPOINT_DIR")
-        return embedded_bundle() if dtype is None else with_precision(embedded_bundle(), dtype)
+        bundle = embedded_bundle(str(source))
+        return bundle if dtype is None else with_precision(bundle, dtype)
     if dtype is not None:
         return with_precision(load_bundle(source, config, tokenizer), dtype)
     from runtime.checkpoint import read_config, read_lerobot_config
@@ -147,20 +150,14 @@ def xvla_bundle(path: Path, config: str | None, tokenizer: str | Path | None) ->
 def preprocessor_domain_id(path: Path, num_domains: int) -> int:
     """The domain id LeRobot's `xvla_add_domain_id` step in `policy_preprocessor.json` adds (0, its default,
     when the file or step is absent); one outside the model's domains is refused."""
-    import json
-
     from runtime.errors import CheckpointError
+    from runtime.preprocess import preprocessor_steps
 
     pipe = path / "policy_preprocessor.json"
     domain = 0
-    if pipe.is_file():
-        try:
-            steps = json.loads(pipe.read_text()).get("steps", [])
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
-        for step in steps:
-            if step.get("registry_name") == "xvla_add_domain_id":
-                domain = int((step.get("config") or {}).get("domain_id", 0))
+    for step in preprocessor_steps(path):
+        if step.get("registry_name") == "xvla_add_domain_id":
+            domain = int((step.get("config") or {}).get("domain_id", 0))
     if not 0 <= domain < num_domains:
         raise CheckpointError(f"{pipe}: domain_id {domain} outside the model's 0..{num_domains - 1}; fix the "
                               "xvla_add_domain_id step")
@@ -198,18 +195,21 @@ def checkpoint_tokenizer(path: Path, explicit: str | Path | None, vocab_size: in
 
 
 EMBEDDED_DIR = Path(__file__).parent / "assets" / "embedded"
+EMBEDDED_DIRS = {EMBEDDED: EMBEDDED_DIR, EMBEDDED_XVLA: Path(__file__).parent / "assets" / "embedded_xvla"}
 
 
-def embedded_bundle() -> Bundle:
-    """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded
-    (`training.json` there says how it was made). Missing weights are a broken install, refused."""
-    if not (EMBEDDED_DIR / "model.safetensors").is_file():
+def embedded_bundle(name: str = EMBEDDED) -> Bundle:
+    """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded (or the
+    `xvla_embedded` X-VLA in assets/embedded_xvla; `training.json` beside each says how it was made).
+    Missing weights are a broken install, refused."""
+    where = EMBEDDED_DIRS[name]
+    if not (where / "model.safetensors").is_file():
         from runtime.errors import CheckpointError
 
-        raise CheckpointError(f"the embedded policy's weights are missing from {EMBEDDED_DIR}; reinstall rMuscle "
+        raise CheckpointError(f"the embedded policy's weights are missing from {where}; reinstall rMuscle "
                               "(pip install -e .) or pass --model CHECKPOINT_DIR")
-    bundle = load_bundle(EMBEDDED_DIR)
-    bundle.source = EMBEDDED
+    bundle = load_bundle(where)
+    bundle.source = name
     return bundle
 
 

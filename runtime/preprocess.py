@@ -173,6 +173,17 @@ def feature_modes(lerobot_conf: dict) -> dict[str, str]:
 NEEDED_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUANTILES": ("q01", "q99")}
 
 
+def preprocessor_steps(ckpt_dir: Path) -> list[dict]:
+    """The steps of LeRobot's `policy_preprocessor.json` beside a checkpoint (none when it is absent)."""
+    pipe = Path(ckpt_dir) / "policy_preprocessor.json"
+    if not pipe.is_file():
+        return []
+    try:
+        return list(json.loads(pipe.read_text()).get("steps", []))
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
+
+
 def load_normalizer(ckpt_dir: Path, lerobot_conf: dict) -> Normalizer:
     """Statistics from LeRobot's `policy_preprocessor.json` normaliser step. A config that normalises a
     feature without statistics for it is refused: running un-normalised would be silently wrong."""
@@ -181,18 +192,13 @@ def load_normalizer(ckpt_dir: Path, lerobot_conf: dict) -> Normalizer:
     modes = feature_modes(lerobot_conf)
     pipe = ckpt_dir / "policy_preprocessor.json"
     norm = Normalizer({}, modes)
-    if pipe.is_file():
-        try:
-            steps = json.loads(pipe.read_text()).get("steps", [])
-        except json.JSONDecodeError as exc:
-            raise CheckpointError(f"{pipe} is not valid JSON ({exc}); re-save the processor") from exc
-        for step in steps:
-            if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
-                f = ckpt_dir / step["state_file"]
-                if not f.is_file():
-                    raise CheckpointError(f"{pipe} names {f.name}, which is missing; copy the whole checkpoint directory")
-                norm = Normalizer.from_flat(load_file(str(f)), modes)
-                break
+    for step in preprocessor_steps(ckpt_dir):
+        if step.get("registry_name") == "normalizer_processor" and step.get("state_file"):
+            f = ckpt_dir / step["state_file"]
+            if not f.is_file():
+                raise CheckpointError(f"{pipe} names {f.name}, which is missing; copy the whole checkpoint directory")
+            norm = Normalizer.from_flat(load_file(str(f)), modes)
+            break
     lacking = [f"{key} ({mode}: {', '.join(s for s in NEEDED_STATS[mode] if s not in norm.stats.get(key, {}))})"
                for key, mode in modes.items() if mode in NEEDED_STATS
                and any(s not in norm.stats.get(key, {}) for s in NEEDED_STATS[mode])]

@@ -118,6 +118,7 @@ def test_default_ratios_recompute_a_share_of_rows_and_neurons(station):
 def test_a_pi05_pack_offered_to_xvla_is_refused_in_one_line(station, tmp_path):
     d, ckpt, xpack = station
     pi_pack = expert_pack(tmp_path, episodes_per_region=1)
+    assert pi_pack.attrs["model_family"] == "pi05" == pi_pack.family and xpack.attrs["model_family"] == XVLA
     with pytest.raises(FamilyMismatch, match="π0.5 pack.*X-VLA; build a pack for it"):
         Engine(load_bundle(str(ckpt)), DeployConfig(), [pi_pack])
     with pytest.raises(FamilyMismatch, match="X-VLA pack.*π0.5"):
@@ -246,3 +247,20 @@ def test_record_and_cluster_take_an_xvla_checkpoint(station, tmp_path):
     assert r.exit_code == 0, r.stderr
     out = json.loads(r.stdout)
     assert out["k"] == 2 and out["features"] == "model" and sum(c["size"] for c in out["clusters"]) == out["calls"] > 0
+
+
+def test_the_embedded_xvla_ships_within_its_rule_and_acts():
+    from runtime.policy import EMBEDDED_DIRS, EMBEDDED_XVLA
+
+    b = load_bundle(EMBEDDED_XVLA)
+    assert b.family == XVLA and b.source == EMBEDDED_XVLA and b.spec.cameras == ("cam_high", "cam_wrist")
+    where = EMBEDDED_DIRS[EMBEDDED_XVLA]
+    assert (where / "model.safetensors").stat().st_size <= 20 << 20
+    card = json.loads((where / "training.json").read_text())
+    pi05 = json.loads((EMBEDDED_DIRS["embedded"] / "training.json").read_text())
+    mean = lambda d: sum(d.values()) / len(d)  # noqa: E731
+    assert mean(card["dense_success"]) >= mean(pi05["dense_success"]) - 0.10  # shipped within 10 points of π0.5's
+    from runtime.observation import fake_observation
+
+    out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0)))
+    assert out["actions"].shape == (b.cfg.chunk_size, 14) and np.all(np.isfinite(out["actions"]))
