@@ -2,6 +2,7 @@
 
     python examples/evaluate.py --out reports/eval            # 50 episodes per method and task (long)
     python examples/evaluate.py --quick --out /tmp/eval
+    python examples/evaluate.py --config xvla_bench --out reports/eval_xvla   # the embedded X-VLA
 
 Writes eval.json, eval.md and success_latency.png. The same numbers come from
 `python -m profiling.bench e2e --json`.
@@ -29,19 +30,22 @@ def main() -> None:
                    help="held-out episodes the bench-config latency replay runs (default 3; more narrow its interval)")
     p.add_argument("--refs-per-region", type=int, default=evaluate.REFS_PER_REGION,
                    help=f"reference episodes per workspace region in each family's pack (4 regions; default {evaluate.REFS_PER_REGION})")
+    p.add_argument("--config", default="bench",
+                   help="latency config: bench (the embedded π0.5's table) or xvla_bench (the embedded X-VLA's)")
     args = p.parse_args()
     if args.refs_per_region < 1:
         p.error("--refs-per-region must be at least 1")
     args.out.mkdir(parents=True, exist_ok=True)
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
     r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
-                     bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region,
+                     bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region, config=args.config,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))
     (args.out / "eval.md").write_text(evaluate.markdown(r))
     plots.success_latency({m: {**v, "latency_ms": v["latency_ms"]} for m, v in r["methods"].items()},
-                          args.out / "success_latency.png", title="success (embedded policy) vs bench-config latency")
+                          args.out / "success_latency.png",
+                          title=f"success (embedded {'X-VLA' if args.config.startswith('xvla') else 'π0.5'}) vs {args.config} latency")
     print(evaluate.markdown(r))
 
 

@@ -4,8 +4,10 @@
     python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
     python examples/train_embedded.py --family xvla        # the embedded X-VLA (`xvla_embedded`), assets/embedded_xvla
 
-`--family xvla` trains X-VLA instead, with the same recipe (demonstrations, schedule, DAgger) and
-X-VLA's own loss; its checkpoint is LeRobot's XVLAPolicy layout with a BART-layout tokenizer.
+`--family xvla` trains X-VLA instead, with the same recipe's stages (demonstrations, schedule,
+DAgger) and X-VLA's own loss; its checkpoint is LeRobot's XVLAPolicy layout with a BART-layout
+tokenizer. Its defaults are the shipped X-VLA's (RECIPES below; 35 min here, the 24-minute budget
+ran 4,316 of a 5,030-step schedule): `--family xvla --steps 5030 --stop-after 4316` repeats it anywhere.
 
 First it trains the policy from scratch on DART demonstrations (12,000 steps, ≈ 14 min with the
 demonstrations). Fixed seeds throughout (demonstrations, initialisation, batches, noise). The time
@@ -52,6 +54,15 @@ from runtime.preprocess import Normalizer, TinyTokenizer
 TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
 ASSETS = Path(__file__).resolve().parents[1] / "runtime" / "assets"
 FAMILIES = {"pi05": ("tiny", ASSETS / "embedded"), "xvla": ("xvla_embedded", ASSETS / "embedded_xvla")}
+# The recipe each family's shipped weights were trained with: the defaults of the options below.
+# X-VLA's step costs ~5x π0.5's here (Florence-2 per view), so it trains fewer steps on fewer episodes
+# at a lower rate, with one DAgger round driven by the dense policy.
+RECIPES = {
+    "pi05": {"minutes": 25.0, "episodes": 400, "lr": 8e-3, "dagger_rounds": 2, "dagger_steps": 3500, "dagger_lr": 2e-3,
+             "dagger_policy": ["vanilla", "rmuscle_default"]},
+    "xvla": {"minutes": 24.0, "episodes": 300, "lr": 3e-3, "dagger_rounds": 1, "dagger_steps": 1500, "dagger_lr": 1e-3,
+             "dagger_policy": ["vanilla"]},
+}
 
 
 def new_model(family: str, config: str, seed: int):
@@ -153,12 +164,12 @@ def _methods(text: str) -> list[str]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--minutes", type=float, default=25.0,
+    p.add_argument("--minutes", type=float, default=None,
                    help="time budget for the base training alone: may cut --steps short on a slow machine")
     p.add_argument("--steps", type=int, default=12_000, help="step cap (the cosine schedule spans it)")
-    p.add_argument("--episodes", type=int, default=400, help="expert episodes per task family")
+    p.add_argument("--episodes", type=int, default=None, help="expert episodes per task family (400; X-VLA 300)")
     p.add_argument("--batch", type=int, default=64)
-    p.add_argument("--lr", type=float, default=8e-3, help="peak learning rate (5 %% warm-up, then cosine)")
+    p.add_argument("--lr", type=float, default=None, help="peak learning rate (5 %% warm-up, then cosine; 8e-3, X-VLA 3e-3)")
     p.add_argument("--stop-after", type=int, default=None,
                    help="stop after this many steps, with --steps as the schedule and no time budget")
     p.add_argument("--eval-episodes", type=int, default=20)
@@ -170,11 +181,11 @@ def main() -> None:
                    help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
     p.add_argument("--init", type=Path, default=None,
                    help="start from this trained checkpoint (LeRobot layout) instead of training one")
-    p.add_argument("--dagger-rounds", type=int, default=2, help="rounds of fine-tuning on the policy's own states")
+    p.add_argument("--dagger-rounds", type=int, default=None, help="rounds of fine-tuning on the policy's own states (2; X-VLA 1)")
     p.add_argument("--dagger-episodes", type=int, default=150, help="policy-driven episodes per task family per round")
-    p.add_argument("--dagger-steps", type=int, default=3500, help="fine-tuning steps per round")
-    p.add_argument("--dagger-lr", type=float, default=2e-3)
-    p.add_argument("--dagger-policy", default=["vanilla", "rmuscle_default"], type=_methods, metavar="METHOD[,METHOD...]",
+    p.add_argument("--dagger-steps", type=int, default=None, help="fine-tuning steps per round (3500; X-VLA 1500)")
+    p.add_argument("--dagger-lr", type=float, default=None, help="2e-3; X-VLA 1e-3")
+    p.add_argument("--dagger-policy", default=None, type=_methods, metavar="METHOD[,METHOD...]",
                    help="the method that drives the DAgger episodes; a list gives one per round (the last repeats)")
     p.add_argument("--expert-share", type=float, default=0.25, help="share of DAgger chunks the expert drives (β)")
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
@@ -184,6 +195,9 @@ def main() -> None:
     args = p.parse_args()
     args.config = args.config or FAMILIES[args.family][0]
     args.out = args.out or FAMILIES[args.family][1]
+    for key, value in RECIPES[args.family].items():
+        if getattr(args, key) is None:
+            setattr(args, key, value)
     if args.chunk_offset < 0:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:

@@ -23,7 +23,6 @@ from profiling.timing import machine, median
 
 TASKS = ("bottle_to_pad", "stack_blocks", "handover")
 REFS_PER_REGION = 2  # reference episodes per workspace region (4 regions) in each family's pack
-EMBEDDED_XVLA = Path(__file__).resolve().parents[1] / "runtime" / "assets" / "embedded_xvla"
 
 
 def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REFS_PER_REGION) -> Path:
@@ -108,10 +107,13 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
         out = {m: {"latency_ms": median(ms[m]), "latency_p90_ms": float(np.percentile(ms[m], 90)),
                    "hit_rate": float(np.mean(hits[m])), "calls": len(ms[m]), "episodes": len(held),
                    **{k: median(v) for k, v in phases[m].items() if v}} for m in methods}
+        # the pack the replay served from: what it stores per entry, what one entry takes reconstructed
+        out["pack"] = {"entries": pack.num_entries, "stored_bytes_per_entry": pack.nbytes_stored() / pack.num_entries,
+                       "entry_bytes_reconstructed_fp32": pack.entry_nbytes(4), "model_family": pack.family}
         base = np.asarray(ms["vanilla"])
         rng = np.random.default_rng(0)
         resamples = rng.integers(0, len(base), size=(1000, len(base)))  # the same calls for every method: paired
-        for m in out:
+        for m in methods:
             out[m]["speedup"] = out["vanilla"]["latency_ms"] / out[m]["latency_ms"]
             mine = np.asarray(ms[m])
             boot = np.median(base[resamples], 1) / np.median(mine[resamples], 1)
@@ -150,7 +152,7 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    model = EMBEDDED_XVLA if config.startswith("xvla") else "embedded"
+    model = "embedded-xvla" if config.startswith("xvla") else "embedded"
     per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype,
                             model=model)
     by_method = pooled(per_task)
