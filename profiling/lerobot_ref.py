@@ -25,6 +25,10 @@ def _import_pi05():
     iu._transformers_available = True
     from lerobot.policies.pi05 import configuration_pi05, modeling_pi05
 
+    if modeling_pi05.CONFIG_MAPPING is None:  # imported before the flag (by `lerobot.policies`, e.g. for X-VLA)
+        import importlib
+
+        modeling_pi05 = importlib.reload(modeling_pi05)
     return configuration_pi05, modeling_pi05
 
 
