@@ -302,8 +302,8 @@ class DensePolicy(PolicyBase):
     """The plain model: every call computes the full prefill and all denoise steps (Vanilla).
 
     `step_hook` (the baselines' way in) is handed to the sampler: see `Pi05.denoise`, `XVLA.denoise`. An X-VLA
-    bundle runs Florence-2 and the full denoising loop (`encode_ms` is Florence-2's time; X-VLA has
-    no prefill)."""
+    bundle runs Florence-2 and the full denoising loop (`vit_ms` is Florence-2's time, as in the cached
+    policy's reply; X-VLA has no prefill)."""
 
     name = "vanilla"
 
@@ -350,7 +350,7 @@ class DensePolicy(PolicyBase):
         actions, denoise_ms = self._runner.dense(front, self.noise(), self.step_hook)
         infer_ms = 1e3 * (time.perf_counter() - t0)
         return {"actions": self._runner.finish(actions)[0], "policy_timing": {
-            "preprocess_ms": infer_ms - front.front_ms - denoise_ms, "encode_ms": front.front_ms,
+            "preprocess_ms": infer_ms - front.front_ms - denoise_ms, "vit_ms": front.front_ms,
             "prefill_ms": 0.0, "denoise_ms": denoise_ms, "infer_ms": infer_ms}}
 
     def reset(self) -> None:

@@ -55,6 +55,8 @@ def test_checkpoint_loads_as_a_bundle_with_its_tokenizer_domain_and_cameras(stat
     assert b.action_dim == 14 and b.meta["domain_id"] == 2  # from policy_preprocessor.json's xvla_add_domain_id
     out = DensePolicy(b).infer(_obs(station[0], b, 0, 0))
     assert out["actions"].shape == (b.cfg.chunk_size, 14) and np.all(np.isfinite(out["actions"]))
+    timing = out["policy_timing"]  # the cached policy's keys: Florence-2 is vit_ms, as the harness reads it
+    assert {"vit_ms", "prefill_ms", "denoise_ms", "infer_ms"} <= set(timing) and timing["vit_ms"] > 0
     with pytest.raises(BadInputError, match="drop --config"):
         load_bundle(str(ckpt), config="tiny")
 
