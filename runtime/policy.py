@@ -195,14 +195,14 @@ def checkpoint_tokenizer(path: Path, explicit: str | Path | None, vocab_size: in
 
 
 EMBEDDED_DIR = Path(__file__).parent / "assets" / "embedded"
-EMBEDDED_DIRS = {EMBEDDED: EMBEDDED_DIR, EMBEDDED_XVLA: Path(__file__).parent / "assets" / "embedded_xvla"}
+EMBEDDED_XVLA_DIR = Path(__file__).parent / "assets" / "embedded_xvla"
 
 
 def embedded_bundle(name: str = EMBEDDED) -> Bundle:
     """The embedded default: the trained `tiny` policy shipped in runtime/assets/embedded (or the
     `xvla_embedded` X-VLA in assets/embedded_xvla; `training.json` beside each says how it was made).
     Missing weights are a broken install, refused."""
-    where = EMBEDDED_DIRS[name]
+    where = EMBEDDED_DIR if name == EMBEDDED else EMBEDDED_XVLA_DIR
     if not (where / "model.safetensors").is_file():
         from runtime.errors import CheckpointError
 

@@ -251,18 +251,22 @@ def test_record_and_cluster_take_an_xvla_checkpoint(station, tmp_path):
     assert out["k"] == 2 and out["features"] == "model" and sum(c["size"] for c in out["clusters"]) == out["calls"] > 0
 
 
-def test_the_embedded_xvla_ships_within_its_rule_and_acts():
-    from runtime.policy import EMBEDDED_DIRS, EMBEDDED_XVLA
+def test_the_embedded_xvla_ships_within_its_rule_and_acts(tmp_path, monkeypatch):
+    import runtime.policy as policy
+    from runtime.errors import CheckpointError
 
-    b = load_bundle(EMBEDDED_XVLA)
-    assert b.family == XVLA and b.source == EMBEDDED_XVLA and b.spec.cameras == ("cam_high", "cam_wrist")
-    where = EMBEDDED_DIRS[EMBEDDED_XVLA]
+    b = load_bundle(policy.EMBEDDED_XVLA)
+    assert b.family == XVLA and b.source == policy.EMBEDDED_XVLA and b.spec.cameras == ("cam_high", "cam_wrist")
+    where = policy.EMBEDDED_XVLA_DIR
     assert (where / "model.safetensors").stat().st_size <= 20 << 20
     card = json.loads((where / "training.json").read_text())
-    pi05 = json.loads((EMBEDDED_DIRS["embedded"] / "training.json").read_text())
+    pi05 = json.loads((policy.EMBEDDED_DIR / "training.json").read_text())
     mean = lambda d: sum(d.values()) / len(d)  # noqa: E731
     assert mean(card["dense_success"]) >= mean(pi05["dense_success"]) - 0.10  # shipped within 10 points of π0.5's
     from runtime.observation import fake_observation
 
     out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0)))
     assert out["actions"].shape == (b.cfg.chunk_size, 14) and np.all(np.isfinite(out["actions"]))
+    monkeypatch.setattr(policy, "EMBEDDED_XVLA_DIR", tmp_path)  # a broken install is refused, not replaced
+    with pytest.raises(CheckpointError, match="weights are missing .* reinstall rMuscle"):
+        load_bundle(policy.EMBEDDED_XVLA)
