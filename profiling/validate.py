@@ -289,8 +289,8 @@ def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
         other = torch.randn(cur.noise.shape, generator=torch.Generator().manual_seed(int(i) + 1))
         with torch.inference_mode():
             dense, x, y, c = dense_capture(model, cur)
-            resampled = dense_capture(model, cur, noise=other[None])[0]
             ctx, proprio, domain, noise = compact_call(model, cur)
+            resampled = model.denoise(ctx, proprio, domain, other[None].to(noise.dtype))
             approx, _ = runner.cached.denoise(ctx, proprio, domain, noise, ref, Ratios(rho_p, rho_n))
         m.tokens_cov.append(float(np.mean([
             token_coverage(drift(x[b, t], ref.x_ref[b, t]).float().numpy(),

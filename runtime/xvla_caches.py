@@ -107,13 +107,11 @@ def compact_call(model: XVLA, compact: XVLACompact) -> tuple[Context, Tensor, Te
 
 
 @torch.no_grad()
-def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None, noise: Tensor | None = None
-                  ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Replay a call densely (its own x1, or `noise`) → (prediction [1, C, A], context rows' FFN inputs x
-    and outputs y [depth, T, V, D], action rows' contributions [T, depth, F])."""
+def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Replay a call densely from its own x1 → (prediction [1, C, A], context rows' FFN inputs x and
+    outputs y [depth, T, V, D], action rows' contributions [T, depth, F])."""
     cfg = model.cfg
     ctx, proprio, domain_id, x1 = compact_call(model, compact)
-    x1 = x1 if noise is None else noise.to(x1.dtype)
     C, V = x1.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
     with _dense(model), capture_xffn(model) as records:
         pred = model.denoise(ctx, proprio, domain_id, x1, steps)
