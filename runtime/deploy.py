@@ -39,7 +39,7 @@ from runtime.caches import Calibration
 from runtime.errors import CacheEntryError
 from runtime.family import runner_for
 from runtime.observation import Observation
-from runtime.pack import FAMILY_NAMES, FamilyMismatch, Pack, PackError
+from runtime.pack import FamilyMismatch, Pack, PackError, family_mismatch
 from runtime.policy import Bundle, PolicyBase, padded_history
 from runtime.ratios import Ratios
 from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
@@ -252,9 +252,8 @@ class Engine:
         if pack.url in self.out_of_service:
             return None
         store = self.stores.get(pack.url)
-        if store is None and pack.family != self.bundle.family:
-            reason = (f"is a {FAMILY_NAMES[pack.family]} pack and this model is {FAMILY_NAMES[self.bundle.family]}; "
-                      "build a pack for it with `rmuscle build-pack --model` that checkpoint")
+        reason = family_mismatch(pack, self.bundle.family) if store is None else None
+        if reason is not None:
             if refuse:
                 raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) {reason}")
             self._take_out_of_service(pack, None, reason)

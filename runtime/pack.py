@@ -543,12 +543,19 @@ def config_from_dict(family: str, d: dict):
 FAMILY_NAMES = {PI05: "π0.5", XVLA: "X-VLA"}
 
 
+def family_mismatch(pack: Pack, family: str) -> str | None:
+    """Why `pack` cannot serve a model of `family` (completing "PACK …"), or None when it can."""
+    if pack.family == family:
+        return None
+    return (f"is a {FAMILY_NAMES[pack.family]} pack, the model given is {FAMILY_NAMES.get(family, family)}; "
+            "build a pack for it with `rmuscle build-pack --model` that checkpoint")
+
+
 def check_fingerprint(pack: Pack, fingerprint: str, family: str | None = None) -> None:
     """The pack was built for this model: its family first (one line naming both), then its weights."""
-    if family is not None and pack.family != family:
-        raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) is a {FAMILY_NAMES[pack.family]} pack, the model given is "
-                             f"{FAMILY_NAMES.get(family, family)}; build a pack for it with `rmuscle build-pack --model` "
-                             "that checkpoint")
+    reason = family_mismatch(pack, family) if family is not None else None
+    if reason is not None:
+        raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) {reason}")
     if pack.model_fingerprint != fingerprint:
         raise FingerprintMismatch(f"{pack.url} was built for model {pack.model_fingerprint}, the model given is "
                                   f"{fingerprint}; rebuild the pack with this model (`rmuscle build-pack --model`)")
