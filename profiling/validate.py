@@ -173,8 +173,8 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
         return Check("fidelity", False, "needs entries from at least two episodes")
     rho_p, rho_n = ratios or pack.ratios
     measure = _measure_xvla if bundle.family == "xvla" else _measure_pi05
-    m, cons, failed = measure(pack, bundle, th, rho_p, rho_n)
-    return _judge(m, cons, failed, th, rho_p, rho_n)
+    m, cons, failed, agreed = measure(pack, bundle, th, rho_p, rho_n)
+    return _judge(m, cons, failed, agreed, th, rho_p, rho_n)
 
 
 def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
@@ -228,7 +228,7 @@ def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
                       "this checkpoint directory")
     if cons["histories_match"] < 1.0:
         failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
-    return m, cons, failed
+    return m, cons, failed, f"masks {100 * cons['mask_overlap']:.0f} %, prompt tokens and histories 100 %"
 
 
 _HISTORY_FAIL = ("{:.0f} % of the joint histories do not follow their entries' states: the entries are mixed up; "
@@ -309,7 +309,7 @@ def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
                       f"this checkpoint's {bundle.meta.get('domain_id', 0)}; rebuild the pack with it")
     if cons["histories_match"] < 1.0:
         failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
-    return m, cons, failed
+    return m, cons, failed, "proprio, domain and histories 100 %"
 
 
 def xvla_consistency(pack: Pack, bundle) -> dict:
@@ -329,7 +329,8 @@ def xvla_consistency(pack: Pack, bundle) -> dict:
             "histories_match": _histories_match(pack)}
 
 
-def _judge(m: Measured, cons: dict, failed: list[str], th: Thresholds, rho_p: float, rho_n: float) -> Check:
+def _judge(m: Measured, cons: dict, failed: list[str], agreed: str, th: Thresholds, rho_p: float, rho_n: float) -> Check:
+    """`agreed`: what the family's consistency check found in agreement, for a pack that passes."""
     cosines, errors, grip, vs_noise = m.cosines, m.errors, m.grip, m.vs_noise
     tokens_cov, neurons_cov = m.tokens_cov, m.neurons_cov
     c, g, r = float(np.min(cosines)), float(np.mean(grip)) if grip else 1.0, float(np.median(vs_noise))
@@ -357,9 +358,7 @@ def _judge(m: Measured, cons: dict, failed: list[str], th: Thresholds, rho_p: fl
     if failed:
         detail = "; ".join(failed) + f" [{n} held-out calls; {measured}]"
     else:
-        what = (f"masks {100 * cons['mask_overlap']:.0f} %, prompt tokens and histories 100 %" if "mask_overlap" in cons
-                else "proprio, domain and histories 100 %")
-        detail = (f"{n} held-out calls: consistent with this model ({what}); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
+        detail = (f"{n} held-out calls: consistent with this model ({agreed}); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
                   f"{100 * tok:.0f} % of the visual FFN-output change, the masks {100 * neu:.0f} % of the expert "
                   f"contribution; measured: {measured}")
     return Check("fidelity", not failed, detail,
