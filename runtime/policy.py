@@ -108,12 +108,9 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
         return xvla_bundle(path, config, tokenizer)
     model = Pi05.from_checkpoint(path, config=config)
     conf = read_lerobot_config(path)
-    cams = tuple(k.removeprefix("observation.images.") for k, f in conf.get("input_features", {}).items()
-                 if f.get("type") == "VISUAL") or None
-    state_dim = (conf.get("input_features", {}).get("observation.state") or {}).get("shape", [model.cfg.max_state_dim])[0]
-    action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [model.cfg.max_action_dim])[0]
+    cams, state_dim, action_dim = checkpoint_features(conf, model.cfg.max_state_dim, model.cfg.max_action_dim)
     return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
-                  ObservationSpec.for_model(model.cfg, state_dim, cams), int(action_dim), source=str(path),
+                  ObservationSpec.for_model(model.cfg, state_dim, cams or None), action_dim, source=str(path),
                   n_action_steps=conf.get("n_action_steps"))
 
 
@@ -135,16 +132,23 @@ def xvla_bundle(path: Path, config: str | None, tokenizer: str | Path | None) ->
     if len(tok) > vocab:
         raise CheckpointError(f"tokenizer {tokenizer or path} has {len(tok)} ids, the model's vocabulary {vocab}: it is "
                               "not this checkpoint's tokenizer; pass the one it was trained with (--tokenizer)")
-    cams = tuple(k.removeprefix("observation.images.") for k, f in conf.get("input_features", {}).items()
-                 if f.get("type") == "VISUAL")
+    cams, state_dim, action_dim = checkpoint_features(conf, model.cfg.max_state_dim, model.dim_action)
     if not cams:
         raise CheckpointError(f"{path / 'config.json'} names no VISUAL input feature; X-VLA needs at least one camera")
-    state_dim = (conf.get("input_features", {}).get("observation.state") or {}).get("shape", [model.cfg.max_state_dim])[0]
-    action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [model.dim_action])[0]
-    spec = ObservationSpec(cams, model.cfg.image_size, int(state_dim))
-    return Bundle(model, tok, load_normalizer(path, conf), spec, int(action_dim), source=str(path),
+    spec = ObservationSpec(cams, model.cfg.image_size, state_dim)
+    return Bundle(model, tok, load_normalizer(path, conf), spec, action_dim, source=str(path),
                   meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
                   n_action_steps=conf.get("n_action_steps"))
+
+
+def checkpoint_features(conf: dict, state_default: int, action_default: int) -> tuple[tuple[str, ...], int, int]:
+    """A LeRobot config.json's cameras (its VISUAL inputs, in order), state and action sizes (the defaults
+    where it names none)."""
+    inputs = conf.get("input_features", {})
+    cams = tuple(k.removeprefix("observation.images.") for k, f in inputs.items() if f.get("type") == "VISUAL")
+    state_dim = (inputs.get("observation.state") or {}).get("shape", [state_default])[0]
+    action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [action_default])[0]
+    return cams, int(state_dim), int(action_dim)
 
 
 def preprocessor_domain_id(path: Path, num_domains: int) -> int:
