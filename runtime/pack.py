@@ -590,8 +590,8 @@ def pack_summary(pack: Pack, window: int = 20) -> dict:
     clusters = pack.array("entries/cluster")
     cfg = pack.model_config
     m_fp32, m_bf16 = pack.entry_nbytes(4), pack.entry_nbytes(2)
-    return {"model_family": pack.family,
-        "pack": pack.url, "format": a["format"], "format_version": a["format_version"], "task": a["task"],
+    return {
+        "model_family": pack.family, "pack": pack.url, "format": a["format"], "format_version": a["format_version"], "task": a["task"],
         "instructions": a["instructions"], "entries": pack.num_entries, "episodes": a["num_episodes"],
         "initial_entries": int(pack.array("entries/initial").sum()),
         "regions": {int(r): int(c) for r, c in enumerate(regions) if c},
