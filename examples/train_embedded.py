@@ -55,8 +55,8 @@ TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
 ASSETS = Path(__file__).resolve().parents[1] / "runtime" / "assets"
 FAMILIES = {"pi05": ("tiny", ASSETS / "embedded"), "xvla": ("xvla_embedded", ASSETS / "embedded_xvla")}
 # The recipe each family's shipped weights were trained with: the defaults of the options below.
-# X-VLA's step costs ~5x π0.5's here (Florence-2 per view), so it trains fewer steps on fewer episodes
-# at a lower rate, with one DAgger round driven by the dense policy.
+# X-VLA's steps cost more (Florence-2 runs per view), so it trains fewer steps on fewer episodes at a
+# lower rate, with one DAgger round driven by the dense policy (timings: BENCHMARKS.md, "e2e, X-VLA").
 RECIPES = {
     "pi05": {"minutes": 25.0, "episodes": 400, "lr": 8e-3, "dagger_rounds": 2, "dagger_steps": 3500, "dagger_lr": 2e-3,
              "dagger_policy": ["vanilla", "rmuscle_default"]},
