@@ -17,6 +17,7 @@ from typing import Callable
 import numpy as np
 
 from builders.episodes import Calls, load_calls
+from runtime.arrays import to_numpy
 from runtime.errors import BadInputError
 
 
@@ -64,7 +65,7 @@ def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarra
             chunk = calls.calls[start : start + batch]
             feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size),
                                                   cfg.feature_layer).flatten(1) for cam in bundle.spec.cameras]
-            out.append(torch.cat(feats, dim=1).float().numpy())
+            out.append(to_numpy(torch.cat(feats, dim=1)))
     return np.concatenate(out)
 
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.arrays import to_numpy
 from runtime.dataset import open_dataset, read_meta
 from runtime.errors import BadInputError
 from runtime.policy import padded_history
@@ -246,7 +247,7 @@ def _images(ds, hf, idx: np.ndarray, names: dict[str, str], features: dict) -> d
         for i in idx:
             item = ds[int(i)]
             for c in videos:
-                images[c].append(_hwc_uint8(item[keys[c]].numpy()))
+                images[c].append(_hwc_uint8(to_numpy(item[keys[c]])))
     shapes = {c: {im.shape for im in images[c]} for c in cams}
     changed = {c: sorted(s) for c, s in shapes.items() if len(s) > 1}
     if changed:

@@ -58,6 +58,11 @@ class RecordSettings:
             raise BadInputError(f"--regions must be in 1..{len(REGIONS)}, got {self.regions}")
         self.cameras = tuple(self.cameras)
 
+    @property
+    def runs_model(self) -> bool:
+        """The policy is a model run here (the embedded one or a checkpoint), not the expert or a server."""
+        return self.policy != "expert" and not self.policy.startswith(("ws://", "wss://"))
+
     def station(self) -> StationConfig:
         return StationConfig(task=self.task, arms=self.arms, image_size=self.image_size, cameras=self.cameras,
                              max_steps=self.max_steps)

@@ -2,6 +2,7 @@
 
     python examples/evaluate.py --out reports/eval            # 50 episodes per method and task (long)
     python examples/evaluate.py --quick --out /tmp/eval
+    python examples/evaluate.py --quick --dtype bfloat16 --out /tmp/eval16   # auto: bf16 where the CPU has it
     python examples/evaluate.py --config xvla_bench --out reports/eval_xvla   # the embedded X-VLA
 
 Writes eval.json, eval.md and success_latency.png. The same numbers come from
@@ -12,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from profiling import evaluate, plots
@@ -32,13 +34,20 @@ def main() -> None:
                    help=f"reference episodes per workspace region in each family's pack (4 regions; default {evaluate.REFS_PER_REGION})")
     p.add_argument("--config", default="bench",
                    help="latency config: bench (the embedded π0.5's table) or xvla_bench (the embedded X-VLA's)")
+    p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
+                   help="precision the policies run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args()
     if args.refs_per_region < 1:
         p.error("--refs-per-region must be at least 1")
+    from runtime.precision import resolve
+
+    precision = resolve(args.dtype)
+    print(f"model precision: {precision.describe()}", file=sys.stderr)
     args.out.mkdir(parents=True, exist_ok=True)
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
     r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
                      bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region, config=args.config,
+                     dtype=precision.dtype,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
+from runtime.arrays import to_numpy
 from runtime.deploy import CachedPolicy, DeployConfig, PackIndex, Session, choose_entry
 from runtime.family import runner_for
 from runtime.policy import Bundle, DensePolicy, PolicyBase, padded_history
@@ -96,7 +97,7 @@ class NirvanaPolicy(_Base):
 
     def _reference_state(self, i: int, noise: torch.Tensor) -> torch.Tensor:
         """The reference's flow state after `skip` steps with this noise (an offline cache)."""
-        key = (i, noise.numpy().tobytes()[:64])
+        key = (i, to_numpy(noise).tobytes()[:64])
         if key not in self._ref_states:
             self._ref_states[key] = self.runner.flow_state(self.index.pack, i, noise, self.skip)
         return self._ref_states[key]

@@ -48,9 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     precision = resolve(args.dtype)
     if "dtype" in inspect.signature(mod.run).parameters:
         kwargs["dtype"] = precision.dtype
-    elif precision.dtype != "float32":
-        p.error(f"{args.name} runs in float32 only so far; --dtype {args.dtype} resolves to {precision.dtype} here "
-                "(pass --dtype float32)")
+    # the others run no model (env) or every precision themselves (precision), and report their own dtype
     result = mod.run(quick=args.quick, **kwargs)
     result.setdefault("dtype", precision.dtype)
     result.setdefault("dtype_reason", precision.reason)

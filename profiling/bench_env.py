@@ -13,7 +13,8 @@ from profiling.timing import machine
 
 def run(quick: bool = False, image_size: int = 224) -> dict:
     episodes = 2 if quick else 6
-    out: dict = {"image_size": image_size, "cameras": 3, "machine": machine(), "tasks": {}}
+    out: dict = {"image_size": image_size, "cameras": 3, "machine": machine(), "tasks": {},
+                 "dtype": "none", "dtype_reason": "the workstation runs no model"}
     for name in TASKS:
         cfg = StationConfig(task=name, image_size=image_size)
         steps, secs, ok = 0, 0.0, 0

@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from profiling.timing import machine
+from runtime.arrays import to_numpy
 
 
 def _bench_features(n: int) -> np.ndarray:
@@ -36,7 +37,7 @@ def _bench_features(n: int) -> np.ndarray:
         for seed in range(4):
             obs = st.reset(seed, seed % 4)
             imgs = torch.stack([torch.from_numpy(obs["images"][c]) for c in st.config.cameras]).permute(0, 3, 1, 2)
-            base.append(model.vision.features(imgs.float() / 127.5 - 1, cfg.feature_layer).float().numpy())
+            base.append(to_numpy(model.vision.features(imgs.float() / 127.5 - 1, cfg.feature_layer)))
     rng = np.random.default_rng(0)
     return np.stack([base[i % 4] + rng.normal(0, 0.02, base[0].shape) for i in range(n)]).astype(np.float16)
 
@@ -81,9 +82,15 @@ def chunking_study(n: int) -> dict:
 BENCH_CAMERAS = ("cam_high", "cam_front", "cam_wrist")
 
 
-def bench_bundle(config: str = "bench"):
+def bench_bundle(config: str = "bench", dtype: str = "float32"):
     """The `bench` config (or X-VLA's `xvla_bench`) with seeded random weights, seeing the workstation's
-    three cameras (X-VLA: with the workstation's BART-layout tokenizer)."""
+    three cameras (X-VLA: with the workstation's BART-layout tokenizer), run in `dtype`."""
+    from runtime.policy import with_precision
+
+    return with_precision(_random_bench_bundle(config), dtype)
+
+
+def _random_bench_bundle(config: str):
     from runtime.config import from_name
     from runtime.model import Pi05
     from runtime.observation import ObservationSpec
@@ -126,22 +133,23 @@ def record_replay_episodes(root: Path, calls_per_episode: int, held_out: int = 1
 
 
 def bench_replay_setup(root: Path, calls_per_episode: int, preset: str = "default", held_out: int = 1,
-                       config: str = "bench"):
-    """`bench` (or `config`'s) bundle, a pack from two recorded 224² expert episodes, and the calls of
-    `held_out` other episodes → (bundle, pack, [[Observation]])."""
+                       config: str = "bench", dtype: str = "float32"):
+    """`bench` (or `config`'s) bundle, a pack built in float32 from two recorded 224² expert episodes, and
+    the calls of `held_out` other episodes → (bundle run in `dtype`, pack, [[Observation]])."""
     from builders.build_pack import build_pack
     from runtime.pack import open_pack
+    from runtime.policy import with_precision
 
     bundle = bench_bundle(config)
     refs, episodes = record_replay_episodes(root, calls_per_episode, held_out)
     build_pack(refs, str(root / "pack.zarr"), bundle, preset=preset)
-    return bundle, open_pack(root / "pack.zarr"), episodes
+    return with_precision(bundle, dtype), open_pack(root / "pack.zarr"), episodes
 
 
-def build_on_bench(entries: int) -> dict:
+def build_on_bench(entries: int, dtype: str = "float32") -> dict:
     from builders.build_pack import build_pack
 
-    bundle = bench_bundle()
+    bundle = bench_bundle(dtype=dtype)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-packbench-"))
     try:
         record_bench_episodes(d / "eps", entries)
@@ -263,12 +271,12 @@ def serve_check(n: int = 800) -> dict:
         shutil.rmtree(d, ignore_errors=True)
 
 
-def run(quick: bool = False) -> dict:
+def run(quick: bool = False, dtype: str = "float32") -> dict:
     from runtime.config import from_name
     from runtime.ratios import entry_nbytes
 
     chunks = chunking_study(32 if quick else 128)
-    build = build_on_bench(4 if quick else 8)
+    build = build_on_bench(4 if quick else 8, dtype)
     insp = inspect_800()
     check = serve_check(100 if quick else 800)
     out = {**check, "bytes_per_entry": build["bytes_per_entry"], "inspect_s_800": insp["inspect_s_800"],

@@ -26,9 +26,9 @@ from profiling.bench_pack import bench_replay_setup
 from profiling.timing import machine, median
 
 
-def run(quick: bool = False, load: bool = False) -> dict:
+def run(quick: bool = False, load: bool = False, dtype: str = "float32") -> dict:
     if load:
-        return run_load(quick)
+        return run_load(quick, dtype)
     from runtime.client import WebsocketPolicy
     from runtime.deploy import CachedPolicy, DeployConfig
     from runtime.ratios import PRESETS, entry_nbytes
@@ -37,7 +37,7 @@ def run(quick: bool = False, load: bool = False) -> dict:
     calls_per_ep = 4 if quick else 8
     d = Path(tempfile.mkdtemp(prefix="rmuscle-servebench-"))
     try:
-        bundle, pack, (obs,) = bench_replay_setup(d, calls_per_ep)
+        bundle, pack, (obs,) = bench_replay_setup(d, calls_per_ep, dtype=dtype)
         deploy = DeployConfig(PRESETS["default"], t_avl_ms=60_000)
 
         policy = CachedPolicy(bundle, [pack], deploy)
@@ -182,15 +182,15 @@ def table(r: dict) -> list[tuple[str, str, str]]:
 LOAD_SESSIONS = (1, 4, 8)
 
 
-def run_load(quick: bool = False) -> dict:
+def run_load(quick: bool = False, dtype: str = "float32") -> dict:
     client_py = _client_python()
     d = Path(tempfile.mkdtemp(prefix="rmuscle-loadbench-"))
     try:
         out = {"load": {}, "client": f"openpi-client ({client_py})", "machine": machine()}
         out["load"]["tiny"] = _load_config("tiny", d / "tiny", client_py, calls=50 if quick else 200,
-                                          connections=(50, 200) if quick else (200, 1000))
+                                          connections=(50, 200) if quick else (200, 1000), dtype=dtype)
         out["load"]["bench"] = _load_config("bench", d / "bench", client_py, calls=6 if quick else 20,
-                                           connections=None)
+                                           connections=None, dtype=dtype)
         return out
     finally:
         shutil.rmtree(d, ignore_errors=True)
@@ -212,18 +212,18 @@ def _client_python() -> str:
                         ".venv-client (python -m venv .venv-client && .venv-client/bin/pip install openpi-client)")
 
 
-def _tiny_setup(root: Path):
+def _tiny_setup(root: Path, dtype: str = "float32"):
     """The embedded policy, a pack from expert episodes in all four regions, and other seeds' calls."""
     from builders.build_pack import build_pack
     from builders.episodes import load_calls
     from builders.record import RecordSettings, record
     from runtime.observation import Observation
     from runtime.pack import open_pack
-    from runtime.policy import embedded_bundle
+    from runtime.policy import embedded_bundle, with_precision
 
     record(root / "refs", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5))
     record(root / "held", RecordSettings(task="bottle_to_pad", episodes_per_region=1, regions=4, n_action_steps=5, seed=1))
-    bundle = embedded_bundle()
+    bundle = with_precision(embedded_bundle(), dtype)
     build_pack(root / "refs", str(root / "pack.zarr"), bundle)
     calls = load_calls(root / "held").calls
     return bundle, open_pack(root / "pack.zarr"), [Observation(c.images, c.state, c.task) for c in calls]
@@ -258,7 +258,7 @@ def _rss_mb() -> float | None:
     return None
 
 
-def _load_config(name: str, root: Path, client_py: str, calls: int, connections) -> dict:
+def _load_config(name: str, root: Path, client_py: str, calls: int, connections, dtype: str = "float32") -> dict:
     import gc
     import subprocess
 
@@ -266,9 +266,9 @@ def _load_config(name: str, root: Path, client_py: str, calls: int, connections)
     from runtime.server import BackgroundServer, ServerConfig, build_server
 
     if name == "tiny":
-        bundle, pack, obs = _tiny_setup(root)
+        bundle, pack, obs = _tiny_setup(root, dtype)
     else:
-        bundle, pack, episodes = bench_replay_setup(root, 8)
+        bundle, pack, episodes = bench_replay_setup(root, 8, dtype=dtype)
         obs = [o for ep in episodes for o in ep]
     calls_dir = _write_calls(obs, root / "calls")
     srv = build_server(bundle, [pack], DeployConfig(), ServerConfig(port=0, max_sessions=max(LOAD_SESSIONS)))

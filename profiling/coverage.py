@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from runtime.arrays import to_numpy
 from runtime.ratios import groups_for, top_count
 
 FRACTIONS = [round(f, 2) for f in np.arange(0.05, 1.0001, 0.05)]
@@ -63,7 +64,7 @@ def group_mask(c: np.ndarray, k: int) -> np.ndarray:
 
     from runtime.caches import group_mask as build
 
-    return build(torch.from_numpy(np.ascontiguousarray(c)), k).numpy()
+    return to_numpy(build(torch.from_numpy(np.ascontiguousarray(c)), k))
 
 
 def group_mask_coverage(c_ref: np.ndarray, c_cur: np.ndarray, k: int, num_groups: int = 2) -> dict[str, np.ndarray]:
@@ -147,10 +148,10 @@ def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) ->
             with capture_ffn(model, "vlm") as recs:
                 prefix = model.prefill(*inputs.as_args(), want_feature=True)
             noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed + int(i)))
-            contrib = expert_contributions(model, prefix, noise).numpy()
-            out.append(CallActivations(int(i), c.episode, c.task, prefix.vit_feature[0].flatten().float().numpy(),
-                                       [r.x[0, :P].numpy().astype(np.float16) for r in recs],
-                                       [r.y[0, :P].numpy().astype(np.float16) for r in recs], contrib))
+            contrib = to_numpy(expert_contributions(model, prefix, noise))
+            out.append(CallActivations(int(i), c.episode, c.task, to_numpy(prefix.vit_feature[0].flatten()),
+                                       [to_numpy(r.x[0, :P], np.float16) for r in recs],
+                                       [to_numpy(r.y[0, :P], np.float16) for r in recs], contrib))
             if on_call:
                 on_call(j + 1, len(picks))
     return out
@@ -173,8 +174,8 @@ def _collect_xvla(calls, bundle, max_calls: int, seed: int, on_call) -> list[Cal
         noise = runner.noise(torch.Generator().manual_seed(seed + int(i)))
         _, x, y, contrib = dense_capture(bundle.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
         out.append(CallActivations(int(i), c.episode, c.task, front.key,
-                                   [v.float().numpy().astype(np.float16) for v in x.flatten(0, 1)],
-                                   [v.float().numpy().astype(np.float16) for v in y.flatten(0, 1)], contrib.numpy()))
+                                   [to_numpy(v, np.float16) for v in x.flatten(0, 1)],
+                                   [to_numpy(v, np.float16) for v in y.flatten(0, 1)], to_numpy(contrib)))
         if on_call:
             on_call(j + 1, len(picks))
     return out
@@ -207,7 +208,7 @@ def token_curves(acts: list[CallActivations], pairs: list[tuple[int, int]], frac
         for l in range(layers):
             x, xr = acts[cur].x[l].astype(np.float32), acts[ref].x[l].astype(np.float32)
             y, yr = acts[cur].y[l].astype(np.float32), acts[ref].y[l].astype(np.float32)
-            d = drift_torch(torch.from_numpy(x), torch.from_numpy(xr)).numpy()
+            d = to_numpy(drift_torch(torch.from_numpy(x), torch.from_numpy(xr)))
             curves = token_coverage(d, ((y - yr) ** 2).sum(-1), fractions)
             for k, v in curves.items():
                 per_layer[l][k].append(v)

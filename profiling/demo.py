@@ -117,7 +117,7 @@ def run_demo(out: Path, task: str = "bottle_to_pad", episodes_per_region: int = 
     stage("bench-config replay")
     from profiling.evaluate import bench_latency
 
-    bench = bench_latency(calls_per_episode=4, methods=("vanilla", "rmuscle_default"), episodes=1)
+    bench = bench_latency(calls_per_episode=4, methods=("vanilla", "rmuscle_default"), episodes=1, dtype=bundle.cfg.dtype)
     for r in rows:
         r["bench_latency_ms"] = bench[r["method"]]["latency_ms"]
         r["bench_speedup"] = bench[r["method"]]["speedup"]

@@ -78,11 +78,8 @@ def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3
     methods = list(methods)
     d = Path(tempfile.mkdtemp(prefix="rmuscle-e2e-bench-"))
     try:
-        bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes, config=config)
-        if dtype is not None:
-            from runtime.policy import with_precision
-
-            with_precision(bundle, dtype)
+        bundle, pack, held = bench_replay_setup(d, calls_per_episode, preset="slow", held_out=episodes, config=config,
+                                                dtype=dtype or "float32")
         make_policy("vanilla", bundle).infer(held[0][0], episode_start=True)  # the process's first call warms torch
         ms: dict[str, list[float]] = {m: [] for m in methods}
         phases: dict[str, dict[str, list[float]]] = {m: {"prefill_ms": [], "denoise_ms": []} for m in methods}

@@ -29,13 +29,13 @@ def cluster(
     failed_episodes: opt.FailedEpisodes = None,
     camera_map: opt.CameraMap = None,
     features: Annotated[str, typer.Option(help="'model' (ViT features at the retrieval layer) or 'image' (8x8 pooled RGB).")] = "model",
-    k: Annotated[Optional[int], typer.Option(help="Number of clusters (default: best silhouette in 2..8).")] = None,
-    min_size: Annotated[Optional[int], typer.Option(help="Clusters smaller than this are under-represented (default: half the mean size).")] = None,
+    k: Annotated[Optional[int], typer.Option(callback=opt.number(2, 64), help="Number of clusters (default: best silhouette in 2..8).")] = None,
+    min_size: Annotated[Optional[int], typer.Option(callback=opt.number(1, 1_000_000), help="Clusters smaller than this are under-represented (default: half the mean size).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Write the JSON report here.")] = None,
     plot: Annotated[Optional[Path], typer.Option(help="Write a PNG of the 2-D projection here.")] = None,
     fill: Annotated[bool, typer.Option("--fill", help="Record more episodes aimed at under-represented clusters.")] = False,
-    fill_episodes: Annotated[Optional[int], typer.Option(help="Episodes per targeted region and round (default: as recorded).")] = None,
-    seed: Annotated[int, typer.Option(help="Seed for PCA/k-means.")] = 0,
+    fill_episodes: Annotated[Optional[int], typer.Option(callback=opt.number(1, 10_000), help="Episodes per targeted region and round (default: as recorded).")] = None,
+    seed: Annotated[int, typer.Option(callback=opt.number(0, opt.SEED_MAX), help="Seed for PCA/k-means.")] = 0,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Cluster policy calls by visual features; report sizes per region and task."""
@@ -47,7 +47,7 @@ def cluster(
     for path, what in ((out, "report"), (plot, "plot")):
         if path is not None:
             check_writable(path, what)
-    bundle = opt.bundle_from(model, config, tokenizer, dtype) if features == "model" else model
+    bundle, said = opt.bundle_from(model, config, tokenizer, dtype) if features == "model" else (model, {})
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with out_console.status("clustering policy calls"):
         report, calls, x, labels = lib.analyse(dataset, k, features, bundle, seed, min_size, source)
@@ -60,7 +60,7 @@ def cluster(
         lib.write_report(report, out)
     if plot:
         lib.plot(x, labels, report, plot)
-    d = report.as_dict()
+    d = {**report.as_dict(), **said}
     if json_out:
         emit_json(d)
         return

@@ -30,15 +30,15 @@ def profile(
     camera_map: opt.CameraMap = None,
     out: Annotated[Path, typer.Option(help="Where to write profile.json.")] = Path("profile.json"),
     plots: Annotated[Optional[Path], typer.Option(help="Directory for the PNG figures.")] = None,
-    coverage_p: Annotated[float, typer.Option(help="Target share of visual FFN output change.")] = 0.8,
-    coverage_n: Annotated[float, typer.Option(help="Target share of neuron contribution.")] = 0.84,
-    max_calls: Annotated[int, typer.Option(min=1, help="Policy calls to profile (evenly spaced).")] = 200,
+    coverage_p: Annotated[float, typer.Option(callback=opt.number(0, 1, lo_open=True), help="Target share of visual FFN output change.")] = 0.8,
+    coverage_n: Annotated[float, typer.Option(callback=opt.number(0, 1, lo_open=True), help="Target share of neuron contribution.")] = 0.84,
+    max_calls: Annotated[int, typer.Option(callback=opt.number(1, 100_000), min=1, help="Policy calls to profile (evenly spaced).")] = 200,
     compare: Annotated[Optional[Path], typer.Option(help="Another task's episodes, for cross-task neuron overlap.")] = None,
     sweep: Annotated[bool, typer.Option("--sweep", help="Also run closed-loop episodes per method.")] = False,
-    sweep_episodes: Annotated[int, typer.Option(help="Episodes per method in the sweep.")] = 8,
-    fidelity_calls: Annotated[int, typer.Option(
+    sweep_episodes: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Episodes per method in the sweep.")] = 8,
+    fidelity_calls: Annotated[int, typer.Option(callback=opt.number(0, 10_000), 
         help="Held-out calls replayed cached at the chosen ratios and each preset (0: skip).")] = 12,
-    max_error_vs_noise: Annotated[float, typer.Option(
+    max_error_vs_noise: Annotated[float, typer.Option(callback=opt.number(0, 100, lo_open=True), 
         help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
@@ -53,7 +53,7 @@ def profile(
     check_writable(out, "profile")  # before the minutes of compute
     if plots is not None:
         check_writable(plots, "plots directory", directory=True)
-    bundle = opt.bundle_from(model, config, tokenizer, dtype)
+    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:
         bars: dict[str, int] = {}
@@ -71,7 +71,7 @@ def profile(
                "coverage_at_default": prof["coverage_at_default"], "overlap": {k: prof["overlap"][k] for k in ("same_task", "different_task")},
                "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
                "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity"),
-               "notes": prof.get("notes", [])}
+               "notes": prof.get("notes", []), **said}
     if json_out:
         emit_json(summary)
         return

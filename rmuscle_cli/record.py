@@ -23,14 +23,14 @@ app = typer.Typer()
 def record(
     task: Annotated[Optional[str], typer.Option(help="Task family (see --list-tasks).")] = None,
     out: Annotated[Optional[Path], typer.Option(help="Output LeRobotDataset directory.")] = None,
-    episodes_per_region: Annotated[int, typer.Option(help="Episodes per workspace region.")] = 2,
-    regions: Annotated[int, typer.Option(help="Workspace regions (quadrants) to use, 1-4.")] = 4,
+    episodes_per_region: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Episodes per workspace region.")] = 2,
+    regions: Annotated[int, typer.Option(callback=opt.number(1, 64), help="Workspace regions (quadrants) to use, 1-4.")] = 4,
     policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
-    seed: Annotated[int, typer.Option(help="Base seed; episode seeds derive from it.")] = 0,
-    arms: Annotated[int, typer.Option(help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
+    seed: Annotated[int, typer.Option(callback=opt.number(0, opt.SEED_MAX), help="Base seed; episode seeds derive from it.")] = 0,
+    arms: Annotated[int, typer.Option(callback=opt.number(1, 2), help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
     resume: Annotated[bool, typer.Option("--resume", help="Continue an interrupted recording.")] = False,
     overwrite: Annotated[bool, typer.Option("--overwrite", help="Replace an existing output.")] = False,
     list_tasks: Annotated[bool, typer.Option("--list-tasks", help="List the task families and exit.")] = False,
@@ -60,6 +60,7 @@ def record(
     settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
                                    seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
                                    dtype=opt.DtypeChoice(dtype).value)
+    said = opt.say_precision(dtype) if settings.runs_model else {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=out_console,
                   transient=True) as progress:
         bar = progress.add_task("episode", total=settings.max_steps)
@@ -69,7 +70,7 @@ def record(
 
         summary = run_record(out, settings, resume=resume, overwrite=overwrite, on_episode_start=start,
                              on_step=lambda t: progress.advance(bar))
-    d = summary.as_dict()
+    d = {**summary.as_dict(), **said}
     if json_out:
         emit_json(d)
         return

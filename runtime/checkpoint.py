@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 
+from runtime.arrays import to_numpy
 from runtime.config import Pi05Config, from_name, resolve
 from runtime.errors import CheckpointError
 from runtime.model import Pi05, param_dtype
@@ -277,6 +278,6 @@ def weights_hash(model: Pi05) -> str:
     h = hashlib.sha256()
     for name, t in sorted(model.state_dict().items()):
         h.update(name.encode())
-        h.update(t.detach().cpu().contiguous().view(torch.uint8).numpy().tobytes())
+        h.update(to_numpy(t.detach().cpu().contiguous().view(torch.uint8)).tobytes())
     return h.hexdigest()[:16]
 

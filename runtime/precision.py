@@ -75,7 +75,7 @@ def resolve(choice: str | None = "auto", device: str = "cpu") -> Precision:
     native = native_bf16(device)
     if choice == "auto":
         if native:
-            return Precision("bfloat16", choice, f"auto: native bf16 matmul ({native})")
+            return Precision("bfloat16", choice, f"auto: native bf16 matmul, {native}")
         return Precision("float32", choice, "auto: this CPU has no native bf16 matmul (no AMX-BF16 or AVX512-BF16)")
     if choice == "bfloat16" and not native:
         return Precision(choice, choice, "asked for; this CPU emulates bf16 matmul, slower than float32")

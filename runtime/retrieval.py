@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from runtime.arrays import to_numpy
 from runtime.errors import BadInputError
 
 
@@ -85,14 +86,14 @@ def unit_rows(x: np.ndarray, block: int = 32) -> tuple[np.ndarray, np.ndarray]:
         b.copy_(x[s:s + block])
         norms[s:s + block] = torch.linalg.vector_norm(b, dim=1)
         b.div_(norms[s:s + block, None].clamp_min(1e-12))
-    return out.numpy(), norms.numpy()
+    return to_numpy(out), to_numpy(norms)
 
 
 def query_features(feats) -> np.ndarray:
     """Per-camera retrieval features of one call (each [1, N, D], any precision) → the query row [P·D] in float32."""
     import torch
 
-    return torch.cat([f.flatten(1) for f in feats], dim=1)[0].float().numpy()
+    return to_numpy(torch.cat([f.flatten(1) for f in feats], dim=1)[0])
 
 
 def normalise_rows(x: np.ndarray) -> np.ndarray:

@@ -61,14 +61,18 @@ def test_cache_bench_runs_in_bf16_keeping_its_keys_and_flags_disturbed_runs():
     assert {" ".join(d.split()[:2]) for d in r["disturbed"]} == over
 
 
-def test_benchmarks_without_a_precision_option_refuse_bf16():
-    import pytest
+def test_a_benchmark_that_runs_no_model_runs_where_auto_is_bf16(monkeypatch, capsys):
+    """Issue 31: a benchmark without a precision option refused `--dtype` resolving to bfloat16 (as `auto` does on a
+    native-bf16 CPU); it runs, saying the precision it used."""
+    import json
 
+    from profiling import bench_env
     from profiling.bench import main
 
-    with pytest.raises(SystemExit) as exc:
-        main(["env", "--dtype", "bfloat16"])
-    assert exc.value.code == 2
+    monkeypatch.setenv("RMUSCLE_NATIVE_BF16", "1")
+    monkeypatch.setattr(bench_env, "run", lambda quick=False: {"dtype": "none", "dtype_reason": "the workstation runs no model"})
+    assert main(["env", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["dtype"] == "none"
 
 
 def test_precision_bench_compares_both_models_in_both_precisions():
