@@ -44,7 +44,7 @@ def build_pack(
         help="A pack of this model to extend: the result is its next version (its entries plus the dataset's).")] = None,
     admit: Annotated[Admit, typer.Option(
         help="With --base: 'all' reference episodes, or 'thin': only those that add coverage to it, best first.")] = "all",
-    max_new_episodes: Annotated[Optional[int], typer.Option(min=1, help="At most this many new episodes.")] = None,
+    max_new_episodes: Annotated[Optional[int], typer.Option(callback=opt.number(1, 100_000), min=1, help="At most this many new episodes.")] = None,
     profile: Annotated[Optional[Path], typer.Option(help="profile.json from `rmuscle profile` (sets the ratios).")] = None,
     preset: Annotated[Optional[Preset], typer.Option(help="Ratios preset when no profile is given.")] = None,
     task: Annotated[Optional[str], typer.Option(help="Instruction to pack when the dataset holds several.")] = None,
@@ -60,7 +60,10 @@ def build_pack(
     from builders.build_pack import build_pack as run
 
     out_console = console(json_out)
-    bundle = opt.bundle_from(model, config, tokenizer, dtype)
+    from builders.pack_writer import check_target
+
+    check_target(str(out), overwrite, storage_options(out))  # before the model loads
+    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
     source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
     with Progress(TextColumn("building pack"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
                   console=out_console, transient=True) as progress:
@@ -69,7 +72,7 @@ def build_pack(
                       on_entry=lambda j, n: progress.update(bar, completed=j + 1, total=n), source=source, arms=arms,
                       base=base, admit=Admit(admit).value, max_new_episodes=max_new_episodes,
                       overwrite=overwrite)
-    d = summary.as_dict()
+    d = {**summary.as_dict(), "dtype_reason": said["dtype_reason"]}
     if json_out:
         emit_json(d)
         return

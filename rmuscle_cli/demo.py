@@ -26,10 +26,10 @@ app = typer.Typer()
 def demo(
     out: Annotated[Path, typer.Option(help="Report folder (episodes, pack, profile.json, plots, table).")] = Path("reports/demo"),
     task: Annotated[str, typer.Option(help="Task family (rmuscle record --list-tasks).")] = "bottle_to_pad",
-    episodes_per_region: Annotated[int, typer.Option(help="Reference episodes per workspace region.")] = 2,
-    eval_episodes: Annotated[int, typer.Option(help="Closed-loop episodes per method.")] = 8,
-    seed: Annotated[int, typer.Option(help="Base seed.")] = 0,
-    chunk_seconds: Annotated[float, typer.Option(
+    episodes_per_region: Annotated[int, typer.Option(callback=opt.number(1, 1_000), help="Reference episodes per workspace region.")] = 2,
+    eval_episodes: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Closed-loop episodes per method.")] = 8,
+    seed: Annotated[int, typer.Option(callback=opt.number(0, opt.SEED_MAX), help="Base seed.")] = 0,
+    chunk_seconds: Annotated[float, typer.Option(callback=opt.number(0, 60), 
         help="Seconds the simulated robot takes to execute each chunk (a real one: chunk/fps), in which the "
              "server's background work fills its window.")] = 0.2,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -46,7 +46,11 @@ def demo(
     from profiling.demo import run_demo
 
     check_task(task)
+    from runtime.jsonio import check_writable
+
+    check_writable(out, "report folder", directory=True)  # before minutes of compute
     c = console(json_out)
+    opt.say_precision(dtype)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=c, transient=True) as p:
         bars: dict[str, int] = {}

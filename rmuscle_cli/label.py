@@ -24,12 +24,14 @@ app = typer.Typer()
 def label(
     dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset rMuscle recorded (serve --record, record).")],
     episodes: Annotated[str, typer.Option(help="Episode indices, e.g. 3,5 or 0-4.")],
-    success: Annotated[Optional[bool], typer.Option("--success/--failure", help="The outcome to set.")] = None,
+    success: Annotated[bool, typer.Option("--success", help="Set the episodes' outcome to success.")] = False,
+    failure: Annotated[bool, typer.Option("--failure", help="Set the episodes' outcome to failure.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Set the outcome of recorded episodes."""
-    if success is None:
-        raise BadInputError("say which outcome: --success or --failure")
+    if success == failure:
+        raise BadInputError("--success and --failure exclude each other; pass one" if success
+                            else "say which outcome: --success or --failure")
     from builders.episodes import parse_episode_list
     from builders.label import label as run
 

@@ -28,8 +28,28 @@ class _RMuscleGroup(TyperGroup):
         try:
             return super().invoke(ctx)
         except RMuscleError as exc:
-            click.echo(f"rmuscle: error: {exc}", err=True)
+            typer.echo(f"rmuscle: error: {exc}", err=True)
             sys.exit(exc.exit_code)
+
+    def main(self, *args, standalone_mode: bool = True, **kwargs):
+        """Click's own refusals (an unknown flag, a value outside its choices or range) in the same one-line form
+        as every other, instead of typer's usage box."""
+        if not standalone_mode:
+            return super().main(*args, standalone_mode=False, **kwargs)
+        try:
+            rv = super().main(*args, standalone_mode=False, **kwargs)
+        except typer.Abort:
+            typer.echo("rmuscle: aborted", err=True)
+            sys.exit(1)
+        except typer.TyperException as exc:  # typer's click: usage errors and bad parameters
+            if type(exc).__name__ == "NoArgsIsHelpError":  # bare `rmuscle`: the help, as before
+                exc.show()
+            else:
+                where = exc.ctx.command_path if getattr(exc, "ctx", None) is not None else "rmuscle"
+                message = " ".join(exc.format_message().replace("Value error, ", "").split())
+                typer.echo(f"rmuscle: error: {message} (see `{where} --help`)", err=True)
+            sys.exit(exc.exit_code)
+        sys.exit(rv if isinstance(rv, int) else 0)
 
 
 app = typer.Typer(

@@ -16,6 +16,30 @@ Tokenizer = Annotated[Optional[Path], typer.Option(
     help="PaliGemma's SentencePiece tokenizer.model, for a checkpoint saved without one (LeRobot saves none).")]
 
 
+SEED_MAX = 2**32 - 1
+
+
+def number(lo: float | None = None, hi: float | None = None, lo_open: bool = False):
+    """A typer callback: the option's value is a finite number in [lo, hi] ((lo, hi] with `lo_open`), checked
+    before anything loads; NaN and infinities are refused (click's own ranges let NaN through)."""
+    import math
+
+    def check(ctx: typer.Context, param: typer.CallbackParam, value):
+        if value is None or ctx.resilient_parsing:
+            return value
+        flag = param.opts[0] if param.opts else param.name
+        if isinstance(value, float) and not math.isfinite(value):
+            raise typer.BadParameter(f"{value} is not a finite number", param_hint=flag)
+        below = lo is not None and (value <= lo if lo_open else value < lo)
+        if below or (hi is not None and value > hi):
+            left = "(" if lo_open else "["
+            raise typer.BadParameter(f"{value} is outside {left}{lo if lo is not None else '-inf'}, "
+                                     f"{hi if hi is not None else 'inf'}]", param_hint=flag)
+        return value
+
+    return check
+
+
 class DtypeChoice(str, Enum):
     auto = "auto"
     float32 = "float32"
@@ -26,7 +50,7 @@ Dtype = Annotated[DtypeChoice, typer.Option(
     "--dtype", help="Precision the model runs in: auto = bfloat16 where the CPU multiplies bf16 natively "
                     "(AMX-BF16/AVX512-BF16), else float32. Norms, softmax and the flow update stay float32.")]
 CallEvery = Annotated[Optional[int], typer.Option(
-    min=1, help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
+    callback=number(1, 10_000), min=1, help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
 SuccessEpisodes = Annotated[Optional[str], typer.Option(
     help="Episodes that count as references, e.g. 0,2,5 or 0-3 (default: the successful ones, or all if none is known).")]
 FailedEpisodes = Annotated[Optional[str], typer.Option(help="Episodes that do not count as references, e.g. 1,4.")]
@@ -34,10 +58,22 @@ CameraMap = Annotated[Optional[list[str]], typer.Option(
     help="DATASET_CAMERA=CHECKPOINT_CAMERA when the dataset names a camera differently; repeat per camera.")]
 
 
+def say_precision(dtype: DtypeChoice | str = "auto") -> dict:
+    """The precision a model runs in and why, said once on stderr → its JSON keys."""
+    from rmuscle_cli.output import err_console
+    from runtime.precision import resolve
+
+    p = resolve(DtypeChoice(dtype).value)
+    err_console.print(f"model precision: {p.describe()}", highlight=False, soft_wrap=True)
+    return {"dtype": p.dtype, "dtype_reason": p.reason}
+
+
 def bundle_from(model: str, config: str | None, tokenizer: Path | None, dtype: DtypeChoice | str = "auto"):
+    """The model to run (said: its precision, on stderr) → (bundle, its precision's JSON keys)."""
     from runtime.policy import load_bundle
 
-    return load_bundle(model, config=config, tokenizer=tokenizer, dtype=DtypeChoice(dtype).value)
+    bundle = load_bundle(model, config=config, tokenizer=tokenizer, dtype=DtypeChoice(dtype).value)
+    return bundle, say_precision(dtype)  # once it loaded: a checkpoint refused is one line
 
 
 def source_from(call_every: int | None, success_episodes: str | None, failed_episodes: str | None,

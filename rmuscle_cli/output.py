@@ -9,11 +9,19 @@ from typing import Any
 
 from rich.console import Console
 
-err_console = Console(stderr=True)
+PIPED_WIDTH = 400  # a table piped into a file or a bug report prints whole, never cut at 80 columns
+
+
+def _console(stderr: bool) -> Console:
+    stream = sys.stderr if stderr else sys.stdout
+    return Console(stderr=stderr, width=None if stream.isatty() else PIPED_WIDTH)
+
+
+err_console = _console(stderr=True)
 
 
 def console(as_json: bool) -> Console:
-    return err_console if as_json else Console()
+    return err_console if as_json else _console(stderr=False)
 
 
 def emit_json(obj: Any) -> None:

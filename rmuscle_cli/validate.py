@@ -27,18 +27,18 @@ def validate(
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
-    min_entries: Annotated[int, typer.Option(help="Entries needed per region and per cluster.")] = 2,
-    fallback_cosine: Annotated[Optional[float], typer.Option(
+    min_entries: Annotated[int, typer.Option(callback=opt.number(0, 100_000), help="Entries needed per region and per cluster.")] = 2,
+    fallback_cosine: Annotated[Optional[float], typer.Option(callback=opt.number(-1, 1), 
         help="Cosine below which deploy falls back to dense (default: the pack's calibrated threshold).")] = None,
-    min_retrieval_share: Annotated[float, typer.Option(help="Share of held-out calls that must find a reference.")] = 0.9,
-    min_action_cosine: Annotated[float, typer.Option(help="Warn below this cached-vs-dense action cosine.")] = 0.98,
-    min_gripper_agreement: Annotated[float, typer.Option(help="Warn below this gripper open/close agreement.")] = 0.95,
-    fidelity_calls: Annotated[int, typer.Option(min=1, help="Held-out calls replayed for fidelity.")] = 12,
-    max_error_vs_noise: Annotated[float, typer.Option(
+    min_retrieval_share: Annotated[float, typer.Option(callback=opt.number(0, 1), help="Share of held-out calls that must find a reference.")] = 0.9,
+    min_action_cosine: Annotated[float, typer.Option(callback=opt.number(-1, 1), help="Warn below this cached-vs-dense action cosine.")] = 0.98,
+    min_gripper_agreement: Annotated[float, typer.Option(callback=opt.number(0, 1), help="Warn below this gripper open/close agreement.")] = 0.95,
+    fidelity_calls: Annotated[int, typer.Option(callback=opt.number(1, 10_000), min=1, help="Held-out calls replayed for fidelity.")] = 12,
+    max_error_vs_noise: Annotated[float, typer.Option(callback=opt.number(0, 100, lo_open=True), 
         help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
-    min_token_coverage: Annotated[float, typer.Option(
+    min_token_coverage: Annotated[float, typer.Option(callback=opt.number(0, 1), 
         min=0.0, max=1.0, help="Fail below this share of the visual FFN-output change recomputed at the pack's ρp.")] = 0.3,
-    min_neuron_coverage: Annotated[float, typer.Option(
+    min_neuron_coverage: Annotated[float, typer.Option(callback=opt.number(0, 1), 
         min=0.0, max=1.0, help="Fail below this share of the expert contribution the pack's masks hold at its ρn.")] = 0.5,
     strict: Annotated[bool, typer.Option(
         "--strict", help="Fail (instead of warn) on the measured action figures: error vs noise, cosine, gripper.")] = False,
@@ -52,10 +52,14 @@ def validate(
                     fidelity_calls=fidelity_calls, max_error_vs_noise=max_error_vs_noise,
                     min_token_coverage=min_token_coverage, min_neuron_coverage=min_neuron_coverage, strict=strict)
     out = console(json_out)
+    from runtime.pack import open_pack
+
+    opened = open_pack(pack, storage_options(pack))  # a pack that cannot be read is refused before the model loads
+    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
     with out.status("validating pack"):
-        report = run(pack, opt.bundle_from(model, config, tokenizer, dtype), th, storage_options(pack))
+        report = run(pack, bundle, th, storage_options(pack), pack=opened)
     if json_out:
-        emit_json(report.as_dict())
+        emit_json({**report.as_dict(), **said})
     else:
         for c in report.checks:
             out.print(f"{'[green]pass[/]' if c.ok else '[red]FAIL[/]'}  {c.name:<20} {c.detail}", markup=True, highlight=False)

@@ -201,10 +201,10 @@ def test_validate_cli_exit_codes(built, tmp_path):
     assert ok.exit_code == 0, ok.output
     assert json.loads(ok.stdout)["ok"] is True
     warned = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
-                                 "--min-action-cosine", "1.01", "--fidelity-calls", "2"])
+                                 "--min-action-cosine", "1", "--fidelity-calls", "2"])
     assert warned.exit_code == 0 and "warn  fidelity" in warned.stdout and "min action cosine" in warned.stdout
     strict = runner.invoke(app, ["validate", str(built[0]), "--min-entries", "1", "--min-retrieval-share", "0",
-                                 "--min-action-cosine", "1.01", "--fidelity-calls", "2", "--strict"])
+                                 "--min-action-cosine", "1", "--fidelity-calls", "2", "--strict"])
     assert strict.exit_code == 1 and "check(s) failed: fidelity" in strict.stderr
     assert "FAIL  fidelity" in strict.stdout
     (tmp_path / "plain").mkdir()

@@ -75,7 +75,7 @@ def test_cli_bad_input_exits_2(tmp_path):
     r = runner.invoke(app, ["record", "--task", "juggle", "--out", str(tmp_path / "x")])
     assert r.exit_code == 2 and "unknown task 'juggle'" in r.stderr
     r = runner.invoke(app, ["record", "--task", "handover", "--out", str(tmp_path / "x"), "--episodes-per-region", "0"])
-    assert r.exit_code == 2 and "--episodes-per-region must be at least 1, got 0" in r.stderr
+    assert r.exit_code == 2 and "--episodes-per-region: 0 is outside [1, 10000]" in r.stderr
     blocker = tmp_path / "file"
     blocker.write_text("not a directory")
     r = runner.invoke(app, ["record", "--task", "handover", "--out", str(blocker / "sub")])

@@ -42,6 +42,21 @@ CASES = [
     (["profile", "{d}/ep", "--out", "/proc/x/profile.json"], "cannot write the profile"),
     (["profile", "{d}/ep", "--plots", "/proc/x/plots"], "cannot write the plots directory"),
     (["cluster", "{d}/ep", "--out", "/proc/x/c.json"], "cannot write the report"),
+    # issue 32: numbers without a range, tracebacks, and typer's usage box
+    (["serve", "--dense", "--fallback-cosine", "nan"], "--fallback-cosine: nan is not a finite number"),
+    (["serve", "--dense", "--fallback-cosine", "1.5"], "--fallback-cosine: 1.5 is outside [-1, 1]"),
+    (["validate", "{d}/x.zarr", "--fallback-cosine", "-inf"], "--fallback-cosine"),
+    (["serve", "--dense", "--max-frame-mb", "-1"], "--max-frame-mb: -1.0 is outside (0, 4096]"),
+    (["serve", "--dense", "--max-frame-mb", "0"], "--max-frame-mb"),
+    (["serve", "--dense", "--rho-p", "0"], "--rho-p"),
+    (["record", "--task", "bottle_to_pad", "--out", "{d}/r", "--episodes-per-region", "999999999999"],
+     "--episodes-per-region: 999999999999 is outside [1, 10000]"),
+    (["profile", "{d}/ep", "--coverage-p", "nan"], "--coverage-p"),
+    (["serve", "--pack", "{d}/x.zarr", "--preset", "turbo"], "'turbo' is not one of 'fast', 'default', 'slow'"),
+    (["record", "--task", "bottle_to_pad", "--out", "{d}/r", "--dtype", "float8"], "'float8' is not one of"),
+    (["build-pack"], "Missing argument"),
+    (["label", "{d}/ep", "--episodes", "0", "--success", "--failure"], "--success and --failure exclude each other"),
+    (["demo", "--out", "/proc/demo"], "cannot write the report folder /proc/demo"),
 ]
 
 
@@ -50,3 +65,5 @@ def test_bad_command_line_is_one_line_exit_2(ws, args, message):
     r = runner.invoke(app, [a.format(d=ws) for a in args])
     assert r.exit_code == 2, (r.exit_code, r.output[-500:], repr(r.exception))
     assert message in r.output and "Traceback" not in r.output
+    lines = [ln for ln in r.stderr.strip().splitlines() if not ln.startswith("model precision: ")]
+    assert len(lines) == 1 and lines[0].startswith("rmuscle: error: "), r.stderr  # one line, no usage box

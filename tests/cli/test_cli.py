@@ -32,7 +32,8 @@ def test_unknown_option_is_exit_2():
 def test_typed_error_is_one_line_and_exit_2():
     r = runner.invoke(app, ["demo", "--eval-episodes", "0"])
     assert r.exit_code == 2
-    assert r.stderr.strip() == "rmuscle: error: --eval-episodes and --episodes-per-region must be at least 1"
+    assert r.stderr.strip() == ("rmuscle: error: Invalid value for --eval-episodes: 0 is outside [1, 10000] "
+                                "(see `rmuscle demo --help`)")
 
 
 def test_bad_checkpoint_is_exit_2_naming_the_path(tmp_path):
@@ -71,7 +72,8 @@ def test_subprocess_help_does_not_import_torch_and_exit_codes():
     assert r.stdout.strip().splitlines()[-1] == "False", r.stdout + r.stderr
     r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "demo", "--eval-episodes", "-1"],
                        capture_output=True, text=True, timeout=120)
-    assert r.returncode == 2 and r.stderr.strip() == "rmuscle: error: --eval-episodes and --episodes-per-region must be at least 1"
+    assert r.returncode == 2 and r.stderr.strip().startswith("rmuscle: error: Invalid value for --eval-episodes: -1 is "
+                                                             "outside [1, 10000]") and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run([sys.executable, "-m", "rmuscle_cli.main", "--version"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and __version__ in r.stdout
 

@@ -166,6 +166,6 @@ def test_profile_bad_input(datasets, tmp_path):
     r = runner.invoke(app, ["profile", str(empty)])
     assert r.exit_code == 2
     r = runner.invoke(app, ["profile", str(datasets / "bottle"), "--coverage-p", "1.5"])
-    assert r.exit_code == 2 and "--coverage-p must be in (0, 1]" in r.stderr
+    assert r.exit_code == 2 and "--coverage-p: 1.5 is outside (0, 1]" in r.stderr
     r = runner.invoke(app, ["profile", str(datasets / "bottle"), "--compare", str(datasets / "bottle")])
     assert r.exit_code == 2 and "holds the same task" in r.stderr
