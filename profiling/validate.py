@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from runtime.arrays import to_numpy
 from runtime.pack import FingerprintMismatch, Pack, open_pack
 
 
@@ -123,24 +124,10 @@ def consistency(pack: Pack, bundle, entries) -> dict:
     compact inputs and the recorded noise seed (mean top-k overlap with the stored ones), prompt
     tokens re-made from the stored state and the pack's instruction, and every joint history
     ending in its entry's state and continuing its episode's previous one."""
-    import torch
-
-    from runtime.caches import build_masks, compact_args, expert_contributions
+    from runtime.family import runner_for
     from runtime.policy import prompt_tokens
 
-    model, cfg = bundle.model, bundle.cfg
-    rho_n, groups, k = pack.ratios[1], pack.attrs["groups"], int(pack.attrs["sizes"]["mask_k"])
-    seeds = pack.array("entries/noise_seed")
-    overlaps = []
-    for j in entries:
-        args, feats = compact_args(pack.compact_inputs(int(j)))
-        noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(int(seeds[j])))
-        with torch.inference_mode():
-            prefix = model.prefill(*args, features=feats)
-            fresh = build_masks(expert_contributions(model, prefix, noise), rho_n, groups)
-        stored = pack.masks(int(j))
-        overlaps.append(float(np.mean([len(np.intersect1d(f[:k].numpy(), m[:k].numpy())) / k
-                                       for fl, ml in zip(fresh, stored) for f, m in zip(fl, ml)])))
+    overlaps = runner_for(bundle).mask_overlaps(pack, entries)
     state, tokens, mask = (pack.array(f"entries/{a}") for a in ("state", "tokens", "token_mask"))
     entries = np.asarray(entries, dtype=np.int64)
     made, made_mask = prompt_tokens(bundle, list(state[entries]), [pack.instructions[0]] * len(entries))
@@ -211,9 +198,9 @@ def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
             dense, contrib = dense_denoise_with_contributions(model, prefix, noise)
             resampled = model.denoise(prefix, other)
         tokens_cov.append(float(np.mean([
-            token_coverage(drift(r.x[0, :P], xr).numpy(), (r.y[0, :P] - yr).float().square().sum(-1).numpy(),
+            token_coverage(to_numpy(drift(r.x[0, :P], xr)), to_numpy((r.y[0, :P] - yr).float().square().sum(-1)),
                            [rho_p])["input_ranked"][0] for r, xr, yr in zip(recs, entry.x_ref, entry.y_ref)])))
-        neurons_cov.append(mask_coverage(contrib.numpy(), [[m.numpy() for m in ms] for ms in entry.masks], groups, k_n))
+        neurons_cov.append(mask_coverage(to_numpy(contrib), [[to_numpy(m) for m in ms] for ms in entry.masks], groups, k_n))
         approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
         m.compare(bundle, dense, resampled, approx, gripper_cols)
     cons = consistency(pack, bundle, sorted(set(refs)))
@@ -252,7 +239,7 @@ class Measured:
         from runtime.policy import finish_actions
 
         d = bundle.action_dim
-        self.vs_noise.append(error_vs_noise(*(t[0, :, :d].float().numpy() for t in (dense, resampled, approx))))
+        self.vs_noise.append(error_vs_noise(*(to_numpy(t[0, :, :d]) for t in (dense, resampled, approx))))
         a, b = finish_actions(bundle, dense)[0], finish_actions(bundle, approx)[0]
         self.cosines.append(float(np.dot(a.ravel(), b.ravel()) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)))
         self.errors.append(float(np.abs(a - b).max()))
@@ -293,10 +280,10 @@ def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
             resampled = model.denoise(ctx, proprio, domain, other[None].to(noise.dtype))
             approx, _ = runner.cached.denoise(ctx, proprio, domain, noise, ref, Ratios(rho_p, rho_n))
         m.tokens_cov.append(float(np.mean([
-            token_coverage(drift(x[b, t], ref.x_ref[b, t]).float().numpy(),
-                           (y[b, t] - ref.y_ref[b, t]).float().square().sum(-1).numpy(), [rho_p])["input_ranked"][0]
+            token_coverage(to_numpy(drift(x[b, t], ref.x_ref[b, t])),
+                           to_numpy((y[b, t] - ref.y_ref[b, t]).float().square().sum(-1)), [rho_p])["input_ranked"][0]
             for b in range(x.shape[0]) for t in range(x.shape[1])])))
-        m.neurons_cov.append(mask_coverage(c.numpy(), [[g.numpy() for g in ms] for ms in ref.masks], groups, k_n))
+        m.neurons_cov.append(mask_coverage(to_numpy(c), [[to_numpy(g) for g in ms] for ms in ref.masks], groups, k_n))
         post = model.action_space.postprocess
         m.compare(bundle, post(dense), post(resampled), post(approx), gripper_cols)
     cons = xvla_consistency(pack, bundle)
@@ -316,17 +303,10 @@ def xvla_consistency(pack: Pack, bundle) -> dict:
     """X-VLA entries against this checkpoint: proprio re-made from the stored states (its normaliser), the
     domain id its pre-processor adds, and the joint histories. The stored context cannot be re-made
     without the frames; the fingerprint vouches for the weights that made it."""
-    import torch
+    from runtime.family import runner_for
 
-    from runtime.observation import STATE_KEY
-    from runtime.xvla import proprio_input
-
-    state, proprio, domain = (pack.array(f"entries/{a}") for a in ("state", "proprio", "domain"))
-    norm = np.stack([bundle.normalizer.normalize(STATE_KEY.replace("/", "."), s) for s in state]).astype(np.float32)
-    made = proprio_input(bundle.cfg, torch.from_numpy(norm)).numpy()
-    return {"proprio_match": float(np.mean(np.all(np.isclose(made, proprio, atol=1e-6), axis=1))),
-            "domain_match": float(np.mean(domain == int(bundle.meta.get("domain_id", 0)))),
-            "histories_match": _histories_match(pack)}
+    proprio, domain = runner_for(bundle).input_match(pack)
+    return {"proprio_match": proprio, "domain_match": domain, "histories_match": _histories_match(pack)}
 
 
 def _judge(m: Measured, cons: dict, failed: list[str], agreed: str, th: Thresholds, rho_p: float, rho_n: float) -> Check:
@@ -386,7 +366,7 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
 
         bundle = load_bundle(model, dtype=dtype)
         try:
-            check_fingerprint(pack, bundle.fingerprint(), bundle.family)
+            check_fingerprint(pack, bundle.fingerprint(), bundle.family, bundle.cfg)
             checks.append(Check("compatibility", True, f"built for this model ({pack.model_fingerprint}) in "
                                 f"{pack.precision}, checked in {bundle.cfg.dtype}"))
         except FingerprintMismatch as exc:

@@ -36,15 +36,25 @@ import numpy as np
 import torch
 
 from runtime.caches import Calibration
-from runtime.errors import CacheEntryError
+from runtime.errors import CacheEntryError, ServerFault
 from runtime.family import runner_for
 from runtime.observation import Observation
-from runtime.pack import FamilyMismatch, Pack, PackError, family_mismatch
+from runtime.pack import FamilyMismatch, Pack, PackError, config_mismatch, family_mismatch
 from runtime.policy import Bundle, PolicyBase, padded_history
 from runtime.ratios import Ratios
 from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
 
 log = logging.getLogger("rmuscle.deploy")
+SPOT_CHECK_ENTRIES = 2  # `verify="sample"`: an episode's first entry and one more, each one dense call (π0.5)
+
+
+class EngineFailed(ServerFault):
+    """The inference thread died: no call can run in this process (the server's fault, not the client's)."""
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0][:160] if str(exc) else ""
+    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def normalise_prompt(text: str) -> str:
@@ -70,6 +80,10 @@ class DeployConfig:
     # Time each cache's FFN against dense at each served ratio set, once, and run dense whichever does
     # not pay ("on" | "off" | "auto": on in bfloat16, where emulated GEMMs can make the masked path slower).
     calibrate: str = "auto"
+    # At a pack's load, beyond its checksums and value ranges: "sample" rebuilds SPOT_CHECK_ENTRIES entries from
+    # their stored inputs (π0.5: the masks, one dense call each; X-VLA: proprio and domain), "full" every entry,
+    # "none" nothing (`serve --verify`; serve defaults to sample).
+    verify: str = "none"
 
     def calibrating(self, precision: str) -> bool:
         if self.calibrate not in ("auto", "on", "off"):
@@ -175,6 +189,7 @@ class PackStore:
         self.prepared: list[int] = []  # entries holding gathered weights, oldest first
         self.reconstructed = 0
         self.out_of_service: str | None = None  # why the pack no longer serves (it could not be read)
+        self.last_failure: str | None = None  # the latest faulty entry and why (its calls run dense)
 
     def wanted(self, i: int) -> bool:
         return i in self.pinned or self.holders[i] > 0
@@ -209,6 +224,7 @@ class PackStore:
     def state(self) -> dict:
         return {"in_service": self.out_of_service is None, "out_of_service": self.out_of_service,
                 "ready": len(self.ready), "queued": len(self.queued), "failed": len(self.failed),
+                "last_failure": self.last_failure,
                 "pinned": len(self.pinned), "held": len(self.holders), "prepared": len(self.prepared),
                 "bytes": self.nbytes(), "reconstructed": self.reconstructed}
 
@@ -234,6 +250,8 @@ class Engine:
         self._calls: collections.deque = collections.deque()
         self._cv = threading.Condition()
         self._stop = False
+        self.failure: str | None = None  # why the thread died (then every call fails at once)
+        self.dead = threading.Event()  # set when it did: the server stops and exits non-zero
         self._thread = threading.Thread(target=self._loop, name="rmuscle-infer", daemon=True) if threaded else None
         self._idle = threading.Event()
         self._idle.set()
@@ -259,7 +277,13 @@ class Engine:
             self._take_out_of_service(pack, None, reason)
             return None
         if store is None:
-            problems, arrays = pack.verify_for_serving()
+            differs = config_mismatch(pack, self.bundle.cfg)  # what the gathers and reconstructions index with
+            if differs is not None:
+                problems, arrays = [f"its model_config attribute does not describe this model ({differs})"], {}
+            else:
+                problems, arrays = pack.verify_for_serving()
+                if not problems:
+                    problems = self.runner.spot_check(pack, self._spot_entries(pack, arrays))
             if problems:
                 reason = f"failed serve's check: {problems[0]}" + (f" (+{len(problems) - 1} more)" if len(problems) > 1 else "")
                 if refuse:
@@ -276,6 +300,18 @@ class Engine:
                                       f"over the {self.cfg.memory_cap_bytes >> 20} MB memory cap; raise the cap")
             self._queue(store, sorted(store.pinned), budgeted=False)
         return store
+
+    def _spot_entries(self, pack: Pack, arrays: dict) -> list[int]:
+        """The entries `cfg.verify` rebuilds at load: none, all, or an initial one and one seeded by the pack's id."""
+        if self.cfg.verify not in ("none", "sample", "full"):
+            raise CacheEntryError(f"verify {self.cfg.verify!r}: choose none, sample or full")
+        if self.cfg.verify == "none":
+            return []
+        if self.cfg.verify == "full":
+            return list(range(pack.num_entries))
+        rng = np.random.default_rng(int.from_bytes(pack.pack_id.encode()[:8].ljust(8, b"\0"), "little"))
+        first = int(np.flatnonzero(arrays["entries/initial"])[0])
+        return sorted({first, *rng.integers(pack.num_entries, size=SPOT_CHECK_ENTRIES - 1).tolist()})
 
     def calibration_for(self, ratios: Ratios, pack: Pack) -> Calibration | None:
         """Whether each cache pays at `ratios` here (measured once per ratio set: one model's packs share
@@ -334,11 +370,25 @@ class Engine:
         else:
             entry = store.ready.get(i)
             if entry is not None and i not in store.prepared:
-                self.runner.prepare(entry, store.index.ratios.rho_n)
-                store.note_prepared(i, self.cfg.max_prepared)
+                try:
+                    self.runner.prepare(entry, store.index.ratios.rho_n)
+                except Exception as exc:  # noqa: BLE001 - a bad entry must never take the thread down
+                    self.entry_failed(store, i, f"its weight gather raised {_one_line(exc)}")
+                else:
+                    store.note_prepared(i, self.cfg.max_prepared)
         if not self.jobs:
             self._idle.set()
         return True
+
+    def entry_failed(self, store: PackStore, i: int, reason: str) -> None:
+        """Entry `i` is faulty (the pack's fault, never a client's): it serves no call again; the store's
+        state (metadata, /healthz) counts it and the log says why."""
+        store.failed.add(i)
+        store.ready.pop(i, None)
+        if i in store.prepared:
+            store.prepared.remove(i)
+        store.last_failure = f"entry {i}: {reason}"
+        log.warning("entry %d of %s failed: %s; calls retrieving it run dense", i, store.index.id, reason)
 
     def _take_out_of_service(self, pack: Pack, store: PackStore | None, reason: str) -> None:
         """A pack that cannot be read serves no more calls: its instructions run dense, and say why."""
@@ -364,8 +414,7 @@ class Engine:
         try:
             entry = self.runner.rebuild(stored, pack.ratios[1], i)
         except Exception as exc:  # noqa: BLE001 - a bad entry must never reach a call: marked, logged, skipped
-            store.failed.add(i)
-            log.warning("entry %d of %s could not be reconstructed (%s: %s)", i, store.index.id, type(exc).__name__, exc)
+            self.entry_failed(store, i, f"its reconstruction raised {_one_line(exc)}")
             return
         ms = 1e3 * (time.perf_counter() - t)
         self.rec_ms = ms if self.rec_ms is None else 0.8 * self.rec_ms + 0.2 * ms
@@ -389,8 +438,14 @@ class Engine:
 
     # -- the thread ---------------------------------------------------------------------------------
     def submit(self, fn, *args) -> concurrent.futures.Future:
-        """Run fn(*args) on the engine's thread before any queued job (a threaded engine; else now)."""
+        """Run fn(*args) on the engine's thread before any queued job (a threaded engine; else now). After
+        `close` this raises; after the thread died the future fails at once (`EngineFailed`)."""
+        if self._stop:
+            raise RuntimeError("the engine is closed; make a new one")
         future: concurrent.futures.Future = concurrent.futures.Future()
+        if self.failure is not None:
+            future.set_exception(EngineFailed(self.failure))
+            return future
         if not self.threaded:
             try:
                 future.set_result(fn(*args))
@@ -403,6 +458,20 @@ class Engine:
         return future
 
     def _loop(self) -> None:
+        try:
+            self._serve_loop()
+        except BaseException as exc:  # noqa: BLE001 - a bug escaped a call's or a job's own handling
+            self.failure = f"the inference thread stopped: {_one_line(exc)}"
+            log.critical("%s; every call now fails and the server stops", self.failure, exc_info=True)
+            with self._cv:
+                waiting, self._calls = list(self._calls), collections.deque()
+            for _, _, future in waiting:
+                if future.set_running_or_notify_cancel():
+                    future.set_exception(EngineFailed(self.failure))
+            self._snapshot = {**self._snapshot, "status": "failed", "failure": self.failure}
+            self.dead.set()
+
+    def _serve_loop(self) -> None:
         while True:
             with self._cv:
                 while not self._calls and not self.jobs and not self._stop:
@@ -421,16 +490,20 @@ class Engine:
                 self._run_job()  # jobs are only touched on this thread
             self._snapshot = self._health()  # what other threads read (healthz): never the live state
 
-    def close(self) -> None:
+    def close(self, wait: bool = True) -> None:
+        """Stop the thread after the calls already submitted; `wait`: until it has ended (a job in progress
+        finishes first)."""
         if self._thread is not None:
             with self._cv:
                 self._stop = True
                 self._cv.notify()
-            self._thread.join(60)
+            if wait:
+                self._thread.join(60)
+        self._stop = True
 
     def shutdown(self, wait: bool = False) -> None:
-        """As an executor's: the server stops its runner so."""
-        self.close()
+        """As an executor's: the server stops its runner so, without waiting on a job in progress."""
+        self.close(wait=wait)
 
     # -- sessions -----------------------------------------------------------------------------------
     def open_session(self, policy: CachedPolicy) -> int:
@@ -660,7 +733,15 @@ class CachedPolicy(PolicyBase):
             if asked and not check.pays]
         use_context = self.cfg.use_context and "context" not in caches_off
         use_action = self.cfg.use_action and "action" not in caches_off
-        actions, st = self.runner.run(front, entry, index.ratios if index else None, noise, use_context, use_action)
+        try:
+            actions, st = self.runner.run(front, entry, index.ratios if index else None, noise, use_context, use_action)
+        except Exception as exc:  # noqa: BLE001 - with an entry: the pack's fault, never the client's
+            if entry is None:
+                raise
+            self.engine.entry_failed(store, choice.use.index, f"a call with it raised {_one_line(exc)}")
+            report.fallback = f"reference {choice.use.index} is faulty ({_one_line(exc)}); this call ran dense"
+            entry = None
+            actions, st = self.runner.run(front, None, index.ratios, noise, use_context, use_action)
         if entry is not None:
             ref = choice.use.index
             s.hits += 1

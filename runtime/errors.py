@@ -36,3 +36,9 @@ class ObservationError(BadInputError):
 
 class CacheEntryError(BadInputError):
     """A reference entry or ratio does not fit the model it is used with."""
+
+
+class ServerFault(RMuscleError):
+    """The server itself can no longer answer (its inference thread died): never the client's fault."""
+
+    exit_code = 1

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from runtime.arrays import to_numpy
 from runtime.observation import Observation, STATE_KEY
 from runtime.pack import PI05, XVLA, Pack
 from runtime.ratios import Ratios
@@ -46,6 +47,10 @@ class RunStats:
 
 def _tensor_bytes(tensors) -> int:
     return sum(t.numel() * t.element_size() for t in tensors)
+
+
+# The least a spot-checked entry's rebuilt masks overlap its stored ones (validate's own bar, --min-consistency).
+SPOT_CHECK_OVERLAP = 0.98
 
 
 class _Runner:
@@ -115,6 +120,32 @@ class Pi05Runner(_Runner):
         from runtime.caches import calibrate
 
         return calibrate(self.model, ratios)
+
+    def mask_overlaps(self, pack: Pack, entries) -> list[float]:
+        """Per entry, the mean top-k overlap of the masks this model builds from the entry's stored inputs and noise
+        seed with its stored masks (1.0: the same). Each costs one dense prefill and denoise."""
+        from runtime.caches import build_masks, compact_args, expert_contributions
+
+        rho_n, groups, k = pack.ratios[1], pack.attrs["groups"], int(pack.attrs["sizes"]["mask_k"])
+        seeds = pack.array("entries/noise_seed")
+        out = []
+        for j in entries:
+            args, feats = compact_args(pack.compact_inputs(int(j)))
+            noise = self.noise(torch.Generator().manual_seed(int(seeds[j])))
+            with torch.inference_mode():
+                prefix = self.model.prefill(*args, features=feats)
+                fresh = build_masks(expert_contributions(self.model, prefix, noise), rho_n, groups)
+            out.append(float(np.mean([len(np.intersect1d(to_numpy(f[:k]), to_numpy(m[:k]))) / k
+                                      for fl, ml in zip(fresh, pack.masks(int(j))) for f, m in zip(fl, ml)])))
+        return out
+
+    def spot_check(self, pack: Pack, entries) -> list[str]:
+        """What a range cannot catch (masks or features swapped between entries): the entries' masks rebuilt from
+        their stored inputs → problems."""
+        if not len(entries):
+            return []
+        return [f"entry {j}'s stored masks are not what its stored inputs give ({100 * o:.0f} % overlap)"
+                for j, o in zip(entries, self.mask_overlaps(pack, entries)) if o < SPOT_CHECK_OVERLAP]
 
     # -- the baselines (profiling/baselines.py) ---------------------------------------------------
     nirvana_prefix = 5  # NIRVANA's reused denoise steps (paper §6.1)
@@ -198,7 +229,7 @@ class XVLARunner(_Runner):
         t = time.perf_counter()
         with torch.inference_mode():
             ctx = self.model.encode(inputs.input_ids, inputs.image_input, inputs.image_mask)
-        key = torch.cat([ctx.vlm_features[0], ctx.aux_visual_inputs[0]]).flatten().float().numpy()
+        key = to_numpy(torch.cat([ctx.vlm_features[0], ctx.aux_visual_inputs[0]]).flatten())
         return Front((inputs, ctx), key, 1e3 * (time.perf_counter() - t))
 
     def noise(self, gen: torch.Generator) -> torch.Tensor:
@@ -224,6 +255,29 @@ class XVLARunner(_Runner):
 
     def held_bytes(self, entry) -> int:
         return entry.nbytes() + _tensor_bytes(t for w in entry._gathered.values() for t in (w.w1, w.b1, w.w2))
+
+    def input_match(self, pack: Pack, entries=None) -> tuple[float, float]:
+        """The share of `entries` (default all) whose stored proprio is what this model's normaliser makes of their
+        stored state, and whose domain id is this checkpoint's → (proprio share, domain share)."""
+        from runtime.xvla import proprio_input
+
+        idx = np.arange(pack.num_entries) if entries is None else np.asarray(list(entries), dtype=np.int64)
+        state, proprio, domain = (pack.array(f"entries/{a}")[idx] for a in ("state", "proprio", "domain"))
+        norm = np.stack([self.bundle.normalizer.normalize(STATE_KEY.replace("/", "."), s) for s in state]).astype(np.float32)
+        made = to_numpy(proprio_input(self.model.cfg, torch.from_numpy(norm)))
+        return (float(np.mean(np.all(np.isclose(made, proprio, atol=1e-6), axis=1))),
+                float(np.mean(domain == int(self.bundle.meta.get("domain_id", 0)))))
+
+    def spot_check(self, pack: Pack, entries) -> list[str]:
+        """The entries' proprio and domain against what this checkpoint makes (X-VLA packs store no masks; their
+        context cannot be re-made without the frames) → problems."""
+        if not len(entries):
+            return []
+        proprio, domain = self.input_match(pack, entries)
+        return ([f"{100 * (1 - proprio):.0f} % of the checked entries hold another proprio than their state gives"]
+                if proprio < 1 else []) + ([f"{100 * (1 - domain):.0f} % of the checked entries are of another domain "
+                                            f"than this checkpoint's {self.bundle.meta.get('domain_id', 0)}"]
+                                           if domain < 1 else [])
 
     def calibrate(self, ratios: Ratios, pack: Pack):
         from runtime.xvla_caches import calibrate_xvla

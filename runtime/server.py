@@ -31,7 +31,7 @@ from typing import Callable
 import numpy as np
 
 from runtime import __version__, codec
-from runtime.errors import BadInputError, ObservationError, RMuscleError
+from runtime.errors import BadInputError, ObservationError, RMuscleError, ServerFault
 from runtime.jsonio import json_default
 from runtime.observation import Observation
 
@@ -46,6 +46,11 @@ class ServerConfig:
     api_key: str | None = None
     max_frame_bytes: int = 16 << 20
     max_sessions: int = 8  # connections beyond this are refused (HTTP 503), the open ones unaffected
+    # A client that stops mid-frame cannot answer a ping (its pong waits behind the frame's missing bytes), so
+    # the ping timeout also bounds how long a started frame may stall; 0 turns pings off.
+    ping_interval_s: float = 20.0
+    ping_timeout_s: float = 20.0
+    handshake_timeout_s: float = 10.0  # the HTTP upgrade, and the first byte of it
 
     def __post_init__(self) -> None:
         if not _is_loopback(self.host) and not self.api_key:
@@ -97,10 +102,13 @@ class PolicyServer:
     def _process_request(self, connection, request):
         authorised = self._authorised(request)
         if request.path == "/healthz":
-            body = {"status": "ok"}  # without the key (when one is set): alive, nothing more
+            failure = getattr(self.runner, "failure", None)
+            body = {"status": "failed" if failure else "ok"}  # without the key (when one is set): alive, nothing more
             if authorised:
                 body.update({"server": "rmuscle", "version": __version__, "connections": self.stats.active,
                              "calls": self.stats.calls, "errors": self.stats.errors, **self.health_fn()})
+                if failure:
+                    body.update(status="failed", failure=failure)
             resp = connection.respond(http.HTTPStatus.OK, json.dumps(body, default=json_default) + "\n")
             resp.headers["Content-Type"] = "application/json"
             return resp
@@ -149,7 +157,10 @@ class PolicyServer:
             if policy is not None:
                 if self.recorder is not None:
                     self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
-                await self._on_runner(policy.close)  # its window's entries go back to the store
+                try:
+                    await self._on_runner(policy.close)  # its window's entries go back to the store
+                except ServerFault:
+                    pass  # the engine died: nothing left to give back
 
     async def _on_runner(self, fn, *args):
         return await asyncio.wrap_future(self._run.submit(fn, *args))
@@ -159,11 +170,18 @@ class PolicyServer:
         try:
             if isinstance(frame, str):
                 raise BadInputError("requests must be binary msgpack frames, got a text frame")
-            request = _str_keys(codec.unpackb(frame, max_bytes=self.config.max_frame_bytes))
+            # decoded off the event loop, so /healthz and other sessions never wait on a large frame
+            decoded = await asyncio.get_running_loop().run_in_executor(
+                None, lambda: codec.unpackb(frame, max_bytes=self.config.max_frame_bytes))
+            request = _str_keys(decoded)
             start, outcome = _episode_flags(request)
             if set(request) == {EPISODE_END}:  # the robot reports an outcome, and nothing else
-                frames = self.recorder.end(policy, outcome) if self.recorder is not None else 0
-                return {EPISODE_END: {"success": outcome, "frames": frames, "recorded": self.recorder is not None}}
+                if self.recorder is None:
+                    return {EPISODE_END: {"success": outcome, "frames": 0, "recorded": False}}
+                frames, written = self.recorder.end_written(policy, outcome)
+                # acknowledged once on disk as LeRobot reads it: a kill after this reply loses nothing acknowledged
+                recorded = bool(await asyncio.wrap_future(written)) if frames else False
+                return {EPISODE_END: {"success": outcome, "frames": frames, "recorded": recorded}}
             obs = Observation.from_wire(request, self.spec)
             if start and self.recorder is not None:
                 self.recorder.end(policy, None)  # a new episode ends the one before, outcome unknown
@@ -179,6 +197,10 @@ class PolicyServer:
             if self.on_call:
                 self.on_call(out)
             return out
+        except ServerFault as exc:  # the server's own: said as such, never as the client's bad request
+            self.stats.errors += 1
+            self.stats.last_error = str(exc)[:MAX_ERROR_CHARS]
+            return f"server error: {self.stats.last_error}"
         except RMuscleError as exc:
             self.stats.errors += 1
             msg = str(exc)
@@ -191,26 +213,40 @@ class PolicyServer:
             return "internal server error during inference (details are in the server log)"
 
     # -- lifecycle -----------------------------------------------------------------------------------
-    async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None) -> None:
+    async def serve(self, ready: threading.Event | None = None, stop: asyncio.Event | None = None,
+                    on_bound: Callable[[int], None] | None = None) -> None:
         from websockets.asyncio.server import serve
 
         # Every call of every session on one thread: each thread that runs torch keeps an OpenMP team,
         # and several teams on a few cores slow each other's small ops.
         self._run = self.runner or concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="rmuscle-infer")
         try:
-            async with serve(self._handler, self.config.host, self.config.port, compression=None,
-                             max_size=2 * self.config.max_frame_bytes, process_request=self._process_request,
-                             ping_interval=None) as server:
+            c = self.config
+            async with serve(self._handler, c.host, c.port, compression=None, max_size=2 * c.max_frame_bytes,
+                             process_request=self._process_request, ping_interval=c.ping_interval_s or None,
+                             ping_timeout=c.ping_timeout_s or None, open_timeout=c.handshake_timeout_s) as server:
                 self._server = server
                 self.bound_port = server.sockets[0].getsockname()[1]
+                if on_bound is not None:
+                    on_bound(self.bound_port)
                 if ready is not None:
                     ready.set()
-                if stop is None:
-                    await asyncio.Future()
-                else:
-                    await stop.wait()
+                await self._until_stopped(stop)
         finally:
             self._run.shutdown(wait=False)  # its thread and OpenMP team end with the server
+
+    async def _until_stopped(self, stop: asyncio.Event | None) -> None:
+        """Until `stop` is set, or raise `ServerFault` once the runner's thread has died (the process then
+        exits non-zero instead of holding its port with nothing to answer)."""
+        dead = getattr(self._run, "dead", None)
+        stop = stop or asyncio.Event()
+        while not stop.is_set():
+            if dead is not None and dead.is_set():
+                raise ServerFault(f"{self._run.failure}; restart serve (the log has the traceback)")
+            try:
+                await asyncio.wait_for(stop.wait(), 0.2)
+            except asyncio.TimeoutError:
+                pass
 
 
 EPISODE_START, EPISODE_END = "episode_start", "episode_end"
@@ -269,12 +305,16 @@ class BackgroundServer:
         self._ready = threading.Event()
         self._loop = asyncio.new_event_loop()
         self._stop: asyncio.Event | None = None
+        self.error: ServerFault | None = None
         self._thread = threading.Thread(target=self._run, daemon=True)
 
     def _run(self) -> None:
         asyncio.set_event_loop(self._loop)
         self._stop = asyncio.Event()
-        self._loop.run_until_complete(self.server.serve(self._ready, self._stop))
+        try:
+            self._loop.run_until_complete(self.server.serve(self._ready, self._stop))
+        except ServerFault as exc:  # the engine's thread died: serving ended by itself
+            self.error = exc
 
     def __enter__(self) -> BackgroundServer:
         self._thread.start()
@@ -312,7 +352,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
     registry = packs if isinstance(packs, PackRegistry) else PackRegistry(packs)
     for p in registry.packs():
         try:
-            check_fingerprint(p, bundle.fingerprint(), bundle.family)
+            check_fingerprint(p, bundle.fingerprint(), bundle.family, bundle.cfg)
         except FingerprintMismatch as exc:  # to serve, a pack for another model is bad input (exit 2)
             raise PackError(str(exc)) from None
         deploy.ratios_for(p)  # refuses a ρn above a pack's own before anything serves
