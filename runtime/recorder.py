@@ -10,12 +10,15 @@ outcome `rmuscle.success` (1, 0, or -1 when the robot never reported it). The da
 
 An episode is buffered in memory while it runs and written when it ends (the next episode start,
 the connection closing, or the robot's `episode_end` report): a SIGKILL loses at most the episodes
-in progress, and each write is journalled (runtime.dataset), so the dataset stays whole. The writer
+in progress and those not yet acknowledged (the server answers `recorded: true` only once the episode
+is written and renamed into place), and each write is journalled (runtime.dataset), so the dataset
+stays whole. The writer
 thread runs at the lowest CPU priority and never touches torch.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import json
 import logging
 import os
@@ -162,15 +165,21 @@ class Recorder:
 
     def end(self, session: object, success: bool | None) -> int:
         """End `session`'s episode with its outcome (None: not reported) and queue it for writing → frames."""
+        return self.end_written(session, success)[0]
+
+    def end_written(self, session: object, success: bool | None) -> tuple[int, concurrent.futures.Future]:
+        """As `end` → (frames, a future that turns True once the episode is in the dataset as LeRobot reads it,
+        renamed into place, or False when it was not written). Acknowledge the robot only after it."""
+        done: concurrent.futures.Future = concurrent.futures.Future()
         ep = self._open.pop(session, None)
-        if ep is None or not ep.frames:
-            return 0
-        if ep.error:
-            self.stats["episodes_dropped"] += 1
-            log.warning("recording: %s", ep.error)
-            return 0
-        self._queue.put((ep, success, time.monotonic() - ep.started))
-        return len(ep.frames)
+        if ep is None or not ep.frames or ep.error:
+            if ep is not None and ep.error:
+                self.stats["episodes_dropped"] += 1
+                log.warning("recording: %s", ep.error)
+            done.set_result(False)
+            return 0, done
+        self._queue.put((ep, success, time.monotonic() - ep.started, done))
+        return len(ep.frames), done
 
     def frames_in_progress(self, session: object) -> int:
         ep = self._open.get(session)
@@ -186,13 +195,15 @@ class Recorder:
             job = self._queue.get()
             if job is None:
                 return
-            ep, success, seconds = job
+            ep, success, seconds, done = job
+            written = False
             try:
-                self._write(ep, success, seconds)
+                written = self._write(ep, success, seconds)
             finally:
+                done.set_result(written)
                 self._queue.task_done()
 
-    def _write(self, ep: _Open, success: bool | None, seconds: float) -> None:
+    def _write(self, ep: _Open, success: bool | None, seconds: float) -> bool:
         outcome = np.array([-1 if success is None else int(success)], np.int64)
         for f in ep.frames:
             f["rmuscle.success"] = outcome
@@ -208,7 +219,7 @@ class Recorder:
                 dataset.recover_interrupted(self.root)
             except OSError:
                 pass
-            return
+            return False
         if self.fixed_shapes is None:
             self.fixed_shapes = dict(ep.shapes)
         self.stats["episodes_written"] += 1
@@ -218,6 +229,7 @@ class Recorder:
                 self.on_episode(RecordedEpisode(index, task, success, frames, ep.hits, seconds))
             except Exception:  # noqa: BLE001 - a listener's bug must not stop the recording
                 log.exception("recording: the episode listener failed")
+        return True
 
     def flush(self) -> None:
         """Wait until every queued episode is written (tests, shutdown)."""

@@ -256,3 +256,44 @@ def test_serve_stops_cleanly_on_a_signal(tmp_path, sig):
         proc.kill()
     assert proc.returncode == 0, err[-2000:]
     assert _episodes(tmp_path / "rec") == [(2, -1)]  # the episode in progress, flushed at shutdown, outcome unknown
+
+
+@pytest.mark.parametrize("delay_s", [0.0, 0.3])
+def test_a_sigkill_right_after_the_acknowledgement_loses_nothing_acknowledged(tmp_path, delay_s):
+    """`recorded: true` means on disk as LeRobot reads it: a SIGKILL at once (or shortly) after two
+    acknowledgements leaves both episodes (issue 32: with the ack sent on queueing, both were lost)."""
+    port = _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", "--dense", "--record",
+                             str(tmp_path / "rec"), "--port", str(port)], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    try:
+        _wait_healthz(port, proc)
+        ws, _ = _connect(f"ws://127.0.0.1:{port}")
+        acks = []
+        for e in range(2):
+            _ask(ws, _obs(e, episode_start=True))
+            _ask(ws, _obs(e + 10))
+            acks.append(_ask(ws, {"episode_end": {"success": e == 0}})["episode_end"])
+        assert [a["recorded"] for a in acks] == [True, True]
+        if delay_s:
+            time.sleep(delay_s)
+    finally:
+        proc.kill()
+        proc.wait(30)
+    assert _episodes(tmp_path / "rec") == [(2, 1), (2, 0)]
+
+
+def test_a_failed_write_is_not_acknowledged(recording, monkeypatch):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    bg, serving, root = recording
+    ws, _ = _connect(bg.url)
+
+    def full(self, *a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(LeRobotDataset, "save_episode", full)
+    _ask(ws, _obs(1))
+    assert _ask(ws, {"episode_end": {"success": True}})["episode_end"]["recorded"] is False
+    assert _ask(ws, {"episode_end": {"success": True}})["episode_end"] == {"success": True, "frames": 0, "recorded": False}
+    ws.close()
