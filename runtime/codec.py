@@ -80,11 +80,18 @@ def packb(obj) -> bytes:
     return msgpack.packb(obj, default=_pack)
 
 
+MAX_MAP_LEN = 256  # keys in any one map of a request (an observation has a dozen): checked from the header
+MAX_ARRAY_LEN = 4096  # items in any one msgpack list (shapes, openpi's lists)
+
+
 def unpackb(data: bytes, max_bytes: int | None = None):
+    """One frame → Python values. Maps and lists are bounded before their items are read, so a frame of 10⁶
+    keys is refused at its header instead of being decoded."""
     if max_bytes is not None and len(data) > max_bytes:
         raise CodecError(f"frame of {len(data)} bytes exceeds the {max_bytes}-byte limit")
     try:
-        return msgpack.unpackb(data, object_hook=_unpack, strict_map_key=False)
+        return msgpack.unpackb(data, object_hook=_unpack, strict_map_key=False, max_map_len=MAX_MAP_LEN,
+                               max_array_len=MAX_ARRAY_LEN)
     except CodecError:
         raise
     except (msgpack.ExtraData, msgpack.FormatError, msgpack.StackError, ValueError, TypeError) as exc:

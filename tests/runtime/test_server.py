@@ -461,3 +461,37 @@ def test_serve_calibrate_on_reports_each_packs_calibration_and_off_reports_none(
         assert c[phase]["cached_ms"] > 0 and c[phase]["dense_ms"] > 0
         assert c[phase]["on"] == (c[phase]["cached_ms"] < c[phase]["dense_ms"])
     assert metas["off"] is None and metas["auto"] is None
+
+
+def test_a_client_stalled_mid_frame_loses_its_session_to_the_ping_timeout():
+    """Issue 32: half a frame and silence held a session for ever (pings were off), so 8 such clients took every
+    session. A client stalled mid-frame cannot answer a ping: the ping timeout closes it and frees its session."""
+    from websockets.exceptions import ConnectionClosed
+
+    bundle = embedded_bundle()
+    meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
+    srv = PolicyServer(lambda: _WhereCalled(), meta, ServerConfig(port=0, max_sessions=1, ping_interval_s=0.2,
+                                                                  ping_timeout_s=0.2))
+    with BackgroundServer(srv) as bg:
+        ws, _ = _connect(bg.url)
+        frame = codec.packb(_valid(bundle))
+        header = b"\x82\xff" + len(frame).to_bytes(8, "big") + b"\0\0\0\0"  # a masked binary frame, mask key 0
+        ws.socket.sendall(header + frame[: len(frame) // 2])  # half of it, then nothing
+        with pytest.raises(ConnectionClosed):
+            ws.recv(timeout=30)  # the server closed it
+        deadline = time.monotonic() + 30
+        while srv.stats.active:  # its handler's clean-up runs just after the close
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        ws2, meta2 = _connect(bg.url)  # the one session is free again
+        ws2.send(codec.packb(_valid(bundle)))
+        assert codec.unpackb(ws2.recv(timeout=10))["actions"].shape == (10, 14)
+        ws2.close()
+
+
+def test_a_map_of_a_million_keys_is_refused_from_its_header():
+    big = msgpack.packb({f"k{i}": 0 for i in range(1_000_000)})
+    with pytest.raises(codec.CodecError, match="not valid msgpack"):
+        codec.unpackb(big)
+    with pytest.raises(codec.CodecError):
+        codec.unpackb(msgpack.packb(list(range(100_000))))
