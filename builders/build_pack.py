@@ -20,6 +20,7 @@ import numpy as np
 from builders import pack_writer
 from builders.episodes import CallSource, load_calls
 from runtime import __version__
+from runtime.arrays import to_numpy
 from runtime.caches import build_masks, expert_contributions
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
 from runtime.errors import BadInputError, CheckFailedError
@@ -138,7 +139,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         notes.append(f"the base's entries were built in {prior.precision}, the new ones in {cfg.dtype}; the pack says {cfg.dtype}")
     attrs = {
         "retrieval": retrieval,
-        "task": prior.task if prior is not None else (calls.task_name or task_slug(instruction)),
+        "task": prior.task if prior is not None else _task_name(calls.task_name, instruction),
         "instructions": [instruction],
         "model_family": bundle.family, "model_fingerprint": fingerprint, "model_config": cfg.to_dict(),
         "model_source": bundle.source,
@@ -217,11 +218,11 @@ def _pi05_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: 
             seed = _fill_common(arrays, j, calls, i, history_len)
             noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
             masks = build_masks(expert_contributions(model, prefix, noise), ratios.rho_n, groups)
-            arrays["entries/features"][j] = prefix.vit_feature[0].reshape(cams, tok, -1).float().numpy().astype(np.float16)
+            arrays["entries/features"][j] = to_numpy(prefix.vit_feature[0].reshape(cams, tok, -1), np.float16)
             arrays["entries/img_masks"][j] = [bool(m[0]) for m in inputs.img_masks]
-            arrays["entries/tokens"][j] = inputs.tokens[0].numpy()
-            arrays["entries/token_mask"][j] = inputs.masks[0].numpy()
-            arrays["masks/indices"][j] = torch.stack([torch.stack(g) for g in masks]).numpy()
+            arrays["entries/tokens"][j] = to_numpy(inputs.tokens[0])
+            arrays["entries/token_mask"][j] = to_numpy(inputs.masks[0])
+            arrays["masks/indices"][j] = to_numpy(torch.stack([torch.stack(g) for g in masks]), np.int32)
             if on_entry:
                 on_entry(j, n)
     sizes = {"cameras": cams, "tokens_per_image": tok, "vision_width": cfg.vision.width,
@@ -251,7 +252,7 @@ def _xvla_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: 
                       "entries/domain": np.zeros(n, np.int32), **_common_columns(n, state_dim, history_len)}
         _fill_common(arrays, j, calls, i, history_len)
         arrays["entries/features"][j] = front.key.reshape(-1, cfg.projection_dim).astype(np.float16)
-        arrays["entries/proprio"][j] = inputs.proprio[0].float().numpy()
+        arrays["entries/proprio"][j] = to_numpy(inputs.proprio[0])
         arrays["entries/domain"][j] = int(inputs.domain_id[0])
         if on_entry:
             on_entry(j, n)
@@ -259,6 +260,13 @@ def _xvla_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: 
              "vlm_rows": int(vlm_rows), "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio,
              "state_dim": state_dim, "history_len": history_len, "depth": cfg.depth, "groups": len(groups)}
     return arrays, {"domain_id": int(bundle.meta.get("domain_id", 0)), "sizes": sizes}
+
+
+def _task_name(recorded: str | None, instruction: str) -> str:
+    """The dataset's task name when it is a plain name (it becomes part of file names), else the instruction's slug."""
+    from runtime.pack import safe_task_name
+
+    return recorded if recorded and safe_task_name(recorded) else task_slug(instruction)
 
 
 def task_slug(instruction: str) -> str:

@@ -31,26 +31,28 @@ from typing import Callable
 
 from builders.build_pack import task_slug
 from runtime.errors import BadInputError
-from runtime.pack import Pack, PackError, open_pack
+from runtime.pack import Pack, PackError, open_pack, safe_task_name
 
 log = logging.getLogger("rmuscle.learn")
 CANDIDATES = ".candidates"
 
 
-def pack_dir_packs(pack_dir: Path) -> list[Pack]:
-    """Every pack directly in `pack_dir` (build leftovers and candidates skipped); a damaged one is refused."""
+def pack_dir_packs(pack_dir: Path) -> tuple[list[Pack], dict[str, str]]:
+    """Every pack directly in `pack_dir` (build leftovers and candidates skipped) → (the packs, {name: why} of
+    those refused): one damaged pack never stops the others from being served."""
     pack_dir = Path(pack_dir)
     if not pack_dir.is_dir():
         raise BadInputError(f"--pack-dir {pack_dir} is not a directory; create it (it may start empty with --learn)")
-    out = []
+    out, refused = [], {}
     for p in sorted(pack_dir.glob("*.zarr")):
         if ".tmp-" in p.name or ".old-" in p.name:
             continue
         try:
             out.append(open_pack(p))
-        except PackError as exc:
-            raise BadInputError(f"--pack-dir {pack_dir}: {exc}") from exc
-    return out
+        except (PackError, OSError, ValueError) as exc:
+            refused[p.name] = str(exc).removeprefix(f"{p}: ")
+            log.warning("--pack-dir: %s refused: %s", p.name, refused[p.name])
+    return out, refused
 
 
 @dataclass
@@ -115,7 +117,10 @@ class Learner:
             try:
                 event = self._new_version(instruction)
             except Exception as exc:  # noqa: BLE001 - learning must never take the server down
-                event = LearnEvent(instruction, None, False, [], reason=f"{type(exc).__name__}: {exc}")
+                with self._lock:
+                    tried = list(self._pending.get(instruction, []))
+                self._consider(instruction, tried)  # not retried on the same episodes
+                event = LearnEvent(instruction, None, False, tried, reason=f"{type(exc).__name__}: {exc}")
             with self._lock:
                 self._queued.discard(instruction)
                 self.events.append(event)
@@ -135,10 +140,19 @@ class Learner:
         with self._lock:
             candidates = sorted(set(self._pending.get(instruction, [])))
         version = current.version + 1 if current is not None else 1
-        name = f"{current.task if current is not None else task_slug(instruction)}.v{version}.zarr"
-        staging = self.pack_dir / CANDIDATES
+        task = current.task if current is not None else task_slug(instruction)
+        if not safe_task_name(task):  # open_pack refuses such packs; a name is never a path
+            raise BadInputError(f"task {task!r} is not a plain name; rebuild that pack")
+        name = f"{task}.v{version}.zarr"
+        staging = _inside(self.pack_dir, self.pack_dir / CANDIDATES)
         staging.mkdir(parents=True, exist_ok=True)
-        candidate = staging / name
+        candidate = _inside(self.pack_dir, staging / name)
+        final = _inside(self.pack_dir, self.pack_dir / name)
+        if final.exists() or final.is_symlink():  # not ours to replace: another version of that number is there
+            self._consider(instruction, candidates)
+            return LearnEvent(instruction, None, False, candidates, seconds=time.perf_counter() - t0,
+                              reason=f"{final.name} already exists in the pack directory; v{version - 1 if current else 0} "
+                                     "stays in service (move that directory away to let learning go on)")
         build = ["build-pack", str(self.recording), "--out", str(candidate), "--task", instruction,
                  "--success-episodes", ",".join(map(str, candidates)), *self.model_args, "--json", "--overwrite"]
         build += (["--base", str(current.url), "--admit", "thin", "--max-new-episodes", str(self.batch)]
@@ -160,8 +174,6 @@ class Learner:
             return LearnEvent(instruction, None, False, candidates, admitted, time.perf_counter() - t0,
                               f"validation failed ({', '.join(failed) or _last_line(err)}); v{version - 1 if current else 0} "
                               "stays in service")
-        final = self.pack_dir / name
-        shutil.rmtree(final, ignore_errors=True)
         os.replace(candidate, final)
         self.registry.swap(open_pack(final))
         return LearnEvent(instruction, version, True, candidates, admitted, time.perf_counter() - t0,
@@ -171,6 +183,14 @@ class Learner:
         with self._lock:
             left = [e for e in self._pending.get(instruction, []) if e not in set(episodes)]
             self._pending[instruction] = left
+
+
+def _inside(root: Path, path: Path, refused: str = "not written") -> Path:
+    """`path` if it resolves inside `root` (symlinks followed), else BadInputError: the learner writes only there."""
+    real_root, real = Path(root).resolve(), Path(path).resolve()
+    if real != real_root and real_root not in real.parents:
+        raise BadInputError(f"{path} resolves to {real}, outside the pack directory {real_root}; {refused}")
+    return Path(path)
 
 
 def _run(args: list[str]) -> tuple[int, str, str]:

@@ -30,6 +30,7 @@ class ServeOptions:
     seed: int = 0
     dtype: str = "auto"  # runtime.precision: auto | float32 | bfloat16
     calibrate: str = "auto"  # runtime.deploy.DeployConfig.calibrate: auto | on | off
+    verify: str = "sample"  # runtime.deploy.DeployConfig.verify: sample | full | none
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -47,6 +48,7 @@ class Serving:
     bundle: object
     recorder: object | None
     learner: object | None
+    refused: dict = field(default_factory=dict)  # --pack-dir packs that could not be opened: {name: why}
 
     def close(self) -> None:
         if self.recorder is not None:
@@ -71,10 +73,12 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
         raise BadInputError("--learn builds packs to serve; drop --dense")
     bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype)
     packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]
+    refused: dict[str, str] = {}
     if opts.pack_dir is not None:
         from builders.learn import pack_dir_packs
 
-        packs += pack_dir_packs(opts.pack_dir)
+        found, refused = pack_dir_packs(opts.pack_dir)
+        packs += found
     base = PRESETS[opts.preset] if opts.preset else None
     source = f"preset {opts.preset}" if opts.preset else "pack"
     if opts.rho_p is not None or opts.rho_n is not None:
@@ -86,7 +90,8 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
 
     # Packs a learner adds later are served at the preset when one was given, else at their own ratios.
     deploy = DeployConfig(fallback_cosine=opts.fallback_cosine, dense=opts.dense, ratios=base,
-                          pack_ratios={p.url: served(p) for p in packs}, ratios_source=source, calibrate=opts.calibrate)
+                          pack_ratios={p.url: served(p) for p in packs}, ratios_source=source, calibrate=opts.calibrate,
+                          verify=opts.verify)
     registry = PackRegistry(packs)
     recorder = learner = None
     if opts.learn and opts.record is None:
@@ -102,9 +107,13 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
                           opts.learn_batch, opts.preset or opts.learn_preset, on_event=on_learn)
         recorder.on_episode = learner.offer
     try:
+        def extra() -> dict:
+            return {**({"learn": learner.status()} if learner is not None else {}),
+                    **({"packs_refused": refused} if refused else {})}
+
         server = build_server(bundle, registry, deploy, server_config, seed=opts.seed, on_call=on_call, recorder=recorder,
-                              health_extra=(lambda: {"learn": learner.status()}) if learner is not None else None)
+                              health_extra=extra)
     except BaseException:
         Serving(None, bundle, recorder, learner).close()
         raise
-    return Serving(server, bundle, recorder, learner)
+    return Serving(server, bundle, recorder, learner, refused)

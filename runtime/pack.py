@@ -64,6 +64,15 @@ _POS_INT = {"type": "integer", "minimum": 1}
 _RATIO = {"type": "number", "exclusiveMinimum": 0, "maximum": 1}
 
 
+TASK_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,127}$"  # a task name: letters, digits, _ and -; no separator, no dot
+
+
+def safe_task_name(name: str) -> bool:
+    import re
+
+    return re.fullmatch(TASK_NAME, name) is not None
+
+
 def attrs_schema(family: str = PI05) -> dict:
     """The root attributes a reader relies on (docs/pack_format.md), checked once in `open_pack`."""
     sizes = SIZES if family == PI05 else XVLA_SIZES
@@ -73,7 +82,8 @@ def attrs_schema(family: str = PI05) -> dict:
                      "rho_p", "rho_n", "groups", "cameras", "regions", "sizes", "manifest"]
                     + (["feature_layer"] if family == PI05 else ["model_family"]),
         "properties": {
-            "task": {"type": "string", "minLength": 1, "maxLength": 200},
+            # part of file names (`--pack-dir`'s `<task>.v<N>.zarr`): a name, never a path
+            "task": {"type": "string", "pattern": TASK_NAME},
             "instructions": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
             "num_entries": _POS_INT, "num_episodes": _POS_INT, "version": _POS_INT,
             "model_family": {"enum": list(FAMILIES)},
@@ -91,7 +101,9 @@ def attrs_schema(family: str = PI05) -> dict:
                 "properties": {"sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
                                "chunks": {"type": "integer", "minimum": 0}}}},
             "retrieval": {"type": ["object", "null"],
-                          "properties": {"fallback_cosine": {"type": "number", "minimum": -1, "maximum": 1}}},
+                          # calibrated on the pack's own episodes and capped at the paper's 0.8; at 0 or below every
+                          # scene, noise included, would count as a match
+                          "properties": {"fallback_cosine": {"type": "number", "exclusiveMinimum": 0, "maximum": 0.8}}},
             "arm_layout": {"type": ["object", "null"]},
             "stored_bytes": {"type": "integer", "minimum": 0},
             "precision": {"enum": ["float32", "bfloat16"]},
@@ -333,8 +345,11 @@ class Pack:
             a = get(name)
             if a.size and (a.min() < -1 or a.max() >= 1 << 16):
                 problems.append(f"{name}: values outside -1..65535 ({a.min()}..{a.max()})")
-        if not get("entries/initial").any():
+        initial = get("entries/initial")
+        if not initial.any():
             problems.append("entries/initial: no entry is an episode's first call")
+        elif not np.array_equal(initial, get("entries/step") == 0):
+            problems.append("entries/initial: disagrees with entries/step (an episode's first call is its step 0)")
         for name in ("entries/state", "entries/history", "entries/features"):
             a = arrays["features_norms"] if name == "entries/features" and arrays and "features_norms" in arrays else get(name)
             if not np.all(np.isfinite(a)):
@@ -350,6 +365,8 @@ class Pack:
         m, t = get("masks/indices"), get("entries/tokens")
         if m.size and (m.min() < 0 or m.max() >= width):
             problems.append(f"masks/indices: neuron indices outside 0..{width - 1} ({m.min()}..{m.max()})")
+        elif m.size and (np.diff(np.sort(m, axis=-1), axis=-1) == 0).any():
+            problems.append("masks/indices: a mask names a neuron twice (a ranked mask holds each once)")
         if t.size and (t.min() < 0 or t.max() >= vocab):
             problems.append(f"entries/tokens: token ids outside 0..{vocab - 1}")
         return problems
@@ -412,8 +429,12 @@ def _check_attrs(url: str, attrs: dict) -> None:
     if family == XVLA:
         agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "depth": cfg.depth,
                  "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio}
-        if sizes["vlm_rows"] > sizes["context_rows"]:
-            raise PackError(f"{url}: sizes.vlm_rows {sizes['vlm_rows']} exceeds context_rows {sizes['context_rows']}")
+        # the encoder's rows are the main view's image tokens and the padded prompt; each other view adds its tokens
+        per_view = sizes["vlm_rows"] - cfg.tokenizer_max_length
+        if per_view < 1 or sizes["context_rows"] != sizes["vlm_rows"] + (len(attrs["cameras"]) - 1) * per_view:
+            raise PackError(f"{url}: sizes.vlm_rows {sizes['vlm_rows']} and context_rows {sizes['context_rows']} do not "
+                            f"fit {len(attrs['cameras'])} views and a {cfg.tokenizer_max_length}-token prompt; "
+                            "rebuild it with `rmuscle build-pack`")
     else:
         agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "expert_layers": cfg.expert.depth,
                  "vision_width": cfg.vision.width, "prompt_len": cfg.tokenizer_max_length}
@@ -431,25 +452,23 @@ def _check_attrs(url: str, attrs: dict) -> None:
 def _check_schema(url: str, group, attrs: dict) -> None:
     sizes = attrs.get("sizes") or {}
     schema = SCHEMAS[attrs.get("model_family", PI05)]
-    missing = [n for n in schema if n not in _keys(group)]
+    arrays, missing = {}, []
+    for name in schema:
+        try:
+            arrays[name] = group[name]
+        except KeyError:
+            missing.append(name)
+        except Exception as exc:  # noqa: BLE001 - its zarr.json is not JSON, unreadable, or not an array's
+            raise PackError(f"{url}: the metadata of array {name} cannot be read ({type(exc).__name__}); "
+                            "rebuild it with `rmuscle build-pack`") from None
     if missing:
         raise PackError(f"{url} is missing arrays {missing}; rebuild it with `rmuscle build-pack`")
     n = int(attrs.get("num_entries", -1))
     for name, (dtype, dims) in schema.items():
-        arr = group[name]
+        arr = arrays[name]
         want = tuple(n if d == "N" else int(sizes[d]) for d in dims)
         if str(arr.dtype) != dtype or tuple(arr.shape) != want:
             raise PackError(f"{url}: {name} is {arr.dtype} {tuple(arr.shape)}, expected {dtype} {want}")
-
-
-def _keys(group) -> set[str]:
-    out = set()
-    for sub in ("entries", "masks"):
-        try:
-            out |= {f"{sub}/{k}" for k in group[sub].array_keys()}
-        except KeyError:
-            pass
-    return out
 
 
 def is_complete_pack(path) -> bool:
@@ -506,6 +525,7 @@ def open_pack(url, storage_options: dict | None = None) -> Pack:
 
     url = str(url)
     recover_swap(url)
+    _refuse_links(url)
     try:
         group = zarr.open_group(open_store(url, "r", storage_options), mode="r")
     except (FileNotFoundError, KeyError, ValueError, TypeError) as exc:
@@ -527,6 +547,25 @@ def open_pack(url, storage_options: dict | None = None) -> Pack:
     _check_attrs(url, attrs)
     _check_schema(url, group, attrs)
     return Pack(url, group, attrs)
+
+
+def _refuse_links(url: str) -> None:
+    """A local pack holds plain files only: a symlink inside it (an array's zarr.json pointing at another file)
+    is refused naming it, before zarr follows it."""
+    import os
+    from pathlib import Path
+
+    if "://" in url and not url.startswith("file://"):
+        return
+    root = Path(url.removeprefix("file://"))
+    if not root.is_dir():
+        return
+    for dirpath, dirnames, filenames in os.walk(root):
+        for name in dirnames + filenames:
+            p = Path(dirpath) / name
+            if p.is_symlink():
+                raise PackError(f"{url}: {p.relative_to(root)} is a symbolic link; a pack holds plain files only: "
+                                "rebuild it with `rmuscle build-pack`")
 
 
 def config_from_dict(family: str, d: dict):
@@ -551,14 +590,36 @@ def family_mismatch(pack: Pack, family: str) -> str | None:
             "build a pack for it with `rmuscle build-pack --model` that checkpoint")
 
 
-def check_fingerprint(pack: Pack, fingerprint: str, family: str | None = None) -> None:
-    """The pack was built for this model: its family first (one line naming both), then its weights."""
+def config_mismatch(pack: Pack, cfg) -> str | None:
+    """The first size in which the pack's `model_config` differs from the model's config `cfg` (precision
+    aside: a pack serves either), as "expert.mlp_dim 128, the model's 64"; None when they agree. The
+    fingerprint names the weights; this is what the gathers and reconstructions index with."""
+    def flat(d: dict, prefix: str = "") -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    mine, theirs = flat(cfg.to_dict()), flat(pack.model_config.to_dict())
+    for key in sorted(set(mine) | set(theirs)):
+        if key != "dtype" and mine.get(key) != theirs.get(key):
+            return f"{key} {theirs.get(key)!r}, the model's {mine.get(key)!r}"
+    return None
+
+
+def check_fingerprint(pack: Pack, fingerprint: str, family: str | None = None, cfg=None) -> None:
+    """The pack was built for this model: its family first (one line naming both), then its weights, then
+    (given the model's `cfg`) the sizes its `model_config` attribute states."""
     reason = family_mismatch(pack, family) if family is not None else None
     if reason is not None:
         raise FamilyMismatch(f"{pack.pack_id} ({pack.url}) {reason}")
     if pack.model_fingerprint != fingerprint:
         raise FingerprintMismatch(f"{pack.url} was built for model {pack.model_fingerprint}, the model given is "
                                   f"{fingerprint}; rebuild the pack with this model (`rmuscle build-pack --model`)")
+    differs = config_mismatch(pack, cfg) if cfg is not None else None
+    if differs is not None:
+        raise FingerprintMismatch(f"{pack.url}: its model_config attribute does not describe the model it names "
+                                  f"({differs}); the pack is damaged: rebuild it (`rmuscle build-pack`)")
 
 
 def pack_versions(pack: Pack) -> list[dict]:
@@ -574,7 +635,7 @@ def pack_versions(pack: Pack) -> list[dict]:
             continue
         try:
             other = open_pack(p) if str(p) != pack.url else pack
-        except (PackError, OSError):
+        except (PackError, OSError, ValueError):  # a damaged neighbour is not this pack's version
             continue
         if other.task == pack.task:
             rows.append({"version": other.version, "pack": p.name, "entries": other.num_entries,

@@ -99,10 +99,93 @@ def test_learn_needs_a_pack_dir(bad, expect):
         assemble(ServeOptions(**bad), ServerConfig(port=0))
 
 
-def test_a_damaged_pack_in_the_pack_dir_is_refused(tmp_path):
-    from runtime.errors import BadInputError
+def test_a_damaged_pack_in_the_pack_dir_is_refused_and_the_others_still_serve(tmp_path):
+    """Issue 32: one bad pack in a directory stopped every pack beside it."""
+    from tests.conftest import expert_pack
 
-    (tmp_path / "broken.zarr").mkdir()
-    (tmp_path / "broken.zarr" / "zarr.json").write_text("{}")
-    with pytest.raises(BadInputError, match=r"--pack-dir .*broken.zarr"):
-        assemble(ServeOptions(pack_dir=tmp_path), ServerConfig(port=0))
+    good = Path(expert_pack(tmp_path / "src", episodes_per_region=1).url)
+    pack_dir = tmp_path / "packs"
+    pack_dir.mkdir()
+    good.rename(pack_dir / "good.zarr")
+    (pack_dir / "broken.zarr").mkdir()
+    (pack_dir / "broken.zarr" / "zarr.json").write_text("{}")
+    serving = assemble(ServeOptions(pack_dir=pack_dir), ServerConfig(port=0))
+    try:
+        assert [p["id"] for p in serving.server.metadata()["packs"]] == ["bottle_to_pad@v1"]
+        assert set(serving.refused) == {"broken.zarr"} and "not an rMuscle pack" in serving.refused["broken.zarr"]
+        assert serving.server.health_fn()["packs_refused"] == serving.refused
+    finally:
+        serving.close()
+
+
+@pytest.mark.parametrize("name, ok", [("bottle_to_pad", True), ("pick-cube_2", True), ("../escape", False),
+                                      ("/etc/passwd", False), ("a/b", False), ("a\\b", False), ("..", False),
+                                      (".hidden", False), ("x.v2", False), ("", False)])
+def test_a_pack_task_is_a_name_never_a_path(name, ok):
+    from runtime.pack import safe_task_name
+
+    assert safe_task_name(name) is ok
+
+
+@pytest.mark.parametrize("task", ["../escape", "/tmp/abs", "sub/dir"])
+def test_a_pack_whose_task_is_a_path_is_refused_at_open(tmp_path, task):
+    """Issue 32: served with --pack-dir D --learn, a pack whose task was `../escape` made the learner delete and
+    write outside D; such a pack is refused before anything is served or written."""
+    from runtime.pack import PackError, open_pack
+    from tests.builders.test_pack_faults import _attrs
+    from tests.conftest import expert_pack
+
+    pack = Path(expert_pack(tmp_path, episodes_per_region=1).url)
+    _attrs(pack, task=task)
+    with pytest.raises(PackError, match="attribute task"):
+        open_pack(pack)
+    (tmp_path / "packs").mkdir()
+    pack.rename(tmp_path / "packs" / "p.zarr")
+    serving = assemble(ServeOptions(pack_dir=tmp_path / "packs", learn=True), ServerConfig(port=0))
+    try:
+        assert serving.server.metadata()["packs"] == [] and "attribute task" in serving.refused["p.zarr"]
+    finally:
+        serving.close()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["eps", "packs"]  # nothing written beside the directory
+
+
+def _learn_once(tmp_path, monkeypatch, pack_dir):
+    import builders.learn as learn
+    from runtime.deploy import PackRegistry
+    from runtime.recorder import RecordedEpisode
+
+    def fake_run(args):
+        if args[0] == "build-pack":
+            Path(args[args.index("--out") + 1]).mkdir(parents=True)
+            return 0, json.dumps({"admitted": [0, 1]}), ""
+        return 0, json.dumps({"checks": []}), ""
+
+    monkeypatch.setattr(learn, "_run", fake_run)
+    monkeypatch.setattr(learn, "open_pack", lambda p: pytest.fail(f"opened {p}"))  # nothing may be swapped in
+    learner = Learner(pack_dir, tmp_path / "rec", PackRegistry(), ["--model", "embedded"], min_episodes=2)
+    for e in (0, 1):
+        learner.offer(RecordedEpisode(e, "move the bottle to the pad", True, 5, 0, 1.0))
+    assert learner.idle.wait(60)
+    learner.close()
+    (event,) = learner.events
+    return event
+
+
+def test_the_learner_never_writes_through_a_symlink_out_of_its_directory(tmp_path, monkeypatch):
+    pack_dir, outside = tmp_path / "packs", tmp_path / "outside"
+    pack_dir.mkdir()
+    outside.mkdir()
+    (pack_dir / ".candidates").symlink_to(outside)
+    event = _learn_once(tmp_path, monkeypatch, pack_dir)
+    assert not event.ok and "outside the pack directory" in event.reason
+    assert list(outside.iterdir()) == []
+
+
+def test_the_learner_never_deletes_a_version_it_did_not_make(tmp_path, monkeypatch):
+    pack_dir = tmp_path / "packs"
+    theirs = pack_dir / "move_the_bottle_to_the_pad.v1.zarr"
+    theirs.mkdir(parents=True)
+    (theirs / "canary").write_text("keep")
+    event = _learn_once(tmp_path, monkeypatch, pack_dir)
+    assert not event.ok and "already exists" in event.reason
+    assert (theirs / "canary").read_text() == "keep"

@@ -121,7 +121,44 @@ FAULTS = {
     "NaN states": lambda p: _rewrite(p, "entries/state", lambda a: np.full_like(a, np.nan)),
     "tokens outside the vocabulary": lambda p: _rewrite(p, "entries/tokens", lambda a: a + 10**6),
     "no initial entry": lambda p: _rewrite(p, "entries/initial", lambda a: np.zeros_like(a)),
+    # issue 32: the pack claims a wider expert and its later steps' masks index past the model's neurons; every
+    # check on the pack's own attributes passed, and a gather job then killed the serving thread
+    "model_config wider than the model, masks past its neurons": lambda p: _wider_config(p),
+    "an array's zarr.json a symlink to another file": lambda p: _symlink_meta(p),
+    "an array's zarr.json not JSON": lambda p: (p / "entries" / "step" / "zarr.json").write_text("{not json"),
+    "fallback_cosine -1": lambda p: _attrs(p, retrieval={**_root(p)["retrieval"], "fallback_cosine": -1}),
+    "initial all true": lambda p: _rewrite(p, "entries/initial", lambda a: np.ones_like(a)),
+    "a mask naming one neuron twice": lambda p: _rewrite(p, "masks/indices", _repeat_first),
 }
+
+
+def _root(pack: Path) -> dict:
+    return json.loads((pack / "zarr.json").read_text())["attributes"]
+
+
+def _symlink_meta(pack: Path) -> None:
+    meta = pack / "entries" / "step" / "zarr.json"
+    meta.unlink()
+    meta.symlink_to(pack / "entries" / "episode" / "zarr.json")
+
+
+def _repeat_first(a: np.ndarray) -> np.ndarray:
+    a = a.copy()
+    a[..., 1] = a[..., 0]
+    return a
+
+
+def _wider_config(pack: Path) -> None:
+    cfg = json.loads((pack / "zarr.json").read_text())["attributes"]["model_config"]
+    width = cfg["expert"]["mlp_dim"]
+    _attrs(pack, model_config={**cfg, "expert": {**cfg["expert"], "mlp_dim": 2 * width}})
+
+    def past(a):
+        a = a.copy()
+        a[:, :, 1:] = width  # [entries, layers, groups, k]: the second group's masks (steps >= 5)
+        return a
+
+    _rewrite(pack, "masks/indices", past)
 
 
 def _set_last(a: np.ndarray, value) -> np.ndarray:
@@ -206,3 +243,15 @@ def test_a_pack_damaged_while_serving_is_taken_out_of_service(source, tmp_path):
     (state,) = engine.health()["stores"].values()
     assert state["in_service"] is False and state["ready"] == 0
     policy.close()
+
+
+def test_a_damaged_pack_never_stops_inspect_of_the_healthy_one_beside_it(source, tmp_path):
+    pack, _ = source
+    shutil.copytree(pack, tmp_path / "good.zarr")
+    shutil.copytree(pack, tmp_path / "bad.zarr")
+    _symlink_meta(tmp_path / "bad.zarr")
+    r = runner.invoke(app, ["inspect", str(tmp_path / "good.zarr"), "--json"])
+    assert r.exit_code == 0, r.output
+    assert [v["pack"] for v in json.loads(r.stdout)["versions"]] == ["good.zarr"]
+    r = runner.invoke(app, ["inspect", str(tmp_path / "bad.zarr")])
+    assert r.exit_code == 2 and "entries/step/zarr.json is a symbolic link" in r.stderr
