@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from runtime.arrays import to_numpy
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
 from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_state, load_tokenizer, tokenize
@@ -36,6 +37,9 @@ class Bundle:
     source: str = EMBEDDED
     meta: dict = field(default_factory=dict)
     n_action_steps: int | None = None  # actions executed per call (the checkpoint's); None: the whole chunk
+
+    def __post_init__(self) -> None:
+        self.fingerprint()  # from the tensors as loaded: before a cast, or a cache wrapper renames their keys
 
     @property
     def cfg(self):
@@ -59,7 +63,7 @@ class Bundle:
         return int(self.n_action_steps or self.cfg.chunk_size)
 
     def fingerprint(self) -> str:
-        """Model identity for packs: architecture hash + weights content hash."""
+        """Model identity for packs: architecture hash + weights content hash, taken when the bundle is made."""
         if "fingerprint" not in self.meta:
             from runtime.checkpoint import weights_hash
 
@@ -170,13 +174,12 @@ def preprocessor_domain_id(path: Path, num_domains: int) -> int:
 
 def with_precision(bundle: Bundle, dtype: str) -> Bundle:
     """`bundle` run in `dtype` (resolved by runtime.precision; "auto" included), in place. The
-    fingerprint stays the checkpoint's: it is taken before a cast, so a pack names the model it
-    was built from whatever precision either side runs in (the pack records its own)."""
+    fingerprint stays the checkpoint's: the bundle took it when it was made, so a pack names the model
+    it was built from whatever precision either side runs in (the pack records its own)."""
     from runtime.precision import resolve
 
     precision = resolve(dtype)
     if precision.dtype != bundle.cfg.dtype:
-        bundle.fingerprint()
         bundle.model.to_precision(precision.dtype)
     bundle.meta["precision"] = precision
     return bundle
@@ -226,7 +229,7 @@ def resize_with_pad(images: torch.Tensor, height: int, width: int) -> torch.Tens
     if (h, w) == (height, width):
         return images
     ratio = max(w / width, h / height)
-    rh, rw = int(h / ratio), int(w / ratio)
+    rh, rw = max(1, int(h / ratio)), max(1, int(w / ratio))  # a 1×4096 frame keeps a row, never 0
     out = F.interpolate(images, size=(rh, rw), mode="bilinear", align_corners=False).clamp(-1.0, 1.0)  # [B, 3, rh, rw]
     top, left = (height - rh) // 2, (width - rw) // 2
     return F.pad(out, (left, width - rw - left, top, height - rh - top), mode="constant", value=-1.0)
@@ -261,7 +264,7 @@ def prompt_tokens(bundle: Bundle, states: list[np.ndarray], tasks: list[str]) ->
 
 def finish_actions(bundle: Bundle, actions: torch.Tensor) -> np.ndarray:
     """Model output [B, C, A] → unnormalised actions [B, C, action_dim]."""
-    a = actions[..., : bundle.action_dim].float().cpu().numpy()
+    a = to_numpy(actions[..., : bundle.action_dim])
     return bundle.normalizer.unnormalize(ACTION_KEY, a)
 
 

@@ -608,7 +608,7 @@ def resize_with_pad(img: Tensor, size: int) -> Tensor:
     if (h, w) == (size, size):
         return img
     ratio = max(w / size, h / size)
-    rh, rw = int(h / ratio), int(w / ratio)
+    rh, rw = max(1, int(h / ratio)), max(1, int(w / ratio))  # a 1×4096 frame keeps a row, never 0
     out = F.interpolate(img, size=(rh, rw), mode="bilinear", align_corners=False)
     return F.pad(out, (max(0, size - rw), 0, max(0, size - rh), 0), value=0.0)
 

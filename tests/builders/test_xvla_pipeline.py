@@ -179,6 +179,22 @@ def test_profile_gives_xvla_coverage_curves_and_a_ratio_choice(station):
     curve = out["token_coverage"]["mean"]["input_ranked"]
     assert all(a <= b + 1e-9 for a, b in zip(curve, curve[1:])) and curve[-1] == pytest.approx(1.0)
     assert 0 < out["rho_p"] <= 1 and 0 < out["rho_n"] <= 1 and out["choice"]["ok"] in (True, False)
+    # the profile names the checkpoint as a fresh load does, though profiling installed the cache wrappers
+    # (which rename mlp.fc1 to mlp.inner.fc1): build-pack --profile used to refuse it
+    assert out["model_fingerprint"] == b.fingerprint()
+
+
+def test_the_fingerprint_is_the_checkpoints_whatever_runs_it(station, tmp_path):
+    from runtime.family import runner_for
+
+    d, ckpt, pack = station
+    b = load_bundle(str(ckpt))
+    fp = b.fingerprint()
+    runner_for(b)  # the cached loop's wrappers
+    CachedPolicy(b, [pack], DeployConfig(PRESETS["default"])).close()
+    assert load_bundle(str(ckpt)).fingerprint() == fp == load_bundle(str(ckpt), dtype="bfloat16").fingerprint()
+    assert xvla_checkpoint(tmp_path / "other", seed=1).is_dir()
+    assert load_bundle(str(tmp_path / "other")).fingerprint() != fp  # other weights, another model
 
 
 def test_unmodified_openpi_client_drives_an_xvla_server(station, client_python):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from runtime.errors import ObservationError
-from runtime.observation import MAX_PROMPT_CHARS, Observation, ObservationSpec
+from runtime.observation import MAX_PROMPT_CHARS, Observation, ObservationSpec, fake_observation
 
 SPEC = ObservationSpec(cameras=("cam_high", "cam_wrist"), image_size=56, state_dim=14)
 
@@ -57,3 +57,17 @@ def test_values_are_checked_after_the_cast_and_prompts_are_bounded(rng):
 def test_the_spec_says_any_size_and_either_layout():
     d = SPEC.as_dict()["observation/images/cam_high"]
     assert d["shape"] == [56, 56, 3] and d["any_size"] and d["layouts"] == ["HWC", "CHW"]
+
+
+@pytest.mark.parametrize("h, w", [(1, 4096), (4096, 1), (1, 1)])
+def test_frames_of_any_positive_size_are_resized_never_an_internal_error(h, w):
+    """Issue 32: a 1×4096 frame resized to a height of 0 and the server answered "internal server error"."""
+    import torch
+
+    from runtime.policy import DensePolicy, embedded_bundle
+    from runtime.xvla import resize_with_pad
+
+    b = embedded_bundle()
+    out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0), size=(h, w)))
+    assert np.isfinite(out["actions"]).all()
+    assert resize_with_pad(torch.rand(1, 3, h, w), 32).shape == (1, 3, 32, 32)  # X-VLA's resize
