@@ -22,6 +22,7 @@ from builders.episodes import CallSource, load_calls
 from runtime import __version__
 from runtime.arrays import to_numpy
 from runtime.caches import build_masks, expert_contributions
+from runtime.pack import entry_noise_seed
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
 from runtime.errors import BadInputError, CheckFailedError
 from runtime.pack import XVLA
@@ -43,10 +44,6 @@ def ratios_from(profile: Path | None, preset: str | None, fingerprint: str) -> t
     if name not in PRESETS:
         raise BadInputError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}")
     return PRESETS[name], None
-
-
-def entry_noise_seed(episode_seed: int, call: int) -> int:
-    return (episode_seed * 1_000 + call) % (2**62)
 
 
 @dataclass

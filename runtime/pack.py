@@ -64,6 +64,12 @@ _POS_INT = {"type": "integer", "minimum": 1}
 _RATIO = {"type": "number", "exclusiveMinimum": 0, "maximum": 1}
 
 
+def entry_noise_seed(episode_seed: int, call: int) -> int:
+    """The flow noise an entry's reference ran with: its episode's seed and its call (step), so every entry of an
+    episode has one `noise_seed - step` (checked at load)."""
+    return (episode_seed * 1_000 + call) % (2**62)
+
+
 TASK_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,127}$"  # a task name: letters, digits, _ and -; no separator, no dot
 
 
@@ -350,6 +356,10 @@ class Pack:
             problems.append("entries/initial: no entry is an episode's first call")
         elif not np.array_equal(initial, get("entries/step") == 0):
             problems.append("entries/initial: disagrees with entries/step (an episode's first call is its step 0)")
+        base = get("entries/noise_seed") - get("entries/step")  # the episode's seed × 1000 (entry_noise_seed)
+        episode = get("entries/episode")
+        if base.size and any(len(np.unique(base[episode == e])) > 1 for e in np.unique(episode)):
+            problems.append("entries/noise_seed: not its episode's seed and its step (the noise its reference ran with)")
         for name in ("entries/state", "entries/history", "entries/features"):
             a = arrays["features_norms"] if name == "entries/features" and arrays and "features_norms" in arrays else get(name)
             if not np.all(np.isfinite(a)):

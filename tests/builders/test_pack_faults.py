@@ -129,6 +129,7 @@ FAULTS = {
     "fallback_cosine -1": lambda p: _attrs(p, retrieval={**_root(p)["retrieval"], "fallback_cosine": -1}),
     "initial all true": lambda p: _rewrite(p, "entries/initial", lambda a: np.ones_like(a)),
     "a mask naming one neuron twice": lambda p: _rewrite(p, "masks/indices", _repeat_first),
+    "one entry's noise_seed changed": lambda p: _rewrite(p, "entries/noise_seed", lambda a: _set_last(a, a[-1] + 7)),
 }
 
 

@@ -286,3 +286,24 @@ def test_the_embedded_xvla_ships_within_its_rule_and_acts(tmp_path, monkeypatch)
     monkeypatch.setattr(policy, "EMBEDDED_XVLA_DIR", tmp_path)  # a broken install is refused, not replaced
     with pytest.raises(CheckpointError, match="weights are missing .* reinstall rMuscle"):
         load_bundle(policy.EMBEDDED_XVLA)
+
+
+@pytest.mark.parametrize("fault", ["noise_seed", "vlm_rows"])
+def test_xvla_pack_attributes_a_range_can_catch_are_refused(station, tmp_path, fault):
+    """Issue 32: a changed noise_seed (actions 0.087 away) and sizes.vlm_rows 1 (0.11) were served silently."""
+    import shutil
+
+    from runtime.errors import RMuscleError
+    from tests.builders.test_pack_faults import _rewrite, _sizes
+
+    _, ckpt, pack = station
+    bad = tmp_path / "bad.zarr"
+    shutil.copytree(pack.url, bad)
+    if fault == "noise_seed":
+        _rewrite(bad, "entries/noise_seed", lambda a: np.concatenate([a[:1] + 3, a[1:]]))
+        with pytest.raises(RMuscleError, match="entries/noise_seed: not its episode's seed and its step"):
+            Engine(load_bundle(str(ckpt)), DeployConfig(), [open_pack(bad)])
+    else:
+        _sizes(bad, vlm_rows=1)
+        with pytest.raises(RMuscleError, match="sizes.vlm_rows 1 and context_rows"):
+            open_pack(bad)

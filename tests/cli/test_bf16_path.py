@@ -182,7 +182,8 @@ def test_a_pack_built_in_one_precision_serves_in_the_other(tmp_path, built, serv
     dense = DensePolicy(bundle, seed=0).infer(obs, episode_start=True)["actions"]
     gaps = {}
     for dtype in (built, served):
-        policy = CachedPolicy(bundle, [packs[dtype]], DeployConfig(PRESETS["default"], t_avl_ms=1e9), seed=0)
+        policy = CachedPolicy(bundle, [packs[dtype]], DeployConfig(PRESETS["default"], t_avl_ms=1e9, calibrate="off"),
+                              seed=0)  # calibration timings would turn a cache off on a busy machine
         policy.warm()
         out = policy.infer(obs, episode_start=True)
         policy.close()

@@ -171,14 +171,23 @@ def _wait_healthz(port: int, proc) -> dict:
             time.sleep(0.2)
 
 
-def test_a_sigkill_loses_only_the_episode_in_progress(tmp_path):
+def _recording_server(tmp_path):
+    """`serve --dense --record tmp_path/rec` in its own process, up, and a connection to it → (process, websocket, port)."""
     port = _free_port()
     proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", "--dense", "--record",
                              str(tmp_path / "rec"), "--port", str(port)], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
     try:
         _wait_healthz(port, proc)
-        ws, _ = _connect(f"ws://127.0.0.1:{port}")
+        return proc, _connect(f"ws://127.0.0.1:{port}")[0], port
+    except BaseException:
+        proc.kill()
+        raise
+
+
+def test_a_sigkill_loses_only_the_episode_in_progress(tmp_path):
+    proc, ws, port = _recording_server(tmp_path)
+    try:
         for e in range(2):
             _ask(ws, _obs(e, episode_start=True))
             _ask(ws, _obs(e + 10))
@@ -262,13 +271,8 @@ def test_serve_stops_cleanly_on_a_signal(tmp_path, sig):
 def test_a_sigkill_right_after_the_acknowledgement_loses_nothing_acknowledged(tmp_path, delay_s):
     """`recorded: true` means on disk as LeRobot reads it: a SIGKILL at once (or shortly) after two
     acknowledgements leaves both episodes (issue 32: with the ack sent on queueing, both were lost)."""
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", "--dense", "--record",
-                             str(tmp_path / "rec"), "--port", str(port)], cwd=tmp_path, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    proc, ws, port = _recording_server(tmp_path)
     try:
-        _wait_healthz(port, proc)
-        ws, _ = _connect(f"ws://127.0.0.1:{port}")
         acks = []
         for e in range(2):
             _ask(ws, _obs(e, episode_start=True))
