@@ -356,6 +356,9 @@ class Pack:
             problems.append("entries/initial: no entry is an episode's first call")
         elif not np.array_equal(initial, get("entries/step") == 0):
             problems.append("entries/initial: disagrees with entries/step (an episode's first call is its step 0)")
+        history, state = get("entries/history"), get("entries/state")
+        if history.size and not np.array_equal(history[:, -1], state):
+            problems.append("entries/history: a joint history does not end in its entry's state")
         base = get("entries/noise_seed") - get("entries/step")  # the episode's seed × 1000 (entry_noise_seed)
         episode = get("entries/episode")
         if base.size and any(len(np.unique(base[episode == e])) > 1 for e in np.unique(episode)):

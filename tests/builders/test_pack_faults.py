@@ -130,6 +130,7 @@ FAULTS = {
     "initial all true": lambda p: _rewrite(p, "entries/initial", lambda a: np.ones_like(a)),
     "a mask naming one neuron twice": lambda p: _rewrite(p, "masks/indices", _repeat_first),
     "one entry's noise_seed changed": lambda p: _rewrite(p, "entries/noise_seed", lambda a: _set_last(a, a[-1] + 7)),
+    "histories in another entry order": lambda p: _rewrite(p, "entries/history", lambda a: a[::-1]),
 }
 
 

@@ -495,3 +495,31 @@ def test_a_map_of_a_million_keys_is_refused_from_its_header():
         codec.unpackb(big)
     with pytest.raises(codec.CodecError):
         codec.unpackb(msgpack.packb(list(range(100_000))))
+
+
+def test_serve_port_0_prints_the_port_it_bound():
+    """Issue 32: `serve --port 0` printed ws://127.0.0.1:0 instead of the port the kernel gave it."""
+    import re
+    import signal
+
+    proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", "--dense", "--port", "0"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONPATH": str(ROOT)})
+    found, port = threading.Event(), []
+
+    def read():
+        for line in proc.stderr:
+            m = re.search(r"ws://127\.0\.0\.1:(\d+)", line)
+            if m and not found.is_set():
+                port.append(int(m.group(1)))
+                found.set()
+
+    threading.Thread(target=read, daemon=True).start()
+    try:
+        assert found.wait(120), "no startup line"
+        assert port[0] != 0
+        with urllib.request.urlopen(f"http://127.0.0.1:{port[0]}/healthz", timeout=10) as r:
+            assert json.loads(r.read())["status"] == "ok"
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(60)
