@@ -226,8 +226,8 @@ def serve_check(n: int = 800) -> dict:
     arrays = {}
     for name, (dtype, dims) in SCHEMA.items():
         shape = tuple(sizes[d] for d in dims)
-        if name == "masks/indices":
-            a = rng.integers(0, cfg.expert.mlp_dim, shape)
+        if name == "masks/indices":  # each neuron once per mask, as a ranked mask holds it
+            a = np.argsort(rng.random((*shape[:-1], cfg.expert.mlp_dim)), axis=-1)[..., : shape[-1]]
         elif dtype.startswith("int"):
             a = rng.integers(0, 4, shape)
         elif dtype == "bool":
@@ -238,6 +238,8 @@ def serve_check(n: int = 800) -> dict:
     arrays["entries/episode"] = (np.arange(n) // 40).astype(np.int32)
     arrays["entries/step"] = (np.arange(n) % 40).astype(np.int32)
     arrays["entries/initial"] = arrays["entries/step"] == 0
+    arrays["entries/noise_seed"] = (arrays["entries/episode"].astype(np.int64) * 1_000 + arrays["entries/step"])
+    arrays["entries/history"][:, -1] = arrays["entries/state"]  # a history ends in its entry's state
     d = Path(tempfile.mkdtemp(prefix="rmuscle-servecheck-"))
     try:
         url = str(d / "p.zarr")
