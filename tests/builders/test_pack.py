@@ -179,13 +179,16 @@ def test_genuinely_broken_packs_fail_fidelity(case, pack_copy, episodes, other_t
     broken = _broken(case, pack_copy, episodes, other_task_pack, tmp_path)
     report = validate(str(broken), "embedded", LAX)
     failed = [c.name for c in report.checks if not c.ok]
+    if case in ("shuffled states", "shuffled histories"):  # caught from the pack alone since issue 32, model or not
+        assert failed == ["integrity"] and "a joint history does not end in its entry's state" in report.checks[0].detail
+        r = runner.invoke(app, ["validate", str(broken)])
+        assert r.exit_code == 1 and "check(s) failed: integrity" in r.stderr
+        return
     assert failed == ["fidelity"], (case, report.as_dict())
     detail = report.checks[-1].detail
     expect = {"masks of another task's pack": "stored masks are not what this model builds",
               "shuffled features": "stored masks are not what this model builds",
               "shuffled masks": "stored masks are not what this model builds",
-              "shuffled states": "prompt tokens of",
-              "shuffled histories": "joint histories do not follow",
               "ratios far below any preset": "the caches recompute too little",
               "other weights of the same shape": "stored masks are not what this model builds"}[case]
     assert expect in detail, detail
