@@ -26,7 +26,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from runtime.arrays import to_numpy
-from runtime.pack import FingerprintMismatch, Pack, open_pack
+from runtime.pack import MIN_MASK_OVERLAP, FingerprintMismatch, Pack, open_pack
 
 
 @dataclass
@@ -39,7 +39,7 @@ class Thresholds:
     fidelity_calls: int = 12
     top_t: int = 4
     max_error_vs_noise: float = 0.5  # measured: median RMS(cached − dense) / RMS(dense, other noise − dense)
-    min_consistency: float = 0.98  # decides: mean overlap of stored and rebuilt masks
+    min_consistency: float = MIN_MASK_OVERLAP  # decides: mean overlap of stored and rebuilt masks
     min_token_coverage: float = 0.3  # decides: share of the visual FFN-output change recomputed
     min_neuron_coverage: float = 0.5  # decides: share of the expert contribution the masks hold
     strict: bool = False  # the measured figures fail instead of warning

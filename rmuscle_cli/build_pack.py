@@ -44,7 +44,7 @@ def build_pack(
         help="A pack of this model to extend: the result is its next version (its entries plus the dataset's).")] = None,
     admit: Annotated[Admit, typer.Option(
         help="With --base: 'all' reference episodes, or 'thin': only those that add coverage to it, best first.")] = "all",
-    max_new_episodes: Annotated[Optional[int], typer.Option(callback=opt.number(1, 100_000), min=1, help="At most this many new episodes.")] = None,
+    max_new_episodes: Annotated[Optional[int], typer.Option(callback=opt.number(1, 100_000), help="At most this many new episodes.")] = None,
     profile: Annotated[Optional[Path], typer.Option(help="profile.json from `rmuscle profile` (sets the ratios).")] = None,
     preset: Annotated[Optional[Preset], typer.Option(help="Ratios preset when no profile is given.")] = None,
     task: Annotated[Optional[str], typer.Option(help="Instruction to pack when the dataset holds several.")] = None,

@@ -17,7 +17,6 @@ import typer
 
 from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
-from runtime.errors import BadInputError
 
 app = typer.Typer()
 
@@ -36,10 +35,6 @@ def demo(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Run record → cluster → profile → build-pack → validate → serve → evaluate on the embedded policy."""
-    if eval_episodes < 1 or episodes_per_region < 1:
-        raise BadInputError("--eval-episodes and --episodes-per-region must be at least 1")
-    if chunk_seconds < 0:
-        raise BadInputError(f"--chunk-seconds must be 0 or more, got {chunk_seconds}")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     from builders.workstation import task as check_task

@@ -10,7 +10,7 @@ at all; `build-pack` then takes the successful episodes as references.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated, Optional
+from typing import Annotated
 
 import typer
 

@@ -50,7 +50,7 @@ Dtype = Annotated[DtypeChoice, typer.Option(
     "--dtype", help="Precision the model runs in: auto = bfloat16 where the CPU multiplies bf16 natively "
                     "(AMX-BF16/AVX512-BF16), else float32. Norms, softmax and the flow update stay float32.")]
 CallEvery = Annotated[Optional[int], typer.Option(
-    callback=number(1, 10_000), min=1, help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
+    callback=number(1, 10_000), help="Datasets rMuscle did not record: a policy call every N frames (default: the checkpoint's n_action_steps).")]
 SuccessEpisodes = Annotated[Optional[str], typer.Option(
     help="Episodes that count as references, e.g. 0,2,5 or 0-3 (default: the successful ones, or all if none is known).")]
 FailedEpisodes = Annotated[Optional[str], typer.Option(help="Episodes that do not count as references, e.g. 1,4.")]

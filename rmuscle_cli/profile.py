@@ -32,7 +32,7 @@ def profile(
     plots: Annotated[Optional[Path], typer.Option(help="Directory for the PNG figures.")] = None,
     coverage_p: Annotated[float, typer.Option(callback=opt.number(0, 1, lo_open=True), help="Target share of visual FFN output change.")] = 0.8,
     coverage_n: Annotated[float, typer.Option(callback=opt.number(0, 1, lo_open=True), help="Target share of neuron contribution.")] = 0.84,
-    max_calls: Annotated[int, typer.Option(callback=opt.number(1, 100_000), min=1, help="Policy calls to profile (evenly spaced).")] = 200,
+    max_calls: Annotated[int, typer.Option(callback=opt.number(1, 100_000), help="Policy calls to profile (evenly spaced).")] = 200,
     compare: Annotated[Optional[Path], typer.Option(help="Another task's episodes, for cross-task neuron overlap.")] = None,
     sweep: Annotated[bool, typer.Option("--sweep", help="Also run closed-loop episodes per method.")] = False,
     sweep_episodes: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Episodes per method in the sweep.")] = 8,

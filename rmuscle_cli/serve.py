@@ -59,13 +59,13 @@ def serve(
              "entries, about two dense calls per pack), full (every entry) or none.")] = Verify.sample,
     record: Annotated[Optional[Path], typer.Option(
         help="Append every served call to a LeRobotDataset v3 here (one episode per robot episode).")] = None,
-    record_fps: Annotated[int, typer.Option(callback=opt.number(1, 1_000), min=1, help="The recording's frame rate (policy calls per second).")] = 10,
+    record_fps: Annotated[int, typer.Option(callback=opt.number(1, 1_000), help="The recording's frame rate (policy calls per second).")] = 10,
     learn: Annotated[bool, typer.Option(
         "--learn", help="Successful recorded episodes become new versions of their task's pack in --pack-dir.")] = False,
-    learn_min_episodes: Annotated[int, typer.Option(callback=opt.number(1, 10_000), min=1, help="Successes before a task's first pack is built.")] = 2,
-    learn_batch: Annotated[int, typer.Option(callback=opt.number(1, 10_000), min=1, help="At most this many new episodes per later version.")] = 4,
+    learn_min_episodes: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Successes before a task's first pack is built.")] = 2,
+    learn_batch: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="At most this many new episodes per later version.")] = 4,
     host: Annotated[str, typer.Option(help="Address to bind; non-loopback needs --api-key.")] = "127.0.0.1",
-    port: Annotated[int, typer.Option(callback=opt.number(0, 65_535), min=0, max=65535, help="Port (0 picks a free one).")] = 8000,
+    port: Annotated[int, typer.Option(callback=opt.number(0, 65_535), help="Port (0 picks a free one).")] = 8000,
     api_key: Annotated[Optional[str], typer.Option(
         envvar="RMUSCLE_API_KEY", show_envvar=True,
         help="Require 'Authorization: Api-Key KEY' from clients. Prefer the environment variable or "

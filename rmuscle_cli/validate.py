@@ -33,7 +33,7 @@ def validate(
     min_retrieval_share: Annotated[float, typer.Option(callback=opt.number(0, 1), help="Share of held-out calls that must find a reference.")] = 0.9,
     min_action_cosine: Annotated[float, typer.Option(callback=opt.number(-1, 1), help="Warn below this cached-vs-dense action cosine.")] = 0.98,
     min_gripper_agreement: Annotated[float, typer.Option(callback=opt.number(0, 1), help="Warn below this gripper open/close agreement.")] = 0.95,
-    fidelity_calls: Annotated[int, typer.Option(callback=opt.number(1, 10_000), min=1, help="Held-out calls replayed for fidelity.")] = 12,
+    fidelity_calls: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Held-out calls replayed for fidelity.")] = 12,
     max_error_vs_noise: Annotated[float, typer.Option(callback=opt.number(0, 100, lo_open=True), 
         help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
     min_token_coverage: Annotated[float, typer.Option(callback=opt.number(0, 1), 

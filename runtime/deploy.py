@@ -493,13 +493,11 @@ class Engine:
     def close(self, wait: bool = True) -> None:
         """Stop the thread after the calls already submitted; `wait`: until it has ended (a job in progress
         finishes first)."""
-        if self._thread is not None:
-            with self._cv:
-                self._stop = True
-                self._cv.notify()
-            if wait:
-                self._thread.join(60)
-        self._stop = True
+        with self._cv:
+            self._stop = True
+            self._cv.notify()
+        if wait and self._thread is not None:
+            self._thread.join(60)
 
     def shutdown(self, wait: bool = False) -> None:
         """As an executor's: the server stops its runner so, without waiting on a job in progress."""

@@ -22,7 +22,7 @@ import torch
 
 from runtime.arrays import to_numpy
 from runtime.observation import Observation, STATE_KEY
-from runtime.pack import PI05, XVLA, Pack
+from runtime.pack import MIN_MASK_OVERLAP, PI05, XVLA, Pack
 from runtime.ratios import Ratios
 
 
@@ -47,10 +47,6 @@ class RunStats:
 
 def _tensor_bytes(tensors) -> int:
     return sum(t.numel() * t.element_size() for t in tensors)
-
-
-# The least a spot-checked entry's rebuilt masks overlap its stored ones (validate's own bar, --min-consistency).
-SPOT_CHECK_OVERLAP = 0.98
 
 
 class _Runner:
@@ -145,7 +141,7 @@ class Pi05Runner(_Runner):
         if not len(entries):
             return []
         return [f"entry {j}'s stored masks are not what its stored inputs give ({100 * o:.0f} % overlap)"
-                for j, o in zip(entries, self.mask_overlaps(pack, entries)) if o < SPOT_CHECK_OVERLAP]
+                for j, o in zip(entries, self.mask_overlaps(pack, entries)) if o < MIN_MASK_OVERLAP]
 
     # -- the baselines (profiling/baselines.py) ---------------------------------------------------
     nirvana_prefix = 5  # NIRVANA's reused denoise steps (paper §6.1)

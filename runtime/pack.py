@@ -70,6 +70,10 @@ def entry_noise_seed(episode_seed: int, call: int) -> int:
     return (episode_seed * 1_000 + call) % (2**62)
 
 
+# The least mean overlap of an entry's stored masks with those the model rebuilds from its stored inputs
+# (serve's spot check, validate's --min-consistency default).
+MIN_MASK_OVERLAP = 0.98
+
 TASK_NAME = r"^[A-Za-z0-9_][A-Za-z0-9_-]{0,127}$"  # a task name: letters, digits, _ and -; no separator, no dot
 
 

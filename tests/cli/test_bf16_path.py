@@ -6,13 +6,9 @@ from __future__ import annotations
 
 import json
 import os
-import shlex
 import signal
-import socket
 import subprocess
 import sys
-import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -21,16 +17,11 @@ from typer.testing import CliRunner
 
 from rmuscle_cli.main import app
 from tests.conftest import xvla_checkpoint
+from tests.runtime.test_recorder import _free_port, _wait_healthz
 
 ROOT = Path(__file__).resolve().parents[2]
 BF16 = ["--dtype", "bfloat16"]
 runner = CliRunner()
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _json(args: list[str]) -> dict:
@@ -49,15 +40,8 @@ def _serve(args: list[str], cwd: Path):
     proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", *args, "--port", str(port)], cwd=cwd,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONPATH": str(ROOT)})
-    deadline = time.monotonic() + 120
-    while True:
-        assert proc.poll() is None, proc.communicate()[1][-2000:]
-        assert time.monotonic() < deadline, "serve did not answer /healthz within 120 s"
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2):
-                return proc, port
-        except OSError:
-            time.sleep(0.2)
+    _wait_healthz(port, proc)
+    return proc, port
 
 
 def _stop(proc) -> str:
