@@ -21,6 +21,7 @@ import torch
 from runtime.arrays import to_numpy
 from runtime.config import Pi05Config, from_name, resolve
 from runtime.errors import CheckpointError
+from runtime.sources import CONFIG_FILE, WEIGHTS_FILE, read_config
 from runtime.model import Pi05, param_dtype
 
 PALI = "paligemma_with_expert.paligemma.model."
@@ -70,7 +71,7 @@ SKIP_KEYS = (
     LANG + "embed_tokens.weight",  # a duplicate of the tied lm_head when a writer keeps both
 )
 
-CONFIG_FILE, WEIGHTS_FILE, OURS_FILE = "config.json", "model.safetensors", "rmuscle_config.json"
+OURS_FILE = "rmuscle_config.json"
 
 
 def _expand(cfg: Pi05Config) -> dict[str, str]:
@@ -87,25 +88,13 @@ def _expand(cfg: Pi05Config) -> dict[str, str]:
 
 
 # ----------------------------------------------------------------------------- load
-def read_config(path: Path) -> dict[str, Any]:
-    """A LeRobot checkpoint directory's `config.json`, of any policy type."""
-    f = Path(path) / CONFIG_FILE
-    if not f.is_file():
-        raise CheckpointError(f"{f} is missing: a LeRobot checkpoint directory holds {CONFIG_FILE} and "
-                              f"{WEIGHTS_FILE} (save one with policy.save_pretrained(dir))")
-    try:
-        return json.loads(f.read_text())
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
-
-
 def read_lerobot_config(path: Path) -> dict[str, Any]:
     """A π0.5 checkpoint's `config.json`; other policy types are refused naming what runs them."""
     conf = read_config(path)
     f = path / CONFIG_FILE
     if conf.get("type") == "xvla":
-        raise CheckpointError(f"{f} is an X-VLA checkpoint, not π0.5: load it with runtime.xvla.XVLA.from_checkpoint, "
-                              "or runtime.policy.load_bundle (every rmuscle command's --model DIR)")
+        raise CheckpointError(f"{f} is an X-VLA checkpoint, not π0.5: every rmuscle command runs it as --model DIR "
+                              "(runtime.policy.load_bundle in Python)")
     if conf.get("type") != "pi05":
         raise CheckpointError(f"{f} describes a {conf.get('type')!r} policy, not 'pi05' or 'xvla'; "
                               "rMuscle runs π0.5 and X-VLA checkpoints")
@@ -121,7 +110,7 @@ def config_for(path: Path, conf: dict[str, Any], override: str | Pi05Config | No
         base = from_name("pi05")
     else:
         raise CheckpointError(f"{path / CONFIG_FILE}: variants {conf.get('paligemma_variant')!r}/"
-                              f"{conf.get('action_expert_variant')!r} have no known sizes; pass config=NAME")
+                              f"{conf.get('action_expert_variant')!r} have no known sizes; pass --config NAME (tiny, bench, pi05, …)")
     res = conf.get("image_resolution") or [base.vision.image_size] * 2
     cams = sum(1 for f in (conf.get("input_features") or {}).values() if f.get("type") == "VISUAL")
     return base.replace(
@@ -142,8 +131,8 @@ def read_safetensors(f: Path) -> dict[str, torch.Tensor]:
     from safetensors.torch import load_file
 
     if not f.is_file():
-        raise CheckpointError(f"{f} is missing: export the weights with policy.save_pretrained(dir) "
-                              "or runtime.checkpoint.export_checkpoint(model, dir)")
+        raise CheckpointError(f"{f} is missing: the weights go beside config.json (LeRobot's save_pretrained writes "
+                              "both; `rmuscle new-checkpoint` makes a small random one)")
     try:
         return load_file(str(f))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
@@ -178,7 +167,7 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     problems = key_problems(missing, unexpected, mismatched)
     if problems:
         raise CheckpointError(f"{where}: {'; '.join(problems)} — is this checkpoint of config "
-                              f"{cfg.name!r}? pass config=NAME (one of tiny, bench, pi05) or re-export it")
+                              f"{cfg.name!r}? pass --config NAME (one of tiny, bench, pi05) or re-export it")
     return {o: theirs[t].to(param_dtype(o, cfg)) for o, t in wanted.items()}  # mixed bf16/fp32 → the policy's
 
 

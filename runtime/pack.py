@@ -588,7 +588,7 @@ def _refuse_links(url: str) -> None:
 def config_from_dict(family: str, d: dict):
     """A pack's `model_config` attribute → the family's config."""
     if family == XVLA:
-        from runtime.xvla import XVLAConfig
+        from runtime.xvla_config import XVLAConfig
 
         return XVLAConfig.from_dict(d)
     from runtime.config import Pi05Config

@@ -19,11 +19,10 @@ import torch.nn.functional as F
 from runtime.arrays import to_numpy
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
+from runtime.sources import EMBEDDED, EMBEDDED_XVLA, check_model, location
 from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_state, load_tokenizer, tokenize
 
 ACTION_KEY = "action"
-EMBEDDED = "embedded"
-EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
 EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded model sees
 
 
@@ -94,41 +93,41 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     (`policy_preprocessor*`)."""
     if isinstance(source, Bundle):
         return source if dtype is None else with_precision(source, dtype)
+    family = check_model(source, config, tokenizer)  # from the files, before any tensor is read
     if str(source) in (EMBEDDED, EMBEDDED_XVLA):
-        if config is not None or tokenizer is not None:
-            from runtime.errors import BadInputError
-
-            raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
-                                "or pass --model CHECKPOINT_DIR")
         bundle = embedded_bundle(str(source))
         return bundle if dtype is None else with_precision(bundle, dtype)
     if dtype is not None:
         return with_precision(load_bundle(source, config, tokenizer), dtype)
-    from runtime.checkpoint import read_config, read_lerobot_config
+    bundle = _checkpoint_bundle(Path(source), family, config, tokenizer)
+    # how to load it again, for the datasets and packs made with it (runtime.sources.location: from anywhere)
+    bundle.meta["load_options"] = {"config": config, "tokenizer": location(tokenizer) if tokenizer else None}
+    return bundle
+
+
+def _checkpoint_bundle(path: Path, family: str, config: str | None, tokenizer: str | Path | None) -> Bundle:
+    from runtime.checkpoint import read_lerobot_config
     from runtime.preprocess import load_normalizer
 
-    path = Path(source)
-    if (path / "config.json").is_file() and read_config(path).get("type") == "xvla":
-        return xvla_bundle(path, config, tokenizer)
+    if family == "xvla":
+        return xvla_bundle(path, tokenizer)
     model = Pi05.from_checkpoint(path, config=config)
     conf = read_lerobot_config(path)
     cams, state_dim, action_dim = checkpoint_features(conf, model.cfg.max_state_dim, model.cfg.max_action_dim)
     return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
-                  ObservationSpec.for_model(model.cfg, state_dim, cams or None), action_dim, source=str(path),
+                  ObservationSpec.for_model(model.cfg, state_dim, cams or None), action_dim, source=location(path),
                   n_action_steps=conf.get("n_action_steps"))
 
 
-def xvla_bundle(path: Path, config: str | None, tokenizer: str | Path | None) -> Bundle:
+def xvla_bundle(path: Path, tokenizer: str | Path | None) -> Bundle:
     """A LeRobot XVLAPolicy checkpoint: the model, BART's tokenizer (`tokenizer`, else the checkpoint's own
     tokenizer.json or vocab.json + merges.txt; never downloaded), the normaliser and the domain id its
     `policy_preprocessor.json` holds (LeRobot's default 0 when it names none)."""
-    from runtime.checkpoint import read_config
-    from runtime.errors import BadInputError, CheckpointError
+    from runtime.errors import CheckpointError
     from runtime.preprocess import load_normalizer
+    from runtime.sources import read_config
     from runtime.xvla import XVLA, load_bart_tokenizer
 
-    if config is not None:
-        raise BadInputError(f"{path} is an X-VLA checkpoint: its config.json records every size; drop --config")
     model = XVLA.from_checkpoint(path)
     conf = read_config(path)
     tok = load_bart_tokenizer(tokenizer if tokenizer is not None else path)
@@ -140,7 +139,7 @@ def xvla_bundle(path: Path, config: str | None, tokenizer: str | Path | None) ->
     if not cams:
         raise CheckpointError(f"{path / 'config.json'} names no VISUAL input feature; X-VLA needs at least one camera")
     spec = ObservationSpec(cams, model.cfg.image_size, state_dim)
-    return Bundle(model, tok, load_normalizer(path, conf), spec, action_dim, source=str(path),
+    return Bundle(model, tok, load_normalizer(path, conf), spec, action_dim, source=location(path),
                   meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
                   n_action_steps=conf.get("n_action_steps"))
 

@@ -106,7 +106,7 @@ def test_wrong_shape_names_key_expected_and_got(ckpt):
 
 def test_config_override_is_checked_against_tensors(ckpt):
     _, path = ckpt
-    with pytest.raises(CheckpointError, match=r"of config 'bench'\? pass config=NAME"):
+    with pytest.raises(CheckpointError, match=r"of config 'bench'\? pass --config NAME"):
         load_checkpoint(path, config="bench")
 
 

@@ -1,0 +1,67 @@
+"""What a `--model` names, checked from its files alone: no torch, no transformers, so a command given a
+model that cannot load is refused before the seconds those imports take.
+
+`"embedded"` and `"embedded-xvla"` are the policies shipped in the package; anything else is a LeRobot
+checkpoint directory (`config.json` + `model.safetensors`, as `save_pretrained` writes it) of type
+`pi05` or `xvla`.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from runtime.errors import BadInputError, CheckpointError
+
+EMBEDDED = "embedded"
+EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
+EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA)
+CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
+FAMILIES = ("pi05", "xvla")  # config.json `type`s rMuscle runs
+
+
+def location(source: str | Path) -> str:
+    """A model or tokenizer as a later command finds it from any directory: an embedded name, or an absolute path."""
+    return str(source) if str(source) in EMBEDDED_NAMES else str(Path(source).resolve())
+
+
+def read_config(path: Path) -> dict[str, Any]:
+    """A LeRobot checkpoint directory's `config.json`, of any policy type."""
+    f = Path(path) / CONFIG_FILE
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing: a LeRobot checkpoint directory holds {CONFIG_FILE} and "
+                              f"{WEIGHTS_FILE} (LeRobot's save_pretrained writes both; `rmuscle new-checkpoint` makes a small one)")
+    try:
+        conf = json.loads(f.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise CheckpointError(f"{f} is not valid JSON ({exc}); re-export the checkpoint") from exc
+    if not isinstance(conf, dict):
+        raise CheckpointError(f"{f} holds a {type(conf).__name__}, not a JSON object; re-export the checkpoint")
+    return conf
+
+
+def check_model(source: str | Path, config: str | None = None, tokenizer: str | Path | None = None) -> str:
+    """The family ("pi05" | "xvla") of the model `--model` names, or a one-line refusal naming the fix."""
+    if str(source) in EMBEDDED_NAMES:
+        if config is not None or tokenizer is not None:
+            raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
+                                "or pass --model CHECKPOINT_DIR")
+        return "xvla" if str(source) == EMBEDDED_XVLA else "pi05"
+    path = Path(source)
+    if not path.is_dir():
+        raise CheckpointError(f"--model {path}: no such checkpoint directory; pass a LeRobot pi05 or xvla checkpoint "
+                              f"directory, or --model {EMBEDDED}")
+    conf = read_config(path)
+    family = conf.get("type")
+    if family not in FAMILIES:
+        raise CheckpointError(f"{path / CONFIG_FILE} describes a {family!r} policy, not 'pi05' or 'xvla'; "
+                              "rMuscle runs π0.5 and X-VLA checkpoints")
+    if not (path / WEIGHTS_FILE).is_file():
+        raise CheckpointError(f"{path / WEIGHTS_FILE} is missing: the checkpoint's weights go beside its {CONFIG_FILE} "
+                              "(LeRobot's save_pretrained writes both)")
+    if family == "xvla" and config is not None:
+        raise BadInputError(f"{path} is an X-VLA checkpoint: its config.json records every size; drop --config")
+    if tokenizer is not None and not Path(tokenizer).exists():
+        raise BadInputError(f"--tokenizer {tokenizer}: no such file")
+    return family
