@@ -31,6 +31,7 @@ class ServeOptions:
     dtype: str = "auto"  # runtime.precision: auto | float32 | bfloat16
     calibrate: str = "auto"  # runtime.deploy.DeployConfig.calibrate: auto | on | off
     verify: str = "sample"  # runtime.deploy.DeployConfig.verify: sample | full | none
+    camera_map: dict[str, str] = field(default_factory=dict)  # robot camera → checkpoint camera
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -49,6 +50,7 @@ class Serving:
     recorder: object | None
     learner: object | None
     refused: dict = field(default_factory=dict)  # --pack-dir packs that could not be opened: {name: why}
+    set_aside: list = field(default_factory=list)  # (pack given, the pack that serves its task instead)
 
     def close(self) -> None:
         if self.recorder is not None:
@@ -71,8 +73,13 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
         raise BadInputError("give at least one --pack, a --pack-dir, or --dense for the baseline")
     if opts.learn and opts.dense:
         raise BadInputError("--learn builds packs to serve; drop --dense")
+    packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]  # before the model
     bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype)
-    packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]
+    if opts.camera_map:
+        try:
+            bundle.spec = bundle.spec.with_camera_map(opts.camera_map)
+        except ValueError as exc:
+            raise BadInputError(str(exc)) from None
     refused: dict[str, str] = {}
     if opts.pack_dir is not None:
         from builders.learn import pack_dir_packs
@@ -99,7 +106,8 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     if opts.record is not None:
         recorder = Recorder(opts.record, bundle.spec, bundle.action_dim, bundle.cfg.chunk_size,
                             {"model": bundle.source, "model_fingerprint": bundle.fingerprint(),
-                             "model_config": bundle.cfg.name}, fps=opts.record_fps)
+                             "model_config": bundle.cfg.name, **bundle.meta.get("load_options", {})},
+                            fps=opts.record_fps)
     if opts.learn:
         from builders.learn import Learner
 
@@ -116,4 +124,4 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     except BaseException:
         Serving(None, bundle, recorder, learner).close()
         raise
-    return Serving(server, bundle, recorder, learner, refused)
+    return Serving(server, bundle, recorder, learner, refused, registry.set_aside)

@@ -19,7 +19,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import err_console, storage_options
+from rmuscle_cli.output import err_console, progress_console, storage_options
 from rmuscle_cli.presets import Preset
 
 app = typer.Typer()
@@ -42,7 +42,7 @@ def serve(
     pack: Annotated[Optional[list[str]], typer.Option("--pack", help="Task pack path or URL; repeat for several.")] = None,
     pack_dir: Annotated[Optional[Path], typer.Option(
         help="Serve every pack in this directory (the newest version of each task); --learn adds versions to it.")] = None,
-    model: opt.Model = "embedded",
+    model: opt.ServedModel = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -84,8 +84,15 @@ def serve(
     handshake_timeout: Annotated[float, typer.Option(callback=opt.number(0, 3600, lo_open=True), help=(
         "Seconds a client has to complete the websocket handshake."))] = 10.0,
     seed: Annotated[int, typer.Option(callback=opt.number(0, opt.SEED_MAX), help="Seed of the flow noise per session.")] = 0,
+    camera_map: Annotated[Optional[list[str]], typer.Option(
+        help="ROBOT_CAMERA=CHECKPOINT_CAMERA when the robot names a camera differently; repeat per camera.")] = None,
 ) -> None:
     """Serve a policy over websocket (openpi protocol), reusing task packs."""
+    from builders.preflight import parse_camera_map
+    from runtime.sources import check_model
+
+    check_model(model, config, tokenizer)  # from the files: refused before torch loads
+    cameras = parse_camera_map(camera_map, left="ROBOT_CAMERA")
     import asyncio
     import logging
 
@@ -102,8 +109,8 @@ def serve(
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
                         seed=seed, dtype=opt.DtypeChoice(dtype).value, calibrate=Calibrate(calibrate).value,
-                        verify=Verify(verify).value)
-    live = Live(Text("waiting for clients"), console=err_console, refresh_per_second=4, transient=False)
+                        verify=Verify(verify).value, camera_map=cameras)
+    live = Live(Text("waiting for clients"), console=progress_console(), refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 
     def on_call(out: dict) -> None:
@@ -114,20 +121,24 @@ def serve(
                          f"last {out['policy_timing']['infer_ms']:.1f} ms  ref {r.get('reference')}  "
                          f"cos {r.get('cosine') or 0:.3f}  fallback {r.get('fallback') or '-'}"))
 
-    with err_console.status("loading model and packs"):
+    with progress_console().status("loading model and packs"):
         serving = assemble(opts, config_, storage_options, on_call=on_call)
     handler = RichHandler(console=err_console, show_path=False)  # the server's, recorder's and learner's one-line logs
     rmuscle_log = logging.getLogger("rmuscle")
     rmuscle_log.addHandler(handler)
-    rmuscle_log.setLevel(logging.INFO)
+    rmuscle_log.propagate = False  # a root handler another library installed would print every line again
     meta = serving.server.metadata()
     if dense:
         mode = "dense"
     else:
-        mode = "; ".join(f"{p['id']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']})"
+        mode = "; ".join(f"{p['id']} at ρp={p['ratios']['rho_p']} ρn={p['ratios']['rho_n']} ({p['ratios_source']}), "
+                         f"dense below cosine {p['fallback_cosine']:.3f} ({p['fallback_source']})"
                          for p in meta["packs"]) or "no pack yet (every instruction runs dense)"
     extra = (f"; recording into {record or opts.record}" if serving.recorder else "") + ("; learning" if learn else "")
+    extra += "".join(f"; robot camera {r} is the checkpoint's {c}" for r, c in serving.bundle.spec.camera_map)
     extra += "".join(f"; {name} refused ({why})" for name, why in serving.refused.items())
+    extra += "".join(f"; {a} not served ({b} serves its task: the newer version, or the first given)"
+                     for a, b in serving.set_aside)
     extra += "".join(f"; {p['id']}: {n} cache off, slower than dense here (FFN {c[n]['cached_ms']:.1f} vs "
                      f"{c[n]['dense_ms']:.1f} ms)" for p in meta["packs"] if (c := p.get("calibration"))
                      for n in ("context", "action") if not c[n]["on"])
@@ -144,6 +155,7 @@ def serve(
     finally:
         serving.close()
         rmuscle_log.removeHandler(handler)
+        rmuscle_log.propagate = True
 
 
 async def _serve_until_signalled(server, on_bound=None) -> None:

@@ -148,6 +148,8 @@ class PackRegistry:
             if p.task in self._by_task and self._by_task[p.task].version == p.version:
                 continue  # the same task and version twice: the first given wins
             self.swap(p)
+        # (pack given but not served, the pack served for its task instead): said at start-up, never silent
+        self.set_aside = [(p.url, self._by_task[p.task].url) for p in packs if self._by_task[p.task] is not p]
 
     def packs(self) -> list[Pack]:
         with self._lock:

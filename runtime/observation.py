@@ -40,6 +40,24 @@ class ObservationSpec:
     cameras: tuple[str, ...]
     image_size: int  # the model's input; other sizes are resized with padding
     state_dim: int
+    # (robot camera, checkpoint camera) pairs where the robot names a camera differently (`serve --camera-map`)
+    camera_map: tuple[tuple[str, str], ...] = ()
+
+    def wire_name(self, camera: str) -> str:
+        """The name a client sends checkpoint camera `camera` under."""
+        return next((robot for robot, ckpt in self.camera_map if ckpt == camera), camera)
+
+    def with_camera_map(self, mapping: dict[str, str]) -> ObservationSpec:
+        """This spec with the robot's names for some cameras ({robot camera: checkpoint camera}); a name the
+        checkpoint lacks, or two robot cameras for one, is refused naming the checkpoint's cameras."""
+        from dataclasses import replace
+
+        unknown = sorted(set(mapping.values()) - set(self.cameras))
+        if unknown:
+            raise ValueError(f"--camera-map names checkpoint cameras {unknown} the model lacks (it has {list(self.cameras)})")
+        if len(set(mapping.values())) < len(mapping):
+            raise ValueError(f"--camera-map maps two robot cameras onto one checkpoint camera: {mapping}")
+        return replace(self, camera_map=tuple(sorted(mapping.items())))
 
     @classmethod
     def for_model(cls, cfg: Pi05Config, state_dim: int | None = None, cameras: tuple[str, ...] | None = None):
@@ -50,8 +68,8 @@ class ObservationSpec:
         """Flat key → {"shape", "dtype", …}; what a client needs to build a valid observation (the shape
         given is the model's input size; any size and CHW are accepted too)."""
         s = self.image_size
-        spec = {IMAGE_PREFIX + c: {"shape": [s, s, 3], "dtype": "uint8", "layouts": ["HWC", "CHW"], "any_size": True}
-                for c in self.cameras}
+        spec = {IMAGE_PREFIX + self.wire_name(c): {"shape": [s, s, 3], "dtype": "uint8", "layouts": ["HWC", "CHW"],
+                                                   "any_size": True} for c in self.cameras}
         spec[STATE_KEY] = {"shape": [self.state_dim], "dtype": "float32"}
         spec[PROMPT_KEY] = {"shape": [], "dtype": "string", "max_chars": MAX_PROMPT_CHARS}
         return spec
@@ -91,36 +109,41 @@ class Observation:
 
 
 def _split_form(d: dict, spec: ObservationSpec) -> tuple[str, dict, object, object]:
-    """Which of the three forms `d` is, and its images (camera → array), state and prompt."""
+    """Which of the three forms `d` is, and its images (checkpoint camera → array), state and prompt."""
+    wire = {c: spec.wire_name(c) for c in spec.cameras}
     if isinstance(d.get("images"), dict) or "state" in d:
         form = "openpi_nested"
         raw = d.get("images")
         if not isinstance(raw, dict):
             raise ObservationError("observation has 'state' but no 'images' map; send images: {camera: array}")
-        images = {(k.decode("utf-8", "replace") if isinstance(k, bytes) else k): v for k, v in raw.items()}
+        sent = {(k.decode("utf-8", "replace") if isinstance(k, bytes) else k): v for k, v in raw.items()}
         state, prompt = d.get("state"), d.get(PROMPT_KEY)
-        missing = [f"images.{c}" for c in spec.cameras if c not in images] + (["state"] if state is None else []) + (
-            [PROMPT_KEY] if prompt is None else [])
-    elif any(isinstance(k, str) and k.startswith(DOTTED_IMAGE_PREFIX) for k in d) or DOTTED_STATE_KEY in d:
-        form = "lerobot"
-        images = {c: d[DOTTED_IMAGE_PREFIX + c] for c in spec.cameras if DOTTED_IMAGE_PREFIX + c in d}
-        state, prompt = d.get(DOTTED_STATE_KEY), d.get(DOTTED_TASK_KEY, d.get(PROMPT_KEY))
-        missing = [DOTTED_IMAGE_PREFIX + c for c in spec.cameras if c not in images] + (
-            [DOTTED_STATE_KEY] if state is None else []) + ([DOTTED_TASK_KEY] if prompt is None else [])
+        others = (["state"] if state is None else []) + ([PROMPT_KEY] if prompt is None else [])
     else:
-        form = "openpi_flat"
-        images = {c: d[IMAGE_PREFIX + c] for c in spec.cameras if IMAGE_PREFIX + c in d}
-        state, prompt = d.get(STATE_KEY), d.get(PROMPT_KEY)
-        missing = [IMAGE_PREFIX + c for c in spec.cameras if c not in images] + (
-            [STATE_KEY] if state is None else []) + ([PROMPT_KEY] if prompt is None else [])
+        form = "lerobot" if any(isinstance(k, str) and k.startswith(DOTTED_IMAGE_PREFIX) for k in d) \
+            or DOTTED_STATE_KEY in d else "openpi_flat"
+        prefix = DOTTED_IMAGE_PREFIX if form == "lerobot" else IMAGE_PREFIX
+        sent = {k.removeprefix(prefix): v for k, v in d.items() if isinstance(k, str) and k.startswith(prefix)}
+        if form == "lerobot":
+            state, prompt = d.get(DOTTED_STATE_KEY), d.get(DOTTED_TASK_KEY, d.get(PROMPT_KEY))
+            others = ([DOTTED_STATE_KEY] if state is None else []) + ([DOTTED_TASK_KEY] if prompt is None else [])
+        else:
+            state, prompt = d.get(STATE_KEY), d.get(PROMPT_KEY)
+            others = ([STATE_KEY] if state is None else []) + ([PROMPT_KEY] if prompt is None else [])
+    names = _image_names(form, spec)
+    missing = [n for c, n in zip(spec.cameras, names) if wire[c] not in sent]
     if missing:
-        raise ObservationError(f"observation is missing keys {missing}; the metadata's observation_spec lists them")
-    return form, images, state, prompt
+        raise ObservationError(f"observation lacks cameras {missing}{' and ' + str(others) if others else ''}: it sent "
+                               f"cameras {sorted(sent)}, the model expects {[wire[c] for c in spec.cameras]} (the "
+                               "metadata's observation_spec; `rmuscle serve --camera-map ROBOT=CHECKPOINT` renames)")
+    if others:
+        raise ObservationError(f"observation is missing keys {others}; the metadata's observation_spec lists them")
+    return form, {c: sent[wire[c]] for c in spec.cameras}, state, prompt
 
 
 def _image_names(form: str, spec: ObservationSpec) -> list[str]:
     pattern = {"openpi_flat": IMAGE_PREFIX + "{}", "openpi_nested": "images.{}", "lerobot": DOTTED_IMAGE_PREFIX + "{}"}[form]
-    return [pattern.format(c) for c in spec.cameras]
+    return [pattern.format(spec.wire_name(c)) for c in spec.cameras]
 
 
 def _image(img: object, name: str) -> np.ndarray:

@@ -371,6 +371,8 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             rows.append({"id": p.pack_id, "version": p.version, "task": p.task, "instructions": p.instructions,
                          "entries": p.num_entries, "built_dtype": p.precision,
                          "fallback_cosine": p.fallback_cosine if deploy.fallback_cosine is None else deploy.fallback_cosine,
+                         "fallback_source": "--fallback-cosine" if deploy.fallback_cosine is not None else "the pack's calibration"
+                         if (p.attrs.get("retrieval") or {}).get("fallback_cosine") is not None else "the paper's default",
                          "ratios": {"rho_p": r.rho_p, "rho_n": r.rho_n}, "ratios_source": source,
                          "calibration": c.as_dict() if (c := engine.calibrations.get(r)) is not None else None,
                          "in_service": p.url not in engine.out_of_service, "out_of_service": engine.out_of_service.get(p.url)})
@@ -398,6 +400,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             "model_fingerprint": bundle.fingerprint(),
             "dtype": bundle.precision.dtype, "dtype_reason": bundle.precision.reason,
             "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,
+            "camera_map": dict(bundle.spec.camera_map),  # robot camera → checkpoint camera (`serve --camera-map`)
             "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
             "packs": rows,
             # One set for every pack when they agree (null when they differ); each pack's entry says its own.

@@ -29,15 +29,35 @@ def test_the_three_forms_give_the_same_observation(rng):
 
 @pytest.mark.parametrize("d, expect", [
     ({"images": {"cam_high": np.zeros((3, 8, 8), np.uint8)}, "state": np.zeros(14, np.float32), "prompt": "go"},
-     r"missing keys \['images.cam_wrist'\]"),
+     r"lacks cameras \['images.cam_wrist'\]: it sent cameras \['cam_high'\], the model expects \['cam_high', 'cam_wrist'\]"),
     ({"observation.images.cam_high": np.zeros((8, 8, 3), np.uint8), "observation.state": np.zeros(14, np.float32)},
-     r"missing keys \['observation.images.cam_wrist', 'task'\]"),
+     r"lacks cameras \['observation.images.cam_wrist'\] and \['task'\]"),
     ({"observation/state": np.zeros(14, np.float32), "prompt": "go"},
-     r"missing keys \['observation/images/cam_high', 'observation/images/cam_wrist'\]"),
+     r"lacks cameras \['observation/images/cam_high', 'observation/images/cam_wrist'\]: it sent cameras \[\]"),
+    ({"observation/images/cam_high": np.zeros((8, 8, 3), np.uint8), "observation/images/cam_wrist": np.zeros((8, 8, 3), np.uint8),
+      "prompt": "go"}, r"missing keys \['observation/state'\]"),
 ])
 def test_missing_keys_are_named_in_the_form_sent(d, expect):
     with pytest.raises(ObservationError, match=expect):
         Observation.from_wire(d, SPEC)
+
+
+def test_a_camera_map_renames_what_the_client_sends_and_what_the_spec_lists(rng):
+    spec = SPEC.with_camera_map({"front": "cam_high"})
+    images = _frames(rng)
+    sent = {"observation/images/front": images["cam_high"], "observation/images/cam_wrist": images["cam_wrist"],
+            "observation/state": np.zeros(14, np.float32), "prompt": "go"}
+    obs = Observation.from_wire(sent, spec)
+    assert np.array_equal(obs.images["cam_high"], images["cam_high"]) and set(obs.images) == {"cam_high", "cam_wrist"}
+    assert set(spec.as_dict()) >= {"observation/images/front", "observation/images/cam_wrist"}
+    with pytest.raises(ObservationError, match=r"it sent cameras \['cam_high', 'cam_wrist'\], the model expects "
+                                               r"\['front', 'cam_wrist'\].*--camera-map"):
+        Observation.from_wire({**{f"observation/images/{c}": im for c, im in images.items()},
+                               "observation/state": np.zeros(14, np.float32), "prompt": "go"}, spec)
+    with pytest.raises(ValueError, match=r"checkpoint cameras \['top'\] the model lacks"):
+        SPEC.with_camera_map({"front": "top"})
+    with pytest.raises(ValueError, match="two robot cameras onto one"):
+        SPEC.with_camera_map({"a": "cam_high", "b": "cam_high"})
 
 
 def test_values_are_checked_after_the_cast_and_prompts_are_bounded(rng):
