@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json
+from rmuscle_cli.output import console, emit_json, progress_console
 
 app = typer.Typer()
 
@@ -47,7 +47,7 @@ def demo(
     c = console(json_out)
     opt.say_precision(dtype)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=c, transient=True) as p:
+                  console=progress_console(), transient=True) as p:
         bars: dict[str, int] = {}
 
         def progress(what: str, i: int, n: int) -> None:

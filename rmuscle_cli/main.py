@@ -72,14 +72,20 @@ def _version(value: bool) -> None:
 def root(
     version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
                                                     help="Print the version and exit.")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help=(
+        "Show other libraries' warnings (each once) and debug logs; before the command: rmuscle -v profile …"))] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q", help="No progress bars or spinners.")] = False,
 ) -> None:
     """rMuscle command line."""
+    from rmuscle_cli.output import configure
+
+    configure(verbose, quiet)
 
 
 def _register() -> None:
-    from rmuscle_cli import build_pack, cluster, demo, inspect, label, profile, record, serve, validate
+    from rmuscle_cli import build_pack, cluster, demo, inspect, label, new_checkpoint, profile, record, serve, validate
 
-    for module in (record, cluster, profile, build_pack, inspect, validate, serve, label, demo):
+    for module in (record, cluster, profile, build_pack, inspect, validate, serve, label, new_checkpoint, demo):
         app.add_typer(module.app)
 
 

@@ -24,6 +24,29 @@ def console(as_json: bool) -> Console:
     return err_console if as_json else _console(stderr=False)
 
 
+_quiet = False  # `rmuscle --quiet`: no progress bars or spinners
+
+
+def progress_console() -> Console:
+    """Where progress bars and spinners go: a terminal's stderr (stdout keeps the result), nowhere under --quiet."""
+    # a bar redrawn into a file or a pipe is noise (rich leaves a blank line there): terminals only
+    return Console(stderr=True, quiet=_quiet or not sys.stderr.isatty())
+
+
+def configure(verbose: bool, quiet: bool) -> None:
+    """The CLI owns the process's logging: other libraries' warnings (Python's and transformers' own logger) are
+    shown only under --verbose, each once; rMuscle's own log lines go to one handler (serve adds it)."""
+    import logging
+    import os
+    import warnings
+
+    global _quiet
+    _quiet = quiet
+    os.environ["TRANSFORMERS_VERBOSITY"] = "warning" if verbose else "error"  # read when transformers loads
+    warnings.simplefilter("once" if verbose else "ignore")
+    logging.getLogger("rmuscle").setLevel(logging.DEBUG if verbose else logging.INFO)
+
+
 def emit_json(obj: Any) -> None:
     from runtime.jsonio import json_default
 

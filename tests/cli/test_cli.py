@@ -96,12 +96,9 @@ def test_every_command_that_loads_a_model_takes_config_and_tokenizer(command):
 
 
 def test_record_refuses_a_checkpoint_for_another_robot(tmp_path):
-    from runtime.checkpoint import export_checkpoint
-    from runtime.model import Pi05
-    from runtime.preprocess import TINY_TOKENIZER
+    from builders.new_checkpoint import new_checkpoint
 
-    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=1), tmp_path / "franka", action_dim=7, state_dim=8,
-                             cameras=("cam_high", "cam_wrist"), tokenizer=TINY_TOKENIZER)
+    ckpt = new_checkpoint(tmp_path / "franka", state_dim=8, action_dim=7, seed=1).out
     r = runner.invoke(app, ["record", "--task", "bottle_to_pad", "--out", str(tmp_path / "o"), "--policy", str(ckpt)])
     assert r.exit_code == 2 and "takes 8-D states; the synthetic workstation's robot has 7" in r.stderr
     assert "Traceback" not in r.output

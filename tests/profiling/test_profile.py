@@ -150,12 +150,9 @@ def test_profile_bad_input(datasets, tmp_path):
     r = runner.invoke(app, ["profile", str(tmp_path / "missing")])
     assert r.exit_code == 2 and "not a LeRobotDataset" in r.stderr
     # another model's episodes: a checkpoint with other cameras
-    from runtime.checkpoint import export_checkpoint
-    from runtime.model import Pi05
+    from builders.new_checkpoint import new_checkpoint
 
-    from runtime.preprocess import TINY_TOKENIZER
-
-    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=1), tmp_path / "ckpt", tokenizer=TINY_TOKENIZER)
+    ckpt = new_checkpoint(tmp_path / "ckpt", cameras=("cam0", "cam1"), seed=1).out
     r = runner.invoke(app, ["profile", str(datasets / "bottle"), "--model", str(ckpt)])
     assert r.exit_code == 2 and "lacks the checkpoint's cameras ['cam0', 'cam1']" in r.stderr and "--camera-map" in r.stderr
     # an empty dataset (no policy calls)
