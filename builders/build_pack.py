@@ -37,8 +37,10 @@ def ratios_from(profile: Path | None, preset: str | None, fingerprint: str) -> t
 
         prof = read_profile(profile)
         if prof.get("model_fingerprint") not in (None, fingerprint):
-            raise BadInputError(f"{profile} was profiled on model {prof['model_fingerprint']}, not {fingerprint}; "
-                                "profile this model or drop --profile")
+            raise BadInputError(f"{profile} was profiled on model {prof['model_fingerprint']}"
+                                + (f" ({prof['model_source']})" if prof.get("model_source") else "")
+                                + f", not this one ({fingerprint}); re-run `rmuscle profile` with this --model, "
+                                  "or drop --profile")
         return Ratios(float(prof["rho_p"]), float(prof["rho_n"])), prof
     name = preset or "default"
     if name not in PRESETS:
@@ -126,6 +128,8 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         labels, _, _ = cluster_features(arrays["entries/features"].reshape(n, -1).astype(np.float32), seed=0)
         arrays["entries/cluster"][:] = labels
     layout = ArmLayout.parse(arms, state_dim) if arms else (calls.layout or ArmLayout.default_for(state_dim))
+    if not arms and calls.layout is None:
+        notes.append(f"arms: {layout.spec} (the default for a {state_dim}-D state; pass --arms to say the layout)")
     layout = layout.with_active(arrays["entries/state"])
     if len(layout.arms) > 1 and layout.active is not None and len(layout.active) < len(layout.arms):
         notes.append(f"arms: {layout.spec}, the task moves arm(s) {list(layout.active)} only; retrieval compares those")
@@ -139,7 +143,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "task": prior.task if prior is not None else _task_name(calls.task_name, instruction),
         "instructions": [instruction],
         "model_family": bundle.family, "model_fingerprint": fingerprint, "model_config": cfg.to_dict(),
-        "model_source": bundle.source,
+        "model_source": bundle.source, "model_options": bundle.meta.get("load_options"),
         "precision": cfg.dtype,
         "rho_p": ratios.rho_p, "rho_n": ratios.rho_n, "groups": groups, "anchors": [g[0] for g in groups],
         "cameras": list(bundle.spec.cameras), "num_entries": n,

@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from builders.preflight import IMAGE_PREFIX, STATE, CallSource
 from runtime.arrays import to_numpy
 from runtime.dataset import open_dataset, read_meta
 from runtime.errors import BadInputError
 from runtime.policy import padded_history
 from runtime.retrieval import ArmLayout
 
-IMAGE_PREFIX = "observation.images."
-STATE = "observation.state"
 OUTCOME_COLUMNS = ("rmuscle.success", "success", "next.success")
 
 
@@ -43,23 +42,6 @@ class PolicyCall:
     images: dict[str, np.ndarray]  # checkpoint camera → uint8 [H, W, 3], native size
     state: np.ndarray  # [D]
     hit: bool | None = None  # a served recording: whether the call was served from a pack
-
-
-@dataclass
-class CallSource:
-    """How to read policy calls out of a dataset that rMuscle did not write (and which episodes
-    become references in any dataset)."""
-
-    call_every: int | None = None  # frames between calls; None: the model's n_action_steps
-    success_episodes: tuple[int, ...] | None = None
-    failed_episodes: tuple[int, ...] | None = None
-    camera_map: dict[str, str] = field(default_factory=dict)  # dataset camera → checkpoint camera
-
-    def __post_init__(self) -> None:
-        if self.success_episodes is not None and self.failed_episodes is not None:
-            raise BadInputError("--success-episodes and --failed-episodes exclude each other; pick one")
-        if self.call_every is not None and self.call_every < 1:
-            raise BadInputError(f"--call-every must be at least 1, got {self.call_every}")
 
 
 @dataclass
@@ -83,33 +65,6 @@ class Calls:
         with the episode's first state."""
         c = self.calls[i]
         return padded_history([x.state for x in self.calls[: i + 1] if x.episode == c.episode], length)
-
-
-def parse_episode_list(text: str | None, option: str) -> tuple[int, ...] | None:
-    """'0,2,5' or '0-3,7' → (0, 2, 5) / (0, 1, 2, 3, 7)."""
-    if text is None:
-        return None
-    out: list[int] = []
-    try:
-        for part in text.replace(" ", "").split(","):
-            lo, _, hi = part.partition("-")
-            out += list(range(int(lo), int(hi) + 1)) if hi else [int(lo)]
-    except ValueError:
-        raise BadInputError(f"{option} takes episode indices like 0,2,5 or 0-3, got {text!r}") from None
-    if any(e < 0 for e in out):
-        raise BadInputError(f"{option}: episode indices are 0 or more, got {text!r}")
-    return tuple(sorted(set(out)))
-
-
-def parse_camera_map(items: list[str] | None) -> dict[str, str]:
-    """['front=cam_high', 'observation.images.wrist=observation.images.cam_wrist'] → {'front': 'cam_high', …}."""
-    out = {}
-    for item in items or []:
-        src, sep, dst = item.partition("=")
-        if not sep or not src or not dst:
-            raise BadInputError(f"--camera-map takes DATASET_CAMERA=CHECKPOINT_CAMERA, got {item!r}")
-        out[src.removeprefix(IMAGE_PREFIX)] = dst.removeprefix(IMAGE_PREFIX)
-    return out
 
 
 def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSource | None = None,

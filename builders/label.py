@@ -35,24 +35,31 @@ class LabelSummary:
 
 
 def label(root: Path, episodes: tuple[int, ...], success: bool) -> LabelSummary:
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-    from lerobot.datasets.compute_stats import aggregate_stats
+    from builders.preflight import dataset_info
 
     root = Path(root)
     if not episodes:
         raise BadInputError("--episodes names no episode; pass e.g. --episodes 3,5")
     assert_not_recording(root)
-    ds = dataset.open_dataset(root)
-    if COLUMN not in ds.meta.features:
+    dataset_info(root)  # a LeRobotDataset, or refused before anything in it is touched
+    dataset.recover_interrupted(root)
+    dataset.recover_rewrites(root)
+    info = dataset_info(root)  # metadata only: the checks below come before pyarrow and LeRobot load
+    features = info.info.get("features", {})
+    if COLUMN not in features:
         raise BadInputError(f"{root} has no {COLUMN} column (it was not recorded by rMuscle); tell the commands that "
                             "read it which episodes succeeded with --success-episodes")
-    total = ds.meta.total_episodes
+    total = info.episodes
     missing = [e for e in episodes if not 0 <= e < total]
     if missing:
         raise BadInputError(f"{root} holds episodes 0..{total - 1}; it has no episode {missing[0]}"
                             + (f" (nor {missing[1:]})" if len(missing) > 1 else ""))
-    value = int(success) if ds.meta.features[COLUMN]["dtype"] != "bool" else bool(success)
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+    from lerobot.datasets.compute_stats import aggregate_stats
+
+    dataset.open_dataset(root)  # LeRobot reads it: a dataset it cannot open is refused before any rewrite
+    value = int(success) if features[COLUMN]["dtype"] != "bool" else bool(success)
     rewrites: dict[str, bytes] = {}
     frames = 0
     wanted = set(episodes)

@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json, storage_options
+from rmuscle_cli.output import console, emit_json, err_console, progress_console, storage_options
 from rmuscle_cli.presets import Preset
 from runtime.errors import BadInputError
 
@@ -29,7 +29,7 @@ class Admit(str, Enum):
 def build_pack(
     dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3: lerobot-record's, or rMuscle's.")],
     out: Annotated[str, typer.Option(help="Pack path or fsspec URL (s3://…).")],
-    model: opt.Model = "embedded",
+    model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -55,29 +55,34 @@ def build_pack(
     """Build compact inputs and group-shared neuron masks for every recorded policy call."""
     if profile is not None and preset is not None:
         raise BadInputError("--profile and --preset exclude each other; pick one")
+    if profile is not None:
+        from builders.profile_format import read_profile
+
+        read_profile(profile)  # its schema, before the model loads (its fingerprint is checked against the model's)
+    from builders.pack_writer import check_target
+
+    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map, arms)
+    check_target(str(out), overwrite, storage_options(out))  # before the model loads
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from builders.build_pack import build_pack as run
 
     out_console = console(json_out)
-    from builders.pack_writer import check_target
-
-    check_target(str(out), overwrite, storage_options(out))  # before the model loads
-    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
-    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
+    bundle, said = opt.load_model(prep, dtype)
+    source = prep.source
     with Progress(TextColumn("building pack"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
-                  console=out_console, transient=True) as progress:
+                  console=progress_console(), transient=True) as progress:
         bar = progress.add_task("entries", total=None)
         summary = run(dataset, out, bundle, profile, preset.value if preset else None, task, storage_options(out),
                       on_entry=lambda j, n: progress.update(bar, completed=j + 1, total=n), source=source, arms=arms,
                       base=base, admit=Admit(admit).value, max_new_episodes=max_new_episodes,
                       overwrite=overwrite)
-    d = {**summary.as_dict(), "dtype_reason": said["dtype_reason"]}
+    d = {**summary.as_dict(), **said}
+    for note in d["notes"]:  # what was inferred or chosen: said on stderr in either mode
+        err_console.print(f"[dim]{note}[/]", highlight=False)
     if json_out:
         emit_json(d)
         return
-    for note in d["notes"]:
-        out_console.print(f"[dim]{note}[/]", highlight=False)
     out_console.print(f"pack [bold]{d['pack']}[/] (v{d['version']}, arms {d['arm_layout']}): {d['entries']} entries from {d['episodes']} episodes of "
                       f"{d['task']}, ρp={d['rho_p']} ρn={d['rho_n']}, {d['bytes'] / 1e6:.2f} MB "
                       f"({d['s_per_entry'] * 1e3:.0f} ms per entry, {d['dtype']})")

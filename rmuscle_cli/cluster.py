@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json
+from rmuscle_cli.output import console, emit_json, err_console, progress_console
 
 app = typer.Typer()
 
@@ -20,7 +20,7 @@ app = typer.Typer()
 @app.command()
 def cluster(
     dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3: lerobot-record's, or rMuscle's.")],
-    model: Annotated[str, typer.Option(help="Model whose ViT features to cluster ('embedded' or a checkpoint).")] = "embedded",
+    model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -39,20 +39,22 @@ def cluster(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Cluster policy calls by visual features; report sizes per region and task."""
-    from builders import cluster as lib
-
     from runtime.jsonio import check_writable
 
-    out_console = console(json_out)
+    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
+                       needs_model=features == "model")
     for path, what in ((out, "report"), (plot, "plot")):
         if path is not None:
             check_writable(path, what)
-    bundle, said = opt.bundle_from(model, config, tokenizer, dtype) if features == "model" else (model, {})
-    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
-    with out_console.status("clustering policy calls"):
+    from builders import cluster as lib
+
+    out_console = console(json_out)
+    bundle, said = opt.load_model(prep, dtype) if features == "model" else (prep.model.model, {})
+    source = prep.source
+    with progress_console().status("clustering policy calls"):
         report, calls, x, labels = lib.analyse(dataset, k, features, bundle, seed, min_size, source)
     if fill and report.under_represented:
-        with out_console.status("recording episodes for under-represented clusters") as status:
+        with progress_console().status("recording episodes for under-represented clusters") as status:
             report, calls, x, labels = lib.fill(dataset, report, calls, labels, fill_episodes, features, bundle, seed,
                                                 on_round=lambda r, regions: status.update(
                                                     f"fill round {r + 1}: recording in regions {regions}"))
@@ -61,13 +63,13 @@ def cluster(
     if plot:
         lib.plot(x, labels, report, plot)
     d = {**report.as_dict(), **said}
+    for note in report.notes:  # what was inferred or chosen: said on stderr in either mode
+        err_console.print(f"[dim]{note}[/]", highlight=False)
     if json_out:
         emit_json(d)
         return
     from rich.table import Table
 
-    for note in report.notes:
-        out_console.print(f"[dim]{note}[/]", highlight=False)
     t = Table(title=f"{d['calls']} policy calls in {d['k']} clusters (threshold {d['threshold']})")
     for col in ("cluster", "size", "regions", "tasks", ""):
         t.add_column(col)

@@ -32,7 +32,7 @@ def label(
     if success == failure:
         raise BadInputError("--success and --failure exclude each other; pass one" if success
                             else "say which outcome: --success or --failure")
-    from builders.episodes import parse_episode_list
+    from builders.preflight import parse_episode_list
     from builders.label import label as run
 
     summary = run(dataset, parse_episode_list(episodes, "--episodes"), success)

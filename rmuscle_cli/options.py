@@ -3,13 +3,17 @@ and the two helpers that turn them into library arguments."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 from enum import Enum
 from pathlib import Path
 from typing import Annotated, Optional
 
 import typer
 
-Model = Annotated[str, typer.Option(help="'embedded' or a LeRobot pi05 checkpoint directory.")]
+Model = Annotated[Optional[str], typer.Option(
+    help="'embedded', 'embedded-xvla' or a LeRobot pi05/xvla checkpoint directory (default: the model that recorded "
+         "the dataset, else 'embedded').")]
+ServedModel = Annotated[str, typer.Option(help="'embedded', 'embedded-xvla' or a LeRobot pi05/xvla checkpoint directory.")]
 Config = Annotated[Optional[str], typer.Option(
     help="Named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants.")]
 Tokenizer = Annotated[Optional[Path], typer.Option(
@@ -68,20 +72,79 @@ def say_precision(dtype: DtypeChoice | str = "auto") -> dict:
     return {"dtype": p.dtype, "dtype_reason": p.reason}
 
 
-def bundle_from(model: str, config: str | None, tokenizer: Path | None, dtype: DtypeChoice | str = "auto"):
-    """The model to run (said: its precision, on stderr) → (bundle, its precision's JSON keys)."""
+def say(line: str) -> None:
+    """A choice the tool made for the user, said once on stderr (and kept for the command's --json)."""
+    from rmuscle_cli.output import err_console
+
+    err_console.print(line, highlight=False, soft_wrap=True)
+
+
+@dataclass
+class Prepared:
+    """What a command knows before it imports torch: the dataset's metadata, how to read its calls, the model
+    to run and the choices it made (said on stderr, listed in --json as `choices`)."""
+
+    dataset: object  # builders.preflight.DatasetInfo (None: a pack's command)
+    source: object  # builders.preflight.CallSource
+    model: object  # builders.preflight.ModelChoice
+    choices: list[str] = field(default_factory=list)
+    origin: str = ""  # what recorded `model.recorded`: the dataset's or pack's path
+    verb: str = "recorded"
+
+
+def prepare(dataset: Path, model: str | None, config: str | None, tokenizer: Path | None, call_every: int | None = None,
+            success_episodes: str | None = None, failed_episodes: str | None = None,
+            camera_map: list[str] | None = None, arms: str | None = None, needs_model: bool = True) -> Prepared:
+    """Every check of a dataset command that needs no model (the dataset, the episodes, cameras and arm layout
+    the options name, the model's files), before torch, transformers or lerobot are imported."""
+    from builders.preflight import CallSource, dataset_info, parse_camera_map, parse_episode_list
+    from runtime.sources import check_model
+
+    source = CallSource(call_every, parse_episode_list(success_episodes, "--success-episodes"),
+                        parse_episode_list(failed_episodes, "--failed-episodes"), parse_camera_map(camera_map))
+    ds = dataset_info(dataset)
+    ds.check_source(source)
+    ds.check_arms(arms)
+    choice = ds.choose_model(model, config, tokenizer)
+    if needs_model:
+        check_model(choice.model, choice.config, choice.tokenizer)
+    prep = Prepared(ds, source, choice, origin=str(ds.root))
+    if choice.said and needs_model:
+        prep.choices.append(choice.said)  # said when the model loads: a refusal before that stays one line
+    return prep
+
+
+def prepare_pack(attrs: dict, url: str, model: str | None, config: str | None, tokenizer: Path | None) -> Prepared:
+    """A pack command's model: `--model`, else the one that built the pack; its files checked, the choice said."""
+    from builders.preflight import pack_model
+    from runtime.sources import check_model
+
+    choice = pack_model(model, config, tokenizer, attrs, url)
+    check_model(choice.model, choice.config, choice.tokenizer)
+    prep = Prepared(None, None, choice, origin=url, verb="built")
+    if choice.said:
+        prep.choices.append(choice.said)
+    return prep
+
+
+def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
+    """The prepared model, loaded (said: its precision, and a recorded model whose weights changed since) →
+    (bundle, the JSON keys of what was said)."""
     from runtime.policy import load_bundle
 
-    bundle = load_bundle(model, config=config, tokenizer=tokenizer, dtype=DtypeChoice(dtype).value)
-    return bundle, say_precision(dtype)  # once it loaded: a checkpoint refused is one line
-
-
-def source_from(call_every: int | None, success_episodes: str | None, failed_episodes: str | None,
-                camera_map: list[str] | None):
-    from builders.episodes import CallSource, parse_camera_map, parse_episode_list
-
-    return CallSource(call_every, parse_episode_list(success_episodes, "--success-episodes"),
-                      parse_episode_list(failed_episodes, "--failed-episodes"), parse_camera_map(camera_map))
+    m = prep.model
+    for line in prep.choices:
+        say(line)
+    bundle = load_bundle(m.model, config=m.config, tokenizer=m.tokenizer, dtype=DtypeChoice(dtype).value)
+    said = say_precision(dtype)  # once it loaded: a checkpoint refused is one line
+    recorded = m.recorded or {}
+    if recorded.get("model_fingerprint") and m.model == recorded["model"] \
+            and recorded["model_fingerprint"] != bundle.fingerprint():
+        line = (f"{m.model} has other weights than when it {prep.verb} {prep.origin} (fingerprint "
+                f"{recorded['model_fingerprint']}, now {bundle.fingerprint()})")
+        prep.choices.append(line)
+        say(line)
+    return bundle, {**said, "model": bundle.source, "choices": prep.choices}
 
 
 def api_key_from(key: str | None, key_file: Path | None) -> str | None:

@@ -12,7 +12,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json
+from rmuscle_cli.output import console, emit_json, err_console, progress_console
 
 app = typer.Typer()
 
@@ -20,7 +20,7 @@ app = typer.Typer()
 @app.command()
 def profile(
     dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3 (one task): lerobot-record's, or rMuscle's.")],
-    model: opt.Model = "embedded",
+    model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -43,19 +43,24 @@ def profile(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Measure coverage and choose the recomputation ratios for this model and workstation."""
+    from runtime.jsonio import check_writable
+
+    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map)
+    if compare is not None:
+        from builders.preflight import dataset_info
+
+        dataset_info(compare)
+    check_writable(out, "profile")  # before the minutes of compute
+    if plots is not None:
+        check_writable(plots, "plots directory", directory=True)
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from profiling.profile import profile as run, write
 
-    from runtime.jsonio import check_writable
-
     c = console(json_out)
-    check_writable(out, "profile")  # before the minutes of compute
-    if plots is not None:
-        check_writable(plots, "plots directory", directory=True)
-    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
-    source = opt.source_from(call_every, success_episodes, failed_episodes, camera_map)
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=c, transient=True) as p:
+    bundle, said = opt.load_model(prep, dtype)
+    source = prep.source
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=progress_console(), transient=True) as p:
         bars: dict[str, int] = {}
 
         def progress(what: str, i: int, n: int) -> None:
@@ -72,12 +77,12 @@ def profile(
                "calls": prof["calls"], "profile": str(out), "plots": prof.get("plots"),
                "sweep": prof["sweep"]["methods"] if prof["sweep"] else None, "fidelity": prof.get("fidelity"),
                "notes": prof.get("notes", []), **said}
+    for note in prof.get("notes", []):  # what was inferred or chosen: said on stderr in either mode
+        err_console.print(f"[dim]{note}[/]", highlight=False)
     if json_out:
         emit_json(summary)
         return
     cc, cd = prof["coverage_at_chosen"], prof["coverage_at_default"]
-    for note in prof.get("notes", []):
-        c.print(f"[dim]{note}[/]", highlight=False)
     c.print(f"profiled {prof['calls']} calls ({prof['pairs']} reference pairs) in {prof['seconds']:.0f} s → {out}")
     c.print(f"chosen ρp = [bold]{prof['rho_p']}[/] (covers {100 * cc['p']:.1f} % of output change; target "
             f"{100 * coverage_p:.0f} %), ρn = [bold]{prof['rho_n']}[/] (covers {100 * cc['n']:.1f} % of contribution; "

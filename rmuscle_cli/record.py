@@ -13,7 +13,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json
+from rmuscle_cli.output import console, emit_json, progress_console
 from runtime.errors import BadInputError
 
 app = typer.Typer()
@@ -53,6 +53,11 @@ def record(
         raise BadInputError("--task and --out are required (or pass --list-tasks)")
     if resume and overwrite:
         raise BadInputError("--resume and --overwrite exclude each other; pick one")
+    if policy != "expert" and not policy.startswith(("ws://", "wss://")):
+        from runtime.sources import check_model, location
+
+        check_model(policy, config, tokenizer)  # from the files: refused before torch loads
+        policy = location(policy)  # the dataset names its model so later commands find it from anywhere
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
     from builders.record import record as run_record, settings_for_policy
@@ -61,7 +66,7 @@ def record(
                                    seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
                                    dtype=opt.DtypeChoice(dtype).value)
     said = opt.say_precision(dtype) if settings.runs_model else {}
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=out_console,
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=progress_console(),
                   transient=True) as progress:
         bar = progress.add_task("episode", total=settings.max_steps)
 

@@ -14,7 +14,7 @@ from typing import Annotated, Optional
 import typer
 
 from rmuscle_cli import options as opt
-from rmuscle_cli.output import console, emit_json, storage_options
+from rmuscle_cli.output import console, emit_json, progress_console, storage_options
 from runtime.errors import CheckFailedError
 
 app = typer.Typer()
@@ -23,7 +23,8 @@ app = typer.Typer()
 @app.command()
 def validate(
     pack: Annotated[str, typer.Argument(help="Pack path or fsspec URL.")],
-    model: Annotated[str, typer.Option(help="Model the pack must match ('embedded' or a checkpoint).")] = "embedded",
+    model: Annotated[Optional[str], typer.Option(
+        help="Model the pack must match: 'embedded', 'embedded-xvla' or a checkpoint (default: the one that built it).")] = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
@@ -55,8 +56,9 @@ def validate(
     from runtime.pack import open_pack
 
     opened = open_pack(pack, storage_options(pack))  # a pack that cannot be read is refused before the model loads
-    bundle, said = opt.bundle_from(model, config, tokenizer, dtype)
-    with out.status("validating pack"):
+    prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer)
+    bundle, said = opt.load_model(prep, dtype)
+    with progress_console().status("validating pack"):
         report = run(pack, bundle, th, storage_options(pack), pack=opened)
     if json_out:
         emit_json({**report.as_dict(), **said})
@@ -65,6 +67,9 @@ def validate(
             out.print(f"{'[green]pass[/]' if c.ok else '[red]FAIL[/]'}  {c.name:<20} {c.detail}", markup=True, highlight=False)
             for w in c.warnings:
                 out.print(f"[yellow]warn[/]  {c.name:<20} {w}", highlight=False)
+            if not c.ok and c.remedy:
+                out.print(f"[cyan]fix[/]   {c.name:<20} {c.remedy}", highlight=False)
     if not report.ok:
-        names = ", ".join(c.name for c in report.failures())
-        raise CheckFailedError(f"{pack}: {len(report.failures())} check(s) failed: {names}")
+        failed = report.failures()
+        raise CheckFailedError(f"{pack}: {len(failed)} check(s) failed: " + "; ".join(
+            f"{c.name} ({c.detail}" + (f"; fix: {c.remedy})" if c.remedy else ")") for c in failed))

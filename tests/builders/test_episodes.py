@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from builders.episodes import CallSource, load_calls, parse_episode_list
+from builders.episodes import load_calls
+from builders.preflight import CallSource, parse_episode_list
 from rmuscle_cli.main import app
 from runtime.errors import BadInputError
 from runtime.policy import embedded_bundle

@@ -192,8 +192,9 @@ def test_genuinely_broken_packs_fail_fidelity(case, pack_copy, episodes, other_t
               "ratios far below any preset": "the caches recompute too little",
               "other weights of the same shape": "stored masks are not what this model builds"}[case]
     assert expect in detail, detail
-    r = runner.invoke(app, ["validate", str(broken), "--min-entries", "1", "--min-retrieval-share", "0",
-                            "--fidelity-calls", "4"])
+    # against the model it claims (a forged pack names its real builder in model_source: validate's default)
+    r = runner.invoke(app, ["validate", str(broken), "--model", "embedded", "--min-entries", "1",
+                            "--min-retrieval-share", "0", "--fidelity-calls", "4"])
     assert r.exit_code == 1 and "check(s) failed: fidelity" in r.stderr
 
 
@@ -274,12 +275,9 @@ def test_wrong_model_fingerprint(built):
 
 
 def test_wrong_model_fails_compatibility(built, tmp_path):
-    from runtime.checkpoint import export_checkpoint
-    from runtime.model import Pi05
+    from builders.new_checkpoint import new_checkpoint
 
-    from runtime.preprocess import TINY_TOKENIZER
-
-    ckpt = export_checkpoint(Pi05.from_config("tiny", seed=99), tmp_path / "other_model", tokenizer=TINY_TOKENIZER)
+    ckpt = new_checkpoint(tmp_path / "other_model", seed=99).out
     report = validate(str(built[0]), str(ckpt), LAX)
     comp = next(c for c in report.checks if c.name == "compatibility")
     assert not comp.ok and "rebuild the pack with this model" in comp.detail
