@@ -52,6 +52,7 @@ class Check:
     detail: str
     data: dict = field(default_factory=dict)
     warnings: list[str] = field(default_factory=list)
+    remedy: str = ""  # what to do when it fails: the commands to run, or the threshold to lower
 
 
 @dataclass
@@ -79,7 +80,8 @@ def integrity(pack: Pack) -> Check:
     problems = pack.verify()
     problems = problems or pack.check_values()
     return Check("integrity", not problems, "; ".join(problems)
-                 or f"{len(pack.attrs['manifest'])} arrays match their checksums; values in range")
+                 or f"{len(pack.attrs['manifest'])} arrays match their checksums; values in range",
+                 remedy=f"the pack is damaged: {_rebuild(pack)}" if problems else "")
 
 
 def coverage(pack: Pack, th: Thresholds) -> list[Check]:
@@ -88,16 +90,22 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
     region = pack.array("entries/region")
     cluster = pack.array("entries/cluster")
     out = []
+    episode = pack.array("entries/episode")
     for label, values in (("regions", region), ("clusters", cluster)):
         counts = {int(v): int((values == v).sum()) for v in np.unique(values) if v >= 0}
         thin = {k: v for k, v in counts.items() if v < th.min_entries}
+        episodes = {k: len(np.unique(episode[values == k])) for k in thin}
         out.append(Check(f"coverage.{label}", not thin,
-                         f"{label} below {th.min_entries} entries: {thin}" if thin else f"{len(counts)} {label}, each ≥ {th.min_entries} entries",
-                         {"counts": counts}))
+                         f"{label} below {th.min_entries} entries: " + ", ".join(
+                             f"{label[:-1]} {k} has {v} (from {episodes[k]} episode{'s' * (episodes[k] != 1)})"
+                             for k, v in thin.items()) if thin else f"{len(counts)} {label}, each ≥ {th.min_entries} entries",
+                         {"counts": counts, "thin": thin, "thin_episodes": episodes},
+                         remedy=_thin_remedy(pack, label, thin, region, cluster, th) if thin else ""))
     initial = int(pack.array("entries/initial").sum())
     out.append(Check("coverage.initial", initial > 0, f"{initial} initial-state entries" if initial else
-                     "no initial-state entries: the first call of an episode has no reference"))
-    episode = pack.array("entries/episode")
+                     "no initial-state entries: the first call of an episode has no reference",
+                     remedy="" if initial else f"rebuild from episodes recorded from their first call: "
+                                               f"{_rebuild(pack)}"))
     keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
     best = np.maximum(best_other_episode_cosine(keys, episode, np.arange(len(keys))), -1.0)  # -1: no other episode
     threshold = pack.fallback_cosine if th.fallback_cosine is None else th.fallback_cosine
@@ -108,8 +116,27 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
                      f"{100 * share:.1f} % of held-out calls find a reference with cosine ≥ {threshold:.3f} "
                      f"(need {100 * th.min_retrieval_share:.0f} %)",
                      {"share": share, "threshold": threshold, "share_at_0.8": float((best >= 0.8).mean()),
-                      "median_best_cosine": float(np.median(best))}))
+                      "median_best_cosine": float(np.median(best))},
+                     remedy=f"record more episodes of the task (references to retrieve), then {_rebuild(pack)}; or "
+                            f"lower --min-retrieval-share (now {th.min_retrieval_share})"))
     return out
+
+
+def _rebuild(pack: Pack) -> str:
+    ds = pack.attrs.get("source_dataset") or "DATASET"
+    return f"`rmuscle build-pack {ds} --out {pack.url} --overwrite`"
+
+
+def _thin_remedy(pack: Pack, label: str, thin: dict, region: np.ndarray, cluster: np.ndarray, th: Thresholds) -> str:
+    """Where to record more for the thin regions or clusters, the command, and the threshold to lower instead."""
+    ds = pack.attrs.get("source_dataset") or "DATASET"
+    values = region if label == "regions" else cluster
+    regions = sorted({int(r) for k in thin for r in np.unique(region[values == k]) if r >= 0})
+    where = f" in region(s) {regions}" if regions else ""
+    fill = (f"`rmuscle cluster {ds} --fill` records them on the workstation" if label == "clusters" else
+            f"`rmuscle record --task {pack.task} --out {ds} --resume --episodes-per-region N` on the workstation")
+    return (f"record more episodes{where} ({fill}; on your robot, more `rmuscle serve --record` episodes there), then "
+            f"{_rebuild(pack)}; or lower --min-entries (now {th.min_entries})")
 
 
 def error_vs_noise(dense: np.ndarray, resampled: np.ndarray, cached: np.ndarray) -> float:
@@ -157,11 +184,17 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
     """Held-out calls cached (at `ratios`, default the pack's) against dense; see the module doc."""
     episode = pack.array("entries/episode")
     if len(np.unique(episode)) < 2:
-        return Check("fidelity", False, "needs entries from at least two episodes")
+        return Check("fidelity", False, "needs entries from at least two episodes",
+                     remedy=f"record at least one more successful episode, then {_rebuild(pack)}")
     rho_p, rho_n = ratios or pack.ratios
     measure = _measure_xvla if bundle.family == "xvla" else _measure_pi05
     m, cons, failed, agreed = measure(pack, bundle, th, rho_p, rho_n)
-    return _judge(m, cons, failed, agreed, th, rho_p, rho_n)
+    check = _judge(m, cons, failed, agreed, th, rho_p, rho_n)
+    if not check.ok:
+        check.remedy = (f"if this model built the pack, its stored inputs no longer rebuild what it holds: {_rebuild(pack)}; "
+                        "if coverage is short, choose higher ratios (`rmuscle profile DATASET`, then `rmuscle build-pack "
+                        "--profile`) or lower --min-token-coverage/--min-neuron-coverage")
+    return check
 
 
 def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
@@ -341,13 +374,13 @@ def _judge(m: Measured, cons: dict, failed: list[str], agreed: str, th: Threshol
         detail = (f"{n} held-out calls: consistent with this model ({agreed}); at ρp={rho_p}, ρn={rho_n} the recomputed rows hold "
                   f"{100 * tok:.0f} % of the visual FFN-output change, the masks {100 * neu:.0f} % of the expert "
                   f"contribution; measured: {measured}")
-    return Check("fidelity", not failed, detail,
+    return Check("fidelity", not failed, detail, data=
                  {"calls": n, "rho_p": rho_p, "rho_n": rho_n, "consistency": cons,
                   "token_coverage": tok, "neuron_coverage": neu,
                   "token_coverage_per_call": tokens_cov, "neuron_coverage_per_call": neurons_cov,
                   "min_cosine": c, "mean_cosine": float(np.mean(cosines)), "max_error": float(max(errors)),
                   "gripper_agreement": g, "error_vs_noise": r, "error_vs_noise_per_call": [float(x) for x in vs_noise]},
-                 warnings)
+        warnings=warnings)
 
 
 def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | None = None,
@@ -370,7 +403,11 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
             checks.append(Check("compatibility", True, f"built for this model ({pack.model_fingerprint}) in "
                                 f"{pack.precision}, checked in {bundle.cfg.dtype}"))
         except FingerprintMismatch as exc:
-            checks.append(Check("compatibility", False, str(exc)))
+            built = pack.attrs.get("model_source")
+            checks.append(Check("compatibility", False, str(exc), remedy=(
+                f"validate with the model that built it (--model {built}), or " if built else "")
+                + f"rebuild the pack for this model: `rmuscle build-pack {pack.attrs.get('source_dataset') or 'DATASET'} "
+                  f"--model {bundle.source} --out {pack.url} --overwrite`"))
             bundle = None
     checks += coverage(pack, th)
     if bundle is not None:
