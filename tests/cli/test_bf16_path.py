@@ -16,7 +16,6 @@ import pytest
 from typer.testing import CliRunner
 
 from rmuscle_cli.main import app
-from tests.conftest import xvla_checkpoint
 from tests.runtime.test_recorder import _free_port, _wait_healthz
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -54,26 +53,17 @@ def _stop(proc) -> str:
     return err
 
 
-@pytest.fixture(scope="module")
-def xvla_ckpt(tmp_path_factory):
-    return xvla_checkpoint(tmp_path_factory.mktemp("xvla_bf16") / "ckpt")
-
-
-@pytest.mark.parametrize("family", ["pi05", "xvla"])
-def test_the_readme_path_runs_in_bfloat16(family, tmp_path, monkeypatch, xvla_ckpt, request):
+def test_the_readme_path_runs_in_bfloat16(tmp_path, monkeypatch):
     """record → cluster → profile → build-pack --profile → inspect → validate → serve, each with --dtype bfloat16;
-    an openpi-protocol client gets finite actions from the bf16 server."""
+    an openpi-protocol client gets finite actions from the bf16 server. X-VLA's path runs in bfloat16 in
+    tests/cli/test_readme_path.py."""
     monkeypatch.chdir(tmp_path)
-    model = ["--model", str(xvla_ckpt)] if family == "xvla" else []
-    policy = str(xvla_ckpt) if family == "xvla" else "embedded"
+    model, policy = [], "embedded"
     rec = _json(["record", "--task", "bottle_to_pad", "--out", "ep_model", "--episodes-per-region", "1", "--regions", "2",
                  "--policy", policy, "--seed", "0", *BF16])
     _said_bf16(rec)
     assert rec["recorded"] == 2
-    if family == "xvla":  # the random X-VLA fails its episodes: the expert records the references
-        _json(["record", "--task", "bottle_to_pad", "--out", "ep", "--episodes-per-region", "1", "--regions", "2"])
-    else:
-        os.rename("ep_model", "ep")
+    os.rename("ep_model", "ep")
     _said_bf16(_json(["cluster", "ep", "--out", "cluster.json", "--plot", "cluster.png", *model, *BF16]))
     prof = _json(["profile", "ep", "--out", "profile.json", "--plots", "plots", "--fidelity-calls", "2", "--sweep",
                   "--sweep-episodes", "1", *model, *BF16])
