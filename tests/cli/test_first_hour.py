@@ -10,7 +10,6 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -19,7 +18,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import lerobot_dataset
-from tests.runtime.test_recorder import _free_port, _wait_healthz
+from tests.cli.test_bf16_path import _serve as serve_process, _stop
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
@@ -53,21 +52,7 @@ def _failed_line(r: subprocess.CompletedProcess) -> str:
 
 
 def _serve(*args: str, cwd: Path):
-    port = _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", "serve", *args, "--port", str(port)], cwd=cwd,
-                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    _wait_healthz(port, proc)
-    return proc, port
-
-
-def _stop(proc) -> str:
-    proc.send_signal(signal.SIGINT)
-    try:
-        _, err = proc.communicate(timeout=60)
-    finally:
-        proc.kill()
-    assert proc.returncode == 0, err[-2000:]
-    return err
+    return serve_process(list(args), cwd)
 
 
 @pytest.fixture(scope="module")

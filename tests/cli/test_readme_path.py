@@ -95,7 +95,7 @@ def test_the_xvla_readme_path_exits_0_at_every_step_and_names_one_fingerprint(tm
     in bfloat16 on every machine: the later commands run the model that recorded the dataset (no --model), every
     method of the sweep runs, and the profile, the pack, validate and serve agree on the fingerprint (neither a
     cache wrapper nor the cast changes it)."""
-    from tests.runtime.test_recorder import _free_port, _wait_healthz
+    from tests.cli.test_bf16_path import _serve, _stop
 
     monkeypatch.chdir(tmp_path)
     runner = CliRunner()
@@ -113,12 +113,8 @@ def test_the_xvla_readme_path_exits_0_at_every_step_and_names_one_fingerprint(tm
     pack = open_pack(str(tmp_path / "pack"))
     assert prof["model_fingerprint"] == pack.model_fingerprint and pack.attrs["model_source"] == "embedded-xvla"
 
-    port = _free_port()
-    serve = subprocess.Popen([sys.executable, "-m", "rmuscle_cli.main", *shlex.split(XVLA_README_PATH[-1])[1:],
-                              "--port", str(port)], cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                             text=True, env={**os.environ, "PYTHONPATH": str(ROOT)})
+    serve, port = _serve(shlex.split(XVLA_README_PATH[-1])[2:], tmp_path)
     try:
-        _wait_healthz(port, serve)
         from runtime.client import WebsocketPolicy
         from runtime.observation import fake_observation
         from runtime.policy import load_bundle
@@ -131,9 +127,4 @@ def test_the_xvla_readme_path_exits_0_at_every_step_and_names_one_fingerprint(tm
         assert reply["actions"].shape == (10, 14) and np.isfinite(reply["actions"]).all()
         client.close()
     finally:
-        serve.send_signal(signal.SIGINT)
-        try:
-            _, err = serve.communicate(timeout=60)
-        finally:
-            serve.kill()
-    assert serve.returncode == 0, err[-2000:]
+        _stop(serve)
