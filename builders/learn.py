@@ -124,15 +124,15 @@ class Learner:
             with self._lock:
                 self._queued.discard(instruction)
                 self.events.append(event)
-                again = self._ready(instruction)
-                if again:
+                if self._ready(instruction):
                     self._queued.add(instruction)
                     self._queue.put(instruction)
-                elif not self._queued:
-                    self.idle.set()
             (log.info if event.ok else log.warning)("learn: %s", _describe(event))
             if self.on_event:
                 self.on_event(event)
+            with self._lock:  # idle only once the event has been told: a waiter then sees it
+                if not self._queued:
+                    self.idle.set()
 
     def _new_version(self, instruction: str) -> LearnEvent:
         t0 = time.perf_counter()

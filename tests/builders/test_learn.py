@@ -90,6 +90,26 @@ def test_a_failed_validation_keeps_the_served_version(tmp_path, monkeypatch):
     assert not list(tmp_path.glob("*.zarr")) and not list((tmp_path / learn.CANDIDATES).iterdir())
 
 
+def test_the_learner_is_idle_only_after_its_event_was_told(tmp_path, monkeypatch):
+    """CI race: `idle` was set before `on_event` ran, so a waiter on idle could find no event yet."""
+    import threading
+
+    import builders.learn as learn
+    from runtime.deploy import PackRegistry
+    from runtime.recorder import RecordedEpisode
+
+    monkeypatch.setattr(learn, "_run", lambda args: (1, "", "rmuscle: error: no"))
+    telling, told = threading.Event(), threading.Event()
+    learner = Learner(tmp_path, tmp_path / "rec", PackRegistry(), ["--model", "embedded"], min_episodes=1,
+                      on_event=lambda e: (telling.set(), told.wait(60)))
+    learner.offer(RecordedEpisode(0, "move the bottle to the pad", True, 5, 0, 1.0))
+    assert telling.wait(60)
+    assert not learner.idle.is_set()  # the event is being told: not idle yet
+    told.set()
+    assert learner.idle.wait(60) and len(learner.events) == 1
+    learner.close()
+
+
 @pytest.mark.parametrize("bad, expect", [({"learn": True}, "--learn writes new pack versions into a --pack-dir"),
                                          ({}, "give at least one --pack, a --pack-dir, or --dense")])
 def test_learn_needs_a_pack_dir(bad, expect):

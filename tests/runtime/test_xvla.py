@@ -152,7 +152,7 @@ def test_pi05_loader_refuses_an_xvla_checkpoint_naming_the_family(pair):
     from runtime.model import Pi05
 
     _, _, _, d = pair
-    with pytest.raises(CheckpointError, match="X-VLA checkpoint.*runtime.xvla"):
+    with pytest.raises(CheckpointError, match="X-VLA checkpoint, not π0.5: every rmuscle command runs it as --model DIR"):
         Pi05.from_checkpoint(d)
 
 
