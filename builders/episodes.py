@@ -20,9 +20,9 @@ from pathlib import Path
 
 import numpy as np
 
-from builders.preflight import IMAGE_PREFIX, STATE, CallSource
+from builders.preflight import IMAGE_PREFIX, STATE, CallSource, dataset_info
 from runtime.arrays import to_numpy
-from runtime.dataset import open_dataset, read_meta
+from runtime.dataset import open_dataset
 from runtime.errors import BadInputError
 from runtime.policy import padded_history
 from runtime.retrieval import ArmLayout
@@ -73,11 +73,13 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     cameras and state; `call_every` is the model's default for datasets without call marks."""
     root = Path(root)
     source = source or CallSource()
-    ds = open_dataset(root)
-    meta = read_meta(root)
+    ds = open_dataset(root)  # an interrupted write undone first: the metadata below is what LeRobot reads
+    info = dataset_info(root)
+    info.check_source(source)  # the cameras and episodes the options name exist
+    meta = info.meta
     features = ds.meta.features
     marked = "rmuscle.call" in features
-    names = _camera_names(root, features, spec, source.camera_map)  # checkpoint camera → dataset camera
+    names = _camera_names(root, info.cameras, spec, source.camera_map)  # checkpoint camera → dataset camera
     cams = list(names)
     state_dim = int(features[STATE]["shape"][0]) if STATE in features else None
     if state_dim is None:
@@ -130,13 +132,8 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     return Calls(root, meta, calls, tuple(cams), layout, notes)
 
 
-def _camera_names(root: Path, features: dict, spec, camera_map: dict[str, str]) -> dict[str, str]:
-    """Checkpoint camera → dataset camera, in the model's order; refuses missing ones."""
-    have = [k.removeprefix(IMAGE_PREFIX) for k, f in features.items()
-            if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("image", "video")]
-    unknown = sorted(set(camera_map) - set(have))
-    if unknown:
-        raise BadInputError(f"--camera-map names dataset cameras {unknown} that {root} lacks (it has {have})")
+def _camera_names(root: Path, have: list[str], spec, camera_map: dict[str, str]) -> dict[str, str]:
+    """Checkpoint camera → dataset camera (`have`: the dataset's), in the model's order; refuses missing ones."""
     renamed = {camera_map.get(c, c): c for c in have}
     if spec is None:
         return {c: renamed[c] for c in sorted(renamed)}
@@ -152,11 +149,6 @@ def _outcomes(root: Path, episode: np.ndarray, col: dict, source: CallSource, no
     """Episode → outcome (True, False, None: not known), and the episodes that become references:
     the chosen ones, else the successful ones once any outcome is known, else all."""
     eps = sorted(set(episode.tolist()))
-    for option, chosen in (("--success-episodes", source.success_episodes), ("--failed-episodes", source.failed_episodes)):
-        if chosen is not None:
-            absent = [e for e in chosen if e not in eps]
-            if absent:
-                raise BadInputError(f"{option} names episode(s) {absent} that {root} does not hold (it has 0..{max(eps)})")
     if source.success_episodes is not None:
         notes.append(f"references: episodes {list(source.success_episodes)} (--success-episodes)")
         return {e: e in source.success_episodes for e in eps}, set(source.success_episodes)

@@ -17,11 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import BadInputError
+from runtime.preprocess import ASSETS, TINY_TOKENIZER, XVLA_TOKENIZER
+from runtime.sources import EMBEDDED_CAMERAS, FAMILIES
 
-FAMILIES = ("pi05", "xvla")
-TOKENIZERS = {"pi05": Path(__file__).resolve().parents[1] / "runtime" / "assets" / "tiny_tokenizer.json",
-              "xvla": Path(__file__).resolve().parents[1] / "runtime" / "assets" / "xvla_tokenizer" / "tokenizer.json"}
-DEFAULT_CAMERAS = ("cam_high", "cam_wrist")  # the synthetic workstation's, as the embedded policies see them
+TOKENIZERS = {"pi05": TINY_TOKENIZER, "xvla": XVLA_TOKENIZER}
 
 
 @dataclass
@@ -76,7 +75,7 @@ def _dataset_stats(root: Path, state_dim: int, action_dim: int) -> dict[str, dic
     return out
 
 
-def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", cameras: tuple[str, ...] = DEFAULT_CAMERAS,
+def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", cameras: tuple[str, ...] = EMBEDDED_CAMERAS,
                    state_dim: int = 14, action_dim: int | None = None, image_size: int | None = None, seed: int = 0,
                    stats_from: Path | None = None, overwrite: bool = False) -> NewCheckpoint:
     """Write a random checkpoint of `family` at sizes `config` for a robot with `cameras`, a `state_dim` joint state
@@ -112,7 +111,7 @@ def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", camera
     return NewCheckpoint(str(out), family, config, list(cameras), state_dim, action_dim, size,
                          sum(p.numel() for p in model.parameters()),
                          f"{stats_from} (meta/stats.json)" if stats_from is not None else "unit quantiles [-1, 1]",
-                         str(TOKENIZERS[family].relative_to(TOKENIZERS[family].parents[2])))
+                         str(TOKENIZERS[family].relative_to(ASSETS.parents[1])))
 
 
 def _write_pi05(out, config, cameras, state_dim, action_dim, image_size, seed, stats):

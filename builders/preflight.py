@@ -12,7 +12,7 @@ from pathlib import Path
 
 from runtime.dataset import META_FILE, read_meta
 from runtime.errors import BadInputError
-from runtime.sources import EMBEDDED, EMBEDDED_NAMES
+from runtime.sources import EMBEDDED, EMBEDDED_NAMES, location
 
 IMAGE_PREFIX = "observation.images."
 STATE = "observation.state"
@@ -111,9 +111,9 @@ class DatasetInfo:
     def recorded_model(self) -> dict | None:
         """The model rMuscle recorded this dataset with ({"model", "config", "tokenizer", "model_fingerprint"}),
         or None: another tool's dataset, or episodes of the scripted expert or of a remote server."""
-        s = (self.meta or {}).get("settings", {})
         if self.meta is None:
             return None
+        s = self.meta.get("settings", {})
         if self.meta.get("kind") == "served":
             model = s.get("model")
         else:
@@ -159,7 +159,7 @@ def choose_model(model: str | None, config: str | None, tokenizer: str | Path | 
     tok = str(tokenizer) if tokenizer is not None else None
     if model is not None:
         said = None
-        if recorded is not None and not _same_model(model, recorded["model"]):
+        if recorded is not None and location(model) != location(recorded["model"]):
             said = f"{origin} was {verb} by model {recorded['model']}; running --model {model} instead"
         return ModelChoice(model, config, tok, said, recorded)
     if recorded is None:
@@ -169,10 +169,10 @@ def choose_model(model: str | None, config: str | None, tokenizer: str | Path | 
     if name not in EMBEDDED_NAMES and not Path(name).is_dir():
         raise BadInputError(f"{origin} was {verb} by model {name}, which is not here; pass --model CHECKPOINT_DIR "
                             "(that checkpoint, or another to run instead)")
-    own = name not in EMBEDDED_NAMES
-    return ModelChoice(name, config if config is not None or not own else recorded.get("config"),
-                       tok if tok is not None or not own else recorded.get("tokenizer"),
-                       f"model: {name} ({verb} {origin}; pass --model to choose another)", recorded)
+    if name not in EMBEDDED_NAMES:  # a checkpoint: the options it was loaded with, unless given again
+        config = config if config is not None else recorded.get("config")
+        tok = tok if tok is not None else recorded.get("tokenizer")
+    return ModelChoice(name, config, tok, f"model: {name} ({verb} {origin}; pass --model to choose another)", recorded)
 
 
 def pack_model(model: str | None, config: str | None, tokenizer: str | Path | None, attrs: dict, url: str) -> ModelChoice:
@@ -182,12 +182,6 @@ def pack_model(model: str | None, config: str | None, tokenizer: str | Path | No
     recorded = {"model": str(built), "config": opts.get("config"), "tokenizer": opts.get("tokenizer"),
                 "model_fingerprint": attrs.get("model_fingerprint")} if built else None
     return choose_model(model, config, tokenizer, recorded, url, verb="built")
-
-
-def _same_model(a: str, b: str) -> bool:
-    if a in EMBEDDED_NAMES or b in EMBEDDED_NAMES:
-        return a == b
-    return Path(a).resolve() == Path(b).resolve()
 
 
 __all__ = ["CallSource", "DatasetInfo", "IMAGE_PREFIX", "META_FILE", "ModelChoice", "STATE", "choose_model",

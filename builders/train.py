@@ -21,9 +21,7 @@ import numpy as np
 
 from builders.workstation import SPEED, TASKS, ScriptedExpert, StationConfig, Workstation
 from runtime.policy import EMBEDDED_CAMERAS
-
-# X-VLA's tokenizer for the workstation: BART's layout, trained on its instructions (builders/xvla_tokenizer.py)
-XVLA_TOKENIZER = Path(__file__).resolve().parents[1] / "runtime" / "assets" / "xvla_tokenizer" / "tokenizer.json"
+from runtime.preprocess import XVLA_TOKENIZER
 
 
 NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limit

@@ -122,14 +122,19 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
     return out
 
 
-def _rebuild(pack: Pack) -> str:
-    ds = pack.attrs.get("source_dataset") or "DATASET"
-    return f"`rmuscle build-pack {ds} --out {pack.url} --overwrite`"
+def _source_dataset(pack: Pack) -> str:
+    return pack.attrs.get("source_dataset") or "DATASET"
+
+
+def _rebuild(pack: Pack, model: str | None = None) -> str:
+    """The command that rebuilds `pack` from its dataset (with `model`, when another is to build it)."""
+    with_model = f" --model {model}" if model is not None else ""
+    return f"`rmuscle build-pack {_source_dataset(pack)}{with_model} --out {pack.url} --overwrite`"
 
 
 def _thin_remedy(pack: Pack, label: str, thin: dict, region: np.ndarray, cluster: np.ndarray, th: Thresholds) -> str:
     """Where to record more for the thin regions or clusters, the command, and the threshold to lower instead."""
-    ds = pack.attrs.get("source_dataset") or "DATASET"
+    ds = _source_dataset(pack)
     values = region if label == "regions" else cluster
     regions = sorted({int(r) for k in thin for r in np.unique(region[values == k]) if r >= 0})
     where = f" in region(s) {regions}" if regions else ""
@@ -406,8 +411,7 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
             built = pack.attrs.get("model_source")
             checks.append(Check("compatibility", False, str(exc), remedy=(
                 f"validate with the model that built it (--model {built}), or " if built else "")
-                + f"rebuild the pack for this model: `rmuscle build-pack {pack.attrs.get('source_dataset') or 'DATASET'} "
-                  f"--model {bundle.source} --out {pack.url} --overwrite`"))
+                + f"rebuild the pack for this model: {_rebuild(pack, bundle.source)}"))
             bundle = None
     checks += coverage(pack, th)
     if bundle is not None:

@@ -15,6 +15,7 @@ import typer
 
 from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
+from runtime.sources import EMBEDDED_CAMERAS
 
 app = typer.Typer()
 
@@ -30,7 +31,7 @@ def new_checkpoint(
     family: Annotated[Family, typer.Option(help="Model family.")] = Family.pi05,
     config: Annotated[str, typer.Option(
         help="Named sizes: 'tiny' (either family, seconds on a CPU), or pi05's bench/pi05, X-VLA's xvla_embedded/xvla.")] = "tiny",
-    cameras: Annotated[str, typer.Option(help="Camera names, comma separated, as your robot sends them.")] = "cam_high,cam_wrist",
+    cameras: Annotated[str, typer.Option(help="Camera names, comma separated, as your robot sends them.")] = ",".join(EMBEDDED_CAMERAS),
     state_dim: Annotated[int, typer.Option(callback=opt.number(1, 256), help="Joint-state size.")] = 14,
     action_dim: Annotated[Optional[int], typer.Option(callback=opt.number(1, 256), help="Action size (default: the state's).")] = None,
     image_size: Annotated[Optional[int], typer.Option(callback=opt.number(14, 1024), help="The model's input image side (default: the config's).")] = None,

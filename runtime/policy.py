@@ -19,11 +19,10 @@ import torch.nn.functional as F
 from runtime.arrays import to_numpy
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
-from runtime.sources import EMBEDDED, EMBEDDED_XVLA, check_model, location
+from runtime.sources import EMBEDDED, EMBEDDED_CAMERAS, EMBEDDED_XVLA, check_model, location  # noqa: F401
 from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_state, load_tokenizer, tokenize
 
 ACTION_KEY = "action"
-EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded model sees
 
 
 @dataclass

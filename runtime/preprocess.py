@@ -20,6 +20,8 @@ from runtime.errors import BadInputError, CheckpointError
 
 ASSETS = Path(__file__).parent / "assets"
 TINY_TOKENIZER = ASSETS / "tiny_tokenizer.json"
+# X-VLA's tokenizer for the workstation: BART's layout, trained on its instructions (builders/xvla_tokenizer.py)
+XVLA_TOKENIZER = ASSETS / "xvla_tokenizer" / "tokenizer.json"
 
 
 # ----------------------------------------------------------------------------- prompt

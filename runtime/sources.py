@@ -17,6 +17,7 @@ from runtime.errors import BadInputError, CheckpointError
 EMBEDDED = "embedded"
 EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
 EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA)
+EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded models see
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 FAMILIES = ("pi05", "xvla")  # config.json `type`s rMuscle runs
 
