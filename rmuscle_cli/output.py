@@ -45,6 +45,39 @@ def configure(verbose: bool, quiet: bool) -> None:
     os.environ["TRANSFORMERS_VERBOSITY"] = "warning" if verbose else "error"  # read when transformers loads
     warnings.simplefilter("once" if verbose else "ignore")
     logging.getLogger("rmuscle").setLevel(logging.DEBUG if verbose else logging.INFO)
+    # One root handler, installed before any library runs: a library's bare `logging.warning()` would otherwise
+    # install basicConfig's, and a library that prints through its own handler and also propagates (transformers
+    # does when CI is set) would print every line twice.
+    root = logging.getLogger()
+    if not any(isinstance(f, _Once) for h in root.handlers for f in h.filters):
+        handler = logging.StreamHandler()
+        handler.setLevel(logging.WARNING)
+        handler.addFilter(_Once())
+        root.addHandler(handler)
+    _Once.verbose = verbose
+
+
+class _Once:
+    """Root-handler filter: a record a library's own handler has printed is not printed again; other libraries'
+    warnings pass under --verbose only (their errors and rMuscle's warnings always)."""
+
+    verbose = False
+
+    def filter(self, record) -> bool:
+        import logging
+
+        name = record.name
+        own = name == "rmuscle" or name.startswith("rmuscle.")
+        if not own and record.levelno < logging.ERROR and not self.verbose:
+            return False
+        logger = logging.getLogger(name)
+        while logger is not None and logger.parent is not None:  # the root itself has no parent
+            if logger.handlers:
+                return False
+            if not logger.propagate:
+                break
+            logger = logger.parent
+        return True
 
 
 def emit_json(obj: Any) -> None:

@@ -113,3 +113,27 @@ def test_every_command_that_runs_a_model_takes_dtype(command):
 def test_a_bad_dtype_is_exit_2():
     r = runner.invoke(app, ["validate", "x.zarr", "--dtype", "float16"])
     assert r.exit_code == 2
+
+
+_LIBRARY_LOGS = """
+import logging, sys
+from rmuscle_cli.output import configure
+configure(verbose=sys.argv[1] == "1", quiet=False)
+lib = logging.getLogger("somelib")  # prints through its own handler and propagates, as transformers does under CI=1
+lib.addHandler(logging.StreamHandler())
+lib.warning("own-handler warning")
+logging.warning("bare logging.warning")  # would install basicConfig's root handler
+logging.getLogger("rmuscle.deploy").warning("rmuscle warning")
+logging.getLogger("otherlib").error("library error")
+"""
+
+
+@pytest.mark.parametrize("verbose", [True, False])
+def test_other_libraries_log_lines_print_once_and_only_under_verbose(verbose):
+    r = subprocess.run([sys.executable, "-c", _LIBRARY_LOGS, "1" if verbose else "0"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    lines = r.stderr.splitlines()
+    assert lines.count("own-handler warning") == 1  # its own handler's line; never a second from the root
+    assert lines.count("bare logging.warning") == (1 if verbose else 0)
+    assert lines.count("rmuscle warning") == 1 and lines.count("library error") == 1
+    assert not any(line.startswith("WARNING:") for line in lines)  # basicConfig never ran
