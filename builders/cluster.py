@@ -63,7 +63,8 @@ def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarra
     with torch.inference_mode():
         for start in range(0, len(calls.calls), batch):
             chunk = calls.calls[start : start + batch]
-            feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size),
+            feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size,
+                                                              bundle.format.pad_value),
                                                   cfg.feature_layer).flatten(1) for cam in bundle.spec.cameras]
             out.append(to_numpy(torch.cat(feats, dim=1)))
     return np.concatenate(out)

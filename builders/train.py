@@ -275,7 +275,7 @@ def _pi05_loss(model, demos: Demos, normalizer, tokenizer, g) -> Callable:
     from runtime.preprocess import build_prompt, discretize_state, tokenize
 
     cfg = model.cfg
-    state_n = np.clip(normalizer.normalize("observation.state", demos.state), -1, 1)
+    state_n = normalizer.normalize("observation.state", demos.state)  # not clipped: no LeRobot clips (runtime/preprocess.py)
     act_n = normalizer.normalize("action", demos.actions)
     pad = cfg.max_action_dim - act_n.shape[-1]
     bins = discretize_state(state_n, cfg.max_state_dim)

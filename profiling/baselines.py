@@ -56,8 +56,8 @@ class _Base(PolicyBase):
         t0 = time.perf_counter()
         return t0, self.runner.front(obs), self.runner.noise(self._gen)
 
-    def _reply(self, actions, t0: float, **extra) -> dict:
-        return {"actions": self.runner.finish(actions)[0],
+    def _reply(self, obs, actions, t0: float, **extra) -> dict:
+        return {"actions": self.runner.finish(actions, obs)[0],
                 "policy_timing": {"infer_ms": 1e3 * (time.perf_counter() - t0), **extra}}
 
 
@@ -121,7 +121,7 @@ class NirvanaPolicy(_Base):
             x_ref = self._reference_state(use.index, noise)  # offline work in a deployment: not timed
             t0 += time.perf_counter() - t_off
         actions, prefill_ms, denoise_ms = self.runner.resume(front, x_ref, noise, self.skip)
-        reply = self._reply(actions, t0, vit_ms=front.front_ms, prefill_ms=prefill_ms, denoise_ms=denoise_ms)
+        reply = self._reply(obs, actions, t0, vit_ms=front.front_ms, prefill_ms=prefill_ms, denoise_ms=denoise_ms)
         reply["rmuscle"] = {"hit": use is not None, "reference": use.index if use is not None else None,
                             "fallback": s.fallback}
         return reply
@@ -143,7 +143,7 @@ class NoRepoPolicy(_Base):
     def infer(self, obs, episode_start: bool = False) -> dict:
         t0, front, noise = self._begin(obs, episode_start)
         actions, stats = self.runner.run(front, self._entry, self.ratios, noise)
-        reply = self._reply(actions, t0, vit_ms=front.front_ms, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
+        reply = self._reply(obs, actions, t0, vit_ms=front.front_ms, prefill_ms=stats.prefill_ms, denoise_ms=stats.denoise_ms)
         reply["rmuscle"] = {"hit": self._entry is not None, "rows_recomputed": stats.rows_recomputed}
         # Between calls (not timed): this call becomes the next call's reference.
         self._entry = self.runner.entry_from_call(front, noise, self.ratios.rho_n)

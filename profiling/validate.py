@@ -214,7 +214,7 @@ def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
     model, cfg = bundle.model, bundle.cfg
     episode = pack.array("entries/episode")
     keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
-    hist = pack.array("entries/history")
+    hist, states = pack.array("entries/history"), pack.array("entries/state")
     seeds = pack.array("entries/noise_seed")
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     cached = CachedPi05(model)
@@ -240,7 +240,7 @@ def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
                            [rho_p])["input_ranked"][0] for r, xr, yr in zip(recs, entry.x_ref, entry.y_ref)])))
         neurons_cov.append(mask_coverage(to_numpy(contrib), [[to_numpy(m) for m in ms] for ms in entry.masks], groups, k_n))
         approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
-        m.compare(bundle, dense, resampled, approx, gripper_cols)
+        m.compare(bundle, dense, resampled, approx, gripper_cols, states[i])
     cons = consistency(pack, bundle, sorted(set(refs)))
     failed = []
     if cons["mask_overlap"] < th.min_consistency:
@@ -272,13 +272,14 @@ class Measured:
     vs_noise: list = field(default_factory=list)
     refs: list = field(default_factory=list)
 
-    def compare(self, bundle, dense, resampled, approx, gripper_cols) -> None:
-        """Model-space chunks [1, C, ≥A]: error against resampling, then raw-action cosine, error, grippers."""
+    def compare(self, bundle, dense, resampled, approx, gripper_cols, state) -> None:
+        """Model-space chunks [1, C, ≥A] of the call whose raw state is `state`: error against resampling, then
+        robot-target cosine, error, grippers (relative joints made absolute with that state on both sides)."""
         from runtime.policy import finish_actions
 
         d = bundle.action_dim
         self.vs_noise.append(error_vs_noise(*(to_numpy(t[0, :, :d]) for t in (dense, resampled, approx))))
-        a, b = finish_actions(bundle, dense)[0], finish_actions(bundle, approx)[0]
+        a, b = finish_actions(bundle, dense, [state])[0], finish_actions(bundle, approx, [state])[0]
         self.cosines.append(float(np.dot(a.ravel(), b.ravel()) / max(np.linalg.norm(a) * np.linalg.norm(b), 1e-12)))
         self.errors.append(float(np.abs(a - b).max()))
         if gripper_cols:
@@ -299,7 +300,7 @@ def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
     from runtime.xvla_caches import compact_call, dense_capture
 
     model, cfg, runner = bundle.model, bundle.cfg, runner_for(bundle)
-    episode, hist = pack.array("entries/episode"), pack.array("entries/history")
+    episode, hist, states = pack.array("entries/episode"), pack.array("entries/history"), pack.array("entries/state")
     keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
     groups, k_n = pack.attrs["groups"], top_count(rho_n, cfg.mlp_dim)
@@ -323,7 +324,7 @@ def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float
             for b in range(x.shape[0]) for t in range(x.shape[1])])))
         m.neurons_cov.append(mask_coverage(to_numpy(c), [[to_numpy(g) for g in ms] for ms in ref.masks], groups, k_n))
         post = model.action_space.postprocess
-        m.compare(bundle, post(dense), post(resampled), post(approx), gripper_cols)
+        m.compare(bundle, post(dense), post(resampled), post(approx), gripper_cols, states[i])
     cons = xvla_consistency(pack, bundle)
     failed = []
     if cons["proprio_match"] < 1.0:

@@ -21,6 +21,7 @@ import torch
 from runtime.arrays import to_numpy
 from runtime.config import Pi05Config, from_name, resolve
 from runtime.errors import CheckpointError
+from runtime.lerobot_format import MARKER, LeRobotFormat, pi05_format, safetensors_header
 from runtime.sources import CONFIG_FILE, WEIGHTS_FILE, read_config
 from runtime.model import Pi05, param_dtype
 
@@ -68,7 +69,7 @@ KEY_TABLE: dict[str, str] = {
 # Keys a LeRobot checkpoint may hold that our model deliberately has no use for.
 SKIP_KEYS = (
     EXPERT_LM_HEAD,  # the expert never decodes tokens
-    LANG + "embed_tokens.weight",  # a duplicate of the tied lm_head when a writer keeps both
+    LANG + "embed_tokens.weight",  # the embedding, when saved apart from lm_head (map_state_dict uses it then)
 )
 
 OURS_FILE = "rmuscle_config.json"
@@ -154,13 +155,13 @@ def key_problems(missing: list[str], unexpected: list[str], mismatched: list[str
 def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -> dict[str, torch.Tensor]:
     """LeRobot state dict → ours, checking every key and shape and reporting all problems at once."""
     theirs = {k.removeprefix("model."): v for k, v in raw.items()}
-    if LM_HEAD not in theirs and LANG + "embed_tokens.weight" in theirs:
-        theirs[LM_HEAD] = theirs[LANG + "embed_tokens.weight"]
     wanted = _expand(cfg)
+    if LANG + "embed_tokens.weight" in theirs:  # saved apart (LeRobot >= 0.5 trains it; lm_head gets no gradient)
+        wanted["embed_tokens.weight"] = LANG + "embed_tokens.weight"
     with torch.device("meta"):
         reference = Pi05(cfg).state_dict()
     missing = [t for t in wanted.values() if t not in theirs]
-    known = set(wanted.values()) | set(SKIP_KEYS)
+    known = set(wanted.values()) | set(SKIP_KEYS) | {LM_HEAD}
     unexpected = sorted(k for k in theirs if k not in known)
     mismatched = [f"{t} (expected {tuple(reference[o].shape)}, got {tuple(theirs[t].shape)})"
                   for o, t in wanted.items() if t in theirs and theirs[t].shape != reference[o].shape]
@@ -171,13 +172,31 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     return {o: theirs[t].to(param_dtype(o, cfg)) for o, t in wanted.items()}  # mixed bf16/fp32 → the policy's
 
 
-def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
+def load_checkpoint(path, config: str | Pi05Config | None = None, lerobot_version: str | None = None) -> Pi05:
+    return load_pi05(path, config, lerobot_version)[0]
+
+
+def load_pi05(path, config: str | Pi05Config | None = None,
+              lerobot_version: str | None = None) -> tuple[Pi05, LeRobotFormat]:
+    """A LeRobot π0.5 checkpoint → our model and the format of the LeRobot that wrote it
+    (runtime/lerobot_format.py; `lerobot_version` settles what the files cannot)."""
     path = Path(path)
     if not path.is_dir():
         raise CheckpointError(f"{path} is not a directory; pass a LeRobot pi05 checkpoint directory")
     conf = read_lerobot_config(path)
+    raw = read_safetensors(path / WEIGHTS_FILE)
+    theirs = {k.removeprefix("model."): v for k, v in raw.items()}
+    differ = None
+    if LANG + "embed_tokens.weight" in theirs and LM_HEAD in theirs:
+        a, b = theirs[LANG + "embed_tokens.weight"], theirs[LM_HEAD]
+        differ = a.shape != b.shape or not torch.equal(a, b)
+    keys, metadata = safetensors_header(path / WEIGHTS_FILE)
+    action_dim = checkpoint_action_dim(conf, 0)
+    fmt = pi05_format(path, conf, keys, metadata, action_dim, lerobot_version, embeddings_differ=differ)
     cfg = config_for(path, conf, config)
-    weights = map_state_dict(read_safetensors(path / WEIGHTS_FILE), cfg, path / WEIGHTS_FILE)
+    if fmt.vision_fp32:
+        cfg = cfg.replace(vision_fp32=True)
+    weights = map_state_dict(raw, cfg, path / WEIGHTS_FILE)
     with torch.device("meta"):
         model = Pi05(cfg)
     model.load_state_dict(weights, strict=True, assign=True)
@@ -185,7 +204,11 @@ def load_checkpoint(path, config: str | Pi05Config | None = None) -> Pi05:
     if left:
         raise CheckpointError(f"{path}: parameters left unloaded: {listing(left)}")
     model.checkpoint_path = str(path)
-    return model.eval()
+    return model.eval(), fmt
+
+
+def checkpoint_action_dim(conf: dict[str, Any], default: int) -> int:
+    return int(((conf.get("output_features") or {}).get("action") or {}).get("shape", [default])[0])
 
 
 # ----------------------------------------------------------------------------- export
@@ -224,6 +247,9 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     from safetensors.torch import save_file
 
     cfg = model.cfg
+    if cfg.vision_fp32:
+        raise CheckpointError("export writes LeRobot 0.4's layout and conventions; this model came from a LeRobot "
+                              ">= 0.5 checkpoint, whose own directory is the one to keep")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     ours = model.state_dict()
@@ -232,7 +258,9 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     # lm_head (a parameter it never uses): without them it loads, but reports missing keys.
     tensors["model." + LANG + "embed_tokens.weight"] = ours["embed_tokens.weight"].clone()
     tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
-    save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt"})
+    # the marker says which LeRobot's conventions the export follows: its tied embeddings are saved twice,
+    # which alone would not tell 0.4 from 0.5.0 (runtime/lerobot_format.py)
+    save_file(tensors, str(out / WEIGHTS_FILE), metadata={"format": "pt", MARKER: "0.4"})
     action_dim, state_dim = action_dim or cfg.max_action_dim, state_dim or cfg.max_state_dim
     conf = lerobot_config_dict(cfg, action_dim, state_dim, cameras, normalized=normalizer_stats is not None)
     (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))

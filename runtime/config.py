@@ -79,6 +79,8 @@ class Pi05Config:
     max_period: float = 4.0
     # Weight dtype policy: norms, softmax and the flow update always run in fp32.
     dtype: str = "float32"
+    # bf16 runs keep the whole vision tower and projector in fp32 (LeRobot >= 0.5; 0.4 kept only its embeddings)
+    vision_fp32: bool = False
     extra: dict[str, Any] = field(default_factory=dict, compare=False, hash=False)
 
     def __post_init__(self) -> None:
@@ -108,6 +110,8 @@ class Pi05Config:
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d.pop("extra")
+        if not d["vision_fp32"]:  # absent when off, so the configs (and fingerprints) written before it stay valid
+            d.pop("vision_fp32")
         return d
 
     @classmethod

@@ -771,7 +771,7 @@ class CachedPolicy(PolicyBase):
         report.cache = store.state() if store is not None else None
         timing = {"vit_ms": front.front_ms, "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
                   "infer_ms": 1e3 * (time.perf_counter() - t0)}
-        return {"actions": self.runner.finish(actions)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
+        return {"actions": self.runner.finish(actions, obs)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
 
     def _slide(self, store: PackStore, ref: int) -> dict:
         """Window: for each candidate episode, its position aligned with the match and the next L; the

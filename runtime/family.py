@@ -61,11 +61,12 @@ class _Runner:
         """Gather an entry's masked weights (idempotent, in a gap) → ms spent."""
         return self.cached.prepare(entry, rho_n)
 
-    def finish(self, actions: torch.Tensor) -> np.ndarray:
-        """Model-space chunk → the robot's actions (its dims, unnormalised)."""
+    def finish(self, actions: torch.Tensor, obs: Observation) -> np.ndarray:
+        """Model-space chunk → the robot's targets for the call `obs` (its dims, unnormalised, relative joints
+        made absolute with the call's own state)."""
         from runtime.policy import finish_actions
 
-        return finish_actions(self.bundle, actions)
+        return finish_actions(self.bundle, actions, [obs.state])
 
 
 class Pi05Runner(_Runner):

@@ -328,7 +328,7 @@ class Pi05(nn.Module):
                 tok = self.vision.resume(feat, self.cfg.feature_layer)
             else:
                 tok, feat = self.vision(images[cam], self.cfg.feature_layer if want_feature else None)
-            emb = self.projector(tok)  # [B, N, D]
+            emb = self.projector(tok).to(self.embed_tokens.weight.dtype)  # [B, N, D], fp32 vision → the VLM's dtype
             embs.append(emb)
             pads.append(img_mask[:, None].expand(emb.shape[0], emb.shape[1]))
             feats.append(feat)
@@ -489,6 +489,8 @@ _FP32_IN_BF16 = re.compile(r"(^|\.)(attn_norm|ffn_norm|vlm_norm|expert_norm)\.|^
 
 def param_dtype(name: str, cfg: Pi05Config) -> torch.dtype:
     """The dtype of parameter `name` (ours, e.g. "expert_layers.0.ffn_norm.dense.weight") under `cfg.dtype`."""
+    if cfg.vision_fp32 and name.startswith(("vision.", "projector.")):
+        return torch.float32
     return torch.float32 if _FP32_IN_BF16.search(name) else _dtype(cfg)
 
 

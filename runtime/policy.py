@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from runtime.arrays import to_numpy
+from runtime.lerobot_format import LeRobotFormat
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
 from runtime.sources import EMBEDDED, EMBEDDED_CAMERAS, EMBEDDED_XVLA, check_model, location  # noqa: F401
@@ -35,6 +36,9 @@ class Bundle:
     source: str = EMBEDDED
     meta: dict = field(default_factory=dict)
     n_action_steps: int | None = None  # actions executed per call (the checkpoint's); None: the whole chunk
+    # what the LeRobot that wrote the checkpoint does at a call (runtime/lerobot_format.py); a model built in
+    # memory follows LeRobot 0.4's conventions, as rMuscle's own exports do
+    format: LeRobotFormat = field(default_factory=lambda: LeRobotFormat("0.4", "built in memory (LeRobot 0.4's conventions)"))
 
     def __post_init__(self) -> None:
         self.fingerprint()  # from the tensors as loaded: before a cast, or a cache wrapper renames their keys
@@ -81,7 +85,8 @@ class ModelInputs:
 
 
 def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = None,
-                tokenizer: str | Path | None = None, dtype: str | None = None) -> Bundle:
+                tokenizer: str | Path | None = None, dtype: str | None = None,
+                lerobot_version: str | None = None) -> Bundle:
     """`"embedded"` → the π0.5 shipped with rMuscle, `"embedded-xvla"` → its X-VLA; else a LeRobot pi05
     or xvla checkpoint directory (the family from its config.json's `type`).
 
@@ -89,40 +94,44 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     that precision; None keeps the checkpoint's. Nothing falls back silently: a checkpoint without
     a tokenizer needs `tokenizer` (PaliGemma's SentencePiece `tokenizer.model`), and one whose
     config normalises state or actions needs the statistics LeRobot saves beside it
-    (`policy_preprocessor*`)."""
+    (`policy_preprocessor*`). `lerobot_version` ("0.4" | "0.5" | "0.6") settles which LeRobot wrote a
+    checkpoint whose files cannot tell (runtime/lerobot_format.py); the bundle's `format` says what it changes."""
     if isinstance(source, Bundle):
         return source if dtype is None else with_precision(source, dtype)
-    family = check_model(source, config, tokenizer)  # from the files, before any tensor is read
+    family = check_model(source, config, tokenizer, lerobot_version)  # from the files, before any tensor is read
     if str(source) in (EMBEDDED, EMBEDDED_XVLA):
         bundle = embedded_bundle(str(source))
         return bundle if dtype is None else with_precision(bundle, dtype)
     if dtype is not None:
-        return with_precision(load_bundle(source, config, tokenizer), dtype)
-    bundle = _checkpoint_bundle(Path(source), family, config, tokenizer)
+        return with_precision(load_bundle(source, config, tokenizer, lerobot_version=lerobot_version), dtype)
+    bundle = _checkpoint_bundle(Path(source), family, config, tokenizer, lerobot_version)
     # how to load it again, for the datasets and packs made with it (runtime.sources.location: from anywhere)
-    bundle.meta["load_options"] = {"config": config, "tokenizer": location(tokenizer) if tokenizer else None}
+    bundle.meta["load_options"] = {"config": config, "tokenizer": location(tokenizer) if tokenizer else None,
+                                   "lerobot_version": lerobot_version}
     return bundle
 
 
-def _checkpoint_bundle(path: Path, family: str, config: str | None, tokenizer: str | Path | None) -> Bundle:
-    from runtime.checkpoint import read_lerobot_config
+def _checkpoint_bundle(path: Path, family: str, config: str | None, tokenizer: str | Path | None,
+                       lerobot_version: str | None) -> Bundle:
+    from runtime.checkpoint import load_pi05, read_lerobot_config
     from runtime.preprocess import load_normalizer
 
     if family == "xvla":
-        return xvla_bundle(path, tokenizer)
-    model = Pi05.from_checkpoint(path, config=config)
+        return xvla_bundle(path, tokenizer, lerobot_version)
+    model, fmt = load_pi05(path, config, lerobot_version)
     conf = read_lerobot_config(path)
     cams, state_dim, action_dim = checkpoint_features(conf, model.cfg.max_state_dim, model.cfg.max_action_dim)
     return Bundle(model, checkpoint_tokenizer(path, tokenizer, model.cfg.vocab_size), load_normalizer(path, conf),
                   ObservationSpec.for_model(model.cfg, state_dim, cams or None), action_dim, source=location(path),
-                  n_action_steps=conf.get("n_action_steps"))
+                  n_action_steps=conf.get("n_action_steps"), format=fmt)
 
 
-def xvla_bundle(path: Path, tokenizer: str | Path | None) -> Bundle:
+def xvla_bundle(path: Path, tokenizer: str | Path | None, lerobot_version: str | None = None) -> Bundle:
     """A LeRobot XVLAPolicy checkpoint: the model, BART's tokenizer (`tokenizer`, else the checkpoint's own
     tokenizer.json or vocab.json + merges.txt; never downloaded), the normaliser and the domain id its
     `policy_preprocessor.json` holds (LeRobot's default 0 when it names none)."""
     from runtime.errors import CheckpointError
+    from runtime.lerobot_format import xvla_format
     from runtime.preprocess import load_normalizer
     from runtime.sources import read_config
     from runtime.xvla import XVLA, load_bart_tokenizer
@@ -140,7 +149,7 @@ def xvla_bundle(path: Path, tokenizer: str | Path | None) -> Bundle:
     spec = ObservationSpec(cams, model.cfg.image_size, state_dim)
     return Bundle(model, tok, load_normalizer(path, conf), spec, action_dim, source=location(path),
                   meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
-                  n_action_steps=conf.get("n_action_steps"))
+                  n_action_steps=conf.get("n_action_steps"), format=xvla_format(path, conf, lerobot_version))
 
 
 def checkpoint_features(conf: dict, state_default: int, action_default: int) -> tuple[tuple[str, ...], int, int]:
@@ -218,11 +227,11 @@ def embedded_bundle(name: str = EMBEDDED) -> Bundle:
     return bundle
 
 
-def resize_with_pad(images: torch.Tensor, height: int, width: int) -> torch.Tensor:
+def resize_with_pad(images: torch.Tensor, height: int, width: int, value: float = -1.0) -> torch.Tensor:
     """float [B, 3, H, W] in [0, 1] → [B, 3, height, width]: bilinear, aspect kept, centred padding.
 
-    LeRobot's pi05 (`resize_with_pad_torch`, openpi's) on its float path: it pads with -1.0 while the
-    image is still in [0, 1], so padded pixels reach SigLIP as -3 after the ×2−1; kept for parity."""
+    LeRobot's pi05 (`resize_with_pad_torch`, openpi's) on its float path pads with `value` while the image is
+    still in [0, 1]: -1.0 in LeRobot 0.4 (-3 at SigLIP's input after the ×2−1), 0.0 from 0.5 on (-1)."""
     B, C, h, w = images.shape
     if (h, w) == (height, width):
         return images
@@ -230,21 +239,22 @@ def resize_with_pad(images: torch.Tensor, height: int, width: int) -> torch.Tens
     rh, rw = max(1, int(h / ratio)), max(1, int(w / ratio))  # a 1×4096 frame keeps a row, never 0
     out = F.interpolate(images, size=(rh, rw), mode="bilinear", align_corners=False).clamp(-1.0, 1.0)  # [B, 3, rh, rw]
     top, left = (height - rh) // 2, (width - rw) // 2
-    return F.pad(out, (left, width - rw - left, top, height - rh - top), mode="constant", value=-1.0)
+    return F.pad(out, (left, width - rw - left, top, height - rh - top), mode="constant", value=value)
 
 
-def image_batch(frames: list[np.ndarray], size: int) -> torch.Tensor:
+def image_batch(frames: list[np.ndarray], size: int, pad_value: float = -1.0) -> torch.Tensor:
     """uint8 [H, W, 3] frames of one camera (any size, the same for all) → float [B, 3, size, size] in
-    [-1, 1] (padding at -3, as LeRobot's pi05)."""
+    [-1, 1] (padding `pad_value`×2−1: the bundle's `format.pad_value`)."""
     x = torch.from_numpy(np.stack(frames)).permute(0, 3, 1, 2).float() / 255.0  # [B, 3, H, W] in [0, 1]
-    return resize_with_pad(x, size, size) * 2.0 - 1.0
+    return resize_with_pad(x, size, size, pad_value) * 2.0 - 1.0
 
 
 def prepare_inputs(bundle: Bundle, observations: list[Observation]) -> ModelInputs:
     """Observations → model inputs: images resized with padding to [-1, 1] CHW, state normalised →
     bins → prompt → tokens."""
     size = bundle.cfg.vision.image_size
-    images = [image_batch([o.images[cam] for o in observations], size) for cam in bundle.spec.cameras]
+    images = [image_batch([o.images[cam] for o in observations], size, bundle.format.pad_value)
+              for cam in bundle.spec.cameras]
     masks = [torch.ones(len(observations), dtype=torch.bool) for _ in bundle.spec.cameras]
     tokens, tmask = prompt_tokens(bundle, [o.state for o in observations], [o.prompt for o in observations])
     return ModelInputs(images, masks, torch.from_numpy(tokens), torch.from_numpy(tmask))
@@ -255,15 +265,22 @@ def prompt_tokens(bundle: Bundle, states: list[np.ndarray], tasks: list[str]) ->
     discretised into the prompt, tokenized)."""
     cfg = bundle.cfg
     state = np.stack([bundle.normalizer.normalize(STATE_KEY.replace("/", "."), s) for s in states])
-    bins = discretize_state(np.clip(state, -1.0, 1.0), cfg.max_state_dim)
+    bins = discretize_state(state, cfg.max_state_dim, padded=bundle.format.state_prompt == "padded")
     prompts = [build_prompt(t, b) for t, b in zip(tasks, bins)]
     return tokenize(prompts, bundle.tokenizer, cfg.tokenizer_max_length)
 
 
-def finish_actions(bundle: Bundle, actions: torch.Tensor) -> np.ndarray:
-    """Model output [B, C, A] → unnormalised actions [B, C, action_dim]."""
-    a = to_numpy(actions[..., : bundle.action_dim])
-    return bundle.normalizer.unnormalize(ACTION_KEY, a)
+def finish_actions(bundle: Bundle, actions: torch.Tensor, states: list[np.ndarray]) -> np.ndarray:
+    """Model output [B, C, A] → the robot's targets [B, C, action_dim]: unnormalised, then, for a checkpoint
+    with relative actions, each call's raw state added on its relative joints (LeRobot's
+    `absolute_actions_processor`, in float32 as it does)."""
+    a = bundle.normalizer.unnormalize(ACTION_KEY, to_numpy(actions[..., : bundle.action_dim]))
+    mask = bundle.format.relative_joints
+    if mask is not None:
+        offset = np.stack([np.asarray(s, np.float32)[: len(mask)] for s in states]) * np.asarray(mask, np.float32)
+        a = a.copy()
+        a[..., : len(mask)] += offset[:, None, :]
+    return a
 
 
 def padded_history(states: list[np.ndarray], length: int) -> np.ndarray:
@@ -331,32 +348,51 @@ class DensePolicy(PolicyBase):
         cfg = self.bundle.cfg
         return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=self._gen)
 
-    def infer(self, obs: Observation, episode_start: bool = False) -> dict:
+    def infer(self, obs: Observation, episode_start: bool = False, noise: torch.Tensor | None = None) -> dict:
+        """One call → {"actions": the robot's targets [chunk, action_dim], "policy_timing"}. `noise` replaces
+        the generator's draw (the episode's generator does not advance then)."""
         if episode_start:
             self.reset()
+        noise = self.noise() if noise is None else noise
         if self._runner is not None:
-            return self._infer_with_runner(obs)
+            return self._infer_with_runner(obs, noise)
         t0 = time.perf_counter()
         inputs = prepare_inputs(self.bundle, [obs])
         with torch.inference_mode():
             t1 = time.perf_counter()
             prefix = self.bundle.model.prefill(*inputs.as_args())
             t2 = time.perf_counter()
-            actions = self.bundle.model.denoise(prefix, self.noise(), step_hook=self.step_hook)
+            actions = self.bundle.model.denoise(prefix, noise, step_hook=self.step_hook)
             t3 = time.perf_counter()
-        out = finish_actions(self.bundle, actions)[0]
+        out = finish_actions(self.bundle, actions, [obs.state])[0]
         return {"actions": out, "policy_timing": {
             "preprocess_ms": 1e3 * (t1 - t0), "prefill_ms": 1e3 * (t2 - t1), "denoise_ms": 1e3 * (t3 - t2),
             "infer_ms": 1e3 * (time.perf_counter() - t0)}}
 
-    def _infer_with_runner(self, obs: Observation) -> dict:
+    def _infer_with_runner(self, obs: Observation, noise: torch.Tensor) -> dict:
         t0 = time.perf_counter()
         front = self._runner.front(obs)
-        actions, denoise_ms = self._runner.dense(front, self.noise(), self.step_hook)
+        actions, denoise_ms = self._runner.dense(front, noise, self.step_hook)
         infer_ms = 1e3 * (time.perf_counter() - t0)
-        return {"actions": self._runner.finish(actions)[0], "policy_timing": {
+        return {"actions": self._runner.finish(actions, obs)[0], "policy_timing": {
             "preprocess_ms": infer_ms - front.front_ms - denoise_ms, "vit_ms": front.front_ms,
             "prefill_ms": 0.0, "denoise_ms": denoise_ms, "infer_ms": infer_ms}}
 
     def reset(self) -> None:
         self._gen = torch.Generator().manual_seed(self.seed)
+
+
+def predict_chunk(bundle: Bundle, observation: Observation | dict, noise: torch.Tensor | np.ndarray | None = None,
+                  ) -> np.ndarray:
+    """One observation → the robot-space action chunk float32 [chunk, action_dim], after every output transform
+    the checkpoint asks for (unnormalise; relative joints made absolute with the observation's state).
+
+    `observation`: an `Observation`, or a wire dict in any form `Observation.from_wire` takes (LeRobot's
+    `observation.images.<cam>` / `observation.state` / `task` included), images uint8 at native size. `noise`
+    (float32 [1, chunk, max_action_dim]) makes the call deterministic; None draws it from torch's global
+    generator. The dense model runs: the one path every cached call is checked against."""
+    obs = observation if isinstance(observation, Observation) else Observation.from_wire(observation, bundle.spec)
+    if noise is None:
+        noise = DensePolicy(bundle, seed=int(torch.randint(0, 2**31 - 1, ()))).noise()
+    noise = torch.as_tensor(noise, dtype=torch.float32)
+    return DensePolicy(bundle).infer(obs, noise=noise)["actions"]

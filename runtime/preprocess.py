@@ -2,7 +2,8 @@
 
 The pi05 prompt carries the discretised state: `"Task: <instr>, State: <b1 b2 …>;\\nAction: "`
 with each normalised state dimension cut into 256 bins over [-1, 1] (LeRobot
-`Pi05PrepareStateTokenizerProcessorStep`, openpi `PaligemmaTokenizer.tokenize`).
+`Pi05PrepareStateTokenizerProcessorStep`, openpi `PaligemmaTokenizer.tokenize`): padded to
+`max_state_dim` first by LeRobot 0.4, only the robot's dimensions from 0.5 on.
 """
 
 from __future__ import annotations
@@ -25,14 +26,15 @@ XVLA_TOKENIZER = ASSETS / "xvla_tokenizer" / "tokenizer.json"
 
 
 # ----------------------------------------------------------------------------- prompt
-def discretize_state(state: np.ndarray, max_state_dim: int) -> np.ndarray:
-    """Normalised state [B, Ds] → bin ids [B, max_state_dim] in 0..255 (zero-padded first)."""
+def discretize_state(state: np.ndarray, max_state_dim: int, padded: bool = True) -> np.ndarray:
+    """Normalised state [B, Ds] → bin ids [B, max_state_dim] (zero-padded first: LeRobot 0.4) or [B, Ds]
+    (`padded=False`: LeRobot >= 0.5). Not clipped, as no LeRobot clips: below -1 is bin -1, above 1 bin 255."""
     state = np.asarray(state, dtype=np.float32)
     if state.shape[-1] > max_state_dim:
         raise BadInputError(f"state has {state.shape[-1]} dims but the model takes at most {max_state_dim}")
-    padded = np.zeros((*state.shape[:-1], max_state_dim), dtype=np.float32)
-    padded[..., : state.shape[-1]] = state
-    return np.digitize(padded, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
+    if padded:
+        state = np.concatenate([state, np.zeros((*state.shape[:-1], max_state_dim - state.shape[-1]), np.float32)], -1)
+    return np.digitize(state, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
 
 
 def build_prompt(task: str, state_bins: np.ndarray) -> str:

@@ -42,12 +42,17 @@ def read_config(path: Path) -> dict[str, Any]:
     return conf
 
 
-def check_model(source: str | Path, config: str | None = None, tokenizer: str | Path | None = None) -> str:
-    """The family ("pi05" | "xvla") of the model `--model` names, or a one-line refusal naming the fix."""
+def check_model(source: str | Path, config: str | None = None, tokenizer: str | Path | None = None,
+                lerobot_version: str | None = None) -> str:
+    """The family ("pi05" | "xvla") of the model `--model` names, or a one-line refusal naming the fix (a
+    checkpoint whose files disagree on the LeRobot that wrote it included: runtime/lerobot_format.py)."""
+    from runtime.lerobot_format import check_override, decide, detect_version, safetensors_header
+
+    check_override(lerobot_version)
     if str(source) in EMBEDDED_NAMES:
-        if config is not None or tokenizer is not None:
-            raise BadInputError("the embedded policy brings its own config and tokenizer; drop --config/--tokenizer "
-                                "or pass --model CHECKPOINT_DIR")
+        if config is not None or tokenizer is not None or lerobot_version is not None:
+            raise BadInputError("the embedded policy brings its own config, tokenizer and format; drop "
+                                "--config/--tokenizer/--lerobot-version or pass --model CHECKPOINT_DIR")
         return "xvla" if str(source) == EMBEDDED_XVLA else "pi05"
     path = Path(source)
     if not path.is_dir():
@@ -65,4 +70,7 @@ def check_model(source: str | Path, config: str | None = None, tokenizer: str | 
         raise BadInputError(f"{path} is an X-VLA checkpoint: its config.json records every size; drop --config")
     if tokenizer is not None and not Path(tokenizer).exists():
         raise BadInputError(f"--tokenizer {tokenizer}: no such file")
+    if family == "pi05":  # what X-VLA runs does not depend on the version; its key layout tells the rest
+        keys, metadata = safetensors_header(path / WEIGHTS_FILE)
+        decide(path, detect_version(path, conf, keys, metadata), lerobot_version)  # the header's answer, or a refusal
     return family

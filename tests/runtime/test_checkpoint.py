@@ -22,8 +22,13 @@ def ckpt(tmp_path):
 
 
 def _rewrite(path, fn):
+    """The weights file edited by `fn`, its header's metadata (the export's format marker) kept."""
+    from safetensors import safe_open
+
+    with safe_open(str(path / "model.safetensors"), "pt") as f:
+        metadata = f.metadata()
     tensors = load_file(str(path / "model.safetensors"))
-    save_file(fn(tensors), str(path / "model.safetensors"))
+    save_file(fn(tensors), str(path / "model.safetensors"), metadata=metadata)
 
 
 def _actions(model, cfg):
