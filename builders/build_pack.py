@@ -144,6 +144,7 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "instructions": [instruction],
         "model_family": bundle.family, "model_fingerprint": fingerprint, "model_config": cfg.to_dict(),
         "model_source": bundle.source, "model_options": bundle.meta.get("load_options"),
+        "lerobot_format": bundle.format.as_dict(),
         "precision": cfg.dtype,
         "rho_p": ratios.rho_p, "rho_n": ratios.rho_n, "groups": groups, "anchors": [g[0] for g in groups],
         "cameras": list(bundle.spec.cameras), "num_entries": n,

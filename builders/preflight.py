@@ -105,8 +105,10 @@ class DatasetInfo:
 
             ArmLayout.parse(arms, self.state_dim)
 
-    def choose_model(self, model: str | None, config: str | None, tokenizer: str | Path | None) -> ModelChoice:
-        return choose_model(model, config, tokenizer, self.recorded_model(), str(self.root))
+    def choose_model(self, model: str | None, config: str | None, tokenizer: str | Path | None,
+                     lerobot_version: str | None = None) -> ModelChoice:
+        return choose_model(model, config, tokenizer, self.recorded_model(), str(self.root),
+                            lerobot_version=lerobot_version)
 
     def recorded_model(self) -> dict | None:
         """The model rMuscle recorded this dataset with ({"model", "config", "tokenizer", "model_fingerprint"}),
@@ -121,8 +123,8 @@ class DatasetInfo:
             model = None if policy == "expert" or str(policy).startswith(("ws://", "wss://")) else policy
         if not model:
             return None
-        return {"model": str(model), "config": s.get("config"),
-                "tokenizer": s.get("tokenizer"), "model_fingerprint": s.get("model_fingerprint")}
+        return {"model": str(model), "config": s.get("config"), "tokenizer": s.get("tokenizer"),
+                "lerobot_version": s.get("lerobot_version"), "model_fingerprint": s.get("model_fingerprint")}
 
 
 def dataset_info(root: Path) -> DatasetInfo:
@@ -147,10 +149,11 @@ class ModelChoice:
     tokenizer: str | None
     said: str | None
     recorded: dict | None  # the dataset's recorded model, if it names one
+    lerobot_version: str | None = None  # `--lerobot-version` (or the recorded one): settles an undecidable checkpoint
 
 
 def choose_model(model: str | None, config: str | None, tokenizer: str | Path | None, recorded: dict | None,
-                 origin: str, verb: str = "recorded") -> ModelChoice:
+                 origin: str, verb: str = "recorded", lerobot_version: str | None = None) -> ModelChoice:
     """`--model` when given, else the model that `verb` (recorded, built) `origin` (a dataset, a pack), else the
     embedded policy; said.
 
@@ -161,10 +164,10 @@ def choose_model(model: str | None, config: str | None, tokenizer: str | Path | 
         said = None
         if recorded is not None and location(model) != location(recorded["model"]):
             said = f"{origin} was {verb} by model {recorded['model']}; running --model {model} instead"
-        return ModelChoice(model, config, tok, said, recorded)
+        return ModelChoice(model, config, tok, said, recorded, lerobot_version)
     if recorded is None:
         return ModelChoice(EMBEDDED, config, tok, f"model: {EMBEDDED} (the default; {origin} names no model it was "
-                                                  f"{verb} by; pass --model to choose)", None)
+                                                  f"{verb} by; pass --model to choose)", None, lerobot_version)
     name = recorded["model"]
     if name not in EMBEDDED_NAMES and not Path(name).is_dir():
         raise BadInputError(f"{origin} was {verb} by model {name}, which is not here; pass --model CHECKPOINT_DIR "
@@ -172,16 +175,20 @@ def choose_model(model: str | None, config: str | None, tokenizer: str | Path | 
     if name not in EMBEDDED_NAMES:  # a checkpoint: the options it was loaded with, unless given again
         config = config if config is not None else recorded.get("config")
         tok = tok if tok is not None else recorded.get("tokenizer")
-    return ModelChoice(name, config, tok, f"model: {name} ({verb} {origin}; pass --model to choose another)", recorded)
+        lerobot_version = lerobot_version if lerobot_version is not None else recorded.get("lerobot_version")
+    return ModelChoice(name, config, tok, f"model: {name} ({verb} {origin}; pass --model to choose another)", recorded,
+                       lerobot_version)
 
 
-def pack_model(model: str | None, config: str | None, tokenizer: str | Path | None, attrs: dict, url: str) -> ModelChoice:
+def pack_model(model: str | None, config: str | None, tokenizer: str | Path | None, attrs: dict, url: str,
+               lerobot_version: str | None = None) -> ModelChoice:
     """The model to check a pack against: `--model`, else the one that built it (its `model_source`)."""
     built = attrs.get("model_source")
     opts = attrs.get("model_options") or {}
     recorded = {"model": str(built), "config": opts.get("config"), "tokenizer": opts.get("tokenizer"),
+                "lerobot_version": opts.get("lerobot_version"),
                 "model_fingerprint": attrs.get("model_fingerprint")} if built else None
-    return choose_model(model, config, tokenizer, recorded, url, verb="built")
+    return choose_model(model, config, tokenizer, recorded, url, verb="built", lerobot_version=lerobot_version)
 
 
 __all__ = ["CallSource", "DatasetInfo", "IMAGE_PREFIX", "META_FILE", "ModelChoice", "STATE", "choose_model",

@@ -46,6 +46,7 @@ class RecordSettings:
     region_list: list[int] | None = None  # explicit regions (cluster --fill); else range(regions)
     config: str | None = None  # a checkpoint policy's named sizes and tokenizer (--config, --tokenizer)
     tokenizer: str | None = None
+    lerobot_version: str | None = None  # --lerobot-version, for a checkpoint whose files cannot tell
     dtype: str | None = None  # a model policy's precision (runtime.precision); not part of the recipe
     tool_version: str = __version__
     extra: dict = field(default_factory=dict)
@@ -122,7 +123,7 @@ def make_actor(policy: str, s: RecordSettings) -> Actor:
         return PolicyActor(WebsocketPolicy(policy), name="remote")
     from runtime.policy import DensePolicy, load_bundle
 
-    bundle = load_bundle(policy, config=s.config, tokenizer=s.tokenizer, dtype=s.dtype)
+    bundle = load_bundle(policy, config=s.config, tokenizer=s.tokenizer, dtype=s.dtype, lerobot_version=s.lerobot_version)
     return PolicyActor(DensePolicy(bundle, seed=s.seed), name="embedded" if policy == "embedded" else "checkpoint")
 
 
@@ -145,7 +146,8 @@ def settings_for_policy(policy: str, **kw) -> RecordSettings:
     elif policy not in ("expert", "embedded"):
         from runtime.policy import load_bundle
 
-        b = load_bundle(policy, config=kw.get("config"), tokenizer=kw.get("tokenizer"))
+        b = load_bundle(policy, config=kw.get("config"), tokenizer=kw.get("tokenizer"),
+                        lerobot_version=kw.get("lerobot_version"))
         arms = {JOINTS_PER_ARM: 1, 2 * JOINTS_PER_ARM: 2}.get(b.spec.state_dim)
         if arms is None:
             raise BadInputError(f"{policy} takes {b.spec.state_dim}-D states; the synthetic workstation's robot has "

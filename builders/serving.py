@@ -32,6 +32,7 @@ class ServeOptions:
     calibrate: str = "auto"  # runtime.deploy.DeployConfig.calibrate: auto | on | off
     verify: str = "sample"  # runtime.deploy.DeployConfig.verify: sample | full | none
     camera_map: dict[str, str] = field(default_factory=dict)  # robot camera → checkpoint camera
+    lerobot_version: str | None = None  # --lerobot-version, for a checkpoint whose files cannot tell
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -40,6 +41,8 @@ class ServeOptions:
             args += ["--config", self.config]
         if self.tokenizer:
             args += ["--tokenizer", str(self.tokenizer)]
+        if self.lerobot_version:
+            args += ["--lerobot-version", self.lerobot_version]
         return args + ["--dtype", self.dtype]
 
 
@@ -74,7 +77,8 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     if opts.learn and opts.dense:
         raise BadInputError("--learn builds packs to serve; drop --dense")
     packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]  # before the model
-    bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype)
+    bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype,
+                         lerobot_version=opts.lerobot_version)
     if opts.camera_map:
         try:
             bundle.spec = bundle.spec.with_camera_map(opts.camera_map)

@@ -32,6 +32,7 @@ def build_pack(
     model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
@@ -61,7 +62,8 @@ def build_pack(
         read_profile(profile)  # its schema, before the model loads (its fingerprint is checked against the model's)
     from builders.pack_writer import check_target
 
-    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map, arms)
+    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map, arms,
+                       lerobot_version=lerobot_version)
     check_target(str(out), overwrite, storage_options(out))  # before the model loads
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 

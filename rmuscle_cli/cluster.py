@@ -23,6 +23,7 @@ def cluster(
     model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
@@ -42,7 +43,7 @@ def cluster(
     from runtime.jsonio import check_writable
 
     prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
-                       needs_model=features == "model")
+                       needs_model=features == "model", lerobot_version=lerobot_version)
     for path, what in ((out, "report"), (plot, "plot")):
         if path is not None:
             check_writable(path, what)

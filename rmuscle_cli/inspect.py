@@ -42,6 +42,7 @@ def inspect(
         ("model", f"{s['model_family']} {s['model_config']} ({s['model_fingerprint']})"
                   + (f", feature layer {s['feature_layer']}" if s["feature_layer"] is not None else "")
                   + f", built in {s['precision']}"),
+        ("lerobot", _format_row(s["lerobot_format"])),
         ("size on disk", f"{mb(s['bytes'])} ({s['bytes_per_entry'] / 1e3:.1f} kB per entry)"),
         ("deploy window", f"{s['window_entries']} entries ≈ {mb(s['window_bytes_fp32'])} fp32 / {mb(s['window_bytes_bf16'])} bf16"),
         ("created", f"{s['created']} by rmuscle {s['tool_version']}"),
@@ -52,3 +53,13 @@ def inspect(
     for k, v in rows:
         t.add_row(k, v)
     console(False).print(t)
+
+
+def _format_row(f: dict | None) -> str:
+    """The built model's LeRobot conventions in one line (runtime/lerobot_format.py)."""
+    if not f:
+        return "not recorded (a pack built before rMuscle told LeRobot versions apart)"
+    joints = f["relative_joints"]
+    rel = "absolute actions" if joints is None else f"relative actions on {sum(joints)} of {len(joints)} joints"
+    return (f"{f['version']}: state prompt {f['state_prompt']}, pad {f['pad_value']}, embedding {f['embedding']}, "
+            f"{rel} ({f['evidence']})")

@@ -18,6 +18,9 @@ Config = Annotated[Optional[str], typer.Option(
     help="Named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants.")]
 Tokenizer = Annotated[Optional[Path], typer.Option(
     help="PaliGemma's SentencePiece tokenizer.model, for a checkpoint saved without one (LeRobot saves none).")]
+LeRobotVersion = Annotated[Optional[str], typer.Option(
+    "--lerobot-version", help="0.4, 0.5 or 0.6: the LeRobot that wrote the checkpoint, for one whose files cannot "
+                              "tell (default: told from its files; README 'Which LeRobot').")]
 
 
 SEED_MAX = 2**32 - 1
@@ -94,7 +97,8 @@ class Prepared:
 
 def prepare(dataset: Path, model: str | None, config: str | None, tokenizer: Path | None, call_every: int | None = None,
             success_episodes: str | None = None, failed_episodes: str | None = None,
-            camera_map: list[str] | None = None, arms: str | None = None, needs_model: bool = True) -> Prepared:
+            camera_map: list[str] | None = None, arms: str | None = None, needs_model: bool = True,
+            lerobot_version: str | None = None) -> Prepared:
     """Every check of a dataset command that needs no model (the dataset, the episodes, cameras and arm layout
     the options name, the model's files), before torch, transformers or lerobot are imported."""
     from builders.preflight import CallSource, dataset_info, parse_camera_map, parse_episode_list
@@ -105,22 +109,23 @@ def prepare(dataset: Path, model: str | None, config: str | None, tokenizer: Pat
     ds = dataset_info(dataset)
     ds.check_source(source)
     ds.check_arms(arms)
-    choice = ds.choose_model(model, config, tokenizer)
+    choice = ds.choose_model(model, config, tokenizer, lerobot_version)
     if needs_model:
-        check_model(choice.model, choice.config, choice.tokenizer)
+        check_model(choice.model, choice.config, choice.tokenizer, choice.lerobot_version)
     prep = Prepared(ds, source, choice, origin=str(ds.root))
     if choice.said and needs_model:
         prep.choices.append(choice.said)  # said when the model loads: a refusal before that stays one line
     return prep
 
 
-def prepare_pack(attrs: dict, url: str, model: str | None, config: str | None, tokenizer: Path | None) -> Prepared:
+def prepare_pack(attrs: dict, url: str, model: str | None, config: str | None, tokenizer: Path | None,
+                 lerobot_version: str | None = None) -> Prepared:
     """A pack command's model: `--model`, else the one that built the pack; its files checked, the choice said."""
     from builders.preflight import pack_model
     from runtime.sources import check_model
 
-    choice = pack_model(model, config, tokenizer, attrs, url)
-    check_model(choice.model, choice.config, choice.tokenizer)
+    choice = pack_model(model, config, tokenizer, attrs, url, lerobot_version)
+    check_model(choice.model, choice.config, choice.tokenizer, choice.lerobot_version)
     prep = Prepared(None, None, choice, origin=url, verb="built")
     if choice.said:
         prep.choices.append(choice.said)
@@ -135,7 +140,8 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
     m = prep.model
     for line in prep.choices:
         say(line)
-    bundle = load_bundle(m.model, config=m.config, tokenizer=m.tokenizer, dtype=DtypeChoice(dtype).value)
+    bundle = load_bundle(m.model, config=m.config, tokenizer=m.tokenizer, dtype=DtypeChoice(dtype).value,
+                         lerobot_version=m.lerobot_version)
     said = say_precision(dtype)  # once it loaded: a checkpoint refused is one line
     recorded = m.recorded or {}
     if recorded.get("model_fingerprint") and m.model == recorded["model"] \

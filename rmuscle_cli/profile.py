@@ -23,6 +23,7 @@ def profile(
     model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     call_every: opt.CallEvery = None,
     success_episodes: opt.SuccessEpisodes = None,
@@ -45,7 +46,8 @@ def profile(
     """Measure coverage and choose the recomputation ratios for this model and workstation."""
     from runtime.jsonio import check_writable
 
-    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map)
+    prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
+                       lerobot_version=lerobot_version)
     if compare is not None:
         from builders.preflight import dataset_info
 

@@ -28,6 +28,7 @@ def record(
     policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     seed: Annotated[int, typer.Option(callback=opt.number(0, opt.SEED_MAX), help="Base seed; episode seeds derive from it.")] = 0,
     arms: Annotated[int, typer.Option(callback=opt.number(1, 2), help="1 or 2 arms (2 = 14-D joint state, like ALOHA).")] = 2,
@@ -56,7 +57,7 @@ def record(
     if policy != "expert" and not policy.startswith(("ws://", "wss://")):
         from runtime.sources import check_model, location
 
-        check_model(policy, config, tokenizer)  # from the files: refused before torch loads
+        check_model(policy, config, tokenizer, lerobot_version)  # from the files: refused before torch loads
         policy = location(policy)  # the dataset names its model so later commands find it from anywhere
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn
 
@@ -64,6 +65,7 @@ def record(
 
     settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
                                    seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
+                                   lerobot_version=lerobot_version,
                                    dtype=opt.DtypeChoice(dtype).value)
     said = opt.say_precision(dtype) if settings.runs_model else {}
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), console=progress_console(),

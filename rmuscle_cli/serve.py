@@ -45,6 +45,7 @@ def serve(
     model: opt.ServedModel = "embedded",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     preset: Annotated[Optional[Preset], typer.Option(
         help="Ratios preset for every pack (default: each pack's own, those it was built with).")] = None,
@@ -91,7 +92,7 @@ def serve(
     from builders.preflight import parse_camera_map
     from runtime.sources import check_model
 
-    check_model(model, config, tokenizer)  # from the files: refused before torch loads
+    check_model(model, config, tokenizer, lerobot_version)  # from the files: refused before torch loads
     cameras = parse_camera_map(camera_map, left="ROBOT_CAMERA")
     import asyncio
     import logging
@@ -109,7 +110,7 @@ def serve(
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
                         seed=seed, dtype=opt.DtypeChoice(dtype).value, calibrate=Calibrate(calibrate).value,
-                        verify=Verify(verify).value, camera_map=cameras)
+                        verify=Verify(verify).value, camera_map=cameras, lerobot_version=lerobot_version)
     live = Live(Text("waiting for clients"), console=progress_console(), refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 

@@ -27,6 +27,7 @@ def validate(
         help="Model the pack must match: 'embedded', 'embedded-xvla' or a checkpoint (default: the one that built it).")] = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
+    lerobot_version: opt.LeRobotVersion = None,
     dtype: opt.Dtype = opt.DtypeChoice.auto,
     min_entries: Annotated[int, typer.Option(callback=opt.number(0, 100_000), help="Entries needed per region and per cluster.")] = 2,
     fallback_cosine: Annotated[Optional[float], typer.Option(callback=opt.number(-1, 1), 
@@ -56,7 +57,7 @@ def validate(
     from runtime.pack import open_pack
 
     opened = open_pack(pack, storage_options(pack))  # a pack that cannot be read is refused before the model loads
-    prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer)
+    prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version)
     bundle, said = opt.load_model(prep, dtype)
     with progress_console().status("validating pack"):
         report = run(pack, bundle, th, storage_options(pack), pack=opened)

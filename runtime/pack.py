@@ -677,6 +677,8 @@ def pack_summary(pack: Pack, window: int = 20) -> dict:
         "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a.get("feature_layer"),
         "model_fingerprint": a["model_fingerprint"], "model_config": cfg.name, "cameras": a["cameras"],
         "precision": pack.precision,
+        # which LeRobot's conventions the model that built it follows (runtime/lerobot_format.py; older packs: none)
+        "lerobot_format": a.get("lerobot_format"),
         "bytes": pack.nbytes_stored(), "bytes_per_entry": pack.nbytes_stored() / pack.num_entries,
         "entry_bytes_reconstructed_fp32": m_fp32, "entry_bytes_reconstructed_bf16": m_bf16,
         "window_entries": window, "window_bytes_fp32": window * m_fp32, "window_bytes_bf16": window * m_bf16,

@@ -399,6 +399,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             "model_config": cfg.name,
             "model_fingerprint": bundle.fingerprint(),
             "dtype": bundle.precision.dtype, "dtype_reason": bundle.precision.reason,
+            "lerobot_format": bundle.format.as_dict(),  # what the checkpoint's LeRobot does at a call
             "observation_spec": bundle.spec.as_dict(), "observation_forms": FORMS,
             "camera_map": dict(bundle.spec.camera_map),  # robot camera → checkpoint camera (`serve --camera-map`)
             "action_spec": {"shape": [cfg.chunk_size, bundle.action_dim], "dtype": "float32"},
