@@ -45,7 +45,7 @@ class LeRobotFormat:
     state_prompt: str = "padded"  # "padded" to max_state_dim (0.4) | "unpadded" (0.5 on)
     pad_value: float = -1.0  # resize-with-pad's fill in [0, 1] pixel space: -1.0 (0.4) | 0.0 (0.5 on)
     vision_fp32: bool = False  # bf16 runs keep the vision tower and projector in fp32 (0.5 on)
-    embedding: str = "lm_head"  # which saved matrix embeds the prompt: "lm_head" (tied) | "embed_tokens"
+    embedding: str = "lm_head"  # which saved matrix embeds the prompt: "lm_head" (tied) | "embed_tokens" | X-VLA's "shared"
     relative_joints: tuple[bool, ...] | None = None  # per action dim: state added back; None: absolute actions
     key_layout: str = "lerobot"  # X-VLA: "vendored-florence2" (LeRobot 0.4 to 0.6.0); π0.5: one layout throughout
 
@@ -184,15 +184,22 @@ def pi05_format(path: Path, conf: dict, keys: set[str], metadata: dict, action_d
     )
 
 
-def xvla_format(path: Path, conf: dict, override: str | None = None) -> LeRobotFormat:
-    """An X-VLA checkpoint's format. Its inference is the same from 0.4 to 0.6.0, so an undecided version is
-    no refusal (it is reported as the range); LeRobot 0.6.1 renamed the keys (native Florence-2), which the
-    strict key check refuses by name."""
-    detected = detect_version(path, conf, set(), {})
-    version = override or detected.version or "0.4-0.6.0"
-    evidence = f"{FLAG} {override}" if override else detected.evidence
+def xvla_format(path: Path, conf: dict, native_keys: bool, override: str | None = None) -> LeRobotFormat:
+    """An X-VLA checkpoint's format: LeRobot 0.6.1 saves Florence-2 in transformers' native key layout (told by
+    `native_keys`), 0.4 to 0.6.0 in the vendored one; `pretrained_revision` marks 0.6. Its inference is the same
+    across them, so a version the files leave open (0.4 or 0.5) is reported as that range, not refused."""
+    check_override(override)
+    layout = "native-florence2" if native_keys else "vendored-florence2"
+    if native_keys:
+        version, evidence = "0.6", "native Florence-2 keys (LeRobot >= 0.6.1)"
+    elif "pretrained_revision" in conf:
+        version, evidence = "0.6", "vendored Florence-2 keys and config.json's pretrained_revision (LeRobot 0.6.0)"
+    else:
+        version, evidence = "0.4-0.5", "vendored Florence-2 keys, no pretrained_revision (LeRobot 0.4 to 0.5)"
+    if override is not None:
+        version, evidence = override, f"{FLAG} {override} (the files: {evidence})"
     return LeRobotFormat(version=version, evidence=evidence, state_prompt="none", pad_value=0.0,
-                         key_layout="vendored-florence2")
+                         embedding="shared", key_layout=layout)
 
 
 def check_override(value: str | None) -> None:

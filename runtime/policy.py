@@ -149,7 +149,8 @@ def xvla_bundle(path: Path, tokenizer: str | Path | None, lerobot_version: str |
     spec = ObservationSpec(cams, model.cfg.image_size, state_dim)
     return Bundle(model, tok, load_normalizer(path, conf), spec, action_dim, source=location(path),
                   meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
-                  n_action_steps=conf.get("n_action_steps"), format=xvla_format(path, conf, lerobot_version))
+                  n_action_steps=conf.get("n_action_steps"),
+                  format=xvla_format(path, conf, model.native_florence, lerobot_version))
 
 
 def checkpoint_features(conf: dict, state_default: int, action_default: int) -> tuple[tuple[str, ...], int, int]:

@@ -29,6 +29,7 @@ import contextlib
 import copy
 import json
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator
@@ -197,6 +198,8 @@ class Context:
 
 
 class XVLA(nn.Module):
+    native_florence = False  # loaded from LeRobot 0.6.1's native Florence-2 key layout (load_xvla_checkpoint)
+
     def __init__(self, cfg: XVLAConfig):
         super().__init__()
         self.cfg = cfg
@@ -365,6 +368,46 @@ _ENCODER_EMBED = "vlm.language_model.model.encoder.embed_tokens.weight"
 _SHARED = "vlm.language_model.model.shared.weight"
 
 
+# LeRobot 0.6.1 saves Florence-2 in transformers' native layout; ours (and LeRobot 0.4 to 0.6.0's) is the vendored
+# remote-code one. Native → vendored, the inverse of 0.6.1's `_remap_vendored_florence_state_dict`; first match wins.
+_BLOCK = r"vlm\.vision_tower\.blocks\.(\d+)\.(\d+)\."
+_NATIVE_TO_VENDORED = [(re.compile(p), r) for p, r in (
+    (r"vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj."),
+    (_BLOCK + r"(spatial_block|channel_block)\.(conv1|conv2)\.", r"vlm.vision_tower.blocks.\1.\2.\3.\4.fn.dw."),
+    (_BLOCK + r"spatial_block\.norm1\.", r"vlm.vision_tower.blocks.\1.\2.spatial_block.window_attn.norm."),
+    (_BLOCK + r"channel_block\.norm1\.", r"vlm.vision_tower.blocks.\1.\2.channel_block.channel_attn.norm."),
+    (_BLOCK + r"(spatial_block|channel_block)\.(window_attn|channel_attn)\.", r"vlm.vision_tower.blocks.\1.\2.\3.\4.fn."),
+    (_BLOCK + r"(spatial_block|channel_block)\.norm2\.", r"vlm.vision_tower.blocks.\1.\2.\3.ffn.norm."),
+    (_BLOCK + r"(spatial_block|channel_block)\.ffn\.", r"vlm.vision_tower.blocks.\1.\2.\3.ffn.fn.net."),
+    (r"vlm\.multi_modal_projector\.image_proj_norm\.", "vlm.image_proj_norm."),
+    (r"vlm\.multi_modal_projector\.image_position_embed\.", "vlm.image_pos_embed."),
+    (r"vlm\.multi_modal_projector\.visual_temporal_embed\.", "vlm.visual_temporal_embed."),
+    (r"vlm\.language_model\.(?!model\.)", "vlm.language_model.model."),
+)]
+_NATIVE_PROJECTION = "vlm.multi_modal_projector.image_projection.weight"  # nn.Linear: the vendored parameter, transposed
+_LOGITS_BIAS = "vlm.language_model.final_logits_bias"  # vendored only; text generation's, never X-VLA's
+
+
+def is_native_florence(keys) -> bool:
+    """LeRobot 0.6.1's key layout (transformers' native Florence-2), from the tensor names alone."""
+    return any(k.startswith(("vlm.multi_modal_projector.", "vlm.language_model.encoder.")) for k in keys)
+
+
+def vendored_keys(theirs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+    """A LeRobot 0.6.1 X-VLA state dict (native Florence-2) under the vendored names our model has."""
+    out = {}
+    for key, value in theirs.items():
+        if key == _NATIVE_PROJECTION:
+            out["vlm.image_projection"] = value.t().contiguous()
+            continue
+        for pattern, repl in _NATIVE_TO_VENDORED:
+            key, n = pattern.subn(repl, key, count=1)
+            if n:
+                break
+        out[key] = value
+    return out
+
+
 def load_xvla_checkpoint(path) -> XVLA:
     """LeRobot XVLAPolicy `save_pretrained` directory → our model, every key and shape checked."""
     from runtime.checkpoint import key_problems, read_config, read_safetensors
@@ -377,10 +420,14 @@ def load_xvla_checkpoint(path) -> XVLA:
     # Named by what it is, not where it lies: the name is part of the fingerprint packs record.
     cfg = XVLAConfig.from_lerobot(conf, name=str(path)).replace(name="xvla_checkpoint")
     theirs = {k.removeprefix("model."): v for k, v in read_safetensors(path / WEIGHTS_FILE).items()}
-    if _ENCODER_EMBED in theirs and _SHARED not in theirs:
-        theirs[_SHARED] = theirs[_ENCODER_EMBED]
     model = XVLA(cfg)
     ours = model.state_dict()
+    native = is_native_florence(theirs)
+    if native:
+        theirs = vendored_keys(theirs)
+        theirs.setdefault(_LOGITS_BIAS, torch.zeros_like(ours[_LOGITS_BIAS]))  # its init value: generation only
+    if _ENCODER_EMBED in theirs and _SHARED not in theirs:
+        theirs[_SHARED] = theirs[_ENCODER_EMBED]
     missing = [k for k in ours if k not in theirs]
     unexpected = sorted(k for k in theirs if k not in ours)
     wrong = [f"{k} (expected {tuple(ours[k].shape)}, got {tuple(theirs[k].shape)})"
@@ -391,6 +438,7 @@ def load_xvla_checkpoint(path) -> XVLA:
                               "re-export it with LeRobot's XVLAPolicy.save_pretrained (`rmuscle new-checkpoint --family xvla` makes a small one)")
     model.load_state_dict({k: theirs[k].to(ours[k].dtype) for k in ours}, strict=True)
     model.checkpoint_path = str(path)
+    model.native_florence = native  # the key layout it was saved in (runtime.lerobot_format.xvla_format)
     return model.to_precision(conf.get("dtype", "float32")).eval()
 
 

@@ -17,10 +17,10 @@ from safetensors.numpy import load_file
 from runtime.errors import CheckpointError
 from runtime.observation import Observation
 from runtime.policy import load_bundle, predict_chunk, prepare_inputs, prompt_tokens
-from runtime.preprocess import TINY_TOKENIZER
+from runtime.preprocess import TINY_TOKENIZER, XVLA_TOKENIZER
 
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot06"
-NAMES = sorted(p.name for p in FIXTURES.iterdir() if (p / "golden.json").is_file())
+NAMES = sorted(p.name for p in FIXTURES.iterdir() if (p / "golden.json").is_file() and p.name.startswith("pi05"))
 
 
 def _fixture(name):
@@ -210,3 +210,30 @@ def test_a_state_below_the_quantiles_gets_lerobot_044s_bin_too():
     out = step({TransitionKey.OBSERVATION: {"observation.state": state}, TransitionKey.COMPLEMENTARY_DATA: {"task": ["t"]}})
     theirs = out[TransitionKey.COMPLEMENTARY_DATA]["task"][0].split("State: ")[1].split(";")[0]
     assert theirs == " ".join(map(str, discretize_state(state.numpy(), 8)[0])) and theirs.startswith("-1 255")
+
+
+# ----------------------------------------------------------------------------- X-VLA
+def test_an_xvla_saved_by_061_loads_from_its_native_keys_and_matches(tmp_path):
+    """0.6.1 saves Florence-2 in transformers' native layout (image_projection transposed); ours is the vendored one.
+    Both load: the native one against 0.6.1's own chunks, and the same model exported in the vendored layout again."""
+    from runtime.xvla import export_xvla_checkpoint
+
+    info, g = _fixture("xvla")
+    bundle = load_bundle(FIXTURES / "xvla" / "checkpoint", tokenizer=XVLA_TOKENIZER)
+    assert (bundle.format.version, bundle.format.key_layout) == ("0.6", "native-florence2")
+    chunks = []
+    for i in range(len(info["cases"])):
+        chunk = predict_chunk(bundle, _obs(info, g, i), noise=torch.from_numpy(g[f"{i}.noise"])[None])
+        np.testing.assert_allclose(chunk, g[f"{i}.chunk"], atol=1e-4, rtol=0)
+        chunks.append(chunk)
+    src = FIXTURES / "xvla" / "checkpoint"
+    fresh = load_bundle(src, tokenizer=XVLA_TOKENIZER)  # a model that ran carries the cache wrappers' names
+    out = export_xvla_checkpoint(fresh.model, tmp_path / "vendored", state_dim=bundle.spec.state_dim,
+                                 cameras=bundle.spec.cameras)
+    for f in [src / "config.json", *src.glob("policy_*")]:  # only the weights file's layout differs
+        shutil.copy(f, out / f.name)
+    again = load_bundle(out, tokenizer=XVLA_TOKENIZER)
+    assert again.format.key_layout == "vendored-florence2"
+    for i, chunk in enumerate(chunks):
+        np.testing.assert_allclose(predict_chunk(again, _obs(info, g, i), noise=torch.from_numpy(g[f"{i}.noise"])[None]),
+                                   chunk, atol=1e-6, rtol=0)

@@ -230,6 +230,99 @@ def _save_golden(out: Path, golden: dict) -> None:
     save_file({k: np.ascontiguousarray(v) for k, v in golden.items()}, str(out / "golden.safetensors"))
 
 
+# ----------------------------------------------------------------------------- X-VLA
+def xvla_tokenizer():
+    """Our shipped BART-layout tokenizer (runtime/assets/xvla_tokenizer) as the hub's `facebook/bart-large`."""
+    from transformers import PreTrainedTokenizerFast
+
+    from runtime.preprocess import XVLA_TOKENIZER
+
+    return PreTrainedTokenizerFast(tokenizer_file=str(XVLA_TOKENIZER), bos_token="<s>", eos_token="</s>",
+                                   pad_token="<pad>", unk_token="<unk>", mask_token="<mask>")
+
+
+@contextlib.contextmanager
+def local_bart():
+    from lerobot.processor import tokenizer_processor as tp
+
+    fast, saved = xvla_tokenizer(), tp.AutoTokenizer
+
+    class _Auto:
+        @staticmethod
+        def from_pretrained(name, *a, **k):
+            assert name == "facebook/bart-large", name
+            return fast
+
+    tp.AutoTokenizer = _Auto
+    try:
+        yield fast
+    finally:
+        tp.AutoTokenizer = saved
+
+
+def build_run_xvla(out: Path, conf_json: Path, cameras: dict[str, tuple[int, int]], seed: int) -> dict:
+    """LeRobot 0.6.1's XVLAPolicy from our tiny X-VLA's config.json (the vendored Florence-2 config format existing
+    X-VLA checkpoints carry), randomised, saved with its own writers (native Florence-2 key layout), then run."""
+    from lerobot.configs import FeatureType, PolicyFeature
+    from lerobot.policies.factory import make_pre_post_processors
+    from lerobot.policies.xvla import XVLAConfig, XVLAPolicy
+    from lerobot.policies.xvla.processor_xvla import make_xvla_pre_post_processors
+
+    conf = json.loads(conf_json.read_text())
+    feats = lambda d: {k: PolicyFeature(type=FeatureType[f["type"]], shape=tuple(f["shape"])) for k, f in d.items()}  # noqa: E731
+    kwargs = {k: v for k, v in conf.items() if k not in ("type", "input_features", "output_features",
+                                                          "normalization_mapping", "resize_imgs_with_padding")}
+    lconf = XVLAConfig(input_features=feats(conf["input_features"]), output_features=feats(conf["output_features"]),
+                       resize_imgs_with_padding=tuple(conf["resize_imgs_with_padding"]), **kwargs)
+    torch.manual_seed(seed)
+    policy = XVLAPolicy(lconf)
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():  # as profiling/lerobot_ref.build_xvla_policy: biases and DomainAware biases start at zero
+        for _, p in sorted(policy.named_parameters()):
+            if p.dtype.is_floating_point:
+                p.copy_(torch.randn(p.shape, generator=gen) * (1.0 / max(1, p.shape[-1]) ** 0.5))
+        for m in policy.modules():
+            if isinstance(m, torch.nn.LayerNorm):
+                m.weight.add_(1.0)
+    policy.eval()
+    dim = conf["output_features"]["action"]["shape"][0]
+    sdim = conf["input_features"]["observation.state"]["shape"][0]
+    ds_stats = {"observation.state": stats(sdim, gen, 1.0), "action": stats(dim, gen, 1.0)}
+    ckpt = out / "checkpoint"
+    with local_bart():
+        pre, post = make_xvla_pre_post_processors(lconf, dataset_stats=ds_stats)
+        policy.save_pretrained(ckpt)
+        pre.save_pretrained(ckpt)
+        post.save_pretrained(ckpt)
+        policy = XVLAPolicy.from_pretrained(str(ckpt), local_files_only=True).eval()
+        pre, post = make_pre_post_processors(policy.config, pretrained_path=str(ckpt))
+    golden, cases = {}, []
+    g = torch.Generator().manual_seed(seed + 1)
+    lo, hi = ds_stats["observation.state"]["q01"], ds_stats["observation.state"]["q99"]
+    for i in range(2):
+        frames = {c: torch.randint(0, 256, (h, w, 3), generator=g, dtype=torch.uint8) for c, (h, w) in cameras.items()}
+        state = lo + (hi - lo) * torch.rand(sdim, generator=g)
+        task = TASKS[i % len(TASKS)]
+        batch = {f"observation.images.{c}": f.permute(2, 0, 1).float()[None] for c, f in frames.items()}
+        batch["observation.state"] = state[None].float()
+        batch["task"] = [task]
+        with torch.no_grad():
+            proc = pre(batch)
+            torch.manual_seed(1000 + i)  # generate_actions draws its noise first: the same draw is the noise
+            noise = torch.randn(1, lconf.chunk_size, policy.model.dim_action)
+            torch.manual_seed(1000 + i)
+            robot = post(policy.predict_action_chunk(proc))
+        for c, f in frames.items():
+            golden[f"{i}.frame.{c}"] = f.numpy()
+        golden[f"{i}.state"] = state.float().numpy()
+        golden[f"{i}.noise"] = noise[0].numpy()
+        golden[f"{i}.tokens"] = proc["observation.language.tokens"][0].numpy()
+        golden[f"{i}.chunk"] = robot[0].float().numpy()
+        cases.append({"task": task})
+    _save_golden(out, golden)
+    return {"cases": cases}
+
+
 # ----------------------------------------------------------------------------- main
 PI05_FIXTURES = {
     # name: relative, arms, cameras {name: (h, w)}
@@ -243,6 +336,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("out", type=Path)
     ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--xvla-config", type=Path, default=Path(__file__).parent / "xvla_tiny_config.json",
+                    help="our tiny X-VLA's config.json; the default was written in the main venv by "
+                         "runtime.xvla.lerobot_xvla_config(xvla_config('xvla_tiny'), 7, ('front',))")
     args = ap.parse_args()
     from importlib.metadata import version
 
@@ -259,6 +355,18 @@ def main() -> None:
                     torch=torch.__version__, relative=relative, arms=arms, cameras={c: list(s) for c, s in cams.items()})
         (out / "golden.json").write_text(json.dumps(info, indent=2) + "\n")
         print(f"{name}: {len(info['cases'])} cases → {out}")
+    if not args.only or "xvla" in args.only:
+        from importlib.metadata import version
+
+        out = args.out / "xvla"
+        shutil.rmtree(out, ignore_errors=True)
+        out.mkdir(parents=True)
+        cams = {"front": (96, 128)}
+        info = build_run_xvla(out, args.xvla_config, cams, seed=200)
+        info.update(family="xvla", lerobot=version("lerobot"), transformers=version("transformers"),
+                    torch=torch.__version__, relative=False, arms=1, cameras={c: list(s) for c, s in cams.items()})
+        (out / "golden.json").write_text(json.dumps(info, indent=2) + "\n")
+        print(f"xvla: {len(info['cases'])} cases → {out}")
 
 
 if __name__ == "__main__":
