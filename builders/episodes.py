@@ -93,7 +93,7 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     table = hf.with_format("numpy", columns=cols)[:]
     col = {k: np.asarray(table[k]).reshape(len(table[k]), -1)[:, 0] for k in cols if k != STATE}
     episode, frame = col["episode_index"].astype(int), col["frame_index"].astype(int)
-    notes: list[str] = []
+    notes: list[str] = [f"{key} left unread: {why}" for key, why in info.unread.items()]
     if marked:
         call = col["rmuscle.call"].astype(int)
     else:

@@ -10,7 +10,7 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from runtime.dataset import META_FILE, read_meta
+from runtime.dataset import META_FILE, read_meta, unread_features
 from runtime.errors import BadInputError
 from runtime.sources import EMBEDDED, EMBEDDED_NAMES, location
 
@@ -72,8 +72,15 @@ class DatasetInfo:
 
     @property
     def cameras(self) -> list[str]:
+        """Its colour cameras (a LeRobot 0.6 depth video is no camera a checkpoint takes: `unread`)."""
+        unread = self.unread
         return [k.removeprefix(IMAGE_PREFIX) for k, f in self.info.get("features", {}).items()
-                if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("image", "video")]
+                if k.startswith(IMAGE_PREFIX) and f.get("dtype") in ("image", "video") and k not in unread]
+
+    @property
+    def unread(self) -> dict[str, str]:
+        """LeRobot 0.6 features rMuscle leaves unread, with why (runtime.dataset.unread_features)."""
+        return unread_features(self.info.get("features", {}))
 
     @property
     def state_dim(self) -> int | None:

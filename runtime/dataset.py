@@ -185,9 +185,51 @@ def append_episode(root: Path, features: dict, fps: int, frames: list[dict], met
     return index
 
 
+LANGUAGE_COLUMNS = ("language_persistent", "language_events")  # LeRobot 0.6's annotation columns
+
+
+def is_depth(feature: dict) -> bool:
+    """A depth-map video (LeRobot 0.6: `is_depth_map` in the feature's info, or the legacy `video.is_depth_map`)."""
+    info, video = feature.get("info") or {}, feature.get("video_info") or {}
+    return bool(info.get("is_depth_map") or info.get("video.is_depth_map") or video.get("video.is_depth_map"))
+
+
+def unread_features(features: dict) -> dict[str, str]:
+    """The features of a LeRobot 0.6 dataset rMuscle does not read, each with why: language annotations (LeRobot
+    0.6.1's pi05 prompts with `task` and never reads them) and depth videos (no checkpoint we run takes depth)."""
+    out = {}
+    for key, f in features.items():
+        if key in LANGUAGE_COLUMNS or f.get("dtype") == "language":
+            out[key] = "language annotations: the prompt is the frame's task, as LeRobot 0.6.1's pi05 makes it"
+        elif is_depth(f):
+            out[key] = "a depth video: no checkpoint rMuscle runs has a depth input"
+    return out
+
+
 def open_dataset(root: Path):
-    """A LeRobotDataset for reading (video decoded with pyav: LeRobot's torchcodec does not load here)."""
+    """A LeRobotDataset for reading (video decoded with pyav: LeRobot's torchcodec does not load here). A LeRobot 0.6
+    dataset's language columns and depth videos are left unread (`unread_features`): LeRobot 0.4's reader knows
+    neither, and nothing rMuscle runs uses them."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    class Reader(LeRobotDataset):
+        def load_hf_dataset(self):
+            import datasets
+            from lerobot.datasets.utils import get_hf_features_from_features, hf_transform_to_torch
+
+            features = self.meta.info["features"]
+            for key in unread_features(features):  # in memory only: the dataset's files are never touched
+                features.pop(key)
+            paths = sorted(str(p) for p in (self.root / "data").glob("*/*.parquet"))
+            filters = None
+            if self.episodes is not None:
+                import pyarrow.dataset as pa_ds
+
+                filters = pa_ds.field("episode_index").isin(self.episodes)
+            hf = datasets.Dataset.from_parquet(paths, filters=filters, features=get_hf_features_from_features(features),
+                                               columns=[k for k, f in features.items() if f["dtype"] != "video"])
+            hf.set_transform(hf_transform_to_torch)
+            return hf
 
     root = Path(root)
     if not is_dataset(root):
@@ -197,7 +239,7 @@ def open_dataset(root: Path):
     recover_rewrites(root)
     try:
         with quiet_datasets():
-            return LeRobotDataset(REPO_ID, root=root, video_backend="pyav")
+            return Reader(REPO_ID, root=root, video_backend="pyav")
     except (FileNotFoundError, ValueError, OSError, KeyError) as exc:
         raise BadInputError(f"{root} could not be opened as a LeRobotDataset ({str(exc).splitlines()[0][:200]}); "
                             "re-record it") from exc

@@ -88,3 +88,26 @@ def test_a_bad_lerobot_version_flag_is_refused_before_anything_loads(flag, tmp_p
     line = _refused(_rmuscle("serve", "--dense", "--model", str(FIXTURE / "checkpoint"), *MODEL,
                              "--lerobot-version", flag, "--port", "0"))
     assert f"--lerobot-version {flag!r}: choose one of 0.4, 0.5, 0.6" in line
+
+
+def test_a_dataset_lerobot_061_wrote_profiles_builds_and_validates(tmp_path):
+    """Its language annotations and depth video are left unread, each said once; the prompt is the frame's task,
+    as LeRobot 0.6.1's pi05 makes it (a subtask annotation on episode 0 does not change it)."""
+    data = Path(__file__).parents[1] / "fixtures" / "lerobot06" / "dataset"
+    shutil.copytree(data, tmp_path / "ds")
+    shutil.copytree(Path(__file__).parents[1] / "fixtures" / "lerobot06" / "pi05_abs_1arm" / "checkpoint",
+                    tmp_path / "ckpt")
+    model = ("--model", "ckpt", *MODEL)
+    built, _ = _json("build-pack", "ds", "--out", "pack", "--preset", "default", *model, cwd=tmp_path)
+    assert built["entries"] == 4 and built["episodes"] == 2
+    unread = [n for n in built["notes"] if "left unread" in n]
+    assert len(unread) == 2 and any(n.startswith("observation.images.front_depth left unread: a depth video") for n in unread)
+    assert any(n.startswith("language_persistent left unread") and "task" in n for n in unread)
+    shown, _ = _json("inspect", "pack", cwd=tmp_path)
+    assert shown["instructions"] == ["pick up the red cube"] and shown["cameras"] == ["front"]
+    # random frames from two episodes retrieve each other poorly: the share check is not what this tests
+    report, _ = _json("validate", "pack", "--fidelity-calls", "2", "--min-entries", "1", "--min-retrieval-share", "0",
+                      cwd=tmp_path)
+    assert report["ok"], [c for c in report["checks"] if not c["ok"]]
+    prof, _ = _json("profile", "ds", "--out", "profile.json", "--fidelity-calls", "1", *model, cwd=tmp_path)
+    assert (tmp_path / "profile.json").is_file() and prof
