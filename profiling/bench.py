@@ -14,7 +14,8 @@ import sys
 
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
               "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate",
-              "precision": "profiling.bench_precision", "depth": "profiling.bench_depth", "refusal": "profiling.bench_refusal"}
+              "precision": "profiling.bench_precision", "depth": "profiling.bench_depth", "refusal": "profiling.bench_refusal",
+              "lerobot": "profiling.bench_lerobot"}
 
 
 def main(argv: list[str] | None = None) -> int:
