@@ -111,3 +111,30 @@ def test_a_dataset_lerobot_061_wrote_profiles_builds_and_validates(tmp_path):
     assert report["ok"], [c for c in report["checks"] if not c["ok"]]
     prof, _ = _json("profile", "ds", "--out", "profile.json", "--fidelity-calls", "1", *model, cwd=tmp_path)
     assert (tmp_path / "profile.json").is_file() and prof
+
+
+def test_learn_grows_a_pack_for_a_relative_action_checkpoint(tmp_path):
+    """serve --pack-dir --learn on it: the learner's build-pack and validate children get its --config, --tokenizer
+    (and --lerobot-version when given); the learned pack then serves its instruction."""
+    from builders.serving import ServeOptions, assemble
+    from runtime.server import BackgroundServer, ServerConfig
+
+    ckpt = tmp_path / "lr06"
+    shutil.copytree(FIXTURE / "checkpoint", ckpt)
+    (tmp_path / "packs").mkdir()
+    events = []
+    opts = ServeOptions(model=str(ckpt), config="tiny", tokenizer=TINY_TOKENIZER, pack_dir=tmp_path / "packs",
+                        learn=True, lerobot_version="0.6", dtype="float32")
+    assert opts.model_args()[-4:-2] == ["--lerobot-version", "0.6"]
+    serving = assemble(opts, ServerConfig(port=0), on_learn=events.append)
+    try:
+        with BackgroundServer(serving.server) as bg:
+            first = _episodes(bg.server.bound_port, recording=True, episodes=2)
+            assert not any(hit for *_, hit in first)  # no pack serves the instruction yet
+            serving.recorder.flush()
+            assert serving.learner.idle.wait(300)
+            assert [(e.version, e.ok) for e in events][:1] == [(1, True)], [e.__dict__ for e in events]
+            later = _episodes(bg.server.bound_port, recording=True, episodes=1)
+            assert any(hit for *_, hit in later)
+    finally:
+        serving.close()
