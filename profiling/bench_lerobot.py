@@ -56,7 +56,7 @@ def _measure(ckpt: Path, info: dict, g: dict, family: str, dtype: str) -> dict:
             "chunk_max_err": err, "cases": len(info["cases"])}
 
 
-def _as_050(d: Path, keep_relative: bool) -> None:
+def as_written_by_05(d: Path, keep_relative: bool) -> None:
     """A 0.6.1 checkpoint's files as 0.5.1 (`keep_relative`) or 0.5.0 wrote them: no pretrained_revision, and
     for 0.5.0 no relative-action settings either."""
     conf = json.loads((d / "config.json").read_text())
@@ -128,7 +128,7 @@ def run(quick: bool = False) -> dict:
                 d = Path(tmp) / name
                 shutil.copytree(FIXTURES / name / "checkpoint", d)
                 relative = info["relative"]
-                _as_050(d, keep_relative=relative)
+                as_written_by_05(d, keep_relative=relative)
                 rows[f"0.5{'.1' if relative else '.0'} {name} (config as 0.5 wrote it)"] = _measure(d, info, g, family,
                                                                                                     "float32")
     return {"benchmark": "lerobot", "machine": machine(), "rows": rows,

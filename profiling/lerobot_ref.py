@@ -32,10 +32,17 @@ def _import_pi05():
     return configuration_pi05, modeling_pi05
 
 
+def _patched_sizes(cfg: Pi05Config):
+    return patched_pi05_sizes(cfg, _import_pi05()[1])
+
+
 @contextlib.contextmanager
-def _patched_sizes(cfg: Pi05Config) -> Iterator[None]:
-    _, mp = _import_pi05()
-    saved = (mp.get_gemma_config, mp.PaliGemmaForConditionalGeneration, mp.GemmaForCausalLM)
+def patched_pi05_sizes(cfg: Pi05Config, mp, classes: tuple[str, str] = ("PaliGemmaForConditionalGeneration",
+                                                                           "GemmaForCausalLM")) -> Iterator[None]:
+    """LeRobot's `modeling_pi05` module `mp` building our sizes: its Gemma-config helper and the two HF classes
+    it builds (0.4.4's names by default; 0.6.1 builds `PaliGemmaForConditionalGenerationWithPiGemma` and
+    `PiGemmaForCausalLM`), patched until the block ends."""
+    saved = (mp.get_gemma_config, getattr(mp, classes[0]), getattr(mp, classes[1]))
     towers = {"gemma_2b": cfg.vlm, "gemma_300m": cfg.expert}
 
     def get_gemma_config(variant: str):
@@ -58,12 +65,15 @@ def _patched_sizes(cfg: Pi05Config) -> Iterator[None]:
         config.vocab_size = cfg.vocab_size
         return saved[2](config=config)
 
-    mp.get_gemma_config, mp.PaliGemmaForConditionalGeneration, mp.GemmaForCausalLM = (
-        get_gemma_config, paligemma, gemma_causal_lm)
+    mp.get_gemma_config = get_gemma_config
+    setattr(mp, classes[0], paligemma)
+    setattr(mp, classes[1], gemma_causal_lm)
     try:
         yield
     finally:
-        mp.get_gemma_config, mp.PaliGemmaForConditionalGeneration, mp.GemmaForCausalLM = saved
+        mp.get_gemma_config = saved[0]
+        setattr(mp, classes[0], saved[1])
+        setattr(mp, classes[1], saved[2])
 
 
 def lerobot_config(cfg: Pi05Config, action_dim: int | None = None, state_dim: int | None = None):

@@ -14,6 +14,7 @@ import pytest
 import torch
 from safetensors.numpy import load_file
 
+from profiling.bench_lerobot import as_written_by_05
 from runtime.errors import CheckpointError
 from runtime.observation import Observation
 from runtime.policy import load_bundle, predict_chunk, prepare_inputs, prompt_tokens
@@ -117,15 +118,9 @@ def _copy(tmp_path, name="pi05_abs_1arm"):
     return d
 
 
-def _edit_config(d, fn):
-    conf = json.loads((d / "config.json").read_text())
-    fn(conf)
-    (d / "config.json").write_text(json.dumps(conf))
-
-
 def test_a_051_checkpoint_is_told_by_its_config(tmp_path):
     d = _copy(tmp_path, "pi05_rel_1arm")
-    _edit_config(d, lambda c: c.pop("pretrained_revision"))
+    as_written_by_05(d, keep_relative=True)
     b = load_bundle(d, config="tiny", tokenizer=TINY_TOKENIZER)
     assert b.format.version == "0.5" and b.format.relative_joints is not None
 
@@ -133,11 +128,7 @@ def test_a_051_checkpoint_is_told_by_its_config(tmp_path):
 def test_a_050_checkpoint_is_told_by_its_untied_embeddings(tmp_path):
     """0.5.0 wrote 0.4's config keys; transformers 5 saved embed_tokens apart from lm_head."""
     d = _copy(tmp_path)
-    _edit_config(d, lambda c: [c.pop(k) for k in ("pretrained_revision", "use_relative_actions",
-                                                    "relative_exclude_joints", "action_feature_names")])
-    pre = json.loads((d / "policy_preprocessor.json").read_text())
-    pre["steps"] = [s for s in pre["steps"] if s["registry_name"] != "relative_actions_processor"]
-    (d / "policy_preprocessor.json").write_text(json.dumps(pre))
+    as_written_by_05(d, keep_relative=False)
     b = load_bundle(d, config="tiny", tokenizer=TINY_TOKENIZER)
     assert (b.format.version, b.format.state_prompt, b.format.embedding) == ("0.5", "unpadded", "embed_tokens")
 
@@ -163,11 +154,7 @@ def test_tied_embeddings_without_any_other_signal_are_refused(tmp_path):
     from safetensors.torch import load_file as load_pt, save_file
 
     d = _copy(tmp_path)
-    _edit_config(d, lambda c: [c.pop(k) for k in ("pretrained_revision", "use_relative_actions",
-                                                    "relative_exclude_joints", "action_feature_names")])
-    pre = json.loads((d / "policy_preprocessor.json").read_text())
-    pre["steps"] = [s for s in pre["steps"] if s["registry_name"] != "relative_actions_processor"]
-    (d / "policy_preprocessor.json").write_text(json.dumps(pre))
+    as_written_by_05(d, keep_relative=False)
     t = load_pt(str(d / "model.safetensors"))
     t["model.paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"] = \
         t["model.paligemma_with_expert.paligemma.lm_head.weight"].clone()

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 REPO = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(REPO))  # our pure-Python config and tokenizer only (no torch code of ours runs here)
+sys.path.insert(0, str(REPO))  # our config, tokenizer and the size patch of profiling/lerobot_ref.py (no model of ours runs)
 
 from runtime.config import from_name  # noqa: E402
 from runtime.preprocess import TINY_TOKENIZER, TinyTokenizer  # noqa: E402
@@ -63,61 +63,38 @@ def fast_tokenizer(tasks: tuple[str, ...]):
 
 
 @contextlib.contextmanager
-def local_tokenizer(tasks):
-    """TokenizerProcessorStep's one hub call (`AutoTokenizer.from_pretrained("google/paligemma-3b-pt-224")`)
-    answered with the tiny fast tokenizer."""
+def answering_hub(name: str, tokenizer):
+    """TokenizerProcessorStep's one hub call (`AutoTokenizer.from_pretrained(name)`) answered with `tokenizer`."""
     from lerobot.processor import tokenizer_processor as tp
 
-    fast, _ = fast_tokenizer(tasks)
     saved = tp.AutoTokenizer
 
     class _Auto:
         @staticmethod
-        def from_pretrained(name, *a, **k):
-            assert name == "google/paligemma-3b-pt-224", name
-            return fast
+        def from_pretrained(asked, *a, **k):
+            assert asked == name, asked
+            return tokenizer
 
     tp.AutoTokenizer = _Auto
     try:
-        yield fast
+        yield tokenizer
     finally:
         tp.AutoTokenizer = saved
 
 
+def local_tokenizer(tasks):
+    """PaliGemma's tokenizer, as π0.5's processor asks for it: the tiny fast tokenizer."""
+    return answering_hub("google/paligemma-3b-pt-224", fast_tokenizer(tasks)[0])
+
+
 # ----------------------------------------------------------------------------- π0.5 at tiny sizes
-@contextlib.contextmanager
 def patched_sizes(cfg):
+    """0.6.1's `modeling_pi05` at our sizes (the same patch as our 0.4.4 reference, 0.6.1's class names)."""
     from lerobot.policies.pi05 import modeling_pi05 as mp
 
-    saved = (mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma, mp.PiGemmaForCausalLM)
-    towers = {"gemma_2b": cfg.vlm, "gemma_300m": cfg.expert}
+    from profiling.lerobot_ref import patched_pi05_sizes
 
-    def get_gemma_config(variant):
-        t = towers[variant]
-        return mp.GemmaConfig(width=t.width, depth=t.depth, mlp_dim=t.mlp_dim, num_heads=t.num_heads,
-                              num_kv_heads=t.num_kv_heads, head_dim=t.head_dim)
-
-    def paligemma(config):
-        v = config.vision_config
-        v.hidden_size, v.num_hidden_layers = cfg.vision.width, cfg.vision.depth
-        v.num_attention_heads, v.intermediate_size = cfg.vision.num_heads, cfg.vision.mlp_dim
-        v.patch_size, v.image_size = cfg.vision.patch_size, cfg.vision.image_size
-        v.projection_dim = cfg.vlm.width
-        config._vocab_size = cfg.vocab_size
-        config.image_token_index = cfg.vocab_size
-        config.text_config.vocab_size = cfg.vocab_size
-        return saved[1](config=config)
-
-    def gemma_causal_lm(config):
-        config.vocab_size = cfg.vocab_size
-        return saved[2](config=config)
-
-    mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma, mp.PiGemmaForCausalLM = (
-        get_gemma_config, paligemma, gemma_causal_lm)
-    try:
-        yield
-    finally:
-        mp.get_gemma_config, mp.PaliGemmaForConditionalGenerationWithPiGemma, mp.PiGemmaForCausalLM = saved
+    return patched_pi05_sizes(cfg, mp, ("PaliGemmaForConditionalGenerationWithPiGemma", "PiGemmaForCausalLM"))
 
 
 def arm_names(arms: int) -> list[str]:
@@ -241,23 +218,8 @@ def xvla_tokenizer():
                                    pad_token="<pad>", unk_token="<unk>", mask_token="<mask>")
 
 
-@contextlib.contextmanager
 def local_bart():
-    from lerobot.processor import tokenizer_processor as tp
-
-    fast, saved = xvla_tokenizer(), tp.AutoTokenizer
-
-    class _Auto:
-        @staticmethod
-        def from_pretrained(name, *a, **k):
-            assert name == "facebook/bart-large", name
-            return fast
-
-    tp.AutoTokenizer = _Auto
-    try:
-        yield fast
-    finally:
-        tp.AutoTokenizer = saved
+    return answering_hub("facebook/bart-large", xvla_tokenizer())
 
 
 def build_run_xvla(out: Path, conf_json: Path, cameras: dict[str, tuple[int, int]], seed: int) -> dict:
