@@ -136,6 +136,7 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
     """The prepared model, loaded (said: its precision, and a recorded model whose weights changed since) →
     (bundle, the JSON keys of what was said)."""
     from runtime.policy import load_bundle
+    from runtime.sources import EMBEDDED_NAMES
 
     m = prep.model
     for line in prep.choices:
@@ -143,6 +144,8 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
     bundle = load_bundle(m.model, config=m.config, tokenizer=m.tokenizer, dtype=DtypeChoice(dtype).value,
                          lerobot_version=m.lerobot_version)
     said = say_precision(dtype)  # once it loaded: a checkpoint refused is one line
+    if bundle.source not in EMBEDDED_NAMES:
+        say(f"checkpoint: {format_line(bundle.format)} ({bundle.format.evidence})")
     recorded = m.recorded or {}
     if recorded.get("model_fingerprint") and m.model == recorded["model"] \
             and recorded["model_fingerprint"] != bundle.fingerprint():
@@ -150,7 +153,14 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
                 f"{recorded['model_fingerprint']}, now {bundle.fingerprint()})")
         prep.choices.append(line)
         say(line)
-    return bundle, {**said, "model": bundle.source, "choices": prep.choices}
+    return bundle, {**said, "model": bundle.source, "lerobot_format": bundle.format.as_dict(), "choices": prep.choices}
+
+
+def format_line(fmt) -> str:
+    """A checkpoint's LeRobot conventions in a few words (runtime/lerobot_format.py)."""
+    joints = fmt.relative_joints
+    rel = "" if joints is None else f", relative actions on {sum(joints)} of {len(joints)} joints"
+    return f"LeRobot {fmt.version} conventions{rel}"
 
 
 def api_key_from(key: str | None, key_file: Path | None) -> str | None:
