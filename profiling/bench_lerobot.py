@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from profiling.timing import machine
+from runtime.arrays import to_numpy
 
 FIXTURES = Path(__file__).resolve().parents[1] / "tests" / "fixtures" / "lerobot06"
 
@@ -46,7 +47,7 @@ def _measure(ckpt: Path, info: dict, g: dict, family: str, dtype: str) -> dict:
             tok, mask = prompt_tokens(bundle, [obs.state], [obs.prompt])
             tokens_equal &= bool(np.array_equal(tok[0], g[f"{i}.tokens"]) and np.array_equal(mask[0], g[f"{i}.token_mask"]))
             inputs = prepare_inputs(bundle, [obs])
-            siglip = max(siglip, *(float(np.abs(inputs.images[k][0].numpy() - g[f"{i}.siglip.{c}"]).max())
+            siglip = max(siglip, *(float(np.abs(to_numpy(inputs.images[k][0]) - g[f"{i}.siglip.{c}"]).max())
                                    for k, c in enumerate(info["cameras"])))
         chunk = predict_chunk(bundle, obs, noise=torch.from_numpy(g[f"{i}.noise"])[None])
         err = max(err, float(np.abs(chunk - g[f"{i}.chunk"]).max()))
@@ -91,7 +92,7 @@ def _lerobot_044() -> dict:
     out = step({TransitionKey.OBSERVATION: {"observation.state": states},
                 TransitionKey.COMPLEMENTARY_DATA: {"task": ["t", "t"]}})
     theirs = [p.split("State: ")[1].split(";")[0] for p in out[TransitionKey.COMPLEMENTARY_DATA]["task"]]
-    ours = [" ".join(map(str, b)) for b in discretize_state(states.numpy(), cfg.max_state_dim)]
+    ours = [" ".join(map(str, b)) for b in discretize_state(to_numpy(states), cfg.max_state_dim)]
     policy = build_policy(cfg, seed=0)
     with tempfile.TemporaryDirectory() as tmp:
         policy.save_pretrained(tmp)
