@@ -59,7 +59,7 @@ def _format_row(f: dict | None) -> str:
     """The built model's LeRobot conventions in one line (runtime/lerobot_format.py)."""
     if not f:
         return "not recorded (a pack built before rMuscle told LeRobot versions apart)"
-    joints = f["relative_joints"]
-    rel = "absolute actions" if joints is None else f"relative actions on {sum(joints)} of {len(joints)} joints"
-    return (f"{f['version']}: state prompt {f['state_prompt']}, pad {f['pad_value']}, embedding {f['embedding']}, "
-            f"{rel} ({f['evidence']})")
+    from rmuscle_cli.options import format_line
+
+    return (f"{format_line(f)}: state prompt {f['state_prompt']}, pad {f['pad_value']}, embedding {f['embedding']} "
+            f"({f['evidence']})")

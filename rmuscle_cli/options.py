@@ -145,7 +145,7 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
                          lerobot_version=m.lerobot_version)
     said = say_precision(dtype)  # once it loaded: a checkpoint refused is one line
     if bundle.source not in EMBEDDED_NAMES:
-        say(f"checkpoint: {format_line(bundle.format)} ({bundle.format.evidence})")
+        say(f"checkpoint: {format_line(bundle.format.as_dict())} ({bundle.format.evidence})")
     recorded = m.recorded or {}
     if recorded.get("model_fingerprint") and m.model == recorded["model"] \
             and recorded["model_fingerprint"] != bundle.fingerprint():
@@ -156,11 +156,11 @@ def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
     return bundle, {**said, "model": bundle.source, "lerobot_format": bundle.format.as_dict(), "choices": prep.choices}
 
 
-def format_line(fmt) -> str:
-    """A checkpoint's LeRobot conventions in a few words (runtime/lerobot_format.py)."""
-    joints = fmt.relative_joints
-    rel = "" if joints is None else f", relative actions on {sum(joints)} of {len(joints)} joints"
-    return f"LeRobot {fmt.version} conventions{rel}"
+def format_line(fmt: dict) -> str:
+    """A checkpoint's LeRobot conventions (`LeRobotFormat.as_dict()`, as packs keep it) in a few words."""
+    joints = fmt["relative_joints"]
+    rel = "absolute actions" if joints is None else f"relative actions on {sum(joints)} of {len(joints)} joints"
+    return f"LeRobot {fmt['version']} conventions, {rel}"
 
 
 def api_key_from(key: str | None, key_file: Path | None) -> str | None:

@@ -145,7 +145,7 @@ def serve(
                      for n in ("context", "action") if not c[n]["on"])
     def bound(bound_port: int) -> None:  # said once listening: `--port 0` names the port it got
         err_console.print(f"rmuscle serve: {serving.bundle.source} ({serving.bundle.cfg.name}, "
-                          f"{serving.bundle.precision.describe()}, {opt.format_line(serving.bundle.format)}), "
+                          f"{serving.bundle.precision.describe()}, {opt.format_line(serving.bundle.format.as_dict())}), "
                           f"{len(meta['packs'])} pack(s): {mode}{extra}; "
                           f"ws://{host}:{bound_port}  (GET /healthz)", highlight=False)
 

@@ -21,15 +21,15 @@ import torch
 from runtime.arrays import to_numpy
 from runtime.config import Pi05Config, from_name, resolve
 from runtime.errors import CheckpointError
-from runtime.lerobot_format import MARKER, LeRobotFormat, pi05_format, safetensors_header
-from runtime.sources import CONFIG_FILE, WEIGHTS_FILE, read_config
+from runtime.lerobot_format import MARKER, PI05_EMBED, PI05_LM_HEAD, LeRobotFormat, pi05_format, safetensors_header
+from runtime.sources import CONFIG_FILE, WEIGHTS_FILE, checkpoint_features, read_config
 from runtime.model import Pi05, param_dtype
 
 PALI = "paligemma_with_expert.paligemma.model."
 VIS = PALI + "vision_tower.vision_model."
 LANG = PALI + "language_model."
 EXPERT = "paligemma_with_expert.gemma_expert.model."
-LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
+LM_HEAD = PI05_LM_HEAD
 EXPERT_LM_HEAD = "paligemma_with_expert.gemma_expert.lm_head.weight"
 
 # ours (with {} for a layer index) → LeRobot's (without the `model.` prefix)
@@ -69,7 +69,7 @@ KEY_TABLE: dict[str, str] = {
 # Keys a LeRobot checkpoint may hold that our model deliberately has no use for.
 SKIP_KEYS = (
     EXPERT_LM_HEAD,  # the expert never decodes tokens
-    LANG + "embed_tokens.weight",  # the embedding, when saved apart from lm_head (map_state_dict uses it then)
+    PI05_EMBED,  # the embedding, when saved apart from lm_head (map_state_dict uses it then)
 )
 
 OURS_FILE = "rmuscle_config.json"
@@ -156,8 +156,8 @@ def map_state_dict(raw: dict[str, torch.Tensor], cfg: Pi05Config, where: Path) -
     """LeRobot state dict → ours, checking every key and shape and reporting all problems at once."""
     theirs = {k.removeprefix("model."): v for k, v in raw.items()}
     wanted = _expand(cfg)
-    if LANG + "embed_tokens.weight" in theirs:  # saved apart (LeRobot >= 0.5 trains it; lm_head gets no gradient)
-        wanted["embed_tokens.weight"] = LANG + "embed_tokens.weight"
+    if PI05_EMBED in theirs:  # saved apart (LeRobot >= 0.5 trains it; lm_head gets no gradient)
+        wanted["embed_tokens.weight"] = PI05_EMBED
     with torch.device("meta"):
         reference = Pi05(cfg).state_dict()
     missing = [t for t in wanted.values() if t not in theirs]
@@ -187,12 +187,12 @@ def load_pi05(path, config: str | Pi05Config | None = None,
     raw = read_safetensors(path / WEIGHTS_FILE)
     theirs = {k.removeprefix("model."): v for k, v in raw.items()}
     differ = None
-    if LANG + "embed_tokens.weight" in theirs and LM_HEAD in theirs:
-        a, b = theirs[LANG + "embed_tokens.weight"], theirs[LM_HEAD]
+    if PI05_EMBED in theirs and LM_HEAD in theirs:
+        a, b = theirs[PI05_EMBED], theirs[LM_HEAD]
         differ = a.shape != b.shape or not torch.equal(a, b)
     keys, metadata = safetensors_header(path / WEIGHTS_FILE)
-    action_dim = checkpoint_action_dim(conf, 0)
-    fmt = pi05_format(path, conf, keys, metadata, action_dim, lerobot_version, embeddings_differ=differ)
+    fmt = pi05_format(path, conf, keys, metadata, checkpoint_features(conf, 0, 0)[2], lerobot_version,
+                      embeddings_differ=differ)
     cfg = config_for(path, conf, config)
     if fmt.vision_fp32:
         cfg = cfg.replace(vision_fp32=True)
@@ -205,10 +205,6 @@ def load_pi05(path, config: str | Pi05Config | None = None,
         raise CheckpointError(f"{path}: parameters left unloaded: {listing(left)}")
     model.checkpoint_path = str(path)
     return model.eval(), fmt
-
-
-def checkpoint_action_dim(conf: dict[str, Any], default: int) -> int:
-    return int(((conf.get("output_features") or {}).get("action") or {}).get("shape", [default])[0])
 
 
 # ----------------------------------------------------------------------------- export
@@ -256,7 +252,7 @@ def export_checkpoint(model: Pi05, out, action_dim: int | None = None, state_dim
     tensors = {"model." + theirs: ours[o].contiguous() for o, theirs in _expand(cfg).items()}
     # LeRobot's strict load wants the tied embedding under its own name too, and the expert
     # lm_head (a parameter it never uses): without them it loads, but reports missing keys.
-    tensors["model." + LANG + "embed_tokens.weight"] = ours["embed_tokens.weight"].clone()
+    tensors["model." + PI05_EMBED] = ours["embed_tokens.weight"].clone()
     tensors["model." + EXPERT_LM_HEAD] = torch.zeros(cfg.vocab_size, cfg.expert.width, dtype=ours["projector.weight"].dtype)
     # the marker says which LeRobot's conventions the export follows: its tied embeddings are saved twice,
     # which alone would not tell 0.4 from 0.5.0 (runtime/lerobot_format.py)

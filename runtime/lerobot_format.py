@@ -27,10 +27,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from runtime.errors import BadInputError, CheckpointError
+from runtime.sources import CONFIG_FILE
 
 VERSIONS = ("0.4", "0.5", "0.6")
 FLAG = "--lerobot-version"
-CONFIG_FILE_NAME, PREPROCESSOR, POSTPROCESSOR = "config.json", "policy_preprocessor.json", "policy_postprocessor.json"
+PREPROCESSOR, POSTPROCESSOR = "policy_preprocessor.json", "policy_postprocessor.json"
 
 PI05_LM_HEAD = "paligemma_with_expert.paligemma.lm_head.weight"
 PI05_EMBED = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight"
@@ -151,7 +152,7 @@ def relative_joints(path: Path, conf: dict, action_dim: int) -> tuple[bool, ...]
     pre = _step(_steps(path, PREPROCESSOR), "relative_actions_processor")
     enabled = bool((post or {}).get("config", {}).get("enabled", False))
     if conf.get("use_relative_actions") and post is None:
-        raise CheckpointError(f"{path / CONFIG_FILE_NAME} sets use_relative_actions but {POSTPROCESSOR} has no "
+        raise CheckpointError(f"{path / CONFIG_FILE} sets use_relative_actions but {POSTPROCESSOR} has no "
                               "absolute_actions_processor step: the chunk could not be turned back into targets; copy "
                               "the whole directory LeRobot saved")
     if not enabled:

@@ -20,7 +20,7 @@ from runtime.arrays import to_numpy
 from runtime.lerobot_format import LeRobotFormat
 from runtime.model import Pi05
 from runtime.observation import Observation, ObservationSpec, STATE_KEY
-from runtime.sources import EMBEDDED, EMBEDDED_CAMERAS, EMBEDDED_XVLA, check_model, location  # noqa: F401
+from runtime.sources import EMBEDDED, EMBEDDED_CAMERAS, EMBEDDED_XVLA, check_model, checkpoint_features, location  # noqa: F401
 from runtime.preprocess import Normalizer, Tokenizer, build_prompt, discretize_state, load_tokenizer, tokenize
 
 ACTION_KEY = "action"
@@ -151,16 +151,6 @@ def xvla_bundle(path: Path, tokenizer: str | Path | None, lerobot_version: str |
                   meta={"domain_id": preprocessor_domain_id(path, model.cfg.num_domains)},
                   n_action_steps=conf.get("n_action_steps"),
                   format=xvla_format(path, conf, model.native_florence, lerobot_version))
-
-
-def checkpoint_features(conf: dict, state_default: int, action_default: int) -> tuple[tuple[str, ...], int, int]:
-    """A LeRobot config.json's cameras (its VISUAL inputs, in order), state and action sizes (the defaults
-    where it names none)."""
-    inputs = conf.get("input_features", {})
-    cams = tuple(k.removeprefix("observation.images.") for k, f in inputs.items() if f.get("type") == "VISUAL")
-    state_dim = (inputs.get("observation.state") or {}).get("shape", [state_default])[0]
-    action_dim = (conf.get("output_features", {}).get(ACTION_KEY) or {}).get("shape", [action_default])[0]
-    return cams, int(state_dim), int(action_dim)
 
 
 def preprocessor_domain_id(path: Path, num_domains: int) -> int:
@@ -393,7 +383,5 @@ def predict_chunk(bundle: Bundle, observation: Observation | dict, noise: torch.
     (float32 [1, chunk, max_action_dim]) makes the call deterministic; None draws it from torch's global
     generator. The dense model runs: the one path every cached call is checked against."""
     obs = observation if isinstance(observation, Observation) else Observation.from_wire(observation, bundle.spec)
-    if noise is None:
-        noise = DensePolicy(bundle, seed=int(torch.randint(0, 2**31 - 1, ()))).noise()
-    noise = torch.as_tensor(noise, dtype=torch.float32)
-    return DensePolicy(bundle).infer(obs, noise=noise)["actions"]
+    policy = DensePolicy(bundle, seed=int(torch.randint(0, 2**31 - 1, ())))  # its draw, when no noise is given
+    return policy.infer(obs, noise=None if noise is None else torch.as_tensor(noise, dtype=torch.float32))["actions"]

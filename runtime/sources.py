@@ -74,3 +74,13 @@ def check_model(source: str | Path, config: str | None = None, tokenizer: str | 
         keys, metadata = safetensors_header(path / WEIGHTS_FILE)
         decide(path, detect_version(path, conf, keys, metadata), lerobot_version)  # the header's answer, or a refusal
     return family
+
+
+def checkpoint_features(conf: dict, state_default: int, action_default: int) -> tuple[tuple[str, ...], int, int]:
+    """A LeRobot config.json's cameras (its VISUAL inputs, in order), state and action sizes (the defaults
+    where it names none)."""
+    inputs = conf.get("input_features", {})
+    cams = tuple(k.removeprefix("observation.images.") for k, f in inputs.items() if f.get("type") == "VISUAL")
+    state_dim = (inputs.get("observation.state") or {}).get("shape", [state_default])[0]
+    action_dim = (conf.get("output_features", {}).get("action") or {}).get("shape", [action_default])[0]
+    return cams, int(state_dim), int(action_dim)
