@@ -20,12 +20,10 @@ import numpy as np
 from builders import pack_writer
 from builders.episodes import CallSource, load_calls
 from runtime import __version__
-from runtime.arrays import to_numpy
-from runtime.caches import build_masks, expert_contributions
+from runtime import pack_schema as col
 from runtime.pack import entry_noise_seed
-from runtime.ratios import PRESETS, Ratios, groups_for, top_count
+from runtime.ratios import PRESETS, Ratios, groups_for
 from runtime.errors import BadInputError, CheckFailedError
-from runtime.pack import XVLA
 from runtime.retrieval import ArmLayout, calibrate_fallback_cosine
 
 HISTORY_LEN = 4
@@ -117,24 +115,23 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         admitted = admitted[:max_new_episodes]
         selected = [i for i in selected if calls.calls[i].episode in admitted]
     groups = groups_for(cfg.num_steps)
-    entries = _xvla_entries if bundle.family == XVLA else _pi05_entries
-    arrays, family_attrs = entries(bundle, calls, selected, ratios, groups, history_len, on_entry)
+    arrays, family_attrs = _entries(bundle, calls, selected, ratios, groups, history_len, on_entry)
     if prior is not None:
         arrays = _merge(prior, arrays, notes)
-    n = len(arrays["entries/episode"])
+    n = len(arrays[col.EPISODE])
     if n >= 4:
         from builders.cluster import cluster_features
 
-        labels, _, _ = cluster_features(arrays["entries/features"].reshape(n, -1).astype(np.float32), seed=0)
-        arrays["entries/cluster"][:] = labels
+        labels, _, _ = cluster_features(arrays[col.FEATURES].reshape(n, -1).astype(np.float32), seed=0)
+        arrays[col.CLUSTER][:] = labels
     layout = ArmLayout.parse(arms, state_dim) if arms else (calls.layout or ArmLayout.default_for(state_dim))
     if not arms and calls.layout is None:
         notes.append(f"arms: {layout.spec} (the default for a {state_dim}-D state; pass --arms to say the layout)")
-    layout = layout.with_active(arrays["entries/state"])
+    layout = layout.with_active(arrays[col.STATE])
     if len(layout.arms) > 1 and layout.active is not None and len(layout.active) < len(layout.arms):
         notes.append(f"arms: {layout.spec}, the task moves arm(s) {list(layout.active)} only; retrieval compares those")
-    retrieval = calibrate_fallback_cosine(arrays["entries/features"].reshape(n, -1), arrays["entries/episode"],
-                                          arrays["entries/initial"])
+    retrieval = calibrate_fallback_cosine(arrays[col.FEATURES].reshape(n, -1), arrays[col.EPISODE],
+                                          arrays[col.INITIAL])
     version = int(prior.attrs.get("version", 1)) + 1 if prior is not None else 1
     if prior is not None and prior.precision != cfg.dtype:
         notes.append(f"the base's entries were built in {prior.precision}, the new ones in {cfg.dtype}; the pack says {cfg.dtype}")
@@ -148,8 +145,8 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
         "precision": cfg.dtype,
         "rho_p": ratios.rho_p, "rho_n": ratios.rho_n, "groups": groups, "anchors": [g[0] for g in groups],
         "cameras": list(bundle.spec.cameras), "num_entries": n,
-        "num_episodes": len({int(e) for e in arrays["entries/episode"]}),
-        "regions": sorted({int(r) for r in arrays["entries/region"] if r >= 0}),
+        "num_episodes": len({int(e) for e in arrays[col.EPISODE]}),
+        "regions": sorted({int(r) for r in arrays[col.REGION] if r >= 0}),
         "arm_layout": layout.to_dict(), **family_attrs,
         "tool_version": __version__, "created": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         "source_dataset": str(dataset), "profile": _profile_summary(prof) if prior is None else prior.attrs.get("profile"),
@@ -168,100 +165,38 @@ def build_pack(dataset: Path, out: str, model="embedded", profile: Path | None =
                         time.perf_counter() - t_start, version, layout.spec, notes, admitted, cfg.dtype)
 
 
-def _common_columns(n: int, state_dim: int, history_len: int) -> dict[str, np.ndarray]:
-    return {
-        "entries/state": np.zeros((n, state_dim), np.float32),
-        "entries/history": np.zeros((n, history_len, state_dim), np.float32),
-        "entries/episode": np.zeros(n, np.int32), "entries/step": np.zeros(n, np.int32),
-        "entries/frame": np.zeros(n, np.int32), "entries/region": np.zeros(n, np.int32),
-        "entries/cluster": np.full(n, -1, np.int32), "entries/initial": np.zeros(n, bool),
-        "entries/noise_seed": np.zeros(n, np.int64),
-    }
-
-
-def _fill_common(arrays: dict, j: int, calls, i: int, history_len: int) -> int:
-    """Entry j's common columns from call i → its noise seed."""
-    c = calls.calls[i]
-    seed = entry_noise_seed(c.seed, c.call)
-    arrays["entries/state"][j] = c.state
-    arrays["entries/history"][j] = calls.history(i, history_len)
-    arrays["entries/episode"][j], arrays["entries/step"][j] = c.episode, c.call
-    arrays["entries/frame"][j], arrays["entries/region"][j] = c.frame, c.region
-    arrays["entries/initial"][j] = c.call == 0
-    arrays["entries/noise_seed"][j] = seed
-    return seed
-
-
-def _pi05_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, on_entry):
-    """π0.5: per call the SigLIP features at the retrieval layer, the prompt tokens, and the ranked masks
-    of a dense denoise from the entry's seeded noise."""
-    import torch
-
-    from runtime.observation import Observation
-    from runtime.policy import prepare_inputs
-
-    cfg, model = bundle.cfg, bundle.model
-    n, state_dim = len(selected), len(calls.calls[0].state)
-    k = top_count(ratios.rho_n, cfg.expert.mlp_dim)
-    cams, tok = len(bundle.spec.cameras), cfg.vision.tokens_per_image
-    arrays = {
-        "entries/features": np.zeros((n, cams, tok, cfg.vision.width), np.float16),
-        "entries/img_masks": np.ones((n, cams), bool),
-        "entries/tokens": np.zeros((n, cfg.tokenizer_max_length), np.int32),
-        "entries/token_mask": np.zeros((n, cfg.tokenizer_max_length), bool),
-        **_common_columns(n, state_dim, history_len),
-        "masks/indices": np.zeros((n, cfg.expert.depth, len(groups), k), np.int32),
-    }
-    with torch.inference_mode():
-        for j, i in enumerate(selected):
-            c = calls.calls[i]
-            inputs = prepare_inputs(bundle, [Observation(c.images, c.state, c.task)])
-            prefix = model.prefill(*inputs.as_args(), want_feature=True)
-            seed = _fill_common(arrays, j, calls, i, history_len)
-            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
-            masks = build_masks(expert_contributions(model, prefix, noise), ratios.rho_n, groups)
-            arrays["entries/features"][j] = to_numpy(prefix.vit_feature[0].reshape(cams, tok, -1), np.float16)
-            arrays["entries/img_masks"][j] = [bool(m[0]) for m in inputs.img_masks]
-            arrays["entries/tokens"][j] = to_numpy(inputs.tokens[0])
-            arrays["entries/token_mask"][j] = to_numpy(inputs.masks[0])
-            arrays["masks/indices"][j] = to_numpy(torch.stack([torch.stack(g) for g in masks]), np.int32)
-            if on_entry:
-                on_entry(j, n)
-    sizes = {"cameras": cams, "tokens_per_image": tok, "vision_width": cfg.vision.width,
-             "prompt_len": cfg.tokenizer_max_length, "state_dim": state_dim, "history_len": history_len,
-             "expert_layers": cfg.expert.depth, "groups": len(groups), "mask_k": k}
-    return arrays, {"feature_layer": cfg.feature_layer, "mask_order": "rank", "sizes": sizes}
-
-
-def _xvla_entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, on_entry):
-    """X-VLA: per call Florence-2's context (its retrieval key and compact input), proprio and domain;
-    a replay of the denoising loop from the entry's seeded noise rebuilds x̄, ȳ and the masks at deploy."""
+def _entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, on_entry):
+    """The selected calls as pack columns, in the family's schema: each call's own columns from the family's runner
+    (π0.5: SigLIP features, prompt tokens, masks of a dense denoise from the entry's seeded noise; X-VLA:
+    Florence-2's context, proprio, domain), then the columns every family stores → (arrays, the family's attrs)."""
     from runtime.family import runner_for
     from runtime.observation import Observation
 
-    cfg, runner = bundle.cfg, runner_for(bundle)
+    runner, schema = runner_for(bundle), bundle.family_spec.pack_schema
     n, state_dim = len(selected), len(calls.calls[0].state)
     arrays: dict[str, np.ndarray] = {}
-    vlm_rows = 0
     for j, i in enumerate(selected):
         c = calls.calls[i]
-        front = runner.front(Observation(c.images, c.state, c.task))
-        inputs, ctx = front.inputs
-        if not arrays:  # the context's row count follows from the views and the prompt length
-            vlm_rows, rows = ctx.vlm_features.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
-            arrays = {"entries/features": np.zeros((n, rows, cfg.projection_dim), np.float16),
-                      "entries/proprio": np.zeros((n, cfg.dim_proprio), np.float32),
-                      "entries/domain": np.zeros(n, np.int32), **_common_columns(n, state_dim, history_len)}
-        _fill_common(arrays, j, calls, i, history_len)
-        arrays["entries/features"][j] = front.key.reshape(-1, cfg.projection_dim).astype(np.float16)
-        arrays["entries/proprio"][j] = to_numpy(inputs.proprio[0])
-        arrays["entries/domain"][j] = int(inputs.domain_id[0])
+        seed = entry_noise_seed(c.seed, c.call)
+        row = runner.pack_entry(Observation(c.images, c.state, c.task), seed, ratios, groups)
+        if not arrays:  # the family's columns take their shapes from the first entry (X-VLA's context rows)
+            arrays = {name: np.zeros((n, *np.shape(v)), schema[name][0]) for name, v in row.items()}
+            arrays |= {col.STATE: np.zeros((n, state_dim), np.float32),
+                       col.HISTORY: np.zeros((n, history_len, state_dim), np.float32),
+                       **{name: np.zeros(n, schema[name][0]) for name in
+                          (col.EPISODE, col.STEP, col.FRAME, col.REGION, col.INITIAL, col.NOISE_SEED)},
+                       col.CLUSTER: np.full(n, -1, np.int32)}
+        for name, v in row.items():
+            arrays[name][j] = v
+        arrays[col.STATE][j], arrays[col.HISTORY][j] = c.state, calls.history(i, history_len)
+        arrays[col.EPISODE][j], arrays[col.STEP][j] = c.episode, c.call
+        arrays[col.FRAME][j], arrays[col.REGION][j] = c.frame, c.region
+        arrays[col.INITIAL][j], arrays[col.NOISE_SEED][j] = c.call == 0, seed
         if on_entry:
             on_entry(j, n)
-    sizes = {"cameras": len(bundle.spec.cameras), "context_rows": int(arrays["entries/features"].shape[1]),
-             "vlm_rows": int(vlm_rows), "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio,
-             "state_dim": state_dim, "history_len": history_len, "depth": cfg.depth, "groups": len(groups)}
-    return arrays, {"domain_id": int(bundle.meta.get("domain_id", 0)), "sizes": sizes}
+    attrs = runner.pack_attrs(arrays, groups, ratios)
+    attrs["sizes"] |= {"state_dim": state_dim, "history_len": history_len}
+    return {name: arrays[name] for name in schema}, attrs
 
 
 def _task_name(recorded: str | None, instruction: str) -> str:
@@ -300,16 +235,16 @@ def _merge(prior, arrays: dict[str, np.ndarray], notes: list[str]) -> dict[str, 
 
     old = {name: prior.array(name) for name in prior.schema}
     new = dict(arrays)
-    offset = int(old["entries/episode"].max()) + 1
-    new["entries/episode"] = new["entries/episode"] + offset
-    if len(new["entries/region"]) and np.all(new["entries/region"] < 0) and old["entries/initial"].any():
-        starts = np.flatnonzero(old["entries/initial"])
-        keys = normalise_rows(old["entries/features"][starts].reshape(len(starts), -1))
-        query = normalise_rows(new["entries/features"].reshape(len(new["entries/features"]), -1))
-        for e in np.unique(new["entries/episode"]):
-            rows = np.flatnonzero(new["entries/episode"] == e)
-            first = rows[np.argmin(new["entries/step"][rows])]
-            new["entries/region"][rows] = old["entries/region"][starts[int(np.argmax(keys @ query[first]))]]
+    offset = int(old[col.EPISODE].max()) + 1
+    new[col.EPISODE] = new[col.EPISODE] + offset
+    if len(new[col.REGION]) and np.all(new[col.REGION] < 0) and old[col.INITIAL].any():
+        starts = np.flatnonzero(old[col.INITIAL])
+        keys = normalise_rows(old[col.FEATURES][starts].reshape(len(starts), -1))
+        query = normalise_rows(new[col.FEATURES].reshape(len(new[col.FEATURES]), -1))
+        for e in np.unique(new[col.EPISODE]):
+            rows = np.flatnonzero(new[col.EPISODE] == e)
+            first = rows[np.argmin(new[col.STEP][rows])]
+            new[col.REGION][rows] = old[col.REGION][starts[int(np.argmax(keys @ query[first]))]]
         notes.append("regions of the new episodes: those of the base pack's most similar starts")
     return {name: np.concatenate([old[name], new[name]]) for name in prior.schema}
 
@@ -326,8 +261,8 @@ def _admit_thin(bundle, calls, selected: list[int], prior, max_new: int | None, 
     from runtime.retrieval import normalise_rows
 
     runner = runner_for(bundle)
-    keys = normalise_rows(prior.array("entries/features").reshape(prior.num_entries, -1))
-    cluster = prior.array("entries/cluster")
+    keys = normalise_rows(prior.array(col.FEATURES).reshape(prior.num_entries, -1))
+    cluster = prior.array(col.CLUSTER)
     sizes = {int(c): int((cluster == c).sum()) for c in np.unique(cluster)}
     thin_under = max(2, math.ceil(0.5 * prior.num_entries / max(1, len(sizes))))
     thin: dict[int, list[bool]] = {}

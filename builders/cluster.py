@@ -17,7 +17,6 @@ from typing import Callable
 import numpy as np
 
 from builders.episodes import Calls, load_calls
-from runtime.arrays import to_numpy
 from runtime.errors import BadInputError
 
 
@@ -43,31 +42,16 @@ def image_embedding(calls: Calls) -> np.ndarray:
 def model_features(calls: Calls, model="embedded", batch: int = 32) -> np.ndarray:
     """Flattened intermediate ViT features at the model's retrieval layer → [N, P·Dv] (images resized
     with padding to the model's input, as in every call); for X-VLA its packs' retrieval key."""
-    import torch
-
-    from runtime.policy import image_batch, load_bundle
+    from runtime.family import runner_for
+    from runtime.observation import Observation
+    from runtime.policy import load_bundle
 
     bundle = load_bundle(model)
-    cfg = bundle.cfg
     missing = set(bundle.spec.cameras) - set(calls.cameras)
     if missing:
         raise BadInputError(f"the model sees cameras {sorted(bundle.spec.cameras)} but {calls.root} has "
                             f"{sorted(calls.cameras)}; record with this model's cameras or pass --features image")
-    if bundle.family != "pi05":  # X-VLA: the retrieval key its packs store, Florence-2's context, call by call
-        from runtime.family import runner_for
-        from runtime.observation import Observation
-
-        runner = runner_for(bundle)
-        return np.stack([runner.front(Observation(c.images, c.state, c.task)).key for c in calls.calls])
-    out = []
-    with torch.inference_mode():
-        for start in range(0, len(calls.calls), batch):
-            chunk = calls.calls[start : start + batch]
-            feats = [bundle.model.vision.features(image_batch([c.images[cam] for c in chunk], cfg.vision.image_size,
-                                                              bundle.format.pad_value),
-                                                  cfg.feature_layer).flatten(1) for cam in bundle.spec.cameras]
-            out.append(to_numpy(torch.cat(feats, dim=1)))
-    return np.concatenate(out)
+    return runner_for(bundle).retrieval_keys([Observation(c.images, c.state, c.task) for c in calls.calls], batch)
 
 
 def cluster_features(x: np.ndarray, k: int | None = None, seed: int = 0, k_max: int = 8) -> tuple[np.ndarray, int, dict]:

@@ -17,10 +17,9 @@ from pathlib import Path
 import numpy as np
 
 from runtime.errors import BadInputError
-from runtime.preprocess import ASSETS, TINY_TOKENIZER, XVLA_TOKENIZER
-from runtime.sources import EMBEDDED_CAMERAS, FAMILIES
-
-TOKENIZERS = {"pi05": TINY_TOKENIZER, "xvla": XVLA_TOKENIZER}
+from runtime.family import family_named, names
+from runtime.preprocess import ASSETS
+from runtime.sources import EMBEDDED_CAMERAS
 
 
 @dataclass
@@ -42,13 +41,7 @@ class NewCheckpoint:
 
 def config_names(family: str) -> list[str]:
     """The named sizes `--config` takes for a family ('tiny' is each family's smallest)."""
-    if family == "xvla":
-        from runtime.xvla_config import XVLA_CONFIGS
-
-        return ["tiny", *sorted(XVLA_CONFIGS)]
-    from runtime.config import CONFIGS
-
-    return sorted(CONFIGS)
+    return family_named(family).config_names()
 
 
 def _unit_stats(dim: int) -> dict[str, np.ndarray]:
@@ -81,8 +74,9 @@ def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", camera
     """Write a random checkpoint of `family` at sizes `config` for a robot with `cameras`, a `state_dim` joint state
     and `action_dim` actions (default: the state's), its normaliser from `stats_from` (a dataset), else unit
     quantiles. `out` must be free, or hold a checkpoint and `overwrite` be given; it is written aside and renamed."""
-    if family not in FAMILIES:
-        raise BadInputError(f"--family {family!r}: choose one of {list(FAMILIES)}")
+    if family not in names():
+        raise BadInputError(f"--family {family!r}: choose one of {list(names())}")
+    spec = family_named(family)
     if config not in config_names(family):
         raise BadInputError(f"--config {config!r}: {family} has the sizes {config_names(family)}")
     cameras = tuple(cameras)
@@ -100,9 +94,8 @@ def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", camera
     tmp = out.with_name(out.name + ".tmp-new")
     shutil.rmtree(tmp, ignore_errors=True)
     try:
-        model, size = (_write_xvla if family == "xvla" else _write_pi05)(tmp, config, cameras, state_dim, action_dim,
-                                                                       image_size, seed, stats)
-        shutil.copy(TOKENIZERS[family], tmp / "tokenizer.json")
+        model, size = spec.new_checkpoint(tmp, config, cameras, state_dim, action_dim, image_size, seed, stats)
+        shutil.copy(spec.tokenizer, tmp / "tokenizer.json")
         if out.exists():
             shutil.rmtree(out)
         tmp.rename(out)
@@ -111,36 +104,4 @@ def new_checkpoint(out: Path, family: str = "pi05", config: str = "tiny", camera
     return NewCheckpoint(str(out), family, config, list(cameras), state_dim, action_dim, size,
                          sum(p.numel() for p in model.parameters()),
                          f"{stats_from} (meta/stats.json)" if stats_from is not None else "unit quantiles [-1, 1]",
-                         str(TOKENIZERS[family].relative_to(ASSETS.parents[1])))
-
-
-def _write_pi05(out, config, cameras, state_dim, action_dim, image_size, seed, stats):
-    import dataclasses
-
-    from runtime.checkpoint import export_checkpoint
-    from runtime.config import from_name
-    from runtime.model import Pi05
-
-    cfg = from_name(config)
-    if image_size is not None:
-        if image_size % cfg.vision.patch_size:
-            raise BadInputError(f"--image-size {image_size}: π0.5's SigLIP needs a multiple of its patch, {cfg.vision.patch_size}")
-        cfg = cfg.replace(vision=dataclasses.replace(cfg.vision, image_size=image_size))
-    cfg = cfg.replace(num_cameras=len(cameras), max_state_dim=max(cfg.max_state_dim, state_dim),
-                      max_action_dim=max(cfg.max_action_dim, action_dim))
-    model = Pi05.from_config(cfg, seed=seed)
-    export_checkpoint(model, out, action_dim=action_dim, state_dim=state_dim, cameras=cameras, normalizer_stats=stats)
-    return model, cfg.vision.image_size
-
-
-def _write_xvla(out, config, cameras, state_dim, action_dim, image_size, seed, stats):
-    from runtime.xvla import XVLA, export_xvla_checkpoint
-    from runtime.xvla_config import xvla_config
-
-    cfg = xvla_config("xvla_tiny" if config == "tiny" else config)
-    cfg = cfg.replace(action_mode="auto", action_dim=action_dim, max_action_dim=max(cfg.max_action_dim, action_dim),
-                      max_state_dim=max(cfg.max_state_dim, state_dim), num_image_views=len(cameras),
-                      image_size=image_size or cfg.image_size)
-    model = XVLA.from_config(cfg, seed=seed)
-    export_xvla_checkpoint(model, out, state_dim=state_dim, cameras=cameras, normalizer_stats=stats)
-    return model, cfg.image_size
+                         str(spec.tokenizer.relative_to(ASSETS.parents[1])))

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from runtime.pack import FORMAT, FORMAT_VERSION, content_hash, open_store
+from runtime import pack_schema as col
 
 SHARD_ENTRIES = 64
-PER_ENTRY_CHUNKED = ("entries/features", "masks/indices")
+PER_ENTRY_CHUNKED = (col.FEATURES, col.MASKS)
 
 
 def _is_url(url: str) -> bool:

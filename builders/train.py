@@ -21,13 +21,13 @@ import numpy as np
 
 from builders.workstation import SPEED, TASKS, ScriptedExpert, StationConfig, Workstation
 from runtime.policy import EMBEDDED_CAMERAS
-from runtime.preprocess import XVLA_TOKENIZER
+from runtime.family import family_of_model
 
 
 NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limit
 # The largest chunk offset (rad, or lift units): a policy predicts a whole chunk at once, so its errors
 # are offsets of the chunk's targets that last the chunk (a cached call's error looks the same). 0.25
-# rather than 0.1 narrowed Default's closed-loop gap (BENCHMARKS_HISTORY.md, embedded).
+# rather than 0.1 narrowed Default's closed-loop gap (docs/benchmark_history.md, embedded).
 CHUNK_OFFSET = 0.25
 OFFSET_JOINTS = np.array([1, 1, 1, 1, 0, 0, 0], np.float32)  # base, shoulder, wrist, lift; never the gripper
 
@@ -240,12 +240,10 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
     comes first: `stop_after` repeats a run that a time budget cut short, on any machine."""
     import torch
 
-    from runtime.model import Pi05
-
     g = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     n = len(demos.state)
-    loss_of = (_pi05_loss if isinstance(model, Pi05) else _xvla_loss)(model, demos, normalizer, tokenizer, g)
+    loss_of = family_of_model(model).training_loss(model, demos, normalizer, tokenizer, g, EMBEDDED_CAMERAS)
     opt = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
     warm = max(1, steps // 20)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -268,77 +266,18 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
     return TrainResult(len(losses), time.perf_counter() - t0, losses)
 
 
-def _pi05_loss(model, demos: Demos, normalizer, tokenizer, g) -> Callable:
-    """idx → π0.5's flow loss on those frames (state in the prompt, actions padded to the model's width)."""
-    import torch
-
-    from runtime.preprocess import build_prompt, discretize_state, tokenize
-
-    cfg = model.cfg
-    state_n = normalizer.normalize("observation.state", demos.state)  # not clipped: no LeRobot clips (runtime/preprocess.py)
-    act_n = normalizer.normalize("action", demos.actions)
-    pad = cfg.max_action_dim - act_n.shape[-1]
-    bins = discretize_state(state_n, cfg.max_state_dim)
-    prompts = [build_prompt(demos.instructions[t], b) for t, b in zip(demos.task, bins)]
-    tokens, tmask = (torch.from_numpy(a) for a in tokenize(prompts, tokenizer, cfg.tokenizer_max_length))
-    images = {c: torch.from_numpy(v) for c, v in demos.images.items()}
-    actions = torch.from_numpy(np.pad(act_n, ((0, 0), (0, 0), (0, pad))))
-    beta = torch.distributions.Beta(torch.tensor(1.5), torch.tensor(1.0))
-
-    def loss_of(idx):
-        batch = len(idx)
-        imgs = [images[c][idx].permute(0, 3, 1, 2).float() / 127.5 - 1.0 for c in EMBEDDED_CAMERAS]
-        img_masks = [torch.ones(batch, dtype=torch.bool) for _ in imgs]
-        a = actions[idx]
-        noise = torch.randn(a.shape, generator=g)
-        time_ = beta.sample((batch,)) * 0.999 + 0.001
-        return model.flow_loss(imgs, img_masks, tokens[idx], tmask[idx], a, noise, time_)[..., : act_n.shape[-1]].mean()
-    return loss_of
 
 
-def _xvla_loss(model, demos: Demos, normalizer, tokenizer, g) -> Callable:
-    """idx → X-VLA's loss on those frames, its inputs made as `runtime.family.xvla_inputs` makes them at
-    deploy (BART tokens of the instruction, ImageNet-normalised views, normalised padded proprio, domain 0)."""
-    import torch
-
-    from runtime.xvla import image_input, proprio_input, tokenize_prompts
-
-    cfg = model.cfg
-    ids = tokenize_prompts(tokenizer, demos.instructions, cfg.tokenizer_max_length)[torch.from_numpy(demos.task)]
-    state_n = normalizer.normalize("observation.state", demos.state).astype(np.float32)
-    proprio = proprio_input(cfg, torch.from_numpy(state_n))
-    actions = torch.from_numpy(normalizer.normalize("action", demos.actions).astype(np.float32))  # [N, C, 14]
-    images = {c: torch.from_numpy(v) for c, v in demos.images.items()}
-
-    def loss_of(idx):
-        batch = len(idx)
-        views, mask = image_input(cfg, [images[c][idx] for c in EMBEDDED_CAMERAS])
-        a = actions[idx]
-        t = (torch.rand(1, generator=g) + torch.arange(batch) / batch) % (1 - 1e-5)  # X-VLA's stratified draw
-        noise = torch.randn(a.shape, generator=g)
-        terms = model.loss(ids[idx], views, mask, torch.zeros(batch, dtype=torch.long), proprio[idx], a, t, noise)
-        return sum(terms.values())
-    return loss_of
 
 
 def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict) -> Path:
-    """LeRobot layout (config.json, model.safetensors, policy pre/post-processor files) plus our
-    sizes (π0.5), the family's tiny tokenizer, and a training card."""
-    from runtime.checkpoint import export_checkpoint
-    from runtime.model import Pi05
-    from runtime.preprocess import TINY_TOKENIZER
-
+    """LeRobot layout (config.json, model.safetensors, policy pre/post-processor files), the family's shipped
+    tokenizer, and a training card."""
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    if isinstance(model, Pi05):
-        export_checkpoint(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS,
-                          normalizer_stats=normalizer_stats, tokenizer=TINY_TOKENIZER)
-    else:  # X-VLA: LeRobot's XVLAPolicy layout, and its BART-layout tokenizer of the workstation's instructions
-        from runtime.xvla import export_xvla_checkpoint
-
-        export_xvla_checkpoint(model, tmp, state_dim=state_dim, cameras=EMBEDDED_CAMERAS, normalizer_stats=normalizer_stats)
-        shutil.copy(XVLA_TOKENIZER, tmp / "tokenizer.json")
+    family_of_model(model).export(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS,
+                                  normalizer_stats=normalizer_stats)
     (tmp / "training.json").write_text(json.dumps(meta, indent=2))
     shutil.rmtree(out, ignore_errors=True)
     tmp.rename(out)

@@ -18,6 +18,7 @@ from pathlib import Path
 
 from profiling import evaluate, plots
 from profiling.baselines import ABLATIONS, METHODS
+from runtime.family import family_of_config_name
 
 
 def main() -> None:
@@ -54,7 +55,7 @@ def main() -> None:
     (args.out / "eval.md").write_text(evaluate.markdown(r))
     plots.success_latency({m: {**v, "latency_ms": v["latency_ms"]} for m, v in r["methods"].items()},
                           args.out / "success_latency.png",
-                          title=f"success (embedded {'X-VLA' if args.config.startswith('xvla') else 'π0.5'}) vs {args.config} latency")
+                          title=f"success (embedded {family_of_config_name(args.config).label}) vs {args.config} latency")
     print(evaluate.markdown(r))
 
 

@@ -6,7 +6,7 @@
 
 `--family xvla` trains X-VLA instead, with the same recipe's stages (demonstrations, schedule,
 DAgger) and X-VLA's own loss; its checkpoint is LeRobot's XVLAPolicy layout with a BART-layout
-tokenizer. Its defaults are the shipped X-VLA's (RECIPES below; 35 min here, the 24-minute budget
+tokenizer. Its defaults are the shipped X-VLA's (its family's `embedded_recipe`; 35 min here, the 24-minute budget
 ran 4,316 of a 5,030-step schedule): `--family xvla --steps 5030 --stop-after 4316` repeats it anywhere.
 
 First it trains the policy from scratch on DART demonstrations (12,000 steps, ≈ 14 min with the
@@ -47,43 +47,25 @@ from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_polic
                             quantile_stats, train)
 from builders.workstation import StationConfig
 from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, PolicyFactory
-from runtime.model import Pi05
+from runtime.family import family_named, family_of_model, names
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
-from runtime.preprocess import Normalizer, TinyTokenizer
+from runtime.preprocess import Normalizer
 
 TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
-ASSETS = Path(__file__).resolve().parents[1] / "runtime" / "assets"
-FAMILIES = {"pi05": ("tiny", ASSETS / "embedded"), "xvla": ("xvla_embedded", ASSETS / "embedded_xvla")}
-# The recipe each family's shipped weights were trained with: the defaults of the options below.
-# X-VLA's steps cost more (Florence-2 runs per view), so it trains fewer steps on fewer episodes at a
-# lower rate, with one DAgger round driven by the dense policy (timings: BENCHMARKS.md, "e2e, X-VLA").
-RECIPES = {
-    "pi05": {"minutes": 25.0, "episodes": 400, "lr": 8e-3, "dagger_rounds": 2, "dagger_steps": 3500, "dagger_lr": 2e-3,
-             "dagger_policy": ["vanilla", "rmuscle_default"]},
-    "xvla": {"minutes": 24.0, "episodes": 300, "lr": 3e-3, "dagger_rounds": 1, "dagger_steps": 1500, "dagger_lr": 1e-3,
-             "dagger_policy": ["vanilla"]},
-}
+# each family declares its embedded config, directory and the recipe its shipped weights were trained with (the
+# defaults of the options below): runtime/<family>/family.py
 
 
 def new_model(family: str, config: str, seed: int):
-    if family == "xvla":
-        from runtime.xvla import XVLA
-
-        return XVLA.from_config(config, seed=seed)
-    return Pi05.from_config(config, seed=seed)
+    return family_named(family).new_model(config, seed=seed)
 
 
 def tokenizer_for(model):
-    if isinstance(model, Pi05):
-        return TinyTokenizer.load()
-    from builders.train import XVLA_TOKENIZER
-    from runtime.xvla import load_bart_tokenizer
-
-    return load_bart_tokenizer(XVLA_TOKENIZER)
+    return family_of_model(model).shipped_tokenizer()
 
 
 def image_size(model) -> int:
-    return model.cfg.vision.image_size if isinstance(model, Pi05) else model.cfg.image_size
+    return family_of_model(model).image_size(model.cfg)
 
 
 def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
@@ -174,9 +156,9 @@ def main() -> None:
                    help="stop after this many steps, with --steps as the schedule and no time budget")
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--family", choices=sorted(FAMILIES), default="pi05", help="the model family to train")
+    p.add_argument("--family", choices=names(), default="pi05", help="the model family to train")
     p.add_argument("--config", default=None,
-                   help="named model config (runtime/config.py, runtime/xvla.py; default: tiny, xvla_embedded)")
+                   help="named model config (runtime/pi05/config.py, runtime/xvla/config.py; default: each family's embedded_config)")
     p.add_argument("--chunk-offset", type=float, default=CHUNK_OFFSET,
                    help="largest chunk-target offset of the noisy demonstrations (rad / lift units)")
     p.add_argument("--init", type=Path, default=None,
@@ -193,9 +175,10 @@ def main() -> None:
                    help="processes that collect episodes (one torch thread each; the same episodes for any number)")
     p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla")
     args = p.parse_args()
-    args.config = args.config or FAMILIES[args.family][0]
-    args.out = args.out or FAMILIES[args.family][1]
-    for key, value in RECIPES[args.family].items():
+    spec = family_named(args.family)
+    args.config = args.config or spec.embedded_config
+    args.out = args.out or spec.embedded_dir
+    for key, value in spec.embedded_recipe.items():
         if getattr(args, key) is None:
             setattr(args, key, value)
     if args.chunk_offset < 0:

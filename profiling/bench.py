@@ -9,8 +9,11 @@ from __future__ import annotations
 import argparse
 import inspect
 import importlib
+import importlib.util
 import json
 import sys
+
+from runtime.family import family_of_config_name
 
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
               "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate",
@@ -33,10 +36,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.load and args.name != "serve":
         p.error("--load applies to the serve benchmark")
     kwargs = {"load": True} if args.load else {}
-    if args.config is not None and args.config.startswith("xvla") and args.name != "e2e":
+    # a family other than the first keeps its model and cache benchmarks in profiling/bench_<family>.py
+    family = family_of_config_name(args.config) if args.config is not None else None
+    own = family is not None and importlib.util.find_spec(f"profiling.bench_{family.name}") is not None
+    if own and args.name != "e2e":
         if args.name not in ("model", "cache"):
-            p.error(f"--config {args.config}: X-VLA has the model, cache and e2e benchmarks")
-        mod = importlib.import_module("profiling.bench_xvla")
+            p.error(f"--config {args.config}: {family.label} has the model, cache and e2e benchmarks")
+        mod = importlib.import_module(f"profiling.bench_{family.name}")
         kwargs["kind"] = args.name
     else:
         mod = importlib.import_module(BENCHMARKS[args.name])

@@ -17,10 +17,11 @@ import torch
 
 from profiling.bench_model import bench_inputs, ffn_shares
 from profiling.timing import machine, median
-from runtime.caches import (PRESETS, CachedPi05, build_masks, calibrate, compact_from_features, expert_contributions,
-                            groups_for, reconstruct_entry, top_count)
-from runtime.config import from_name
-from runtime.model import Pi05
+from runtime.ratios import PRESETS, groups_for, top_count
+from runtime.pi05.caches import CachedPi05, calibrate, compact_from_features, expert_contributions, reconstruct_entry
+from runtime.caches import build_masks
+from runtime.pi05.config import from_name
+from runtime.pi05.model import Pi05
 
 
 def perturbed(images: list[torch.Tensor], seed: int) -> list[torch.Tensor]:

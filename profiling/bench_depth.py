@@ -17,10 +17,11 @@ import torch
 from profiling.bench_cache import perturbed
 from profiling.bench_model import bench_inputs
 from profiling.timing import machine
-from runtime.caches import (PRESETS, CachedPi05, build_masks, compact_from_features, expert_contributions,
-                            groups_for, reconstruct_entry)
-from runtime.config import from_name
-from runtime.model import Pi05
+from runtime.ratios import PRESETS, groups_for
+from runtime.pi05.caches import CachedPi05, compact_from_features, expert_contributions, reconstruct_entry
+from runtime.caches import build_masks
+from runtime.pi05.config import from_name
+from runtime.pi05.model import Pi05
 
 
 def peak_rss_gb() -> float:

@@ -35,15 +35,20 @@ def _measure(ckpt: Path, info: dict, g: dict, family: str, dtype: str) -> dict:
     import torch
 
     from runtime.observation import Observation
-    from runtime.policy import load_bundle, predict_chunk, prepare_inputs, prompt_tokens
-    from runtime.preprocess import TINY_TOKENIZER, XVLA_TOKENIZER
+    from runtime.policy import load_bundle, predict_chunk
+    from runtime.family import family_named
 
-    opts = {"config": "tiny", "tokenizer": TINY_TOKENIZER} if family == "pi05" else {"tokenizer": XVLA_TOKENIZER}
+    spec = family_named(family)
+    opts = {"tokenizer": spec.tokenizer} | ({"config": spec.tiny_config} if spec.takes_config else {})
     bundle = load_bundle(ckpt, dtype=dtype, **opts)
+    # π0.5's goldens also hold LeRobot's prompt tokens and SigLIP inputs, compared where they are
+    staged = "0.tokens" in g
     tokens_equal, siglip, err = True, 0.0, 0.0
     for i, case in enumerate(info["cases"]):
         obs = Observation({c: g[f"{i}.frame.{c}"] for c in info["cameras"]}, g[f"{i}.state"], case["task"])
-        if family == "pi05":
+        if staged:
+            from runtime.pi05.preprocess import prepare_inputs, prompt_tokens
+
             tok, mask = prompt_tokens(bundle, [obs.state], [obs.prompt])
             tokens_equal &= bool(np.array_equal(tok[0], g[f"{i}.tokens"]) and np.array_equal(mask[0], g[f"{i}.token_mask"]))
             inputs = prepare_inputs(bundle, [obs])
@@ -53,7 +58,7 @@ def _measure(ckpt: Path, info: dict, g: dict, family: str, dtype: str) -> dict:
         err = max(err, float(np.abs(chunk - g[f"{i}.chunk"]).max()))
     f = bundle.format
     return {"version": f.version, "evidence": f.evidence, "relative_joints": sum(f.relative_joints or ()),
-            "tokens_equal": tokens_equal if family == "pi05" else None, "siglip_max_err": siglip if family == "pi05" else None,
+            "tokens_equal": tokens_equal if staged else None, "siglip_max_err": siglip if staged else None,
             "chunk_max_err": err, "cases": len(info["cases"])}
 
 
@@ -78,9 +83,9 @@ def _lerobot_044() -> dict:
     import torch
 
     from profiling.lerobot_ref import _import_pi05, build_policy
-    from runtime.checkpoint import load_pi05
-    from runtime.config import from_name
-    from runtime.preprocess import discretize_state
+    from runtime.pi05.checkpoint import load_pi05
+    from runtime.pi05.config import from_name
+    from runtime.pi05.preprocess import discretize_state
 
     _import_pi05()
     from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
@@ -125,7 +130,7 @@ def run(quick: bool = False) -> dict:
             if not quick:
                 rows[label]["bf16_chunk_max_err"] = _measure(FIXTURES / name / "checkpoint", info, g, family,
                                                             "bfloat16")["chunk_max_err"]
-            if family == "pi05" and name in ("pi05_abs_1arm", "pi05_rel_1arm"):
+            if name in ("pi05_abs_1arm", "pi05_rel_1arm"):  # π0.5's 0.5 configs differ from 0.6's
                 d = Path(tmp) / name
                 shutil.copytree(FIXTURES / name / "checkpoint", d)
                 relative = info["relative"]

@@ -11,7 +11,7 @@ import time
 import torch
 
 from profiling.timing import ModuleTimer, machine, median
-from runtime.config import Pi05Config, from_name
+from runtime.pi05.config import Pi05Config, from_name
 
 
 def bench_inputs(cfg: Pi05Config, seed: int = 0):
@@ -27,8 +27,8 @@ def bench_inputs(cfg: Pi05Config, seed: int = 0):
 
 
 def ours_from_lerobot(policy, cfg: Pi05Config):
-    from runtime.checkpoint import map_state_dict
-    from runtime.model import Pi05
+    from runtime.pi05.checkpoint import map_state_dict
+    from runtime.pi05.model import Pi05
 
     weights = map_state_dict(policy.state_dict(), cfg, "<lerobot policy in memory>")
     with torch.device("meta"):

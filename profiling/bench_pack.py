@@ -19,6 +19,7 @@ import numpy as np
 
 from profiling.timing import machine
 from runtime.arrays import to_numpy
+from runtime import pack_schema as col
 
 
 def _bench_features(n: int) -> np.ndarray:
@@ -26,8 +27,8 @@ def _bench_features(n: int) -> np.ndarray:
     import torch
 
     from builders.workstation import StationConfig, Workstation
-    from runtime.config import from_name
-    from runtime.model import Pi05
+    from runtime.pi05.config import from_name
+    from runtime.pi05.model import Pi05
 
     cfg = from_name("bench")
     model = Pi05.from_config(cfg, seed=0)
@@ -91,22 +92,9 @@ def bench_bundle(config: str = "bench", dtype: str = "float32"):
 
 
 def _random_bench_bundle(config: str):
-    from runtime.config import from_name
-    from runtime.model import Pi05
-    from runtime.observation import ObservationSpec
-    from runtime.policy import Bundle
-    from runtime.preprocess import Normalizer, load_tokenizer
+    from runtime.family import family_of_config_name
 
-    if config.startswith("xvla"):
-        from builders.train import XVLA_TOKENIZER
-        from runtime.xvla import XVLA, load_bart_tokenizer, xvla_config
-
-        xcfg = xvla_config(config).replace(num_image_views=len(BENCH_CAMERAS))
-        return Bundle(XVLA.from_config(xcfg, seed=0), load_bart_tokenizer(XVLA_TOKENIZER), Normalizer.identity(),
-                      ObservationSpec(BENCH_CAMERAS, xcfg.image_size, 14), 14, source=f"{config} (random weights)")
-    cfg = from_name(config)
-    return Bundle(Pi05.from_config(cfg, seed=0), load_tokenizer(None), Normalizer.identity(),
-                  ObservationSpec.for_model(cfg, 14, BENCH_CAMERAS), 14, source="bench (random weights)")
+    return family_of_config_name(config).random_bundle(config, BENCH_CAMERAS, 14)
 
 
 def record_bench_episodes(root: Path, calls_per_episode: int, episodes: int = 1, seed: int = 0) -> Path:
@@ -168,8 +156,10 @@ def build_on_bench(entries: int, dtype: str = "float32") -> dict:
 def inspect_800() -> dict:
     """An 800-entry pack (tiny sizes; inspect reads attributes and small columns only)."""
     from builders import pack_writer
-    from runtime.config import from_name
-    from runtime.pack import SCHEMA
+    from runtime.pi05.config import from_name
+    from runtime.pi05.family import FAMILY
+
+    SCHEMA = FAMILY.pack_schema  # the bench config's family
 
     cfg = from_name("tiny")
     n = 800
@@ -212,9 +202,12 @@ def serve_check(n: int = 800) -> dict:
     array read once, chunk counts, checksums and value ranges, then the index from those arrays),
     alternating, median of 3."""
     from builders import pack_writer
-    from runtime.config import from_name
+    from runtime.pi05.config import from_name
     from runtime.deploy import PackIndex
-    from runtime.pack import SCHEMA, open_pack
+    from runtime.pack import open_pack
+    from runtime.pi05.family import FAMILY
+
+    SCHEMA = FAMILY.pack_schema
     from runtime.ratios import top_count
 
     cfg = from_name("bench")
@@ -226,7 +219,7 @@ def serve_check(n: int = 800) -> dict:
     arrays = {}
     for name, (dtype, dims) in SCHEMA.items():
         shape = tuple(sizes[d] for d in dims)
-        if name == "masks/indices":  # each neuron once per mask, as a ranked mask holds it
+        if name == col.MASKS:  # each neuron once per mask, as a ranked mask holds it
             a = np.argsort(rng.random((*shape[:-1], cfg.expert.mlp_dim)), axis=-1)[..., : shape[-1]]
         elif dtype.startswith("int"):
             a = rng.integers(0, 4, shape)
@@ -235,11 +228,11 @@ def serve_check(n: int = 800) -> dict:
         else:
             a = rng.normal(size=shape)
         arrays[name] = a.astype(dtype)
-    arrays["entries/episode"] = (np.arange(n) // 40).astype(np.int32)
-    arrays["entries/step"] = (np.arange(n) % 40).astype(np.int32)
-    arrays["entries/initial"] = arrays["entries/step"] == 0
-    arrays["entries/noise_seed"] = (arrays["entries/episode"].astype(np.int64) * 1_000 + arrays["entries/step"])
-    arrays["entries/history"][:, -1] = arrays["entries/state"]  # a history ends in its entry's state
+    arrays[col.EPISODE] = (np.arange(n) // 40).astype(np.int32)
+    arrays[col.STEP] = (np.arange(n) % 40).astype(np.int32)
+    arrays[col.INITIAL] = arrays[col.STEP] == 0
+    arrays[col.NOISE_SEED] = (arrays[col.EPISODE].astype(np.int64) * 1_000 + arrays[col.STEP])
+    arrays[col.HISTORY][:, -1] = arrays[col.STATE]  # a history ends in its entry's state
     d = Path(tempfile.mkdtemp(prefix="rmuscle-servecheck-"))
     try:
         url = str(d / "p.zarr")
@@ -274,8 +267,8 @@ def serve_check(n: int = 800) -> dict:
 
 
 def run(quick: bool = False, dtype: str = "float32") -> dict:
-    from runtime.config import from_name
-    from runtime.ratios import entry_nbytes
+    from runtime.pi05.config import from_name
+    from runtime.pi05.caches import entry_nbytes
 
     chunks = chunking_study(32 if quick else 128)
     build = build_on_bench(4 if quick else 8, dtype)

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 
 from profiling.bench_model import bench_inputs, ours_from_lerobot
 from profiling.timing import machine, median
-from runtime.config import from_name
+from runtime.pi05.config import from_name
 from runtime.precision import resolve
 
 

@@ -31,7 +31,8 @@ def run(quick: bool = False, load: bool = False, dtype: str = "float32") -> dict
         return run_load(quick, dtype)
     from runtime.client import WebsocketPolicy
     from runtime.deploy import CachedPolicy, DeployConfig
-    from runtime.ratios import PRESETS, entry_nbytes
+    from runtime.pi05.caches import entry_nbytes
+    from runtime.ratios import PRESETS
     from runtime.server import BackgroundServer, ServerConfig, build_server
 
     calls_per_ep = 4 if quick else 8

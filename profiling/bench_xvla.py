@@ -21,7 +21,8 @@ import torch
 from profiling.bench_cache import DISTURBED, MAX_ATTEMPTS, amdahl, perturbed
 from profiling.timing import ModuleTimer, machine, median
 from runtime.ratios import PRESETS, groups_for, top_count
-from runtime.xvla import XVLA, xvla_config
+from runtime.xvla.model import XVLA
+from runtime.xvla.config import xvla_config
 
 
 def bench_inputs(cfg, seed: int = 0):
@@ -70,17 +71,22 @@ def _lerobot_pair(cfg):
     return policy.model, ours.to_precision(cfg.dtype).eval()
 
 
-def _timed_call(model, inputs, steps: int) -> tuple[float, float]:
-    """(encode ms, denoise ms) of one dense call of either model. LeRobot's runs its own
-    `generate_actions`, its `forward_vlm` timed through a wrapper (see `_timing_encode`)."""
+def _timed_ours(model, inputs, steps: int) -> tuple[float, float]:
+    """(encode ms, denoise ms) of one dense call of our model."""
     ids, images, mask, domain, proprio = inputs
     t = time.perf_counter()
-    if isinstance(model, XVLA):
-        ctx = model.encode(ids, images, mask)
-        t1 = time.perf_counter()
-        model.denoise(ctx, proprio.to(model.dtype), domain, model.draw_noise(1), steps)
-        t2 = time.perf_counter()
-        return 1e3 * (t1 - t), 1e3 * (t2 - t1)
+    ctx = model.encode(ids, images, mask)
+    t1 = time.perf_counter()
+    model.denoise(ctx, proprio.to(model.dtype), domain, model.draw_noise(1), steps)
+    t2 = time.perf_counter()
+    return 1e3 * (t1 - t), 1e3 * (t2 - t1)
+
+
+def _timed_lerobot(model, inputs, steps: int) -> tuple[float, float]:
+    """(encode ms, denoise ms) of one dense call of LeRobot's: its own `generate_actions`, its `forward_vlm` timed
+    through a wrapper (see `_timing_encode`)."""
+    ids, images, mask, domain, proprio = inputs
+    t = time.perf_counter()
     model.encode_ms = 0.0
     model.generate_actions(ids, images, mask, domain, proprio, steps=steps)
     total = 1e3 * (time.perf_counter() - t)
@@ -114,8 +120,8 @@ def _model(cfg, calls: int, compile: bool) -> dict:
     times = {"ours": ([], []), "lerobot": ([], [])}
     with torch.inference_mode():
         for i in range(calls + 1):  # interleaved; the first round warms up
-            for name, m in (("lerobot", theirs), ("ours", ours)):
-                e, d = _timed_call(m, inputs, cfg.num_steps)
+            for name, m, timed in (("lerobot", theirs, _timed_lerobot), ("ours", ours, _timed_ours)):
+                e, d = timed(m, inputs, cfg.num_steps)
                 if i:
                     times[name][0].append(e)
                     times[name][1].append(d)
@@ -139,13 +145,13 @@ def _compiled(theirs, ours, inputs, cfg, calls: int) -> dict:
         theirs.transformer = torch.compile(eager)
         t = time.perf_counter()
         with torch.inference_mode():
-            _timed_call(theirs, inputs, cfg.num_steps)
+            _timed_lerobot(theirs, inputs, cfg.num_steps)
         compile_s = time.perf_counter() - t
         comp, mine = [], []
         with torch.inference_mode():
             for _ in range(calls):
-                comp.append(_timed_call(theirs, inputs, cfg.num_steps)[1])
-                mine.append(_timed_call(ours, inputs, cfg.num_steps)[1])
+                comp.append(_timed_lerobot(theirs, inputs, cfg.num_steps)[1])
+                mine.append(_timed_ours(ours, inputs, cfg.num_steps)[1])
     except Exception as exc:  # noqa: BLE001 — compile's failure modes are many; the reason is the result
         return {"compile_error": f"{type(exc).__name__}: {str(exc).splitlines()[0][:200]}"}
     finally:
@@ -155,7 +161,7 @@ def _compiled(theirs, ours, inputs, cfg, calls: int) -> dict:
 
 
 def _cache(cfg, calls: int) -> dict:
-    from runtime.xvla_caches import CachedXVLA, compact_from_call, reconstruct_xvla_entry
+    from runtime.xvla.caches import CachedXVLA, compact_from_call, reconstruct_xvla_entry
 
     model = XVLA.from_config(cfg, seed=0)
     ids, images, mask, domain, proprio = bench_inputs(cfg)

@@ -126,56 +126,22 @@ class Collected:
 
 
 def collect(calls, bundle, max_calls: int = 200, seed: int = 0, on_call=None) -> list[CallActivations]:
-    """Up to `max_calls` calls spread over the dataset, each run densely with its FFNs captured. X-VLA's
-    "layers" are its (block, step) pairs, block-major: its context rows pass every block at every step."""
-    if bundle.family == "xvla":
-        return _collect_xvla(calls, bundle, max_calls, seed, on_call)
-    import torch
-
-    from runtime.caches import expert_contributions
-    from runtime.model import capture_ffn
-    from runtime.observation import Observation
-    from runtime.policy import prepare_inputs
-
-    model, cfg = bundle.model, bundle.cfg
-    P = cfg.num_visual_tokens
-    picks = np.unique(np.linspace(0, len(calls.calls) - 1, min(max_calls, len(calls.calls))).astype(int))
-    out = []
-    with torch.inference_mode():
-        for j, i in enumerate(picks):
-            c = calls.calls[i]
-            inputs = prepare_inputs(bundle, [Observation(c.images, c.state, c.task)])
-            with capture_ffn(model, "vlm") as recs:
-                prefix = model.prefill(*inputs.as_args(), want_feature=True)
-            noise = torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed + int(i)))
-            contrib = to_numpy(expert_contributions(model, prefix, noise))
-            out.append(CallActivations(int(i), c.episode, c.task, to_numpy(prefix.vit_feature[0].flatten()),
-                                       [to_numpy(r.x[0, :P], np.float16) for r in recs],
-                                       [to_numpy(r.y[0, :P], np.float16) for r in recs], contrib))
-            if on_call:
-                on_call(j + 1, len(picks))
-    return out
-
-
-def _collect_xvla(calls, bundle, max_calls: int, seed: int, on_call) -> list[CallActivations]:
+    """Up to `max_calls` calls spread over the dataset, each run densely with its FFNs captured (the family's
+    runner says what a "layer" is: π0.5's live VLM layers; X-VLA's (block, step) pairs, block-major, since its
+    context rows pass every block at every step)."""
     import torch
 
     from runtime.family import runner_for
     from runtime.observation import Observation
-    from runtime.xvla_caches import compact_from_call, dense_capture
 
     runner = runner_for(bundle)
     picks = np.unique(np.linspace(0, len(calls.calls) - 1, min(max_calls, len(calls.calls))).astype(int))
     out = []
     for j, i in enumerate(picks):
         c = calls.calls[i]
-        front = runner.front(Observation(c.images, c.state, c.task))
-        inputs, ctx = front.inputs
-        noise = runner.noise(torch.Generator().manual_seed(seed + int(i)))
-        _, x, y, contrib = dense_capture(bundle.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
-        out.append(CallActivations(int(i), c.episode, c.task, front.key,
-                                   [to_numpy(v, np.float16) for v in x.flatten(0, 1)],
-                                   [to_numpy(v, np.float16) for v in y.flatten(0, 1)], to_numpy(contrib)))
+        cap = runner.capture(Observation(c.images, c.state, c.task), runner.noise(torch.Generator().manual_seed(seed + int(i))))
+        out.append(CallActivations(int(i), c.episode, c.task, cap.key, [to_numpy(v, np.float16) for v in cap.x],
+                                   [to_numpy(v, np.float16) for v in cap.y], to_numpy(cap.contributions)))
         if on_call:
             on_call(j + 1, len(picks))
     return out

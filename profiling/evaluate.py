@@ -145,11 +145,14 @@ def pooled(per_task: dict) -> dict:
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
         refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench") -> dict:
-    """`config` "xvla_bench": the embedded X-VLA's closed-loop table, latency on `xvla_bench`."""
+    """`config` names the latency config and so the family: "xvla_bench" gives the embedded X-VLA's closed-loop
+    table, latency on `xvla_bench`."""
     t0 = time.perf_counter()
     tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
     episodes = episodes or (6 if quick else 50)
-    model = "embedded-xvla" if config.startswith("xvla") else "embedded"
+    from runtime.family import family_of_config_name
+
+    model = family_of_config_name(config).embedded  # the closed loop runs the config's family's embedded policy
     per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype,
                             model=model)
     by_method = pooled(per_task)

@@ -15,7 +15,7 @@ from typing import Iterator
 
 import torch
 
-from runtime.config import Pi05Config
+from runtime.pi05.config import Pi05Config
 
 
 def _import_pi05():
@@ -126,7 +126,7 @@ def build_xvla_policy(cfg, seed: int | None = 0, state_dim: int | None = None):
     (X-VLA zero-inits biases and the DomainAware biases, which would hide them from parity)."""
     from lerobot.configs.types import FeatureType, PolicyFeature
 
-    from runtime.xvla import lerobot_xvla_config
+    from runtime.xvla.checkpoint import lerobot_xvla_config
 
     XVLAConfig, XVLAPolicy = _import_xvla()
 

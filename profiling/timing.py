@@ -6,21 +6,9 @@ import contextlib
 import platform
 import statistics
 import time
-from typing import Callable, Iterator
+from typing import Iterator
 
 import torch
-
-
-def measure(fn: Callable[[], object], calls: int, warmup: int = 1) -> list[float]:
-    """Wall times in ms of `calls` runs of fn after `warmup` runs."""
-    for _ in range(warmup):
-        fn()
-    out = []
-    for _ in range(calls):
-        t = time.perf_counter()
-        fn()
-        out.append(1e3 * (time.perf_counter() - t))
-    return out
 
 
 def median(xs: list[float]) -> float:

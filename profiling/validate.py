@@ -27,6 +27,7 @@ import numpy as np
 
 from runtime.arrays import to_numpy
 from runtime.pack import MIN_MASK_OVERLAP, FingerprintMismatch, Pack, open_pack
+from runtime import pack_schema as col
 
 
 @dataclass
@@ -87,10 +88,10 @@ def integrity(pack: Pack) -> Check:
 def coverage(pack: Pack, th: Thresholds) -> list[Check]:
     from runtime.retrieval import best_other_episode_cosine, normalise_rows
 
-    region = pack.array("entries/region")
-    cluster = pack.array("entries/cluster")
+    region = pack.array(col.REGION)
+    cluster = pack.array(col.CLUSTER)
     out = []
-    episode = pack.array("entries/episode")
+    episode = pack.array(col.EPISODE)
     for label, values in (("regions", region), ("clusters", cluster)):
         counts = {int(v): int((values == v).sum()) for v in np.unique(values) if v >= 0}
         thin = {k: v for k, v in counts.items() if v < th.min_entries}
@@ -101,12 +102,12 @@ def coverage(pack: Pack, th: Thresholds) -> list[Check]:
                              for k, v in thin.items()) if thin else f"{len(counts)} {label}, each ≥ {th.min_entries} entries",
                          {"counts": counts, "thin": thin, "thin_episodes": episodes},
                          remedy=_thin_remedy(pack, label, thin, region, cluster, th) if thin else ""))
-    initial = int(pack.array("entries/initial").sum())
+    initial = int(pack.array(col.INITIAL).sum())
     out.append(Check("coverage.initial", initial > 0, f"{initial} initial-state entries" if initial else
                      "no initial-state entries: the first call of an episode has no reference",
                      remedy="" if initial else f"rebuild from episodes recorded from their first call: "
                                                f"{_rebuild(pack)}"))
-    keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
+    keys = normalise_rows(pack.array(col.FEATURES).reshape(pack.num_entries, -1))
     best = np.maximum(best_other_episode_cosine(keys, episode, np.arange(len(keys))), -1.0)  # -1: no other episode
     threshold = pack.fallback_cosine if th.fallback_cosine is None else th.fallback_cosine
     share = float((best >= threshold).mean())
@@ -151,29 +152,25 @@ def error_vs_noise(dense: np.ndarray, resampled: np.ndarray, cached: np.ndarray)
     return float(np.sqrt(np.mean((cached - dense) ** 2))) / max(spread, 1e-9)
 
 
-def consistency(pack: Pack, bundle, entries) -> dict:
-    """Are these entries what this model builds from their stored inputs? Masks rebuilt from the
-    compact inputs and the recorded noise seed (mean top-k overlap with the stored ones), prompt
-    tokens re-made from the stored state and the pack's instruction, and every joint history
-    ending in its entry's state and continuing its episode's previous one."""
+def consistency(pack: Pack, bundle, entries, min_consistency: float = MIN_MASK_OVERLAP) -> tuple[dict, list[str], str]:
+    """Are these entries (the references the fidelity check used) what this model builds from their stored inputs?
+    The family's runner checks what its entries hold (π0.5: masks rebuilt from the compact inputs and the recorded
+    noise seed, prompt tokens re-made from the stored state; X-VLA: proprio and domain re-made); every family's
+    joint histories must end in their entry's state and continue the episode's previous one → (figures, failures,
+    what agreed)."""
     from runtime.family import runner_for
-    from runtime.policy import prompt_tokens
 
-    overlaps = runner_for(bundle).mask_overlaps(pack, entries)
-    state, tokens, mask = (pack.array(f"entries/{a}") for a in ("state", "tokens", "token_mask"))
-    entries = np.asarray(entries, dtype=np.int64)
-    made, made_mask = prompt_tokens(bundle, list(state[entries]), [pack.instructions[0]] * len(entries))
-    token_ok = [bool(np.array_equal(made_mask[r], mask[j]) and np.array_equal(made[r][mask[j]], tokens[j][mask[j]]))
-                for r, j in enumerate(entries)]
-    return {"entries": [int(j) for j in entries], "mask_overlap": float(np.mean(overlaps)) if overlaps else 1.0,
-            "mask_overlap_per_entry": overlaps, "tokens_match": float(np.mean(token_ok)) if token_ok else 1.0,
-            "histories_match": _histories_match(pack)}
+    cons, failed, agreed = runner_for(bundle).consistency(pack, entries, min_consistency)
+    cons["histories_match"] = _histories_match(pack)
+    if cons["histories_match"] < 1.0:
+        failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
+    return cons, failed, f"{agreed} and histories 100 %"
 
 
 def _histories_match(pack: Pack) -> float:
     """The share of joint histories that end in their entry's state and continue its episode's previous one."""
-    state = pack.array("entries/state")
-    history, episode, step = pack.array("entries/history"), pack.array("entries/episode"), pack.array("entries/step")
+    state = pack.array(col.STATE)
+    history, episode, step = pack.array(col.HISTORY), pack.array(col.EPISODE), pack.array(col.STEP)
     at = {(int(e), int(t)): i for i, (e, t) in enumerate(zip(episode, step))}
     history_ok = []
     for i in range(pack.num_entries):
@@ -187,13 +184,12 @@ def _histories_match(pack: Pack) -> float:
 
 def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | None = None) -> Check:
     """Held-out calls cached (at `ratios`, default the pack's) against dense; see the module doc."""
-    episode = pack.array("entries/episode")
+    episode = pack.array(col.EPISODE)
     if len(np.unique(episode)) < 2:
         return Check("fidelity", False, "needs entries from at least two episodes",
                      remedy=f"record at least one more successful episode, then {_rebuild(pack)}")
     rho_p, rho_n = ratios or pack.ratios
-    measure = _measure_xvla if bundle.family == "xvla" else _measure_pi05
-    m, cons, failed, agreed = measure(pack, bundle, th, rho_p, rho_n)
+    m, cons, failed, agreed = _measure(pack, bundle, th, rho_p, rho_n)
     check = _judge(m, cons, failed, agreed, th, rho_p, rho_n)
     if not check.ok:
         check.remedy = (f"if this model built the pack, its stored inputs no longer rebuild what it holds: {_rebuild(pack)}; "
@@ -202,58 +198,36 @@ def fidelity(pack: Pack, bundle, th: Thresholds, ratios: tuple[float, float] | N
     return check
 
 
-def _measure_pi05(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
-    import torch
-
+def _measure(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
+    """Per held-out entry, a reference from another episode (as deploy retrieves it) rebuilt into an entry; per
+    cached layer the share of the context rows' FFN-output change its drift ranking recomputes and the share of
+    the action FFNs' contribution its masks hold; then the cached call against dense and resampled."""
     from profiling.coverage import mask_coverage, token_coverage
-    from runtime.caches import CachedPi05, Ratios, compact_args, dense_denoise_with_contributions, drift
-    from runtime.model import capture_ffn
-    from runtime.ratios import top_count
+    from runtime.caches import drift
+    from runtime.family import runner_for
+    from runtime.ratios import Ratios, top_count
     from runtime.retrieval import normalise_rows, retrieve
 
-    model, cfg = bundle.model, bundle.cfg
-    episode = pack.array("entries/episode")
-    keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
-    hist, states = pack.array("entries/history"), pack.array("entries/state")
-    seeds = pack.array("entries/noise_seed")
+    runner = runner_for(bundle)
+    episode, hist, states = pack.array(col.EPISODE), pack.array(col.HISTORY), pack.array(col.STATE)
+    keys = normalise_rows(pack.array(col.FEATURES).reshape(pack.num_entries, -1))
     picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
-    cached = CachedPi05(model)
-    groups, k_n, P = pack.attrs["groups"], top_count(rho_n, cfg.expert.mlp_dim), cfg.num_visual_tokens
-    m = Measured()
-    tokens_cov, neurons_cov, refs = m.tokens_cov, m.neurons_cov, m.refs
-    layout = pack.arm_layout
+    groups, layout = pack.attrs["groups"], pack.arm_layout
     gripper_cols = layout.grippers if bundle.action_dim == int(pack.attrs["sizes"]["state_dim"]) else []
+    m = Measured()
     for i in picks:
         match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i], layout=layout)
-        entry = pack.reconstruct(model, match.index)
-        refs.append(match.index)
-        args, feats = compact_args(pack.compact_inputs(int(i)))
-        gen = torch.Generator().manual_seed(int(seeds[i]))
-        noise, other = (torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=gen) for _ in range(2))
-        with torch.inference_mode():
-            with capture_ffn(model, "vlm") as recs:
-                prefix = model.prefill(*args, features=feats)
-            dense, contrib = dense_denoise_with_contributions(model, prefix, noise)
-            resampled = model.denoise(prefix, other)
-        tokens_cov.append(float(np.mean([
-            token_coverage(to_numpy(drift(r.x[0, :P], xr)), to_numpy((r.y[0, :P] - yr).float().square().sum(-1)),
-                           [rho_p])["input_ranked"][0] for r, xr, yr in zip(recs, entry.x_ref, entry.y_ref)])))
-        neurons_cov.append(mask_coverage(to_numpy(contrib), [[to_numpy(m) for m in ms] for ms in entry.masks], groups, k_n))
-        approx, _ = cached.run(args, entry, Ratios(rho_p, rho_n), noise, features=feats)
-        m.compare(bundle, dense, resampled, approx, gripper_cols, states[i])
-    cons = consistency(pack, bundle, sorted(set(refs)))
-    failed = []
-    if cons["mask_overlap"] < th.min_consistency:
-        failed.append(f"the stored masks are not what this model builds from the stored inputs (overlap "
-                      f"{100 * cons['mask_overlap']:.1f} %, need {100 * th.min_consistency:.0f} %): the pack was built for "
-                      "other weights, or its entries are mixed up; rebuild it with this model")
-    if cons["tokens_match"] < 1.0:
-        failed.append(f"prompt tokens of {100 * (1 - cons['tokens_match']):.0f} % of the checked entries differ from what "
-                      "this model's tokenizer and normaliser make of their state and instruction; rebuild the pack with "
-                      "this checkpoint directory")
-    if cons["histories_match"] < 1.0:
-        failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
-    return m, cons, failed, f"masks {100 * cons['mask_overlap']:.0f} %, prompt tokens and histories 100 %"
+        m.refs.append(match.index)
+        call = runner.fidelity_call(pack, int(i), pack.reconstruct(bundle.model, match.index), Ratios(rho_p, rho_n))
+        k_n = top_count(rho_n, call.contributions.shape[-1])
+        m.tokens_cov.append(float(np.mean([
+            token_coverage(to_numpy(drift(x, xr)), to_numpy((y - yr).float().square().sum(-1)), [rho_p])["input_ranked"][0]
+            for x, y, xr, yr in zip(call.x, call.y, call.x_ref, call.y_ref)])))
+        m.neurons_cov.append(mask_coverage(to_numpy(call.contributions), [[to_numpy(g) for g in ms] for ms in call.masks],
+                                           groups, k_n))
+        m.compare(bundle, call.dense, call.resampled, call.approx, gripper_cols, states[i])
+    cons, failed, agreed = consistency(pack, bundle, sorted(set(m.refs)), th.min_consistency)
+    return m, cons, failed, agreed
 
 
 _HISTORY_FAIL = ("{:.0f} % of the joint histories do not follow their entries' states: the entries are mixed up; "
@@ -284,68 +258,6 @@ class Measured:
         self.errors.append(float(np.abs(a - b).max()))
         if gripper_cols:
             self.grip.append(float(np.mean((a[:, gripper_cols] > 0.5) == (b[:, gripper_cols] > 0.5))))
-
-
-def _measure_xvla(pack: Pack, bundle, th: Thresholds, rho_p: float, rho_n: float):
-    """X-VLA: per held-out entry, a reference from another episode replayed into an entry; per block and
-    step the share of the context rows' FFN-output change its drift ranking recomputes, the share of the
-    action rows' contribution its masks hold; then the cached loop against dense and resampled."""
-    import torch
-
-    from profiling.coverage import mask_coverage, token_coverage
-    from runtime.caches import drift
-    from runtime.family import runner_for
-    from runtime.ratios import Ratios, top_count
-    from runtime.retrieval import normalise_rows, retrieve
-    from runtime.xvla_caches import compact_call, dense_capture
-
-    model, cfg, runner = bundle.model, bundle.cfg, runner_for(bundle)
-    episode, hist, states = pack.array("entries/episode"), pack.array("entries/history"), pack.array("entries/state")
-    keys = normalise_rows(pack.array("entries/features").reshape(pack.num_entries, -1))
-    picks = np.unique(np.linspace(0, pack.num_entries - 1, min(th.fidelity_calls, pack.num_entries)).astype(int))
-    groups, k_n = pack.attrs["groups"], top_count(rho_n, cfg.mlp_dim)
-    layout = pack.arm_layout
-    gripper_cols = layout.grippers if bundle.action_dim == int(pack.attrs["sizes"]["state_dim"]) else []
-    m = Measured()
-    for i in picks:
-        match = retrieve(keys[i], hist[i], keys, hist, th.top_t, allowed=episode != episode[i], layout=layout)
-        ref = runner.rebuild(pack.compact_inputs(match.index), pack.ratios[1], match.index)
-        m.refs.append(match.index)
-        cur = pack.compact_inputs(int(i))
-        other = torch.randn(cur.noise.shape, generator=torch.Generator().manual_seed(int(i) + 1))
-        with torch.inference_mode():
-            dense, x, y, c = dense_capture(model, cur)
-            ctx, proprio, domain, noise = compact_call(model, cur)
-            resampled = model.denoise(ctx, proprio, domain, other[None].to(noise.dtype))
-            approx, _ = runner.cached.denoise(ctx, proprio, domain, noise, ref, Ratios(rho_p, rho_n))
-        m.tokens_cov.append(float(np.mean([
-            token_coverage(to_numpy(drift(x[b, t], ref.x_ref[b, t])),
-                           to_numpy((y[b, t] - ref.y_ref[b, t]).float().square().sum(-1)), [rho_p])["input_ranked"][0]
-            for b in range(x.shape[0]) for t in range(x.shape[1])])))
-        m.neurons_cov.append(mask_coverage(to_numpy(c), [[to_numpy(g) for g in ms] for ms in ref.masks], groups, k_n))
-        post = model.action_space.postprocess
-        m.compare(bundle, post(dense), post(resampled), post(approx), gripper_cols, states[i])
-    cons = xvla_consistency(pack, bundle)
-    failed = []
-    if cons["proprio_match"] < 1.0:
-        failed.append(f"the proprio of {100 * (1 - cons['proprio_match']):.0f} % of the entries differs from what this "
-                      "model's normaliser makes of their state; rebuild the pack with this checkpoint directory")
-    if cons["domain_match"] < 1.0:
-        failed.append(f"{100 * (1 - cons['domain_match']):.0f} % of the entries were built for another domain id than "
-                      f"this checkpoint's {bundle.meta.get('domain_id', 0)}; rebuild the pack with it")
-    if cons["histories_match"] < 1.0:
-        failed.append(_HISTORY_FAIL.format(100 * (1 - cons["histories_match"])))
-    return m, cons, failed, "proprio, domain and histories 100 %"
-
-
-def xvla_consistency(pack: Pack, bundle) -> dict:
-    """X-VLA entries against this checkpoint: proprio re-made from the stored states (its normaliser), the
-    domain id its pre-processor adds, and the joint histories. The stored context cannot be re-made
-    without the frames; the fingerprint vouches for the weights that made it."""
-    from runtime.family import runner_for
-
-    proprio, domain = runner_for(bundle).input_match(pack)
-    return {"proprio_match": proprio, "domain_match": domain, "histories_match": _histories_match(pack)}
 
 
 def _judge(m: Measured, cons: dict, failed: list[str], agreed: str, th: Thresholds, rho_p: float, rho_n: float) -> Check:

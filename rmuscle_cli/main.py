@@ -55,7 +55,7 @@ class _RMuscleGroup(TyperGroup):
 app = typer.Typer(
     cls=_RMuscleGroup,
     name="rmuscle",
-    help="rMuscle: reuse reference executions to speed up π0.5 policies at fixed workstations.",
+    help="rMuscle: reuse reference executions to speed up π0.5 and X-VLA policies at fixed workstations.",
     no_args_is_help=True,
     pretty_exceptions_show_locals=False,  # locals can hold API keys or huge tensors
     add_completion=False,

@@ -15,22 +15,21 @@ import typer
 
 from rmuscle_cli import options as opt
 from rmuscle_cli.output import console, emit_json
+from runtime.family import names
 from runtime.sources import EMBEDDED_CAMERAS
 
 app = typer.Typer()
 
 
-class Family(str, Enum):
-    pi05 = "pi05"
-    xvla = "xvla"
+Family = Enum("Family", {name: name for name in names()}, type=str)  # the registered families (runtime/family.py)
 
 
 @app.command("new-checkpoint")
 def new_checkpoint(
     out: Annotated[Path, typer.Option(help="Checkpoint directory to write (must be free, or hold one with --overwrite).")],
-    family: Annotated[Family, typer.Option(help="Model family.")] = Family.pi05,
+    family: Annotated[Family, typer.Option(help="Model family.")] = Family("pi05"),
     config: Annotated[str, typer.Option(
-        help="Named sizes: 'tiny' (either family, seconds on a CPU), or pi05's bench/pi05, X-VLA's xvla_embedded/xvla.")] = "tiny",
+        help="Named sizes: 'tiny' (every family, seconds on a CPU), or π0.5's bench/pi05, X-VLA's xvla_embedded/xvla.")] = "tiny",
     cameras: Annotated[str, typer.Option(help="Camera names, comma separated, as your robot sends them.")] = ",".join(EMBEDDED_CAMERAS),
     state_dim: Annotated[int, typer.Option(callback=opt.number(1, 256), help="Joint-state size.")] = 14,
     action_dim: Annotated[Optional[int], typer.Option(callback=opt.number(1, 256), help="Action size (default: the state's).")] = None,

@@ -15,9 +15,11 @@ Model = Annotated[Optional[str], typer.Option(
          "the dataset, else 'embedded').")]
 ServedModel = Annotated[str, typer.Option(help="'embedded', 'embedded-xvla' or a LeRobot pi05/xvla checkpoint directory.")]
 Config = Annotated[Optional[str], typer.Option(
-    help="Named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants.")]
+    help="π0.5's named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants "
+         "(an X-VLA checkpoint's config.json records every size).")]
 Tokenizer = Annotated[Optional[Path], typer.Option(
-    help="PaliGemma's SentencePiece tokenizer.model, for a checkpoint saved without one (LeRobot saves none).")]
+    help="The checkpoint's tokenizer when it was saved without one (LeRobot saves none): PaliGemma's SentencePiece "
+         "tokenizer.model for π0.5, BART's tokenizer.json for X-VLA.")]
 LeRobotVersion = Annotated[Optional[str], typer.Option(
     "--lerobot-version", help="0.4, 0.5 or 0.6: the LeRobot that wrote the checkpoint, for one whose files cannot "
                               "tell (default: told from its files; README 'Which LeRobot').")]

@@ -24,7 +24,6 @@ class CodecError(BadInputError):
     """A frame is not valid msgpack or holds an array that does not add up."""
 
 
-
 def clip(value, limit: int = 80) -> str:
     """An input's repr for an error message, at most `limit` characters: errors never echo much of the input."""
     r = repr(value)

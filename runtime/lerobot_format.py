@@ -97,22 +97,22 @@ class Detected:
 
 def detect_version(path: Path, conf: dict, keys: set[str], metadata: dict,
                    embeddings_differ: bool | None = None) -> Detected:
-    """Bound the version from below and above with every signal the files give. `embeddings_differ`: whether a
-    π0.5's saved `embed_tokens` differs from its `lm_head` (None: not compared yet, or not both saved)."""
+    """Bound the version of a π0.5 checkpoint's LeRobot from below and above with every signal the files give.
+    `embeddings_differ`: whether its saved `embed_tokens` differs from its `lm_head` (None: not compared yet, or
+    not both saved)."""
     lo, hi, why = [], [], []  # bounds, as indices into VERSIONS
     if metadata.get(MARKER) in VERSIONS:
         i = VERSIONS.index(metadata[MARKER])
         lo.append(i), hi.append(i), why.append(f"written by rMuscle in LeRobot {metadata[MARKER]}'s layout")
     pending = False
-    if conf.get("type") == "pi05":
-        if PI05_EMBED not in keys:
-            hi.append(0), why.append("lm_head saved alone (tied, transformers 4: LeRobot 0.4)")
-        elif embeddings_differ:
-            lo.append(1), why.append("embed_tokens saved apart from lm_head (untied, transformers 5: LeRobot >= 0.5)")
-        elif embeddings_differ is None:
-            pending = True
-        else:
-            why.append("embed_tokens saved equal to lm_head (tied: LeRobot 0.4, or 0.5.0 with the VLM frozen)")
+    if PI05_EMBED not in keys:
+        hi.append(0), why.append("lm_head saved alone (tied, transformers 4: LeRobot 0.4)")
+    elif embeddings_differ:
+        lo.append(1), why.append("embed_tokens saved apart from lm_head (untied, transformers 5: LeRobot >= 0.5)")
+    elif embeddings_differ is None:
+        pending = True
+    else:
+        why.append("embed_tokens saved equal to lm_head (tied: LeRobot 0.4, or 0.5.0 with the VLM frozen)")
     if "use_relative_actions" in conf or _step(_steps(path, PREPROCESSOR), "relative_actions_processor"):
         lo.append(1), why.append("relative-action settings (LeRobot >= 0.5.1)")
     else:
@@ -206,5 +206,3 @@ def xvla_format(path: Path, conf: dict, native_keys: bool, override: str | None 
 def check_override(value: str | None) -> None:
     if value is not None and value not in VERSIONS:
         raise BadInputError(f"{FLAG} {value!r}: choose one of {', '.join(VERSIONS)}")
-
-

@@ -18,7 +18,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from runtime.config import Pi05Config
 from runtime.errors import ObservationError
 
 IMAGE_PREFIX = "observation/images/"
@@ -58,11 +57,6 @@ class ObservationSpec:
         if len(set(mapping.values())) < len(mapping):
             raise ValueError(f"--camera-map maps two robot cameras onto one checkpoint camera: {mapping}")
         return replace(self, camera_map=tuple(sorted(mapping.items())))
-
-    @classmethod
-    def for_model(cls, cfg: Pi05Config, state_dim: int | None = None, cameras: tuple[str, ...] | None = None):
-        cams = cameras or tuple(f"cam{i}" for i in range(cfg.num_cameras))
-        return cls(cams, cfg.vision.image_size, state_dim or cfg.max_state_dim)
 
     def as_dict(self) -> dict:
         """Flat key → {"shape", "dtype", …}; what a client needs to build a valid observation (the shape

@@ -17,49 +17,15 @@ from typing import Any
 import numpy as np
 
 from runtime.errors import BadInputError, CheckFailedError
+from runtime import pack_schema as col
 
 FORMAT = "rmuscle-pack"
 FORMAT_VERSION = 1
 SUPPORTED_VERSIONS = (1,)
 
-PI05, XVLA = "pi05", "xvla"  # model families (`model_family`; packs older than the attribute are π0.5's)
-FAMILIES = (PI05, XVLA)
+# packs older than the `model_family` attribute are π0.5's (the registry's first family)
+LEGACY_FAMILY = "pi05"
 
-# array → (dtype, shape as attribute names / literals); N = entries. Columns every family stores:
-_COMMON: dict[str, tuple[str, tuple[str, ...]]] = {
-    "entries/state": ("float32", ("N", "state_dim")),
-    "entries/history": ("float32", ("N", "history_len", "state_dim")),
-    "entries/episode": ("int32", ("N",)),
-    "entries/step": ("int32", ("N",)),
-    "entries/frame": ("int32", ("N",)),
-    "entries/region": ("int32", ("N",)),
-    "entries/cluster": ("int32", ("N",)),
-    "entries/initial": ("bool", ("N",)),
-    "entries/noise_seed": ("int64", ("N",)),
-}
-# π0.5: SigLIP features at the retrieval layer + prompt tokens (a prefill rebuilds x̄, ȳ), ranked masks.
-SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
-    "entries/features": ("float16", ("N", "cameras", "tokens_per_image", "vision_width")),
-    "entries/img_masks": ("bool", ("N", "cameras")),
-    "entries/tokens": ("int32", ("N", "prompt_len")),
-    "entries/token_mask": ("bool", ("N", "prompt_len")),
-    **_COMMON,
-    "masks/indices": ("int32", ("N", "expert_layers", "groups", "mask_k")),
-}
-# X-VLA: Florence-2's context (encoder rows, then the other views' image rows), proprio and domain;
-# a replay of the reference's denoising loop rebuilds x̄, ȳ and the masks (runtime.xvla_caches).
-XVLA_SCHEMA: dict[str, tuple[str, tuple[str, ...]]] = {
-    "entries/features": ("float16", ("N", "context_rows", "projection_dim")),
-    "entries/proprio": ("float32", ("N", "proprio_dim")),
-    "entries/domain": ("int32", ("N",)),
-    **_COMMON,
-}
-SCHEMAS = {PI05: SCHEMA, XVLA: XVLA_SCHEMA}
-
-SIZES = ("cameras", "tokens_per_image", "vision_width", "prompt_len", "state_dim", "history_len", "expert_layers",
-         "groups", "mask_k")
-XVLA_SIZES = ("cameras", "context_rows", "vlm_rows", "projection_dim", "proprio_dim", "state_dim", "history_len",
-              "depth", "groups")
 _POS_INT = {"type": "integer", "minimum": 1}
 _RATIO = {"type": "number", "exclusiveMinimum": 0, "maximum": 1}
 
@@ -83,20 +49,23 @@ def safe_task_name(name: str) -> bool:
     return re.fullmatch(TASK_NAME, name) is not None
 
 
-def attrs_schema(family: str = PI05) -> dict:
+def attrs_schema(family: str = LEGACY_FAMILY) -> dict:
     """The root attributes a reader relies on (docs/pack_format.md), checked once in `open_pack`."""
-    sizes = SIZES if family == PI05 else XVLA_SIZES
+    from runtime.family import family_named, names
+
+    spec = family_named(family)
+    sizes = spec.pack_sizes
     return {
         "type": "object",
         "required": ["task", "instructions", "num_entries", "num_episodes", "model_fingerprint", "model_config",
                      "rho_p", "rho_n", "groups", "cameras", "regions", "sizes", "manifest"]
-                    + (["feature_layer"] if family == PI05 else ["model_family"]),
+                    + list(spec.pack_attrs),
         "properties": {
             # part of file names (`--pack-dir`'s `<task>.v<N>.zarr`): a name, never a path
             "task": {"type": "string", "pattern": TASK_NAME},
             "instructions": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
             "num_entries": _POS_INT, "num_episodes": _POS_INT, "version": _POS_INT,
-            "model_family": {"enum": list(FAMILIES)},
+            "model_family": {"enum": list(names())},
             "model_fingerprint": {"type": "string", "minLength": 1},
             "model_config": {"type": "object"},
             "feature_layer": {"type": "integer", "minimum": 0},
@@ -106,7 +75,7 @@ def attrs_schema(family: str = PI05) -> dict:
             "cameras": {"type": "array", "minItems": 1, "items": {"type": "string", "minLength": 1}},
             "regions": {"type": "array", "items": {"type": "integer", "minimum": 0}},
             "sizes": {"type": "object", "required": list(sizes), "properties": {k: _POS_INT for k in sizes}},
-            "manifest": {"type": "object", "required": list(SCHEMAS[family]), "additionalProperties": {
+            "manifest": {"type": "object", "required": list(spec.pack_schema), "additionalProperties": {
                 "type": "object", "required": ["sha256", "chunks"],
                 "properties": {"sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
                                "chunks": {"type": "integer", "minimum": 0}}}},
@@ -122,7 +91,7 @@ def attrs_schema(family: str = PI05) -> dict:
     }
 
 
-ATTRS_SCHEMA = attrs_schema(PI05)
+ATTRS_SCHEMA = attrs_schema(LEGACY_FAMILY)  # π0.5's; `attrs_schema(family)` gives each family's
 MAX_POSITION = 1 << 24  # episode ids, steps and frames beyond this are a writer's bug, not a recording
 
 
@@ -200,11 +169,18 @@ class Pack:
     @property
     def family(self) -> str:
         """The model family it was built for (`model_family`; packs older than the attribute: π0.5)."""
-        return str(self.attrs.get("model_family", PI05))
+        return str(self.attrs.get("model_family", LEGACY_FAMILY))
+
+    @property
+    def family_spec(self):
+        """That family (runtime.family.Family): its schema and what its entries are."""
+        from runtime.family import family_named
+
+        return family_named(self.family)
 
     @property
     def schema(self) -> dict[str, tuple[str, tuple[str, ...]]]:
-        return SCHEMAS[self.family]
+        return self.family_spec.pack_schema
 
     @property
     def ratios(self) -> tuple[float, float]:
@@ -241,76 +217,27 @@ class Pack:
 
     def compact_inputs(self, i: int):
         """Entry i's compact inputs as tensors (what reconstruction needs): π0.5's `CompactInputs`, X-VLA's
-        `XVLACompact` (its reference noise drawn again from the entry's seed)."""
-        import torch
-
-        from runtime.caches import CompactInputs
-
-        e = self.entry(i)
-        if self.family == XVLA:
-            return self._xvla_compact(i, e)
-        vocab = self.model_config.vocab_size
-        if not np.all(np.isfinite(e["features"])):
-            raise PackCorrupt(f"{self.pack_id}: entry {i}'s features hold NaN or inf")
-        if e["tokens"].size and (e["tokens"].min() < 0 or e["tokens"].max() >= vocab):
-            raise PackCorrupt(f"{self.pack_id}: entry {i}'s prompt tokens lie outside the vocabulary 0..{vocab - 1}")
-        return CompactInputs(torch.from_numpy(e["features"].astype(np.float32)), torch.from_numpy(e["img_masks"]),
-                             torch.from_numpy(e["tokens"].astype(np.int64)), torch.from_numpy(e["token_mask"]))
-
-    def _xvla_compact(self, i: int, e: dict):
-        import torch
-
-        from runtime.xvla_caches import XVLACompact, reference_noise
-
-        cfg, vlm_rows = self.model_config, int(self.attrs["sizes"]["vlm_rows"])
-        if not np.all(np.isfinite(e["features"])) or not np.all(np.isfinite(e["proprio"])):
-            raise PackCorrupt(f"{self.pack_id}: entry {i}'s context or proprio holds NaN or inf")
-        if not 0 <= int(e["domain"]) < cfg.num_domains:
-            raise PackCorrupt(f"{self.pack_id}: entry {i}'s domain {int(e['domain'])} lies outside 0..{cfg.num_domains - 1}")
-        ctx = torch.from_numpy(e["features"].astype(np.float32))
-        return XVLACompact(ctx[:vlm_rows], ctx[vlm_rows:], torch.from_numpy(e["proprio"]), int(e["domain"]),
-                           reference_noise(cfg, int(e["noise_seed"])))
+        `XVLACompact` (its reference noise drawn again from the entry's seed); a damaged value raises `PackCorrupt`."""
+        return self.family_spec.pack_compact(self, i, self.entry(i))
 
     @property
     def model_config(self):
         """The config the pack was built for: a `Pi05Config` or an `XVLAConfig`."""
-        return config_from_dict(self.family, self.attrs["model_config"])
+        return self.family_spec.config_from_dict(self.attrs["model_config"])
 
     def masks(self, i: int) -> list:
         """Entry i's ranked masks: [expert layer][group] int64 tensors (indices outside the expert's neurons
         are a damaged pack: `PackCorrupt`). π0.5 packs only: X-VLA's replay rebuilds its masks."""
-        import torch
-
-        if self.family != PI05:
-            raise PackError(f"{self.pack_id} is an {self.family} pack: its masks are rebuilt on reconstruction")
-
-        idx = self.group["masks/indices"][i]  # [layers, groups, K]
-        width = self.model_config.expert.mlp_dim
-        if idx.size and (idx.min() < 0 or idx.max() >= width):
-            raise PackCorrupt(f"{self.pack_id}: entry {i}'s masks hold neuron indices outside 0..{width - 1}")
-        return [[torch.from_numpy(g.astype(np.int64)) for g in layer] for layer in idx]
+        return self.family_spec.pack_masks(self, i)
 
     def reconstruct(self, model, i: int):
         """Entry i expanded into a full reference entry: a dense prefill on its compact inputs (π0.5), a
         dense replay of its denoising loop (X-VLA)."""
-        from runtime.caches import reconstruct_entry
-
-        if self.family == XVLA:
-            from runtime.xvla_caches import reconstruct_xvla_entry
-
-            return reconstruct_xvla_entry(model, self.compact_inputs(i), float(self.attrs["rho_n"]))
-        return reconstruct_entry(model, self.compact_inputs(i), self.masks(i), float(self.attrs["rho_n"]), entry_id=i)
+        return self.family_spec.reconstruct(self, model, i)
 
     def entry_nbytes(self, bytes_per_value: int = 4) -> int:
         """M_entry: one reconstructed entry's bytes at this pack's ρn, in a precision of `bytes_per_value`."""
-        if self.family == XVLA:
-            from runtime.xvla_caches import xvla_entry_nbytes
-
-            return xvla_entry_nbytes(self.model_config, int(self.attrs["sizes"]["context_rows"]), bytes_per_value,
-                                     self.ratios[1], len(self.attrs["groups"]))
-        from runtime.ratios import entry_nbytes
-
-        return entry_nbytes(self.model_config, bytes_per_value, self.ratios[1])
+        return self.family_spec.entry_nbytes(self, bytes_per_value)
 
     def nbytes_stored(self) -> int:
         return int(self.attrs.get("stored_bytes", 0))
@@ -347,45 +274,31 @@ class Pack:
         given arrays may hold the features' row norms, "features_norms", in place of the features)."""
         get = (lambda n: arrays[n]) if arrays is not None else self.array
         problems = []
-        for name in ("entries/episode", "entries/step", "entries/frame"):
+        for name in (col.EPISODE, col.STEP, col.FRAME):
             a = get(name)
             if a.size and (a.min() < 0 or a.max() >= MAX_POSITION):
                 problems.append(f"{name}: values outside 0..{MAX_POSITION - 1} ({a.min()}..{a.max()})")
-        for name in ("entries/region", "entries/cluster"):
+        for name in (col.REGION, col.CLUSTER):
             a = get(name)
             if a.size and (a.min() < -1 or a.max() >= 1 << 16):
                 problems.append(f"{name}: values outside -1..65535 ({a.min()}..{a.max()})")
-        initial = get("entries/initial")
+        initial = get(col.INITIAL)
         if not initial.any():
             problems.append("entries/initial: no entry is an episode's first call")
-        elif not np.array_equal(initial, get("entries/step") == 0):
+        elif not np.array_equal(initial, get(col.STEP) == 0):
             problems.append("entries/initial: disagrees with entries/step (an episode's first call is its step 0)")
-        history, state = get("entries/history"), get("entries/state")
+        history, state = get(col.HISTORY), get(col.STATE)
         if history.size and not np.array_equal(history[:, -1], state):
             problems.append("entries/history: a joint history does not end in its entry's state")
-        base = get("entries/noise_seed") - get("entries/step")  # the episode's seed × 1000 (entry_noise_seed)
-        episode = get("entries/episode")
+        base = get(col.NOISE_SEED) - get(col.STEP)  # the episode's seed × 1000 (entry_noise_seed)
+        episode = get(col.EPISODE)
         if base.size and any(len(np.unique(base[episode == e])) > 1 for e in np.unique(episode)):
             problems.append("entries/noise_seed: not its episode's seed and its step (the noise its reference ran with)")
-        for name in ("entries/state", "entries/history", "entries/features"):
-            a = arrays["features_norms"] if name == "entries/features" and arrays and "features_norms" in arrays else get(name)
+        for name in (col.STATE, col.HISTORY, col.FEATURES):
+            a = arrays["features_norms"] if name == col.FEATURES and arrays and "features_norms" in arrays else get(name)
             if not np.all(np.isfinite(a)):
                 problems.append(f"{name}: holds NaN or inf")
-        if self.family == XVLA:
-            d, n_dom = get("entries/domain"), self.model_config.num_domains
-            if d.size and (d.min() < 0 or d.max() >= n_dom):
-                problems.append(f"entries/domain: domain ids outside 0..{n_dom - 1} ({d.min()}..{d.max()})")
-            if not np.all(np.isfinite(get("entries/proprio"))):
-                problems.append("entries/proprio: holds NaN or inf")
-            return problems
-        width, vocab = self.model_config.expert.mlp_dim, self.model_config.vocab_size
-        m, t = get("masks/indices"), get("entries/tokens")
-        if m.size and (m.min() < 0 or m.max() >= width):
-            problems.append(f"masks/indices: neuron indices outside 0..{width - 1} ({m.min()}..{m.max()})")
-        elif m.size and (np.diff(np.sort(m, axis=-1), axis=-1) == 0).any():
-            problems.append("masks/indices: a mask names a neuron twice (a ranked mask holds each once)")
-        if t.size and (t.min() < 0 or t.max() >= vocab):
-            problems.append(f"entries/tokens: token ids outside 0..{vocab - 1}")
+        problems += self.family_spec.range_problems(self, get)
         return problems
 
     def verify_for_serving(self) -> tuple[list[str], dict[str, np.ndarray]]:
@@ -408,11 +321,11 @@ class Pack:
             stored = _stored_chunks(arr)
             if stored is not None and stored < manifest[name]["chunks"]:
                 problems.append(f"{name}: {manifest[name]['chunks'] - stored} of {manifest[name]['chunks']} chunks are missing")
-            elif name != "entries/features" and content_hash(arrays[name]) != manifest[name]["sha256"]:
+            elif name != col.FEATURES and content_hash(arrays[name]) != manifest[name]["sha256"]:
                 problems.append(f"{name}: content checksum does not match the manifest")
         if problems:
             return problems, arrays
-        arrays["retrieval_keys"], arrays["features_norms"] = unit_rows(arrays.pop("entries/features"))
+        arrays["retrieval_keys"], arrays["features_norms"] = unit_rows(arrays.pop(col.FEATURES))
         return self.check_values(arrays), arrays
 
 
@@ -428,39 +341,24 @@ def _check_attrs(url: str, attrs: dict) -> None:
     """Types, ranges and required keys of the root attributes, and their agreement with the model config."""
     import jsonschema
 
-    family = attrs.get("model_family", PI05)
-    if family not in FAMILIES:
-        raise PackError(f"{url}: attribute model_family {family!r} is not one of {list(FAMILIES)}; rebuild it with "
+    from runtime.family import family_named, names
+
+    family = attrs.get("model_family", LEGACY_FAMILY)
+    if family not in names():
+        raise PackError(f"{url}: attribute model_family {family!r} is not one of {list(names())}; rebuild it with "
                         "`rmuscle build-pack`")
+    spec = family_named(family)
     try:
         jsonschema.validate(attrs, attrs_schema(family))
     except jsonschema.ValidationError as exc:
         where = "/".join(map(str, exc.absolute_path)) or "the root"
         raise PackError(f"{url}: attribute {where}: {exc.message[:160]}; rebuild it with `rmuscle build-pack`") from None
     try:
-        cfg = config_from_dict(family, attrs["model_config"])
+        cfg = spec.config_from_dict(attrs["model_config"])
     except Exception as exc:  # noqa: BLE001 - any malformed config reads the same to a user
         raise PackError(f"{url}: attribute model_config is not a model config ({type(exc).__name__}: "
                         f"{str(exc)[:120]}); rebuild it with `rmuscle build-pack`") from None
-    sizes = attrs["sizes"]
-    if family == XVLA:
-        agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "depth": cfg.depth,
-                 "projection_dim": cfg.projection_dim, "proprio_dim": cfg.dim_proprio}
-        # the encoder's rows are the main view's image tokens and the padded prompt; each other view adds its tokens
-        per_view = sizes["vlm_rows"] - cfg.tokenizer_max_length
-        if per_view < 1 or sizes["context_rows"] != sizes["vlm_rows"] + (len(attrs["cameras"]) - 1) * per_view:
-            raise PackError(f"{url}: sizes.vlm_rows {sizes['vlm_rows']} and context_rows {sizes['context_rows']} do not "
-                            f"fit {len(attrs['cameras'])} views and a {cfg.tokenizer_max_length}-token prompt; "
-                            "rebuild it with `rmuscle build-pack`")
-    else:
-        agree = {"cameras": len(attrs["cameras"]), "groups": len(attrs["groups"]), "expert_layers": cfg.expert.depth,
-                 "vision_width": cfg.vision.width, "prompt_len": cfg.tokenizer_max_length}
-    for key, want in agree.items():
-        if sizes[key] != want:
-            raise PackError(f"{url}: sizes.{key} is {sizes[key]}, its model config and attributes say {want}; "
-                            "rebuild it with `rmuscle build-pack`")
-    if family == PI05 and sizes["mask_k"] > cfg.expert.mlp_dim:
-        raise PackError(f"{url}: sizes.mask_k {sizes['mask_k']} exceeds the expert's {cfg.expert.mlp_dim} neurons")
+    spec.check_pack_sizes(url, attrs, cfg)
     steps = [s for g in attrs["groups"] for s in g]
     if max(steps) >= cfg.num_steps:
         raise PackError(f"{url}: attribute groups names denoise step {max(steps)}; the model has {cfg.num_steps}")
@@ -468,7 +366,9 @@ def _check_attrs(url: str, attrs: dict) -> None:
 
 def _check_schema(url: str, group, attrs: dict) -> None:
     sizes = attrs.get("sizes") or {}
-    schema = SCHEMAS[attrs.get("model_family", PI05)]
+    from runtime.family import family_named
+
+    schema = family_named(attrs.get("model_family", LEGACY_FAMILY)).pack_schema
     arrays, missing = {}, []
     for name in schema:
         try:
@@ -585,25 +485,13 @@ def _refuse_links(url: str) -> None:
                                 "rebuild it with `rmuscle build-pack`")
 
 
-def config_from_dict(family: str, d: dict):
-    """A pack's `model_config` attribute → the family's config."""
-    if family == XVLA:
-        from runtime.xvla_config import XVLAConfig
-
-        return XVLAConfig.from_dict(d)
-    from runtime.config import Pi05Config
-
-    return Pi05Config.from_dict(d)
-
-
-FAMILY_NAMES = {PI05: "π0.5", XVLA: "X-VLA"}
-
-
 def family_mismatch(pack: Pack, family: str) -> str | None:
     """Why `pack` cannot serve a model of `family` (completing "PACK …"), or None when it can."""
+    from runtime.family import family_named
+
     if pack.family == family:
         return None
-    return (f"is a {FAMILY_NAMES[pack.family]} pack, the model given is {FAMILY_NAMES.get(family, family)}; "
+    return (f"is a {pack.family_spec.label} pack, the model given is {family_named(family).label}; "
             "build a pack for it with `rmuscle build-pack --model` that checkpoint")
 
 
@@ -664,14 +552,14 @@ def pack_versions(pack: Pack) -> list[dict]:
 def pack_summary(pack: Pack, window: int = 20) -> dict:
     """What `rmuscle inspect` shows: identity, contents, ratios, and memory estimates."""
     a = pack.attrs
-    regions = np.bincount(pack.array("entries/region"), minlength=max(a["regions"]) + 1 if a["regions"] else 0)
-    clusters = pack.array("entries/cluster")
+    regions = np.bincount(pack.array(col.REGION), minlength=max(a["regions"]) + 1 if a["regions"] else 0)
+    clusters = pack.array(col.CLUSTER)
     cfg = pack.model_config
     m_fp32, m_bf16 = pack.entry_nbytes(4), pack.entry_nbytes(2)
     return {
         "model_family": pack.family, "pack": pack.url, "format": a["format"], "format_version": a["format_version"], "task": a["task"],
         "instructions": a["instructions"], "entries": pack.num_entries, "episodes": a["num_episodes"],
-        "initial_entries": int(pack.array("entries/initial").sum()),
+        "initial_entries": int(pack.array(col.INITIAL).sum()),
         "regions": {int(r): int(c) for r, c in enumerate(regions) if c},
         "clusters": {int(c): int((clusters == c).sum()) for c in np.unique(clusters)},
         "rho_p": a["rho_p"], "rho_n": a["rho_n"], "groups": a["groups"], "feature_layer": a.get("feature_layer"),

@@ -3,7 +3,7 @@
 `auto` picks bfloat16 where matmuls run natively in it (a CPU with AMX-BF16 or AVX512-BF16,
 read from the CPU's own flags, or a CUDA device) and float32 elsewhere: without native support
 oneDNN emulates bf16 GEMMs, which is slower than float32. Whatever the choice, norms, softmax
-and the flow update run in float32 (runtime/model.py). `RMUSCLE_NATIVE_BF16=0|1` overrides the
+and the flow update run in float32 (runtime/pi05/model.py). `RMUSCLE_NATIVE_BF16=0|1` overrides the
 detection (a VM whose flags are wrong; tests that must not depend on the machine they run on).
 """
 

@@ -1,45 +1,19 @@
-"""Prompt, state bins, tokenizers and normaliser statistics (LeRobot's pi05 processor, natively).
-
-The pi05 prompt carries the discretised state: `"Task: <instr>, State: <b1 b2 …>;\\nAction: "`
-with each normalised state dimension cut into 256 bins over [-1, 1] (LeRobot
-`Pi05PrepareStateTokenizerProcessorStep`, openpi `PaligemmaTokenizer.tokenize`): padded to
-`max_state_dim` first by LeRobot 0.4, only the robot's dimensions from 0.5 on.
-"""
+"""What every family's input and output transforms share: the normaliser (LeRobot's statistics files and
+modes), its processor steps, the tokenizer interface. Each family's own transforms are
+runtime/<family>/preprocess.py."""
 
 from __future__ import annotations
 
 import json
-import re
-import zlib
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
 
 import numpy as np
 
-from runtime.errors import BadInputError, CheckpointError
+from runtime.errors import CheckpointError
 
 ASSETS = Path(__file__).parent / "assets"
-TINY_TOKENIZER = ASSETS / "tiny_tokenizer.json"
-# X-VLA's tokenizer for the workstation: BART's layout, trained on its instructions (builders/xvla_tokenizer.py)
-XVLA_TOKENIZER = ASSETS / "xvla_tokenizer" / "tokenizer.json"
-
-
-# ----------------------------------------------------------------------------- prompt
-def discretize_state(state: np.ndarray, max_state_dim: int, padded: bool = True) -> np.ndarray:
-    """Normalised state [B, Ds] → bin ids [B, max_state_dim] (zero-padded first: LeRobot 0.4) or [B, Ds]
-    (`padded=False`: LeRobot >= 0.5). Not clipped, as no LeRobot clips: below -1 is bin -1, above 1 bin 255."""
-    state = np.asarray(state, dtype=np.float32)
-    if state.shape[-1] > max_state_dim:
-        raise BadInputError(f"state has {state.shape[-1]} dims but the model takes at most {max_state_dim}")
-    if padded:
-        state = np.concatenate([state, np.zeros((*state.shape[:-1], max_state_dim - state.shape[-1]), np.float32)], -1)
-    return np.digitize(state, bins=np.linspace(-1, 1, 256 + 1)[:-1]) - 1
-
-
-def build_prompt(task: str, state_bins: np.ndarray) -> str:
-    cleaned = task.strip().replace("_", " ").replace("\n", " ")
-    return f"Task: {cleaned}, State: {' '.join(map(str, state_bins.tolist()))};\nAction: "
 
 
 # ----------------------------------------------------------------------------- tokenizers
@@ -48,78 +22,6 @@ class Tokenizer(Protocol):
     pad_id: int
 
     def encode(self, text: str) -> list[int]: ...
-
-
-@dataclass
-class TinyTokenizer:
-    """A small deterministic word-level tokenizer for the embedded model (no downloads).
-
-    Pieces listed in the JSON file get their own ids; numbers 0..255 are single tokens (the
-    state bins); any other word hashes (CRC-32) into the remaining ids, so every text encodes.
-    """
-
-    vocab_size: int
-    pieces: dict[str, int]
-    pad_id: int = 0
-    bos_id: int = 2
-    first_hashed: int = field(default=0)
-    _split = re.compile(r"\d+|[a-z]+|[^\sa-z\d]|\n")
-
-    @classmethod
-    def load(cls, path: Path = TINY_TOKENIZER) -> TinyTokenizer:
-        spec = json.loads(Path(path).read_text())
-        pieces = {p: i for i, p in enumerate(spec["pieces"])}
-        return cls(vocab_size=spec["vocab_size"], pieces=pieces, pad_id=pieces["<pad>"], bos_id=pieces["<bos>"],
-                   first_hashed=len(pieces))
-
-    def encode(self, text: str) -> list[int]:
-        ids = [self.bos_id]
-        span = self.vocab_size - self.first_hashed
-        for piece in self._split.findall(text.lower()):
-            idx = self.pieces.get(piece)
-            ids.append(idx if idx is not None else self.first_hashed + zlib.crc32(piece.encode()) % span)
-        return ids
-
-
-@dataclass
-class SentencePieceTokenizer:
-    """The real PaliGemma tokenizer from its SentencePiece model file (bos prepended, as HF does)."""
-
-    path: Path
-
-    def __post_init__(self) -> None:
-        try:
-            import sentencepiece
-        except ImportError as exc:  # pragma: no cover - declared dependency
-            raise BadInputError("the sentencepiece package is needed for a .model tokenizer: pip install sentencepiece") from exc
-        if not Path(self.path).is_file():
-            raise BadInputError(f"tokenizer file {self.path} does not exist; pass the PaliGemma tokenizer.model path")
-        self._sp = sentencepiece.SentencePieceProcessor(model_file=str(self.path))
-        self.vocab_size = self._sp.get_piece_size()
-        self.pad_id = self._sp.pad_id() if self._sp.pad_id() >= 0 else 0
-
-    def encode(self, text: str) -> list[int]:
-        return [self._sp.bos_id(), *self._sp.encode(text)]
-
-
-def load_tokenizer(path: str | Path | None) -> Tokenizer:
-    if path is None:
-        return TinyTokenizer.load()
-    path = Path(path)
-    if path.suffix == ".json":
-        return TinyTokenizer.load(path)
-    return SentencePieceTokenizer(path)
-
-
-def tokenize(prompts: list[str], tokenizer: Tokenizer, max_length: int) -> tuple[np.ndarray, np.ndarray]:
-    """→ tokens int64 [B, L] right-padded/truncated to `max_length`, mask bool [B, L]."""
-    tokens = np.full((len(prompts), max_length), tokenizer.pad_id, dtype=np.int64)
-    mask = np.zeros((len(prompts), max_length), dtype=bool)
-    for i, p in enumerate(prompts):
-        ids = tokenizer.encode(p)[:max_length]
-        tokens[i, : len(ids)] = ids
-        mask[i, : len(ids)] = True
-    return tokens, mask
 
 
 # ----------------------------------------------------------------------------- normaliser

@@ -5,7 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from runtime.config import Pi05Config
 from runtime.errors import CacheEntryError
 
 
@@ -34,17 +33,6 @@ def groups_for(num_steps: int, num_groups: int = 2) -> list[list[int]]:
     bounds = [round(g * num_steps / num_groups) for g in range(num_groups + 1)]
     return [list(range(bounds[g], bounds[g + 1])) for g in range(num_groups) if bounds[g] < bounds[g + 1]]
 
-
-def live_vlm_layers(cfg: Pi05Config) -> int:
-    """VLM layers whose FFN runs in a prefill: all but the last (whose output nothing reads)."""
-    return cfg.vlm.depth - 1
-
-
-def entry_nbytes(cfg: Pi05Config, bytes_per_value: int = 2, rho_n: float = 0.5, num_groups: int = 2) -> int:
-    """M_entry: x̄ and ȳ of the visual rows per live VLM layer, plus int32 masks per expert layer/group."""
-    states = 2 * live_vlm_layers(cfg) * cfg.num_visual_tokens * cfg.vlm.width * bytes_per_value
-    masks = cfg.expert.depth * num_groups * top_count(rho_n, cfg.expert.mlp_dim) * 4
-    return states + masks
 
 
 

@@ -19,7 +19,6 @@ EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_x
 EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA)
 EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded models see
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
-FAMILIES = ("pi05", "xvla")  # config.json `type`s rMuscle runs
 
 
 def location(source: str | Path) -> str:
@@ -43,36 +42,31 @@ def read_config(path: Path) -> dict[str, Any]:
 
 
 def check_model(source: str | Path, config: str | None = None, tokenizer: str | Path | None = None,
-                lerobot_version: str | None = None) -> str:
-    """The family ("pi05" | "xvla") of the model `--model` names, or a one-line refusal naming the fix (a
+                lerobot_version: str | None = None):
+    """The family (runtime.family.Family) of the model `--model` names, or a one-line refusal naming the fix (a
     checkpoint whose files disagree on the LeRobot that wrote it included: runtime/lerobot_format.py)."""
-    from runtime.lerobot_format import check_override, decide, detect_version, safetensors_header
+    from runtime.family import family_of_config, family_of_embedded
+    from runtime.lerobot_format import check_override
 
     check_override(lerobot_version)
-    if str(source) in EMBEDDED_NAMES:
+    embedded = family_of_embedded(str(source))
+    if embedded is not None:
         if config is not None or tokenizer is not None or lerobot_version is not None:
             raise BadInputError("the embedded policy brings its own config, tokenizer and format; drop "
                                 "--config/--tokenizer/--lerobot-version or pass --model CHECKPOINT_DIR")
-        return "xvla" if str(source) == EMBEDDED_XVLA else "pi05"
+        return embedded
     path = Path(source)
     if not path.is_dir():
         raise CheckpointError(f"--model {path}: no such checkpoint directory; pass a LeRobot pi05 or xvla checkpoint "
                               f"directory, or --model {EMBEDDED}")
     conf = read_config(path)
-    family = conf.get("type")
-    if family not in FAMILIES:
-        raise CheckpointError(f"{path / CONFIG_FILE} describes a {family!r} policy, not 'pi05' or 'xvla'; "
-                              "rMuscle runs π0.5 and X-VLA checkpoints")
+    family = family_of_config(conf, path / CONFIG_FILE)
     if not (path / WEIGHTS_FILE).is_file():
         raise CheckpointError(f"{path / WEIGHTS_FILE} is missing: the checkpoint's weights go beside its {CONFIG_FILE} "
                               "(LeRobot's save_pretrained writes both)")
-    if family == "xvla" and config is not None:
-        raise BadInputError(f"{path} is an X-VLA checkpoint: its config.json records every size; drop --config")
     if tokenizer is not None and not Path(tokenizer).exists():
         raise BadInputError(f"--tokenizer {tokenizer}: no such file")
-    if family == "pi05":  # what X-VLA runs does not depend on the version; its key layout tells the rest
-        keys, metadata = safetensors_header(path / WEIGHTS_FILE)
-        decide(path, detect_version(path, conf, keys, metadata), lerobot_version)  # the header's answer, or a refusal
+    family.check_files(path, conf, config, lerobot_version)
     return family
 
 

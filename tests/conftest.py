@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.config import from_name
+from runtime.pi05.config import from_name
 
 # `--dtype auto` must not depend on the CPU the suite runs on (AMX machines would pick bf16): tests
 # that mean bf16 ask for it, and tests/runtime/test_precision.py exercises the detection itself.
@@ -143,7 +143,9 @@ def xvla_checkpoint(root, seed: int = 0, domain_id: int | None = None):
 
     from builders.workstation import TASKS
     from builders.xvla_tokenizer import write_bart_tokenizer
-    from runtime.xvla import XVLA, export_xvla_checkpoint, xvla_config
+    from runtime.xvla.model import XVLA
+    from runtime.xvla.checkpoint import export_xvla_checkpoint
+    from runtime.xvla.config import xvla_config
 
     cfg = xvla_config("xvla_tiny").replace(action_dim=14, max_state_dim=16)
     export_xvla_checkpoint(XVLA.from_config(cfg, seed=seed), root, state_dim=14, cameras=("cam_high", "cam_wrist"))

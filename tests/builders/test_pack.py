@@ -17,7 +17,10 @@ from builders.build_pack import build_pack
 from builders.record import RecordSettings, record
 from profiling.validate import Thresholds, validate
 from rmuscle_cli.main import app
-from runtime.pack import FingerprintMismatch, PackError, SCHEMA, check_fingerprint, open_pack
+from runtime.pack import FingerprintMismatch, PackError, check_fingerprint, open_pack
+from runtime.pi05.family import FAMILY as PI05
+
+SCHEMA = PI05.pack_schema
 
 runner = CliRunner()
 # The fixture's four short episodes (≈ 5 calls each) cluster into up to 8 groups, some of one call:
@@ -49,9 +52,10 @@ def pack_copy(built, tmp_path):
 
 def test_round_trip_every_array_and_reconstruction(built, episodes):
     from builders.episodes import load_calls
-    from runtime.caches import capture_ffn
+    from runtime.pi05.model import capture_ffn
     from runtime.observation import Observation
-    from runtime.policy import embedded_bundle, prepare_inputs
+    from runtime.policy import embedded_bundle
+    from runtime.pi05.preprocess import prepare_inputs
 
     path, summary = built
     pack = open_pack(path)
@@ -158,9 +162,11 @@ def _broken(case: str, pack_copy: Path, episodes: Path, other_task_pack, tmp_pat
 
         build_pack(episodes, str(pack_copy), ratios=Ratios(0.05, 0.05), overwrite=True)
     else:  # a pack built for other weights of the same shape, its fingerprint forged to this model's
-        from runtime.checkpoint import export_checkpoint
-        from runtime.model import Pi05
-        from runtime.policy import EMBEDDED_CAMERAS, EMBEDDED_DIR
+        from runtime.pi05.checkpoint import export_checkpoint
+        from runtime.pi05.model import Pi05
+        from runtime.policy import EMBEDDED_CAMERAS
+
+        EMBEDDED_DIR = PI05.embedded_dir
 
         ckpt = tmp_path / "other_weights"  # the embedded checkpoint (tokenizer, normaliser) with other weights
         shutil.copytree(EMBEDDED_DIR, ckpt)

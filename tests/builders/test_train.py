@@ -8,10 +8,11 @@ import torch
 from builders.rollout import ExpertActor, run_episode
 from builders.train import collect_demos, collect_on_policy, concat_demos, export_embedded, quantile_stats, train
 from builders.workstation import StationConfig, run_expert_episode
-from runtime.model import Pi05
+from runtime.pi05.model import Pi05
 from runtime.observation import Observation
 from runtime.policy import EMBEDDED_CAMERAS, Bundle, DensePolicy, PolicyBase, load_bundle
-from runtime.preprocess import Normalizer, TinyTokenizer
+from runtime.preprocess import Normalizer
+from runtime.pi05.preprocess import TinyTokenizer
 
 
 def test_clean_demos_are_the_expert_episode_labelled_with_its_own_chunks():
@@ -197,8 +198,10 @@ def test_train_embedded_fine_tunes_a_checkpoint_on_its_own_episodes(tmp_path):
 
 
 def test_xvla_trains_on_its_own_loss_and_exports_a_checkpoint_that_acts_the_same(tmp_path):
-    from builders.train import XVLA_TOKENIZER
-    from runtime.xvla import XVLA, load_bart_tokenizer, xvla_config
+    from runtime.xvla.family import XVLA_TOKENIZER
+    from runtime.xvla.model import XVLA
+    from runtime.xvla.preprocess import load_bart_tokenizer
+    from runtime.xvla.config import xvla_config
 
     torch.manual_seed(0)
     cfg = xvla_config("xvla_embedded")

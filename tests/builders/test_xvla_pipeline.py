@@ -20,7 +20,10 @@ from rmuscle_cli.main import app
 from runtime.deploy import CachedPolicy, DeployConfig, Engine
 from runtime.errors import BadInputError
 from runtime.observation import Observation
-from runtime.pack import XVLA, XVLA_SCHEMA, FamilyMismatch, open_pack
+from runtime.pack import FamilyMismatch, open_pack
+from runtime.xvla.family import FAMILY as XVLA_FAMILY
+
+XVLA, XVLA_SCHEMA = XVLA_FAMILY.name, XVLA_FAMILY.pack_schema
 from runtime.policy import DensePolicy, embedded_bundle, load_bundle
 from runtime.ratios import PRESETS, Ratios
 from tests.conftest import expert_pack, xvla_checkpoint
@@ -236,7 +239,7 @@ def test_baselines_run_on_xvla_in_the_same_harness(station):
 
 def test_xvla_calibration_times_its_ffn_and_a_slower_cache_runs_dense(station, monkeypatch):
     from runtime.caches import Calibration, PhaseCheck
-    from runtime.family import XVLARunner
+    from runtime.xvla.runner import XVLARunner
 
     d, ckpt, pack = station
     b = load_bundle(str(ckpt))
@@ -273,17 +276,19 @@ def test_the_embedded_xvla_ships_within_its_rule_and_acts(tmp_path, monkeypatch)
 
     b = load_bundle(policy.EMBEDDED_XVLA)
     assert b.family == XVLA and b.source == policy.EMBEDDED_XVLA and b.spec.cameras == ("cam_high", "cam_wrist")
-    where = policy.EMBEDDED_XVLA_DIR
+    where = XVLA_FAMILY.embedded_dir
     assert (where / "model.safetensors").stat().st_size <= 20 << 20
     card = json.loads((where / "training.json").read_text())
-    pi05 = json.loads((policy.EMBEDDED_DIR / "training.json").read_text())
+    from runtime.pi05.family import FAMILY as PI05_FAMILY
+
+    pi05 = json.loads((PI05_FAMILY.embedded_dir / "training.json").read_text())
     mean = lambda d: sum(d.values()) / len(d)  # noqa: E731
     assert mean(card["dense_success"]) >= mean(pi05["dense_success"]) - 0.10  # shipped within 10 points of π0.5's
     from runtime.observation import fake_observation
 
     out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0)))
     assert out["actions"].shape == (b.cfg.chunk_size, 14) and np.all(np.isfinite(out["actions"]))
-    monkeypatch.setattr(policy, "EMBEDDED_XVLA_DIR", tmp_path)  # a broken install is refused, not replaced
+    monkeypatch.setattr(XVLA_FAMILY, "embedded_dir", tmp_path)  # a broken install is refused, not replaced
     with pytest.raises(CheckpointError, match="weights are missing .* reinstall rMuscle"):
         load_bundle(policy.EMBEDDED_XVLA)
 

@@ -17,12 +17,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from runtime.family import names
 from tests.conftest import lerobot_dataset
 from tests.cli.test_bf16_path import _serve as serve_process, _stop
 
 ROOT = Path(__file__).resolve().parents[2]
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
-FAMILIES = ["pi05", "xvla"]
+FAMILIES = list(names())  # every registered family (runtime/family.py)
 
 
 def _rmuscle(*args: str, cwd: Path | None = None, python_flags: tuple[str, ...] = ()) -> subprocess.CompletedProcess:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from safetensors.numpy import load_file
 
-from runtime.preprocess import TINY_TOKENIZER
+from runtime.pi05.family import TINY_TOKENIZER
 from tests.cli.test_first_hour import _json, _serve
 from tests.cli.test_bf16_path import _stop
 

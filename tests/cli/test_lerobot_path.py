@@ -21,7 +21,7 @@ def _sentencepiece(path, vocab_size: int = 250):
     """A real SentencePiece model over the prompts this robot's policy sees (PaliGemma's cannot be downloaded)."""
     import sentencepiece
 
-    from runtime.preprocess import build_prompt
+    from runtime.pi05.preprocess import build_prompt
 
     rng = np.random.default_rng(0)
     corpus = path.with_suffix(".txt")
@@ -38,7 +38,7 @@ def user(tmp_path_factory):
 
     from profiling.lerobot_ref import build_policy
     from runtime.checkpoint import write_processors
-    from runtime.config import from_name
+    from runtime.pi05.config import from_name
 
     d = tmp_path_factory.mktemp("user")
     ds = lerobot_dataset(d / "dataset", episodes=6, cameras=("top", "wrist"), size=(48, 64), video=True)

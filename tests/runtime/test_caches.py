@@ -8,13 +8,13 @@ import math
 import pytest
 import torch
 
-from runtime.caches import (PRESETS, ActionCacheFFN, CachedPi05, ContextCacheFFN, Ratios, build_masks,
-                            compact_from_features, contributions, drift, entry_nbytes, expert_contributions,
-                            group_mask, groups_for, install_caches, reconstruct_entry, remove_caches, select_rows,
-                            top_count)
-from runtime.config import from_name
+from runtime.pi05.caches import entry_nbytes
+from runtime.ratios import PRESETS, Ratios, groups_for, top_count
+from runtime.pi05.caches import ActionCacheFFN, CachedPi05, ContextCacheFFN, compact_from_features, expert_contributions, install_caches, reconstruct_entry, remove_caches
+from runtime.caches import build_masks, contributions, drift, group_mask, select_rows
+from runtime.pi05.config import from_name
 from runtime.errors import CacheEntryError
-from runtime.model import GemmaFFN, Pi05
+from runtime.pi05.model import GemmaFFN, Pi05
 from tests.conftest import make_inputs
 
 ATOL = 1e-5
@@ -144,8 +144,8 @@ def test_contribution_score_is_wanda():
 
 def test_action_cache_step_matches_the_paper_formula():
     """ŷ_t = y_anchor + (h_t[:, M] − h_anchor[:, M]) @ W_down[:, M]ᵀ, written out slowly."""
-    from runtime.caches import GatheredWeights
-    from runtime.model import FlowState
+    from runtime.pi05.caches import GatheredWeights
+    from runtime.flow import FlowState
 
     g = torch.Generator().manual_seed(4)
     ffn = GemmaFFN(8, 32)

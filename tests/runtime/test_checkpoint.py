@@ -8,9 +8,9 @@ import pytest
 import torch
 from safetensors.torch import load_file, save_file
 
-from runtime.checkpoint import LANG, LM_HEAD, export_checkpoint, load_checkpoint
+from runtime.pi05.checkpoint import LANG, LM_HEAD, export_checkpoint, load_checkpoint
 from runtime.errors import CheckpointError
-from runtime.model import Pi05
+from runtime.pi05.model import Pi05
 from tests.conftest import make_inputs
 
 

@@ -194,7 +194,7 @@ def test_a_stall_resets_the_episode_and_is_reported(pack, bundle):
 
 
 def test_every_call_and_reconstruction_of_a_server_runs_on_its_one_thread(pack, bundle, monkeypatch):
-    from runtime.family import Pi05Runner
+    from runtime.pi05.runner import Pi05Runner
 
     ran_in = []
     original = Pi05Runner.rebuild
@@ -260,7 +260,7 @@ def test_many_sessions_with_background_work_for_hundreds_of_calls(pack, bundle):
 def test_reconstruction_failure_never_reaches_a_call(pack, bundle, monkeypatch):
     """An entry whose reconstruction fails is marked and skipped; the pack stays in service (an entry
     that cannot be *read* takes the pack out: test_pack_faults)."""
-    from runtime.family import Pi05Runner
+    from runtime.pi05.runner import Pi05Runner
 
     original = Pi05Runner.rebuild
     bad = int(np.flatnonzero(pack.array("entries/initial"))[2])
@@ -361,7 +361,7 @@ class _ScriptedTimer:
 def test_calibration_times_both_caches_on_the_served_shapes(bundle):
     import torch
 
-    from runtime.caches import calibrate
+    from runtime.pi05.caches import calibrate
     from runtime.ratios import groups_for
 
     cfg = bundle.cfg
@@ -381,7 +381,7 @@ def test_calibration_times_both_caches_on_the_served_shapes(bundle):
 
 def test_a_cache_slower_than_dense_here_is_not_used(pack, bundle, monkeypatch):
     from runtime.caches import Calibration, PhaseCheck
-    from runtime.family import Pi05Runner
+    from runtime.pi05.runner import Pi05Runner
 
     obs = _obs_of_entry(pack, int(np.flatnonzero(pack.array("entries/initial"))[0]))
     monkeypatch.setattr(Pi05Runner, "calibrate", lambda self, ratios, pack: Calibration(

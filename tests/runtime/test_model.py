@@ -5,9 +5,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-from runtime.config import CONFIGS, Pi05Config, from_name
+from runtime.pi05.config import CONFIGS
+from runtime.pi05.config import Pi05Config, from_name
 from runtime.errors import ConfigError
-from runtime.model import GemmaFFN, Pi05, capture_ffn
+from runtime.pi05.model import GemmaFFN, Pi05, capture_ffn
 from tests.conftest import make_inputs
 
 
@@ -96,7 +97,7 @@ def test_ffn_is_a_swappable_module(tiny_cfg):
 
 
 def test_trim_padding_keeps_every_column_some_sample_uses():
-    from runtime.model import trim_padding
+    from runtime.pi05.model import trim_padding
 
     tokens = torch.arange(12).view(2, 6)
     masks = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 0, 1, 0, 0, 0]], dtype=torch.bool)

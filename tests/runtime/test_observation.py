@@ -85,7 +85,7 @@ def test_frames_of_any_positive_size_are_resized_never_an_internal_error(h, w):
     import torch
 
     from runtime.policy import DensePolicy, embedded_bundle
-    from runtime.xvla import resize_with_pad
+    from runtime.xvla.preprocess import resize_with_pad
 
     b = embedded_bundle()
     out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0), size=(h, w)))

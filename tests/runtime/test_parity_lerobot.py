@@ -12,8 +12,8 @@ import pytest
 import torch
 
 from profiling.lerobot_ref import build_policy, load_policy
-from runtime.checkpoint import export_checkpoint, load_checkpoint
-from runtime.model import Pi05
+from runtime.pi05.checkpoint import export_checkpoint, load_checkpoint
+from runtime.pi05.model import Pi05
 from tests.conftest import make_inputs
 
 TOL = 1e-4
@@ -21,7 +21,7 @@ TOL = 1e-4
 
 @pytest.fixture(scope="module")
 def pair(tmp_path_factory):
-    from runtime.config import from_name
+    from runtime.pi05.config import from_name
 
     cfg = from_name("tiny")
     policy = build_policy(cfg, seed=0)  # every parameter randomised, norms and adaRMS included

@@ -17,8 +17,10 @@ from safetensors.numpy import load_file
 from profiling.bench_lerobot import as_written_by_05
 from runtime.errors import CheckpointError
 from runtime.observation import Observation
-from runtime.policy import load_bundle, predict_chunk, prepare_inputs, prompt_tokens
-from runtime.preprocess import TINY_TOKENIZER, XVLA_TOKENIZER
+from runtime.policy import load_bundle, predict_chunk
+from runtime.pi05.preprocess import prepare_inputs, prompt_tokens
+from runtime.pi05.family import TINY_TOKENIZER
+from runtime.xvla.family import XVLA_TOKENIZER
 
 FIXTURES = Path(__file__).parents[1] / "fixtures" / "lerobot06"
 NAMES = sorted(p.name for p in FIXTURES.iterdir() if (p / "golden.json").is_file() and p.name.startswith("pi05"))
@@ -174,8 +176,8 @@ def test_a_bad_lerobot_version_is_bad_input(tmp_path):
 
 def test_lerobot_044s_own_save_and_our_export_are_04(tmp_path):
     from profiling.lerobot_ref import build_policy
-    from runtime.checkpoint import load_pi05
-    from runtime.config import from_name
+    from runtime.pi05.checkpoint import load_pi05
+    from runtime.pi05.config import from_name
 
     build_policy(from_name("tiny"), seed=0).save_pretrained(tmp_path / "lr044")
     _, f = load_pi05(tmp_path / "lr044", config="tiny")
@@ -186,7 +188,7 @@ def test_lerobot_044s_own_save_and_our_export_are_04(tmp_path):
 def test_a_state_below_the_quantiles_gets_lerobot_044s_bin_too():
     """No LeRobot clips the normalised state before binning: 0.4.4's own step gives bin -1 below -1."""
     from profiling.lerobot_ref import _import_pi05
-    from runtime.preprocess import discretize_state
+    from runtime.pi05.preprocess import discretize_state
 
     _import_pi05()
     from lerobot.policies.pi05.processor_pi05 import Pi05PrepareStateTokenizerProcessorStep
@@ -203,7 +205,7 @@ def test_a_state_below_the_quantiles_gets_lerobot_044s_bin_too():
 def test_an_xvla_saved_by_061_loads_from_its_native_keys_and_matches(tmp_path):
     """0.6.1 saves Florence-2 in transformers' native layout (image_projection transposed); ours is the vendored one.
     Both load: the native one against 0.6.1's own chunks, and the same model exported in the vendored layout again."""
-    from runtime.xvla import export_xvla_checkpoint
+    from runtime.xvla.checkpoint import export_xvla_checkpoint
 
     info, g = _fixture("xvla")
     bundle = load_bundle(FIXTURES / "xvla" / "checkpoint", tokenizer=XVLA_TOKENIZER)

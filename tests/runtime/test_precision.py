@@ -7,9 +7,9 @@ import pytest
 import torch
 
 from runtime import precision
-from runtime.caches import CachedPi05
+from runtime.pi05.caches import CachedPi05
 from runtime.errors import BadInputError
-from runtime.model import Pi05
+from runtime.pi05.model import Pi05
 from runtime.ratios import Ratios
 from tests.runtime.test_caches import _batch1, _entry
 

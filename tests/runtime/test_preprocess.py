@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from runtime.preprocess import (Normalizer, TinyTokenizer, build_prompt, discretize_state, load_normalizer,
-                                tokenize)
+from runtime.preprocess import Normalizer, load_normalizer
+from runtime.pi05.preprocess import TinyTokenizer, build_prompt, discretize_state, tokenize
 
 
 def test_state_bins_and_prompt_match_lerobot():
@@ -65,8 +65,8 @@ def test_identity_normalizer_passes_through():
 def test_resize_with_pad_matches_lerobots_pi05_preprocessing():
     """Frames of any size reach SigLIP as LeRobot's pi05 makes them (its padding quirk included)."""
     from profiling.lerobot_ref import build_policy
-    from runtime.config import from_name
-    from runtime.policy import image_batch
+    from runtime.pi05.config import from_name
+    from runtime.pi05.preprocess import image_batch
 
     cfg = from_name("tiny")
     policy = build_policy(cfg, seed=0)
@@ -84,8 +84,8 @@ def test_resize_with_pad_matches_lerobots_pi05_preprocessing():
 
 
 def _export(tmp_path, **kw):
-    from runtime.checkpoint import export_checkpoint
-    from runtime.model import Pi05
+    from runtime.pi05.checkpoint import export_checkpoint
+    from runtime.pi05.model import Pi05
 
     return export_checkpoint(Pi05.from_config("tiny", seed=3), tmp_path / "ckpt", action_dim=14, state_dim=14, **kw)
 
@@ -93,7 +93,7 @@ def _export(tmp_path, **kw):
 def test_a_checkpoint_without_a_tokenizer_is_refused_unless_one_is_given(tmp_path):
     from runtime.errors import CheckpointError
     from runtime.policy import load_bundle
-    from runtime.preprocess import TINY_TOKENIZER
+    from runtime.pi05.family import TINY_TOKENIZER
 
     ckpt = _export(tmp_path)
     with pytest.raises(CheckpointError, match=r"holds no tokenizer .* pass --tokenizer PATH"):
@@ -110,7 +110,7 @@ def test_normalisation_without_statistics_is_refused(tmp_path):
 
     from runtime.errors import CheckpointError
     from runtime.policy import load_bundle
-    from runtime.preprocess import TINY_TOKENIZER
+    from runtime.pi05.family import TINY_TOKENIZER
 
     ckpt = _export(tmp_path, tokenizer=TINY_TOKENIZER)  # no statistics: the config says IDENTITY
     assert load_bundle(ckpt).normalizer.stats == {}
@@ -126,6 +126,8 @@ def test_missing_embedded_weights_are_a_broken_install(tmp_path, monkeypatch):
     import runtime.policy as policy
     from runtime.errors import CheckpointError
 
-    monkeypatch.setattr(policy, "EMBEDDED_DIR", tmp_path)
+    from runtime.pi05.family import FAMILY
+
+    monkeypatch.setattr(FAMILY, "embedded_dir", tmp_path)
     with pytest.raises(CheckpointError, match="the embedded policy's weights are missing .* reinstall rMuscle"):
         policy.embedded_bundle()

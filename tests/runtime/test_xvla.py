@@ -10,7 +10,10 @@ import torch
 
 from profiling.lerobot_ref import build_xvla_policy, load_xvla_policy
 from runtime.errors import CheckpointError
-from runtime.xvla import XVLA, export_xvla_checkpoint, load_bart_tokenizer, tokenize_prompts, xvla_config
+from runtime.xvla.model import XVLA
+from runtime.xvla.checkpoint import export_xvla_checkpoint
+from runtime.xvla.preprocess import load_bart_tokenizer, tokenize_prompts
+from runtime.xvla.config import xvla_config
 
 TOL = 1e-4
 MODES = ("auto", "ee6d", "so101_bimanual")
@@ -142,14 +145,14 @@ def test_checkpoint_errors_name_the_file_and_fix(pair, tmp_path):
     assert "unexpected keys: extra.weight" in msg and "transformer.norm.weight (expected (32,), got (3,))" in msg
     conf = json.loads((bad / "config.json").read_text())
     (bad / "config.json").write_text(json.dumps({**conf, "type": "pi05"}))
-    with pytest.raises(CheckpointError, match="not 'xvla'.*Pi05.from_checkpoint"):
+    with pytest.raises(CheckpointError, match="describes π0.5, not X-VLA; load it with runtime.policy.load_bundle"):
         XVLA.from_checkpoint(bad)
     with pytest.raises(CheckpointError, match="config.json is missing"):
         XVLA.from_checkpoint(tmp_path / "nowhere")
 
 
 def test_pi05_loader_refuses_an_xvla_checkpoint_naming_the_family(pair):
-    from runtime.model import Pi05
+    from runtime.pi05.model import Pi05
 
     _, _, _, d = pair
     with pytest.raises(CheckpointError, match="X-VLA checkpoint, not π0.5: every rmuscle command runs it as --model DIR"):
@@ -216,7 +219,7 @@ def test_robot_observation_to_actions_matches_lerobots_own_pipeline(tmp_path, mo
     # object it needs nothing else from transformers
     monkeypatch.setattr(tokenizer_processor, "_transformers_available", True)
 
-    from runtime.xvla import image_input, proprio_input
+    from runtime.xvla.preprocess import image_input, proprio_input
     from lerobot.policies.xvla.processor_xvla import (XVLAAddDomainIdProcessorStep, XVLAImageNetNormalizeProcessorStep,
                                                       XVLAImageToFloatProcessorStep)
 

@@ -8,8 +8,9 @@ import torch
 
 from runtime.errors import CacheEntryError
 from runtime.ratios import PRESETS, Ratios, top_count
-from runtime.xvla import XVLA, xvla_config
-from runtime.xvla_caches import CachedXVLA, compact_from_call, compact_call, reconstruct_xvla_entry
+from runtime.xvla.model import XVLA
+from runtime.xvla.config import xvla_config
+from runtime.xvla.caches import CachedXVLA, compact_from_call, compact_call, reconstruct_xvla_entry
 from tests.runtime.test_xvla import xvla_inputs
 
 

@@ -34,8 +34,8 @@ import torch
 REPO = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(REPO))  # our config, tokenizer and the size patch of profiling/lerobot_ref.py (no model of ours runs)
 
-from runtime.config import from_name  # noqa: E402
-from runtime.preprocess import TINY_TOKENIZER, TinyTokenizer  # noqa: E402
+from runtime.pi05.config import from_name
+from runtime.pi05.preprocess import TINY_TOKENIZER, TinyTokenizer
 
 warnings.filterwarnings("ignore")
 TASKS = ("pick up the red cube", "put the cube in the bin")
@@ -212,7 +212,7 @@ def xvla_tokenizer():
     """Our shipped BART-layout tokenizer (runtime/assets/xvla_tokenizer) as the hub's `facebook/bart-large`."""
     from transformers import PreTrainedTokenizerFast
 
-    from runtime.preprocess import XVLA_TOKENIZER
+    from runtime.xvla.family import XVLA_TOKENIZER
 
     return PreTrainedTokenizerFast(tokenizer_file=str(XVLA_TOKENIZER), bos_token="<s>", eos_token="</s>",
                                    pad_token="<pad>", unk_token="<unk>", mask_token="<mask>")

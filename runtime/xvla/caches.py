@@ -27,9 +27,10 @@ from torch import Tensor, nn
 
 from runtime.caches import PassThrough, build_masks, contributions, drift, select_rows
 from runtime.errors import CacheEntryError
-from runtime.model import FlowState
+from runtime.flow import FlowState
 from runtime.ratios import Ratios, groups_for, top_count
-from runtime.xvla import XFFN, XVLA, Context, XVLAConfig, base_xffn, capture_xffn
+from runtime.xvla.model import XFFN, XVLA, Context, base_xffn, capture_xffn
+from runtime.xvla.config import XVLAConfig
 
 
 @dataclass
@@ -80,7 +81,7 @@ class XVLAEntry:
 
 def reference_noise(cfg: XVLAConfig, seed: int) -> Tensor:
     """A pack entry's x1 [C, A], drawn again from its seed (float32; cast to the model's dtype on use)."""
-    from runtime.xvla import build_action_space
+    from runtime.xvla.model import build_action_space
 
     dim = build_action_space(cfg).dim_action
     return torch.randn(cfg.chunk_size, dim, generator=torch.Generator().manual_seed(int(seed)))
@@ -143,6 +144,9 @@ class GatheredFFN:
     b1: Tensor  # [K]
     w2: Tensor  # [D, K]
     idx: Tensor  # [K] ascending
+
+    def weights(self) -> tuple[Tensor, ...]:
+        return self.w1, self.b1, self.w2
 
     @classmethod
     def gather(cls, ffn: XFFN, idx: Tensor) -> GatheredFFN:

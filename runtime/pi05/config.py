@@ -176,11 +176,11 @@ CONFIGS: dict[str, Pi05Config] = {
     # Tests: seconds on CPU, structurally faithful (8 query heads, 1 KV head, head_dim != width/heads).
     "tiny": _TINY,
     # The embedded policy's candidate successor: twice the depth and a 4x wider expert. The caches
-    # move its actions less than resampling the flow noise does, unlike tiny's (BENCHMARKS_HISTORY.md: embedded).
+    # move its actions less than resampling the flow noise does, unlike tiny's (docs/benchmark_history.md: embedded).
     "tiny_deep": _TINY.replace(name="tiny_deep", vlm=dataclasses.replace(_TINY.vlm, depth=4),
                                expert=dataclasses.replace(_TINY.expert, depth=4, mlp_dim=256)),
     # tiny with a 4x wider expert FFN (64 -> 256 neurons), to test whether a wider expert alone makes
-    # the Action Cache cost nothing: its dense policy came out weaker (BENCHMARKS_HISTORY.md: embedded).
+    # the Action Cache cost nothing: its dense policy came out weaker (docs/benchmark_history.md: embedded).
     "tiny_wide": _TINY.replace(name="tiny_wide", expert=dataclasses.replace(_TINY.expert, mlp_dim=256)),
 }
 

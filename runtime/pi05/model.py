@@ -24,7 +24,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.config import GemmaConfig, Pi05Config, VisionConfig, resolve
+from runtime.flow import FlowState
+from runtime.pi05.config import GemmaConfig, Pi05Config, VisionConfig, resolve
 
 # LeRobot/openpi's additive mask value (finite, so fully masked pad rows never turn NaN).
 MASK_VALUE = -2.3819763e38
@@ -235,14 +236,6 @@ class Prefix:
     vit_feature: Tensor | None = None  # [B, P, Dv] at cfg.feature_layer, if asked
 
 
-@dataclass
-class FlowState:
-    """The denoise step being computed; wrappers such as the Action Cache read it."""
-
-    step: int = -1
-    num_steps: int = 0
-
-
 class Pi05(nn.Module):
     def __init__(self, cfg: Pi05Config):
         super().__init__()
@@ -302,7 +295,7 @@ class Pi05(nn.Module):
 
     @classmethod
     def from_checkpoint(cls, path, config: str | Pi05Config | None = None) -> Pi05:
-        from runtime.checkpoint import load_checkpoint  # keeps the model file free of I/O
+        from runtime.pi05.checkpoint import load_checkpoint
 
         return load_checkpoint(path, config=config)
 

@@ -27,22 +27,18 @@ from __future__ import annotations
 
 import contextlib
 import copy
-import json
 import math
-import re
 from dataclasses import dataclass
-from pathlib import Path
-from typing import Any, Iterator
+from typing import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.errors import CheckpointError, ConfigError
-from runtime.model import FlowState
+from runtime.errors import ConfigError
+from runtime.flow import FlowState
 
-
-from runtime.xvla_config import XVLA_CONFIGS, XVLAConfig, xvla_config  # noqa: F401  (the family's names)
+from runtime.xvla.config import XVLAConfig, xvla_config  # noqa: F401  (the family's names)
 
 
 # ----------------------------------------------------------------------------- LeRobot's parts
@@ -240,6 +236,8 @@ class XVLA(nn.Module):
     @classmethod
     def from_checkpoint(cls, path) -> XVLA:
         """A LeRobot 0.4.4 XVLAPolicy checkpoint directory (config.json + model.safetensors)."""
+        from runtime.xvla.checkpoint import load_xvla_checkpoint
+
         return load_xvla_checkpoint(path)
 
     def to_precision(self, dtype: str) -> XVLA:
@@ -359,204 +357,3 @@ def capture_xffn(model: XVLA) -> Iterator[list[XFFNRecord]]:
     finally:
         for ffn in ffns:
             ffn.recorder = None
-
-
-# ----------------------------------------------------------------------------- checkpoints
-CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
-# LeRobot's Florence-2 ties the BART encoder's token embedding to `shared`; its loader copies one to the other.
-_ENCODER_EMBED = "vlm.language_model.model.encoder.embed_tokens.weight"
-_SHARED = "vlm.language_model.model.shared.weight"
-
-
-# LeRobot 0.6.1 saves Florence-2 in transformers' native layout; ours (and LeRobot 0.4 to 0.6.0's) is the vendored
-# remote-code one. Native → vendored, the inverse of 0.6.1's `_remap_vendored_florence_state_dict`; first match wins.
-_BLOCK = r"vlm\.vision_tower\.blocks\.(\d+)\.(\d+)\."
-_NATIVE_TO_VENDORED = [(re.compile(p), r) for p, r in (
-    (r"vlm\.vision_tower\.convs\.(\d+)\.conv\.", r"vlm.vision_tower.convs.\1.proj."),
-    (_BLOCK + r"(spatial_block|channel_block)\.(conv1|conv2)\.", r"vlm.vision_tower.blocks.\1.\2.\3.\4.fn.dw."),
-    (_BLOCK + r"spatial_block\.norm1\.", r"vlm.vision_tower.blocks.\1.\2.spatial_block.window_attn.norm."),
-    (_BLOCK + r"channel_block\.norm1\.", r"vlm.vision_tower.blocks.\1.\2.channel_block.channel_attn.norm."),
-    (_BLOCK + r"(spatial_block|channel_block)\.(window_attn|channel_attn)\.", r"vlm.vision_tower.blocks.\1.\2.\3.\4.fn."),
-    (_BLOCK + r"(spatial_block|channel_block)\.norm2\.", r"vlm.vision_tower.blocks.\1.\2.\3.ffn.norm."),
-    (_BLOCK + r"(spatial_block|channel_block)\.ffn\.", r"vlm.vision_tower.blocks.\1.\2.\3.ffn.fn.net."),
-    (r"vlm\.multi_modal_projector\.image_proj_norm\.", "vlm.image_proj_norm."),
-    (r"vlm\.multi_modal_projector\.image_position_embed\.", "vlm.image_pos_embed."),
-    (r"vlm\.multi_modal_projector\.visual_temporal_embed\.", "vlm.visual_temporal_embed."),
-    (r"vlm\.language_model\.(?!model\.)", "vlm.language_model.model."),
-)]
-_NATIVE_PROJECTION = "vlm.multi_modal_projector.image_projection.weight"  # nn.Linear: the vendored parameter, transposed
-_LOGITS_BIAS = "vlm.language_model.final_logits_bias"  # vendored only; text generation's, never X-VLA's
-
-
-def is_native_florence(keys) -> bool:
-    """LeRobot 0.6.1's key layout (transformers' native Florence-2), from the tensor names alone."""
-    return any(k.startswith(("vlm.multi_modal_projector.", "vlm.language_model.encoder.")) for k in keys)
-
-
-def vendored_keys(theirs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A LeRobot 0.6.1 X-VLA state dict (native Florence-2) under the vendored names our model has."""
-    out = {}
-    for key, value in theirs.items():
-        if key == _NATIVE_PROJECTION:
-            out["vlm.image_projection"] = value.t().contiguous()
-            continue
-        for pattern, repl in _NATIVE_TO_VENDORED:
-            key, n = pattern.subn(repl, key, count=1)
-            if n:
-                break
-        out[key] = value
-    return out
-
-
-def load_xvla_checkpoint(path) -> XVLA:
-    """LeRobot XVLAPolicy `save_pretrained` directory → our model, every key and shape checked."""
-    from runtime.checkpoint import key_problems, read_config, read_safetensors
-
-    path = Path(path)
-    conf = read_config(path)
-    if conf.get("type") != "xvla":
-        raise CheckpointError(f"{path / CONFIG_FILE} describes a {conf.get('type')!r} policy, not 'xvla'; load π0.5 checkpoints "
-                              "with Pi05.from_checkpoint (rmuscle picks the family from config.json's type)")
-    # Named by what it is, not where it lies: the name is part of the fingerprint packs record.
-    cfg = XVLAConfig.from_lerobot(conf, name=str(path)).replace(name="xvla_checkpoint")
-    theirs = {k.removeprefix("model."): v for k, v in read_safetensors(path / WEIGHTS_FILE).items()}
-    model = XVLA(cfg)
-    ours = model.state_dict()
-    native = is_native_florence(theirs)
-    if native:
-        theirs = vendored_keys(theirs)
-        theirs.setdefault(_LOGITS_BIAS, torch.zeros_like(ours[_LOGITS_BIAS]))  # its init value: generation only
-    if _ENCODER_EMBED in theirs and _SHARED not in theirs:
-        theirs[_SHARED] = theirs[_ENCODER_EMBED]
-    missing = [k for k in ours if k not in theirs]
-    unexpected = sorted(k for k in theirs if k not in ours)
-    wrong = [f"{k} (expected {tuple(ours[k].shape)}, got {tuple(theirs[k].shape)})"
-             for k in ours if k in theirs and theirs[k].shape != ours[k].shape]
-    problems = key_problems(missing, unexpected, wrong)
-    if problems:
-        raise CheckpointError(f"{path / WEIGHTS_FILE}: {'; '.join(problems)} — it does not match its own config.json; "
-                              "re-export it with LeRobot's XVLAPolicy.save_pretrained (`rmuscle new-checkpoint --family xvla` makes a small one)")
-    model.load_state_dict({k: theirs[k].to(ours[k].dtype) for k in ours}, strict=True)
-    model.checkpoint_path = str(path)
-    model.native_florence = native  # the key layout it was saved in (runtime.lerobot_format.xvla_format)
-    return model.to_precision(conf.get("dtype", "float32")).eval()
-
-
-def lerobot_xvla_config(cfg: XVLAConfig, state_dim: int | None = None, cameras: tuple[str, ...] | None = None,
-                        normalized: bool = False) -> dict:
-    """The `config.json` LeRobot's `PreTrainedConfig.from_pretrained` reads for our X-VLA; `normalized`:
-    state and actions in QUANTILES (statistics in the processor files), else IDENTITY, X-VLA's default."""
-    cameras = cameras or tuple(f"cam{i}" for i in range(cfg.num_image_views))
-    size = [3, cfg.image_size, cfg.image_size]
-    features = {f"observation.images.{c}": {"type": "VISUAL", "shape": size} for c in cameras}
-    if cfg.use_proprio:
-        features["observation.state"] = {"type": "STATE", "shape": [state_dim or cfg.max_state_dim]}
-    out = {k: v for k, v in cfg.to_dict().items()
-           if k not in ("name", "florence", "action_dim", "num_steps", "image_size")}
-    return {"type": "xvla", "n_obs_steps": 1, "input_features": features, "device": "cpu", "use_amp": False,
-            "output_features": {"action": {"type": "ACTION", "shape": [cfg.action_dim or cfg.max_action_dim]}},
-            "n_action_steps": cfg.chunk_size, "florence_config": copy.deepcopy(cfg.florence),
-            "num_denoising_steps": cfg.num_steps, "resize_imgs_with_padding": [cfg.image_size, cfg.image_size],
-            "normalization_mapping": {"VISUAL": "IDENTITY", "STATE": "QUANTILES" if normalized else "IDENTITY",
-                                      "ACTION": "QUANTILES" if normalized else "IDENTITY"}, **out}
-
-
-def export_xvla_checkpoint(model: XVLA, out, state_dim: int | None = None, cameras: tuple[str, ...] | None = None,
-                           normalizer_stats: dict | None = None) -> Path:
-    """Write `model` in LeRobot's XVLAPolicy layout; `XVLAPolicy.from_pretrained` loads it strictly.
-    `normalizer_stats` ({"observation.state" | "action": {stat: tensor}}) go into LeRobot's normaliser
-    processor files, as `runtime.checkpoint.export_checkpoint` writes them."""
-    from safetensors.torch import save_file
-
-    from runtime.checkpoint import write_processors
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tensors = {"model." + k: v.contiguous() for k, v in model.state_dict().items() if k != _SHARED}
-    tensors["model." + _SHARED] = model.state_dict()[_SHARED].clone()  # both names, as LeRobot saves them
-    tmp = out / (WEIGHTS_FILE + ".tmp")
-    save_file(tensors, str(tmp), metadata={"format": "pt"})
-    tmp.replace(out / WEIGHTS_FILE)
-    conf = lerobot_xvla_config(model.cfg, state_dim, cameras, normalized=normalizer_stats is not None)
-    (out / CONFIG_FILE).write_text(json.dumps(conf, indent=2))
-    if normalizer_stats is not None:
-        write_processors(out, normalizer_stats, conf["output_features"]["action"]["shape"][0],
-                         conf["input_features"]["observation.state"]["shape"][0])
-    return out
-
-
-# ----------------------------------------------------------------------------- observations
-IMAGENET_MEAN, IMAGENET_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
-
-
-def resize_with_pad(img: Tensor, size: int) -> Tensor:
-    """[B, 3, h, w] → [B, 3, size, size]: bilinear, aspect kept, zero padding on the left and top, as
-    LeRobot's XVLAPolicy does it (after the ImageNet normalisation, so padding is the mean colour's 0)."""
-    h, w = img.shape[2:]
-    if (h, w) == (size, size):
-        return img
-    ratio = max(w / size, h / size)
-    rh, rw = max(1, int(h / ratio)), max(1, int(w / ratio))  # a 1×4096 frame keeps a row, never 0
-    out = F.interpolate(img, size=(rh, rw), mode="bilinear", align_corners=False)
-    return F.pad(out, (max(0, size - rw), 0, max(0, size - rh), 0), value=0.0)
-
-
-def image_input(cfg: XVLAConfig, views: list[Tensor | None]) -> tuple[Tensor, Tensor]:
-    """Per camera uint8 [B, H, W, 3] (None: absent) → (image_input [B, V, 3, S, S], image_mask [B, V]),
-    LeRobot's X-VLA pre-processing: ÷255, ImageNet normalisation, resize with padding, absent and
-    missing views zero with a False mask, up to `num_image_views`."""
-    mean, std = torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), torch.tensor(IMAGENET_STD).view(1, 3, 1, 1)
-    present = [v for v in views if v is not None]
-    if not present:
-        raise ValueError("X-VLA needs at least one camera view")
-    B, S = present[0].shape[0], cfg.image_size
-    imgs, masks = [], []
-    for v in views[: cfg.num_image_views]:
-        if v is None:
-            imgs.append(torch.zeros(B, 3, S, S))
-            masks.append(torch.zeros(B, dtype=torch.bool))
-            continue
-        x = (v.permute(0, 3, 1, 2).float() / 255.0 - mean) / std  # [B, 3, H, W]
-        imgs.append(resize_with_pad(x, S))
-        masks.append(torch.ones(B, dtype=torch.bool))
-    while len(imgs) < cfg.num_image_views:
-        imgs.append(torch.zeros(B, 3, S, S))
-        masks.append(torch.zeros(B, dtype=torch.bool))
-    return torch.stack(imgs, dim=1), torch.stack(masks, dim=1)
-
-
-def proprio_input(cfg: XVLAConfig, state: Tensor) -> Tensor:
-    """Normalised state [B, Ds] → proprio [B, dim_proprio]: zero-padded or cut, as LeRobot's `pad_vector`."""
-    out = state.new_zeros(state.shape[0], cfg.dim_proprio)
-    n = min(state.shape[-1], cfg.dim_proprio)
-    out[:, :n] = state[:, :n]
-    return out
-
-
-# ----------------------------------------------------------------------------- tokenizer
-def load_bart_tokenizer(path) -> Any:
-    """X-VLA's prompt tokenizer (BART's byte-level BPE): a directory or files holding `vocab.json` +
-    `merges.txt`, or a `tokenizer.json`. Nothing is downloaded and nothing stands in for it."""
-    from transformers import BartTokenizerFast, PreTrainedTokenizerFast
-
-    p = Path(path)
-    d = p if p.is_dir() else p.parent
-    named = p.is_dir() or (p.is_file() and p.name in ("tokenizer.json", "vocab.json", "merges.txt"))
-    if named and (d / "tokenizer.json").is_file() and (p.is_dir() or p.name == "tokenizer.json"):
-        return PreTrainedTokenizerFast(tokenizer_file=str(d / "tokenizer.json"), bos_token="<s>", eos_token="</s>",
-                                       pad_token="<pad>", unk_token="<unk>")
-    if named and (d / "vocab.json").is_file() and (d / "merges.txt").is_file():
-        return BartTokenizerFast(vocab_file=str(d / "vocab.json"), merges_file=str(d / "merges.txt"))
-    raise CheckpointError(f"{path}: no BART tokenizer there (vocab.json + merges.txt, or tokenizer.json); X-VLA's "
-                          "checkpoints do not include it: pass --tokenizer PATH to facebook/bart-large's files")
-
-
-def tokenize_prompts(tokenizer, prompts: list[str], max_length: int) -> Tensor:
-    """Prompts → input_ids [B, max_length], padded on the right to max_length, as LeRobot's XVLA
-    processor does (`pad_language_to="max_length"`, `tokenizer_padding_side="right"`)."""
-    enc = tokenizer(prompts, max_length=max_length, padding="max_length", truncation=True, return_tensors="pt")
-    return enc["input_ids"].long()
-
-
-__all__ = ["XVLA", "XVLAConfig", "XVLA_CONFIGS", "Context", "capture_xffn", "export_xvla_checkpoint",
-           "load_bart_tokenizer", "load_xvla_checkpoint", "tokenize_prompts", "xvla_config"]
