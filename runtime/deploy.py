@@ -6,16 +6,17 @@ with the window's entries reconstructed in the gaps between calls.
 * `PackStore`: one pack's reconstructed entries, shared by every session of the process. An entry is
   reconstructed once (a dense prefill on its compact inputs) and kept while a session's window holds
   it; the initial-state entries are pinned for every episode's first call.
-* `Engine`: everything that runs the model (through its family's runner, runtime/family.py: π0.5
-  or X-VLA), on one thread. Calls go first; reconstruction and
-  weight-gather jobs wait in a queue and run in the gaps, within the budget
-  `N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}` (memory over the whole
-  process, pinned entries included). A server's engine has its own thread (`submit`); elsewhere
-  (tests, the evaluation) work runs in the caller's thread and queued jobs run in `settle`, the time
-  the robot spends executing a chunk. Cache state is touched by that one thread only: no locks.
-* `CachedPolicy`: one robot's session: `infer(obs)` prepares the inputs, chooses an entry
-  (`choose_entry`, a pure function: a match, or why this call runs dense), runs the model, slides the
-  window, and returns a `CallReport` as the reply's `rmuscle` map. A reference not yet reconstructed
+* `Engine`: everything that runs the model (through its family's runner, runtime/runner.py), on one
+  thread. One queue holds the calls, which go first, and the reconstruction and weight-gather jobs, which
+  run in the gaps within the budget `N_prep = min{N_cand, ⌊M_free/M_entry⌋, ⌊(T_avl − T_trans)/T̄_rec⌋}`
+  (memory over the whole process, pinned entries included). `step()` runs the next piece of work: a server's
+  engine has a thread that does nothing else; an engine without one (tests, the evaluation) is stepped by
+  its caller, through the same queue (`call`, and `settle` for the time the robot spends executing a chunk).
+  Cache state is touched by the stepping thread only: no locks. Packs are checked when they are loaded or a
+  new version is swapped in (`PackRegistry.admit`), never inside a robot's call.
+* `CachedPolicy`: one robot's session: `infer(obs)` runs named steps (preprocess, route, retrieve, choose the
+  entry with `choose_entry`, a pure function, run, follow the window, postprocess) and returns one frozen
+  `CallReport` as the reply's `rmuscle` map. A reference not yet reconstructed
   makes that call dense; a scene unlike every reference (best cosine below the threshold) makes the
   rest of the episode dense. The same reference retrieved more often than the pack's longest episode
   has calls is a stall: the episode is reset and reported (`stalled`), and the evaluation counts it
@@ -43,6 +44,7 @@ from runtime.pack import FamilyMismatch, Pack, PackError, config_mismatch, famil
 from runtime.policy import Bundle, PolicyBase, padded_history
 from runtime.ratios import Ratios
 from runtime.retrieval import Match, cosine_topk, normalise_rows, rerank
+from runtime import pack_schema as col
 
 log = logging.getLogger("rmuscle.deploy")
 SPOT_CHECK_ENTRIES = 2  # `verify="sample"`: an episode's first entry and one more, each one dense call (π0.5)
@@ -112,11 +114,11 @@ class PackIndex:
         self.ratios = ratios or Ratios(*pack.ratios)  # what this pack is served at
         n = pack.num_entries
         get = (lambda name: arrays[name]) if arrays is not None else pack.array  # already read by a check
-        self.keys = arrays["retrieval_keys"] if arrays and "retrieval_keys" in arrays else normalise_rows(get("entries/features"))
-        self.history = get("entries/history")
-        self.episode = get("entries/episode")
-        self.step = get("entries/step")
-        self.initial = get("entries/initial")
+        self.keys = arrays["retrieval_keys"] if arrays and "retrieval_keys" in arrays else normalise_rows(get(col.FEATURES))
+        self.history = get(col.HISTORY)
+        self.episode = get(col.EPISODE)
+        self.step = get(col.STEP)
+        self.initial = get(col.INITIAL)
         self.by_position = {(int(e), int(s)): i for i, (e, s) in enumerate(zip(self.episode, self.step))}
         self.max_calls = int(max(collections.Counter(self.episode.tolist()).values())) if n else 0
         self.instructions = {normalise_prompt(t) for t in pack.instructions}
@@ -138,12 +140,14 @@ class PackIndex:
 class PackRegistry:
     """The packs a server serves, one per task. `swap` puts in a newer version of a task's pack (or a
     first pack for a new task); sessions take it up when their next episode starts, so no episode
-    changes packs midway and no connection drops. The learner swaps from its own thread."""
+    changes packs midway and no connection drops. The learner swaps from its own thread. `admit`, once an engine
+    serves the registry, checks a version before it is put in (the engine's load check, on its thread between
+    calls), so a pack is never verified inside a robot's call."""
 
     def __init__(self, packs: list[Pack] = ()):
         self._lock = threading.Lock()
         self._by_task: dict[str, Pack] = {}
-        self.generation = 0
+        self.admit = None  # pack → whether it may serve (Engine sets it)
         for p in packs:
             if p.task in self._by_task and self._by_task[p.task].version == p.version:
                 continue  # the same task and version twice: the first given wins
@@ -156,13 +160,18 @@ class PackRegistry:
             return list(self._by_task.values())
 
     def swap(self, pack: Pack) -> bool:
-        """Serve `pack` for its task if it is newer than the one served → whether it was put in."""
+        """Serve `pack` for its task if it is newer than the one served and `admit` lets it → whether it was put in
+        (a version that fails the check leaves the served one in service)."""
+        newer = lambda: (cur := self._by_task.get(pack.task)) is None or cur.version < pack.version  # noqa: E731
         with self._lock:
-            current = self._by_task.get(pack.task)
-            if current is not None and current.version >= pack.version:
+            if not newer():
+                return False
+        if self.admit is not None and not self.admit(pack):  # outside the lock: the check reads the registry
+            return False
+        with self._lock:
+            if not newer():
                 return False
             self._by_task[pack.task] = pack
-            self.generation += 1
             return True
 
     def current(self, task: str) -> Pack | None:
@@ -248,8 +257,8 @@ class Engine:
         self.calibrations: dict[Ratios, Calibration] = {}  # per served ratio set, when cfg.calibrating
         self._closed_totals: collections.Counter = collections.Counter()
         self._ids = itertools.count()
-        self.threaded = threaded
-        self._calls: collections.deque = collections.deque()
+        self._calls: collections.deque = collections.deque()  # (fn, args, future): run before any job
+        self._stepping: threading.Thread | None = None  # the thread inside `step` (a call's own calls run at once)
         self._cv = threading.Condition()
         self._stop = False
         self.failure: str | None = None  # why the thread died (then every call fails at once)
@@ -259,6 +268,7 @@ class Engine:
         self._idle.set()
         for p in self.registry.packs():
             self.store_for(p, refuse=True)
+        self.registry.admit = self._admit
         self._snapshot = self._health()
         if self._thread:
             self._thread.start()
@@ -303,6 +313,11 @@ class Engine:
             self._queue(store, sorted(store.pinned), budgeted=False)
         return store
 
+    def _admit(self, pack: Pack) -> bool:
+        """A new version's load check, on the engine's thread between calls → whether it may serve (a closed engine
+        serves nothing new)."""
+        return not self._stop and self.call(self.store_for, pack) is not None
+
     def _spot_entries(self, pack: Pack, arrays: dict) -> list[int]:
         """The entries `cfg.verify` rebuilds at load: none, all, or an initial one and one seeded by the pack's id."""
         if self.cfg.verify not in ("none", "sample", "full"):
@@ -312,7 +327,7 @@ class Engine:
         if self.cfg.verify == "full":
             return list(range(pack.num_entries))
         rng = np.random.default_rng(int.from_bytes(pack.pack_id.encode()[:8].ljust(8, b"\0"), "little"))
-        first = int(np.flatnonzero(arrays["entries/initial"])[0])
+        first = int(np.flatnonzero(arrays[col.INITIAL])[0])
         return sorted({first, *rng.integers(pack.num_entries, size=SPOT_CHECK_ENTRIES - 1).tolist()})
 
     def calibration_for(self, ratios: Ratios, pack: Pack) -> Calibration | None:
@@ -425,39 +440,71 @@ class Engine:
         store.reconstructed += 1
 
     def settle(self, timeout_ms: float | None = None) -> bool:
-        """Run queued jobs for at most `timeout_ms` (None: until none is left) → whether none is left.
+        """Until the queued jobs are done, for at most `timeout_ms` (None: until none is left) → whether none is left.
 
-        The time the robot spends executing a chunk: an evaluation whose robot executes instantly
-        calls this after each call. A threaded engine's own thread does this in its gaps; here it waits."""
+        The time the robot spends executing a chunk: an evaluation whose robot executes instantly calls this after
+        each call. The engine's thread runs the jobs in its gaps, and this waits; an engine without a thread has them
+        run here, through the same `step`."""
         deadline = None if timeout_ms is None else time.perf_counter() + timeout_ms / 1e3
-        if self.threaded:
+        if self._thread is not None:
             return self._idle.wait(None if deadline is None else max(0.0, deadline - time.perf_counter()))
         while self.jobs:
             if deadline is not None and time.perf_counter() >= deadline:
                 return False
-            self._run_job()
+            self.step()
         return True
 
-    # -- the thread ---------------------------------------------------------------------------------
+    # -- the queue ------------------------------------------------------------------------------------
     def submit(self, fn, *args) -> concurrent.futures.Future:
-        """Run fn(*args) on the engine's thread before any queued job (a threaded engine; else now). After
-        `close` this raises; after the thread died the future fails at once (`EngineFailed`)."""
+        """Queue fn(*args) to run on the engine's thread before any queued job. After `close` this raises; after
+        the thread died the future fails at once (`EngineFailed`)."""
         if self._stop:
             raise RuntimeError("the engine is closed; make a new one")
         future: concurrent.futures.Future = concurrent.futures.Future()
         if self.failure is not None:
             future.set_exception(EngineFailed(self.failure))
             return future
-        if not self.threaded:
-            try:
-                future.set_result(fn(*args))
-            except BaseException as exc:  # noqa: BLE001 - handed to the waiter
-                future.set_exception(exc)
-            return future
         with self._cv:
             self._calls.append((fn, args, future))
             self._cv.notify()
         return future
+
+    def call(self, fn, *args):
+        """fn(*args) on the engine's thread, waited for: from that thread (a call inside a call) it runs at once;
+        an engine without a thread steps its queue here until it has run (calls go first, so it runs next)."""
+        if threading.current_thread() is self._stepping:
+            return fn(*args)
+        future = self.submit(fn, *args)
+        while self._thread is None and not future.done():
+            self.step()
+        return future.result()
+
+    def step(self) -> bool:
+        """Run the next piece of work: the oldest queued call, else the oldest job → whether there was any. The one
+        thing the engine's thread does in its loop (and a caller does for an engine without one)."""
+        with self._cv:
+            call = self._calls.popleft() if self._calls else None
+        self._stepping = threading.current_thread()
+        try:
+            if call is None:
+                if not self._run_job():  # jobs are only touched on the stepping thread
+                    return False
+                self._snapshot = self._health()
+                return True
+            fn, args, future = call
+            if not future.set_running_or_notify_cancel():
+                return True
+            try:
+                result, error = fn(*args), None
+            except BaseException as exc:  # noqa: BLE001 - handed to the waiter
+                result, error = None, exc
+        finally:
+            self._stepping = None
+        try:
+            self._snapshot = self._health()  # what other threads read (healthz), as of this call: before its waiter wakes
+        finally:
+            future.set_exception(error) if error is not None else future.set_result(result)
+        return True
 
     def _loop(self) -> None:
         try:
@@ -473,6 +520,7 @@ class Engine:
             self._snapshot = {**self._snapshot, "status": "failed", "failure": self.failure}
             self.dead.set()
 
+    # -- the thread ---------------------------------------------------------------------------------
     def _serve_loop(self) -> None:
         while True:
             with self._cv:
@@ -480,17 +528,7 @@ class Engine:
                     self._cv.wait()
                 if self._stop and not self._calls:
                     return
-                call = self._calls.popleft() if self._calls else None
-            if call is not None:
-                fn, args, future = call
-                if future.set_running_or_notify_cancel():
-                    try:
-                        future.set_result(fn(*args))
-                    except BaseException as exc:  # noqa: BLE001 - handed to the waiter
-                        future.set_exception(exc)
-            else:
-                self._run_job()  # jobs are only touched on this thread
-            self._snapshot = self._health()  # what other threads read (healthz): never the live state
+            self.step()
 
     def close(self, wait: bool = True) -> None:
         """Stop the thread after the calls already submitted; `wait`: until it has ended (a job in progress
@@ -518,9 +556,9 @@ class Engine:
             self._closed_totals.update(policy.totals)
 
     def health(self) -> dict:
-        """Sessions, memory against the cap, queued jobs, each store's state (a threaded engine: as of its
-        last call or job, so reading it never races the engine's thread)."""
-        return self._snapshot if self.threaded else self._health()
+        """Sessions, memory against the cap, queued jobs, each store's state (with a thread: as of its last call or
+        job, so reading it never races the engine's thread)."""
+        return self._snapshot if self._thread is not None else self._health()
 
     def _health(self) -> dict:
         totals = [p.totals for p in self.sessions.values()] + [self._closed_totals]
@@ -593,7 +631,29 @@ def choose_entry(session: Session, index: PackIndex, ready, query: np.ndarray, h
 
 
 # ----------------------------------------------------------------------------- the session
-@dataclass
+@dataclass(frozen=True)
+class Retrieved:
+    """A call's retrieval: the choice (None: none was made) and why the call runs dense, if it does."""
+
+    choice: Choice | None
+    reason: str | None
+    ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class Use:
+    """What a call runs with: the ready entry (None: dense) and its index, the caches calibration turned off, the
+    caches it runs, and why it ran dense after all (a faulty entry)."""
+
+    entry: object | None
+    ref: int | None
+    caches_off: list[str]
+    context: bool
+    action: bool
+    fallback: str | None = None
+
+
+@dataclass(frozen=True)
 class CallReport:
     """What one call did; `as_wire()` is the reply's `rmuscle` map (keys as documented in README)."""
 
@@ -643,10 +703,6 @@ class CachedPolicy(PolicyBase):
         self.session = Session()
         self.reset()
 
-    @property
-    def stores(self) -> list[PackStore]:
-        return [st for p in self.engine.registry.packs() if (st := self.engine.store_for(p)) is not None]
-
     def warm(self, timeout_s: float | None = None) -> bool:
         """Until the queued work, every pack's initial-state entries first, is done (before episodes start)."""
         return self.engine.settle(None if timeout_s is None else 1e3 * timeout_s)
@@ -687,91 +743,119 @@ class CachedPolicy(PolicyBase):
         return pack, (store if store is not None and store.out_of_service is None else None)
 
     def infer(self, obs: Observation, episode_start: bool = False) -> dict:
-        """One call: prepare inputs → choose an entry → run → slide the window → report."""
+        """One call, on the engine's thread (through its queue, as a server's calls are):
+        preprocess → route → retrieve → choose the entry → run (cached or dense) → follow the window → postprocess,
+        each step a function of the last one's values; the reply's `rmuscle` map is one `CallReport`, made once."""
+        return self.engine.call(self._call, obs, episode_start)
+
+    def _call(self, obs: Observation, episode_start: bool) -> dict:
         if episode_start:
             self.reset()
         t0 = time.perf_counter()
-        s = self.session
-        front = self.runner.front(obs)  # SigLIP to the retrieval layer (π0.5) or Florence-2 (X-VLA)
-        noise = self.runner.noise(self._gen)
+        front, noise = self.runner.front(obs), self.runner.noise(self._gen)  # SigLIP to the retrieval layer / Florence-2
         pack, store = self.route(obs.prompt)
         index = store.index if store is not None else None
+        s = self.session
         s.states = (s.states + [obs.state.astype(np.float32)])[-(index.history_len if index else 1):]
-        report = CallReport(pack=pack.pack_id if pack else None, hit=False, fallback=None,
-                            ratios=asdict(index.ratios) if index else None)
-        choice = None
-        if index is None:
-            if self.cfg.dense:
-                report.fallback = "dense baseline"
-            elif pack is not None:
-                report.fallback = f"pack {pack.pack_id} out of service ({self.engine.out_of_service.get(pack.url)})"
-            else:
-                report.fallback = "no pack serves this instruction"
-            self.totals["no_pack"] += not self.cfg.dense
-        elif s.fallback is not None:
-            report.fallback = s.fallback
-        else:
-            tr = time.perf_counter()
-            query = front.key
-            threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
-            choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len),
-                                  self.cfg.top_t, threshold)
-            report.retrieval_ms = 1e3 * (time.perf_counter() - tr)
-            report.fallback = choice.reason
-            s.candidates = choice.candidates
-            m = choice.use or choice.match
-            if m is not None:
-                report.reference, report.cosine, report.joint_distance = m.index, m.cosine, m.joint_distance
-                report.episode, report.step = int(index.episode[m.index]), int(index.step[m.index])
-            if choice.dissimilar:
-                s.fallback = choice.reason
-                self.totals["fallbacks"] += 1
-        entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
-        calib = self.engine.calibration_for(index.ratios, index.pack) if entry is not None else None
-        caches_off = [] if calib is None else [name for name, check, asked in (
-            ("context", calib.context, self.cfg.use_context), ("action", calib.action, self.cfg.use_action))
-            if asked and not check.pays]
-        use_context = self.cfg.use_context and "context" not in caches_off
-        use_action = self.cfg.use_action and "action" not in caches_off
-        try:
-            actions, st = self.runner.run(front, entry, index.ratios if index else None, noise, use_context, use_action)
-        except Exception as exc:  # noqa: BLE001 - with an entry: the pack's fault, never the client's
-            if entry is None:
-                raise
-            self.engine.entry_failed(store, choice.use.index, f"a call with it raised {_one_line(exc)}")
-            report.fallback = f"reference {choice.use.index} is faulty ({_one_line(exc)}); this call ran dense"
-            entry = None
-            actions, st = self.runner.run(front, None, index.ratios, noise, use_context, use_action)
-        if entry is not None:
-            ref = choice.use.index
-            s.hits += 1
-            self.totals["hits"] += 1
-            store.note_prepared(ref, self.cfg.max_prepared)
-            s.retrieved[ref] += 1
-            report.stalled = s.retrieved[ref] > (self.cfg.max_calls or index.max_calls)  # the same scene, over and over
-        if choice is not None and choice.match is not None and s.fallback is None and not report.stalled:
-            tm = time.perf_counter()
-            report.window = self._slide(store, choice.match.index)
-            ref = (choice.use or choice.match).index
-            self.engine.prefetch(store, [index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
-            report.manage_ms = 1e3 * (time.perf_counter() - tm)
+        found = self._retrieve(pack, store, front.key)
+        use = self._choose(found.choice, store)
+        actions, stats, use = self._run(front, noise, use, store)
+        stalled = self._account(use, store)
+        window, manage_ms = self._follow(found.choice, store, stalled)
         s.calls += 1
         self.totals["calls"] += 1
-        if report.stalled:
+        if stalled:
             s.stall_resets += 1
             self.totals["stall_resets"] += 1
             stalls = s.stall_resets
             self.reset()
             self.session.stall_resets = stalls
-        report.hit = entry is not None
-        report.caches_off = caches_off
-        report.rows_recomputed, report.visual_rows = st.rows_recomputed, st.visual_rows
-        report.neurons_used = st.neurons_used  # per layer or block: the fewest at a step
-        report.gather_ms, report.stall_resets = st.gather_ms, self.session.stall_resets
-        report.cache = store.state() if store is not None else None
-        timing = {"vit_ms": front.front_ms, "prefill_ms": st.prefill_ms, "denoise_ms": st.denoise_ms,
+        m = found.choice.use or found.choice.match if found.choice is not None else None
+        report = CallReport(
+            pack=pack.pack_id if pack else None, hit=use.entry is not None, fallback=use.fallback or found.reason,
+            ratios=asdict(index.ratios) if index else None,
+            reference=m.index if m else None, cosine=m.cosine if m else None, joint_distance=m.joint_distance if m else None,
+            episode=int(index.episode[m.index]) if m else None, step=int(index.step[m.index]) if m else None,
+            rows_recomputed=stats.rows_recomputed, visual_rows=stats.visual_rows, neurons_used=stats.neurons_used,
+            retrieval_ms=found.ms, manage_ms=manage_ms, gather_ms=stats.gather_ms,
+            stall_resets=self.session.stall_resets, stalled=stalled, window=window,
+            cache=store.state() if store is not None else None, caches_off=use.caches_off)
+        timing = {"vit_ms": front.front_ms, "prefill_ms": stats.prefill_ms, "denoise_ms": stats.denoise_ms,
                   "infer_ms": 1e3 * (time.perf_counter() - t0)}
         return {"actions": self.runner.finish(actions, obs)[0], "policy_timing": timing, "rmuscle": report.as_wire()}
+
+    def _retrieve(self, pack: Pack | None, store: PackStore | None, query: np.ndarray) -> Retrieved:
+        """The reference this call would reuse, or why it runs dense (no pack, out of service, the episode's scene
+        unlike every reference)."""
+        s = self.session
+        if store is None:
+            self.totals["no_pack"] += not self.cfg.dense
+            if self.cfg.dense:
+                return Retrieved(None, "dense baseline")
+            if pack is not None:
+                return Retrieved(None, f"pack {pack.pack_id} out of service ({self.engine.out_of_service.get(pack.url)})")
+            return Retrieved(None, "no pack serves this instruction")
+        if s.fallback is not None:
+            return Retrieved(None, s.fallback)
+        index, t = store.index, time.perf_counter()
+        threshold = index.fallback_cosine if self.cfg.fallback_cosine is None else self.cfg.fallback_cosine
+        choice = choose_entry(s, index, store.ready, query, padded_history(s.states, index.history_len), self.cfg.top_t,
+                              threshold)
+        s.candidates = choice.candidates
+        if choice.dissimilar:
+            s.fallback = choice.reason
+            self.totals["fallbacks"] += 1
+        return Retrieved(choice, choice.reason, 1e3 * (time.perf_counter() - t))
+
+    def _choose(self, choice: Choice | None, store: PackStore | None) -> Use:
+        """The ready entry the call reuses and the caches it runs: a cache calibration found slower than dense here
+        runs dense."""
+        entry = store.ready.get(choice.use.index) if choice is not None and choice.use is not None else None
+        if entry is None:
+            return Use(None, None, [], self.cfg.use_context, self.cfg.use_action)
+        calib = self.engine.calibration_for(store.index.ratios, store.index.pack)
+        off = [] if calib is None else [name for name, check, asked in (
+            ("context", calib.context, self.cfg.use_context), ("action", calib.action, self.cfg.use_action))
+            if asked and not check.pays]
+        return Use(entry, choice.use.index, off, self.cfg.use_context and "context" not in off,
+                   self.cfg.use_action and "action" not in off)
+
+    def _run(self, front, noise: torch.Tensor, use: Use, store: PackStore | None):
+        """The model: cached with the entry, else dense. An entry whose call raises is the pack's fault, never the
+        client's: marked faulty, and this call runs dense → (actions, stats, the use that ran)."""
+        ratios = store.index.ratios if store is not None else None
+        try:
+            actions, stats = self.runner.run(front, use.entry, ratios, noise, use.context, use.action)
+        except Exception as exc:  # noqa: BLE001 - with an entry: the pack's fault
+            if use.entry is None:
+                raise
+            self.engine.entry_failed(store, use.ref, f"a call with it raised {_one_line(exc)}")
+            use = Use(None, None, use.caches_off, use.context, use.action,
+                      f"reference {use.ref} is faulty ({_one_line(exc)}); this call ran dense")
+            actions, stats = self.runner.run(front, None, ratios, noise, use.context, use.action)
+        return actions, stats, use
+
+    def _account(self, use: Use, store: PackStore | None) -> bool:
+        """Count a hit and keep its gathered weights → whether the episode stalled (the same reference retrieved
+        more often than the pack's longest episode has calls)."""
+        if use.entry is None:
+            return False
+        s = self.session
+        s.hits += 1
+        self.totals["hits"] += 1
+        store.note_prepared(use.ref, self.cfg.max_prepared)
+        s.retrieved[use.ref] += 1
+        return s.retrieved[use.ref] > (self.cfg.max_calls or store.index.max_calls)
+
+    def _follow(self, choice: Choice | None, store: PackStore | None, stalled: bool) -> tuple[dict | None, float]:
+        """Slide the window to the best match and prefetch the next entry's weights → (window, ms)."""
+        if choice is None or choice.match is None or self.session.fallback is not None or stalled:
+            return None, 0.0
+        t, index = time.perf_counter(), store.index
+        window = self._slide(store, choice.match.index)
+        ref = (choice.use or choice.match).index
+        self.engine.prefetch(store, [index.position(int(index.episode[ref]), int(index.step[ref]) + 1), ref])
+        return window, 1e3 * (time.perf_counter() - t)
 
     def _slide(self, store: PackStore, ref: int) -> dict:
         """Window: for each candidate episode, its position aligned with the match and the next L; the
