@@ -71,11 +71,25 @@ def _is_loopback(host: str) -> bool:
 class ServerStats:
     connections: int = 0
     active: int = 0
+    ended: int = 0  # connections whose clean-up is done (their policy closed on the runner)
     calls: int = 0
     errors: int = 0
     last_infer_ms: float | None = None
     last_error: str | None = None
     started: float = field(default_factory=time.time)
+    _changed: threading.Condition = field(default_factory=threading.Condition, repr=False)
+
+    def note(self, **delta: int) -> None:
+        """Add to counters (e.g. active=-1) and wake whoever waits on them."""
+        with self._changed:
+            for name, d in delta.items():
+                setattr(self, name, getattr(self, name) + d)
+            self._changed.notify_all()
+
+    def wait_for(self, predicate: Callable[[ServerStats], bool], timeout: float) -> bool:
+        """Until `predicate(self)` holds (woken by `note`), for at most `timeout` seconds → whether it does."""
+        with self._changed:
+            return self._changed.wait_for(lambda: predicate(self), timeout)
 
 
 class PolicyServer:
@@ -130,8 +144,7 @@ class PolicyServer:
     async def _handler(self, ws) -> None:
         from websockets.exceptions import ConnectionClosed
 
-        self.stats.connections += 1
-        self.stats.active += 1
+        self.stats.note(connections=1, active=1)
         policy = None
         try:
             await ws.send(codec.packb({k: v for k, v in self.metadata().items() if not k.startswith("_")}))
@@ -153,14 +166,17 @@ class PolicyServer:
         except ConnectionClosed:
             pass  # the client went away, possibly mid-call: nothing to answer
         finally:
-            self.stats.active -= 1
-            if policy is not None:
-                if self.recorder is not None:
-                    self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
-                try:
-                    await self._on_runner(policy.close)  # its window's entries go back to the store
-                except ServerFault:
-                    pass  # the engine died: nothing left to give back
+            self.stats.note(active=-1)
+            try:
+                if policy is not None:
+                    if self.recorder is not None:
+                        self.recorder.end(policy, None)  # a closed connection ends its episode, outcome unknown
+                    try:
+                        await self._on_runner(policy.close)  # its window's entries go back to the store
+                    except ServerFault:
+                        pass  # the engine died: nothing left to give back
+            finally:
+                self.stats.note(ended=1)
 
     async def _on_runner(self, fn, *args):
         return await asyncio.wrap_future(self._run.submit(fn, *args))

@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -85,18 +84,31 @@ def test_cli_bad_input_exits_2(tmp_path):
 
 
 def test_resume_after_a_killed_run_keeps_every_finished_episode(tmp_path):
+    import select
+
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-m", "rmuscle_cli.main", "record", "--task", "bottle_to_pad", "--out", str(out),
-           "--episodes-per-region", "2", "--regions", "2", "--json"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.time() + 120
+    args = ["record", "--task", "bottle_to_pad", "--out", str(out), "--episodes-per-region", "2", "--regions", "2", "--json"]
+    cmd = [sys.executable, "-m", "rmuscle_cli.main", *args]
+    # the real command, its episode writes signalled on a pipe: the test waits on the pipe, not on the disk
+    done_r, done_w = os.pipe()
+    child = (f"import os, sys; import runtime.dataset as d; real = d.append_episode\n"
+             f"def written(*a, **k):\n    out = real(*a, **k)\n    os.write({done_w}, b'.')\n    return out\n"
+             f"d.append_episode = written\nfrom rmuscle_cli.main import main\nsys.argv = ['rmuscle', *{args!r}]\nmain()")
+    proc = subprocess.Popen([sys.executable, "-c", child], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True, pass_fds=(done_w,))
+    os.close(done_w)
     try:
-        while time.time() < deadline and (finished_episodes(out) if (out / "meta" / "info.json").exists() else 0) < 2:
-            time.sleep(0.05)
-        assert proc.poll() is None, "recording ended before it could be killed"
+        got = b""
+        while len(got) < 2 and select.select([done_r], [], [], 120)[0]:
+            chunk = os.read(done_r, 2 - len(got))
+            if not chunk:
+                break  # the child ended
+            got += chunk
+        assert got == b"..", "recording ended (or stalled) before it could be killed"
         os.killpg(proc.pid, signal.SIGKILL)  # mid-episode 3
     finally:
         proc.wait(30)
+        os.close(done_r)
     kept = finished_episodes(out)
     assert 2 <= kept < 4
     r = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=300)

@@ -83,11 +83,9 @@ def test_episodes_begin_and_end_as_the_robot_says(recording):
     _ask(ws, _obs(7, size=(48, 64)))
     _ask(ws, _obs(8, size=(48, 64), episode_start=True))  # a new start ends the open one
     ws.close()
-    deadline = time.monotonic() + 60
-    while serving.recorder.health()["episodes_written"] < 5:
-        assert time.monotonic() < deadline
-        serving.recorder.flush()
-        time.sleep(0.05)
+    # every connection's clean-up has ended its episode (outcome unknown); then every queued episode is written
+    assert bg.server.stats.wait_for(lambda s: s.ended == s.connections, 60)
+    serving.recorder.flush()
     assert _episodes(root) == [(3, 1), (3, 0), (1, -1), (1, -1), (1, -1)]
     from builders.episodes import load_calls
 
@@ -191,11 +189,8 @@ def test_a_sigkill_loses_only_the_episode_in_progress(tmp_path):
         for e in range(2):
             _ask(ws, _obs(e, episode_start=True))
             _ask(ws, _obs(e + 10))
-            _ask(ws, {"episode_end": {"success": True}})
-        deadline = time.monotonic() + 60
-        while _wait_healthz(port, proc)["recording"]["episodes_written"] < 2:
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
+            assert _ask(ws, {"episode_end": {"success": True}})["episode_end"]["recorded"]  # acknowledged once on disk
+        assert _wait_healthz(port, proc)["recording"]["episodes_written"] == 2
         _ask(ws, _obs(5, episode_start=True))  # the episode in progress
     finally:
         proc.kill()

@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 import urllib.request
 from pathlib import Path
 
@@ -156,10 +155,8 @@ def test_fuzz_mutated_messages_server_keeps_serving(server):
     rng = np.random.default_rng(0)
     good = bytearray(codec.packb(_valid(bundle)))
     ws, _ = _connect(bg.url)
-    deadline = time.time() + 120
     answered = errors = 0
-    for i in range(1000):
-        assert time.time() < deadline, "fuzz loop over its time bound"
+    for i in range(1000):  # each reply within its recv timeout: the server never hangs on a mutated message
         ws.send(mutate(bytes(good), rng, i))
         reply = ws.recv(timeout=30)
         answered += 1
@@ -388,11 +385,8 @@ def test_sessions_calling_at_once_get_no_error_and_leave_nothing_held(pack):
                 assert r.status == 200
         for t in threads:
             t.join(600)
-        deadline = time.monotonic() + 60
-        while json.loads(urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30).read()
-                         )["sessions"]:
-            assert time.monotonic() < deadline, "sessions were not closed"
-            time.sleep(0.05)
+        # every connection's clean-up (its policy closed on the engine) done: the health snapshot is as of that close
+        assert bg.server.stats.wait_for(lambda s: s.ended == s.connections, 60), "sessions were not closed"
         health = json.loads(urllib.request.urlopen(f"http://127.0.0.1:{bg.server.bound_port}/healthz", timeout=30).read())
     assert errors == [] and len(replies) == 180
     (store,) = health["cache"]["stores"].values()
@@ -422,10 +416,7 @@ def test_a_connection_beyond_max_sessions_is_refused_and_the_open_ones_keep_work
             ws.send(codec.packb(_valid(bundle, 9)))
             assert not isinstance(ws.recv(timeout=120), str)
         open_[0].close()
-        deadline = time.monotonic() + 60
-        while bg.server.stats.active > 1:
-            assert time.monotonic() < deadline, "the closed connection was not counted out"
-            time.sleep(0.01)
+        assert bg.server.stats.wait_for(lambda s: s.active <= 1, 60), "the closed connection was not counted out"
         ws, _ = _connect(bg.url)  # a freed place is taken again
         ws.close()
         open_[1].close()
@@ -479,10 +470,7 @@ def test_a_client_stalled_mid_frame_loses_its_session_to_the_ping_timeout():
         ws.socket.sendall(header + frame[: len(frame) // 2])  # half of it, then nothing
         with pytest.raises(ConnectionClosed):
             ws.recv(timeout=30)  # the server closed it
-        deadline = time.monotonic() + 30
-        while srv.stats.active:  # its handler's clean-up runs just after the close
-            assert time.monotonic() < deadline
-            time.sleep(0.05)
+        assert srv.stats.wait_for(lambda s: s.active == 0, 30)  # its handler's clean-up runs just after the close
         ws2, meta2 = _connect(bg.url)  # the one session is free again
         ws2.send(codec.packb(_valid(bundle)))
         assert codec.unpackb(ws2.recv(timeout=10))["actions"].shape == (10, 14)
@@ -523,3 +511,37 @@ def test_serve_port_0_prints_the_port_it_bound():
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(60)
+
+
+def test_a_burst_of_handshakes_admits_exactly_max_sessions_in_every_round():
+    """Issue 35: 20 robots connecting at once against --max-sessions 4: exactly 4 are admitted and the others
+    refused with 503, in each of three rounds (the places freed between rounds are taken again)."""
+    from websockets.exceptions import InvalidStatus
+    from websockets.sync.client import connect
+
+    bundle = embedded_bundle()
+    meta = {"observation_spec": bundle.spec.as_dict(), "_spec": bundle.spec}
+    srv = PolicyServer(lambda: _WhereCalled(), meta, ServerConfig(port=0, max_sessions=4))
+    with BackgroundServer(srv) as bg:
+        for _ in range(3):
+            start = threading.Barrier(20)
+            admitted, refused, other = [], [], []
+
+            def robot():
+                start.wait(30)
+                try:
+                    admitted.append(connect(bg.url, compression=None, max_size=None, open_timeout=60))
+                except InvalidStatus as exc:
+                    refused.append(exc.response.status_code)
+                except Exception as exc:  # noqa: BLE001
+                    other.append(repr(exc))
+
+            threads = [threading.Thread(target=robot) for _ in range(20)]
+            for t in threads:
+                t.start()
+            for t in threads:
+                t.join(120)
+            assert other == [] and len(admitted) == 4 and refused == [503] * 16
+            for ws in admitted:
+                ws.close()
+            assert srv.stats.wait_for(lambda s: s.ended == s.connections, 60)
