@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from builders.rollout import PolicyActor, run_episode
-from runtime.deploy import CachedPolicy, DeployConfig, Engine, PackIndex
+from runtime.deploy import CachedPolicy, DeployConfig, Engine, PackIndex, PackRegistry
 from runtime.observation import Observation
 from runtime.policy import embedded_bundle
 from runtime.ratios import PRESETS
@@ -408,3 +408,62 @@ def test_calibration_is_on_in_bf16_by_default_only():
     assert DeployConfig(calibrate="on").calibrating("float32") and not DeployConfig(calibrate="off").calibrating("bfloat16")
     with pytest.raises(Exception, match="auto, on or off"):
         DeployConfig(calibrate="sometimes").calibrating("float32")
+
+
+def _version_of(pack, tmp_path, version: int, name: str):
+    """A copy of `pack` as version `version` of its task."""
+    import shutil
+    from pathlib import Path
+
+    import zarr
+
+    from runtime.pack import open_pack
+
+    out = tmp_path / name
+    shutil.copytree(Path(pack.url), out)
+    zarr.open_group(str(out), mode="r+").attrs.update({"version": version})
+    return open_pack(out)
+
+
+def test_a_new_version_is_checked_when_swapped_in_and_a_failing_one_leaves_the_served_one(pack, bundle, tmp_path):
+    """Issue 35: a learner's new version was first verified inside the robot call that routed to it after the swap,
+    and one that failed took its task out of service. Now the engine checks it at the swap, on its thread."""
+    from pathlib import Path
+
+    from tests.builders.test_pack_faults import _rewrite
+
+    registry = PackRegistry([pack])
+    engine = Engine(bundle, DeployConfig(PRESETS["default"], t_avl_ms=1e9, verify="sample"), registry)
+    broken = _version_of(pack, tmp_path, 2, "v2_broken.zarr")
+    first = int(np.flatnonzero(broken.array("entries/initial"))[0])
+    other = int(np.flatnonzero(broken.array("entries/episode") != broken.array("entries/episode")[first])[-1])
+    _rewrite(Path(broken.url), "masks/indices", lambda a: _swapped(a, first, other))
+    assert not registry.swap(broken)  # refused by serve's spot check
+    assert registry.current(pack.task) is pack and broken.url in engine.out_of_service
+    good = _version_of(pack, tmp_path, 3, "v3.zarr")
+    assert registry.swap(good) and registry.current(pack.task) is good
+    assert good.url in engine.stores  # its store was made by the check, before any call routed to it
+    engine.close()
+
+
+def _swapped(a, i, j):
+    a = a.copy()
+    a[[i, j]] = a[[j, i]]
+    return a
+
+
+def test_an_engine_without_a_thread_runs_calls_through_its_queue(pack, bundle):
+    """Issue 35: one engine mode. Without a thread, a call is queued and run by `step`, as the serving thread runs
+    it; calls go before queued jobs, and a call made inside a call runs at once."""
+    engine = Engine(bundle, DeployConfig(PRESETS["default"], t_avl_ms=1e9), [pack])
+    assert engine.jobs  # the initial entries' reconstructions wait in the queue
+    queued = engine.submit(lambda: len(engine.jobs))
+    assert not queued.done()  # nothing runs until the queue is stepped
+    jobs = len(engine.jobs)
+    assert engine.step() and queued.result(0) == jobs  # the call ran first, before any job
+    assert engine.call(lambda: engine.call(lambda: 7)) == 7  # a call inside a call: at once, no deadlock
+    assert engine.settle(None) and not engine.jobs
+    policy = CachedPolicy(bundle, engine=engine)
+    reply = policy.infer(_obs_of_entry(pack, 0), episode_start=True)
+    assert reply["rmuscle"]["pack"] == pack.pack_id and reply["actions"].shape == (10, 14)
+    engine.close()
