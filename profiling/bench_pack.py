@@ -268,7 +268,7 @@ def serve_check(n: int = 800) -> dict:
 
 def run(quick: bool = False, dtype: str = "float32") -> dict:
     from runtime.pi05.config import from_name
-    from runtime.pi05.caches import entry_nbytes
+    from runtime.pi05.config import entry_nbytes
 
     chunks = chunking_study(32 if quick else 128)
     build = build_on_bench(4 if quick else 8, dtype)

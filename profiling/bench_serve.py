@@ -31,7 +31,7 @@ def run(quick: bool = False, load: bool = False, dtype: str = "float32") -> dict
         return run_load(quick, dtype)
     from runtime.client import WebsocketPolicy
     from runtime.deploy import CachedPolicy, DeployConfig
-    from runtime.pi05.caches import entry_nbytes
+    from runtime.pi05.config import entry_nbytes
     from runtime.ratios import PRESETS
     from runtime.server import BackgroundServer, ServerConfig, build_server
 

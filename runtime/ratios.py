@@ -1,4 +1,5 @@
-"""Ratios, presets and entry sizes: the cache's arithmetic, with no torch import (CLI-fast)."""
+"""Ratios and presets: the cache's arithmetic, with no torch import (CLI-fast). Each family's entry size is its
+config module's (runtime/<family>/config.py, torch-free too)."""
 
 from __future__ import annotations
 

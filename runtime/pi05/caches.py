@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.pi05.config import Pi05Config
+from runtime.pi05.config import Pi05Config, live_vlm_layers
 from runtime.caches import Calibration, PassThrough, PhaseCheck, contributions, drift, median_ms, select_rows
 from runtime.ratios import Ratios, groups_for, top_count
 from runtime.errors import CacheEntryError
@@ -33,16 +33,8 @@ from runtime.pi05.model import GemmaFFN, Pi05, capture_ffn
 
 
 # ----------------------------------------------------------------------------- entries
-def live_vlm_layers(cfg: Pi05Config) -> int:
-    """VLM layers whose FFN runs in a prefill: all but the last (whose output nothing reads)."""
-    return cfg.vlm.depth - 1
 
 
-def entry_nbytes(cfg: Pi05Config, bytes_per_value: int = 2, rho_n: float = 0.5, num_groups: int = 2) -> int:
-    """M_entry: x̄ and ȳ of the visual rows per live VLM layer, plus int32 masks per expert layer/group."""
-    states = 2 * live_vlm_layers(cfg) * cfg.num_visual_tokens * cfg.vlm.width * bytes_per_value
-    masks = cfg.expert.depth * num_groups * top_count(rho_n, cfg.expert.mlp_dim) * 4
-    return states + masks
 
 
 @dataclass

@@ -15,6 +15,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from runtime.errors import ConfigError
+from runtime.ratios import top_count
 
 
 @dataclass(frozen=True)
@@ -197,3 +198,16 @@ def resolve(name_or_config: str | Pi05Config) -> Pi05Config:
     if isinstance(name_or_config, Pi05Config):
         return name_or_config
     return from_name(name_or_config)
+
+
+# ----------------------------------------------------------------------------- entry sizes
+def live_vlm_layers(cfg: Pi05Config) -> int:
+    """VLM layers whose FFN runs in a prefill: all but the last (whose output nothing reads)."""
+    return cfg.vlm.depth - 1
+
+
+def entry_nbytes(cfg: Pi05Config, bytes_per_value: int = 2, rho_n: float = 0.5, num_groups: int = 2) -> int:
+    """M_entry: x̄ and ȳ of the visual rows per live VLM layer, plus int32 masks per expert layer/group."""
+    states = 2 * live_vlm_layers(cfg) * cfg.num_visual_tokens * cfg.vlm.width * bytes_per_value
+    masks = cfg.expert.depth * num_groups * top_count(rho_n, cfg.expert.mlp_dim) * 4
+    return states + masks

@@ -141,7 +141,7 @@ class Pi05Family(Family):
         return reconstruct_entry(model, compact, masks, rho_n, entry_id=i)
 
     def entry_nbytes(self, pack, bytes_per_value: int) -> int:
-        from runtime.pi05.caches import entry_nbytes
+        from runtime.pi05.config import entry_nbytes
 
         return entry_nbytes(pack.model_config, bytes_per_value, pack.ratios[1])
 

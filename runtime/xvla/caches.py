@@ -87,11 +87,6 @@ def reference_noise(cfg: XVLAConfig, seed: int) -> Tensor:
     return torch.randn(cfg.chunk_size, dim, generator=torch.Generator().manual_seed(int(seed)))
 
 
-def xvla_entry_nbytes(cfg: XVLAConfig, context_rows: int, bytes_per_value: int = 4, rho_n: float = 0.5,
-                      num_groups: int = 2) -> int:
-    """M_entry of X-VLA: x̄ and ȳ of the context rows per block and step, plus int64 masks per block/group."""
-    states = 2 * cfg.depth * cfg.num_steps * context_rows * cfg.hidden_size * bytes_per_value
-    return states + cfg.depth * num_groups * top_count(rho_n, cfg.mlp_dim) * 8
 
 
 def compact_from_call(ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor) -> XVLACompact:

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from runtime.errors import CheckpointError, ConfigError
+from runtime.ratios import top_count
 
 
 # ----------------------------------------------------------------------------- config
@@ -173,3 +174,10 @@ def xvla_config(name_or_config: str | XVLAConfig) -> XVLAConfig:
         return XVLA_CONFIGS[name_or_config]
     except KeyError:
         raise ConfigError(f"unknown X-VLA config {name_or_config!r}; choose one of {sorted(XVLA_CONFIGS)}") from None
+
+
+def xvla_entry_nbytes(cfg: XVLAConfig, context_rows: int, bytes_per_value: int = 4, rho_n: float = 0.5,
+                      num_groups: int = 2) -> int:
+    """M_entry of X-VLA: x̄ and ȳ of the context rows per block and step, plus int64 masks per block/group."""
+    states = 2 * cfg.depth * cfg.num_steps * context_rows * cfg.hidden_size * bytes_per_value
+    return states + cfg.depth * num_groups * top_count(rho_n, cfg.mlp_dim) * 8

@@ -141,7 +141,7 @@ class XVLAFamily(Family):
         return reconstruct_xvla_entry(model, stored, rho_n)
 
     def entry_nbytes(self, pack, bytes_per_value: int) -> int:
-        from runtime.xvla.caches import xvla_entry_nbytes
+        from runtime.xvla.config import xvla_entry_nbytes
 
         return xvla_entry_nbytes(pack.model_config, int(pack.attrs["sizes"]["context_rows"]), bytes_per_value,
                                  pack.ratios[1], len(pack.attrs["groups"]))

@@ -135,6 +135,23 @@ def test_a_pi05_pack_offered_to_xvla_is_refused_in_one_line(station, tmp_path):
         build_pack(d / "eps", str(tmp_path / "v2.zarr"), base=str(d / "pack.zarr"))
 
 
+def test_inspect_of_either_familys_pack_imports_no_torch(station):
+    """inspect of an X-VLA pack took 14 s: it imported torch to size an entry. Entry sizes are the families'
+    torch-free config arithmetic now, for π0.5's packs as for X-VLA's."""
+    import sys
+
+    d, _, _ = station
+    code = ("import sys; from rmuscle_cli.main import app\n"
+            "try:\n    app(['inspect', sys.argv[1], '--json'])\nexcept SystemExit as e:\n    assert not e.code, e.code\n"
+            "print([m for m in ('torch', 'transformers', 'lerobot') if m in sys.modules], file=sys.stderr)")
+    pi05 = expert_pack(d / "pi05_for_inspect", episodes_per_region=1)
+    for pack in (d / "pack.zarr", pi05.url):
+        r = subprocess.run([sys.executable, "-c", code, str(pack)], capture_output=True, text=True, timeout=120,
+                           env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[2])})
+        assert r.returncode == 0 and r.stderr.strip().splitlines()[-1] == "[]", (pack, r.stderr[-500:])
+        assert json.loads(r.stdout)["entries"] > 0
+
+
 def test_inspect_and_validate_an_xvla_pack(station):
     d, ckpt, _ = station
     r = cli.invoke(app, ["inspect", str(d / "pack.zarr"), "--json"])

@@ -8,7 +8,7 @@ import math
 import pytest
 import torch
 
-from runtime.pi05.caches import entry_nbytes
+from runtime.pi05.config import entry_nbytes
 from runtime.ratios import PRESETS, Ratios, groups_for, top_count
 from runtime.pi05.caches import ActionCacheFFN, CachedPi05, ContextCacheFFN, compact_from_features, expert_contributions, install_caches, reconstruct_entry, remove_caches
 from runtime.caches import build_masks, contributions, drift, group_mask, select_rows
