@@ -174,19 +174,16 @@ def _entries(bundle, calls, selected, ratios: Ratios, groups, history_len: int, 
 
     runner, schema = runner_for(bundle), bundle.family_spec.pack_schema
     n, state_dim = len(selected), len(calls.calls[0].state)
-    arrays: dict[str, np.ndarray] = {}
+    sizes = {"N": n, "state_dim": state_dim, "history_len": history_len}
+    arrays = {name: np.zeros(tuple(sizes[d] for d in dims), dtype) for name, (dtype, dims) in col.COMMON_COLUMNS.items()}
+    arrays[col.CLUSTER][:] = -1  # set by clustering once every entry is in
     for j, i in enumerate(selected):
         c = calls.calls[i]
         seed = entry_noise_seed(c.seed, c.call)
         row = runner.pack_entry(Observation(c.images, c.state, c.task), seed, ratios, groups)
-        if not arrays:  # the family's columns take their shapes from the first entry (X-VLA's context rows)
-            arrays = {name: np.zeros((n, *np.shape(v)), schema[name][0]) for name, v in row.items()}
-            arrays |= {col.STATE: np.zeros((n, state_dim), np.float32),
-                       col.HISTORY: np.zeros((n, history_len, state_dim), np.float32),
-                       **{name: np.zeros(n, schema[name][0]) for name in
-                          (col.EPISODE, col.STEP, col.FRAME, col.REGION, col.INITIAL, col.NOISE_SEED)},
-                       col.CLUSTER: np.full(n, -1, np.int32)}
         for name, v in row.items():
+            if name not in arrays:  # the family's columns take their shapes from the first entry (X-VLA's context)
+                arrays[name] = np.zeros((n, *np.shape(v)), schema[name][0])
             arrays[name][j] = v
         arrays[col.STATE][j], arrays[col.HISTORY][j] = c.state, calls.history(i, history_len)
         arrays[col.EPISODE][j], arrays[col.STEP][j] = c.episode, c.call

@@ -489,7 +489,7 @@ class Engine:
             if call is None:
                 if not self._run_job():  # jobs are only touched on the stepping thread
                     return False
-                self._snapshot = self._health()
+                self._publish()
                 return True
             fn, args, future = call
             if not future.set_running_or_notify_cancel():
@@ -501,7 +501,7 @@ class Engine:
         finally:
             self._stepping = None
         try:
-            self._snapshot = self._health()  # what other threads read (healthz), as of this call: before its waiter wakes
+            self._publish()  # as of this call, before its waiter wakes
         finally:
             future.set_exception(error) if error is not None else future.set_result(result)
         return True
@@ -519,6 +519,12 @@ class Engine:
                     future.set_exception(EngineFailed(self.failure))
             self._snapshot = {**self._snapshot, "status": "failed", "failure": self.failure}
             self.dead.set()
+
+    def _publish(self) -> None:
+        """The health snapshot other threads read (healthz), never the live state; an engine without a thread is
+        read live by its one caller, so it keeps none."""
+        if self._thread is not None:
+            self._snapshot = self._health()
 
     # -- the thread ---------------------------------------------------------------------------------
     def _serve_loop(self) -> None:

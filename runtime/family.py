@@ -35,6 +35,8 @@ class Family:
     tokenizer: Path  # the tokenizer shipped for its tiny configs (runtime/assets)
     tiny_config: str  # seconds on a CPU: tests and small checkpoints
     bench_config: str  # cache benches on 2 cores
+    embedded_config: str  # the named config its embedded policy was trained at
+    embedded_recipe: dict  # examples/train_embedded.py's defaults for it
     nirvana_prefix: int  # NIRVANA's reused denoise steps (paper §6.1)
     takes_config: bool  # whether `--config NAME` applies to its checkpoints (else config.json records every size)
     pack_schema: dict[str, tuple[str, tuple[str, ...]]]  # its pack columns → (dtype, shape); runtime/pack.py
@@ -60,6 +62,10 @@ class Family:
     def config_from_dict(self, d: dict):
         raise NotImplementedError
 
+    def config_names(self) -> list[str]:
+        """The names `--config` takes for this family."""
+        raise NotImplementedError
+
     def runner(self, bundle):
         """The bundle's runtime.runner.Runner."""
         raise NotImplementedError
@@ -73,7 +79,10 @@ class Family:
         raise NotImplementedError
 
     def pack_masks(self, pack, i: int):
-        raise BadInputError(f"{pack.pack_id} is an {self.label} pack: its masks are rebuilt on reconstruction")
+        """Entry i's stored neuron masks; a family whose reconstruction rebuilds them stores none."""
+        from runtime.pack import PackError
+
+        raise PackError(f"{pack.pack_id} is an {self.name} pack: its masks are rebuilt on reconstruction")
 
     def read_entry(self, pack, i: int):
         """Entry i's stored inputs, as `rebuild_entry` takes them (raises on a damaged chunk or value)."""
@@ -95,19 +104,33 @@ class Family:
         return []
 
     # -- training and tools ----------------------------------------------------------------------------
-    def training_loss(self, model, demos, normalizer, tokenizer, generator):
+    def training_loss(self, model, demos, normalizer, tokenizer, generator, cameras):
         """builders.train's loss: a function of a batch of demo indices → scalar loss."""
         raise NotImplementedError
 
-    def new_model(self, config: str, cameras: tuple[str, ...], state_dim: int, action_dim: int, seed: int):
-        """A freshly initialised model of a named config for `rmuscle new-checkpoint`."""
+    def new_model(self, config, seed: int = 0):
+        """A seeded random model of a named config (or a config)."""
         raise NotImplementedError
 
-    def export(self, model, out: Path, **kw) -> None:
-        """Write `model` as a LeRobot checkpoint directory of this family."""
+    def new_checkpoint(self, out: Path, config: str, cameras: tuple[str, ...], state_dim: int, action_dim: int,
+                       image_size: int | None, seed: int, stats: dict):
+        """`rmuscle new-checkpoint`: a random model fitted to the robot, exported to `out` → (model, image size)."""
+        raise NotImplementedError
+
+    def export(self, model, out: Path, *, action_dim: int, state_dim: int, cameras: tuple[str, ...],
+               normalizer_stats: dict) -> None:
+        """Write `model` as a LeRobot checkpoint directory of this family, with its shipped tokenizer."""
+        raise NotImplementedError
+
+    def random_bundle(self, config: str, cameras: tuple[str, ...], state_dim: int):
+        """A bundle of random weights at `config` (benchmarks: speed only)."""
         raise NotImplementedError
 
     def image_size(self, cfg) -> int:
+        raise NotImplementedError
+
+    def shipped_tokenizer(self):
+        """The tokenizer at `tokenizer`, loaded."""
         raise NotImplementedError
 
 

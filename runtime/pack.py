@@ -91,7 +91,6 @@ def attrs_schema(family: str = LEGACY_FAMILY) -> dict:
     }
 
 
-ATTRS_SCHEMA = attrs_schema(LEGACY_FAMILY)  # π0.5's; `attrs_schema(family)` gives each family's
 MAX_POSITION = 1 << 24  # episode ids, steps and frames beyond this are a writer's bug, not a recording
 
 
@@ -574,3 +573,10 @@ def pack_summary(pack: Pack, window: int = 20) -> dict:
         "id": pack.pack_id, "version": pack.version, "parent": a.get("parent"),
         "arm_layout": pack.arm_layout.to_dict(), "sources": a.get("sources"), "versions": pack_versions(pack),
     }
+
+
+def __getattr__(name: str):
+    """`ATTRS_SCHEMA`, π0.5's attribute schema, made when asked for (`attrs_schema(family)` gives each family's)."""
+    if name == "ATTRS_SCHEMA":
+        return attrs_schema(LEGACY_FAMILY)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -72,12 +72,14 @@ def tensor_bytes(tensors) -> int:
 
 
 class Runner:
-    """What every family's runner shares: the bundle, its model, the cache driver over it. A family's runner
-    (runtime/<family>/runner.py) adds `front`, `noise`, `run`, `read`, `rebuild`, `held_bytes`, `calibrate`,
-    `spot_check` and the baselines' `dense`, `entry_from_call`, `flow_state`, `resume`."""
+    """What every family's runner shares: the bundle, its model and family, the cache driver over it. A family's
+    runner (runtime/<family>/runner.py) adds `front`, `noise`, `dense`, `run`, `calibrate`, `spot_check`, the pack
+    builder's `pack_entry`/`pack_attrs`, profile's `capture`, validate's `fidelity_call`/`consistency`, and the
+    baselines' `entry_from_call`, `flow_state`, `resume` (docs/adding_a_family.md)."""
 
     def __init__(self, bundle, cached):
         self.bundle, self.model, self.cached = bundle, bundle.model, cached
+        self.family = bundle.family_spec  # asked of the registry once, not at every reconstruction
 
     def prepare(self, entry, rho_n: float) -> float:
         """Gather an entry's masked weights (idempotent, in a gap) → ms spent."""
@@ -85,11 +87,11 @@ class Runner:
 
     def read(self, pack, i: int):
         """Entry i's stored inputs (raises on a damaged chunk or value)."""
-        return self.bundle.family_spec.read_entry(pack, i)
+        return self.family.read_entry(pack, i)
 
     def rebuild(self, stored, rho_n: float, i: int):
         """Stored inputs → a full reference entry of this model (one dense prefill or replay)."""
-        return self.bundle.family_spec.rebuild_entry(self.model, stored, rho_n, i)
+        return self.family.rebuild_entry(self.model, stored, rho_n, i)
 
     def held_bytes(self, entry) -> int:
         """An entry's bytes in memory, the weights gathered for its masks included."""

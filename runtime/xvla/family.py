@@ -126,11 +126,6 @@ class XVLAFamily(Family):
         return XVLACompact(ctx[:vlm_rows], ctx[vlm_rows:], torch.from_numpy(entry["proprio"]), int(entry["domain"]),
                            reference_noise(cfg, int(entry["noise_seed"])))
 
-    def pack_masks(self, pack, i: int):
-        from runtime.pack import PackError
-
-        raise PackError(f"{pack.pack_id} is an {self.name} pack: its masks are rebuilt on reconstruction")
-
     def read_entry(self, pack, i: int):
         return pack.compact_inputs(i)
 

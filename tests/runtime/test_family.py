@@ -50,8 +50,7 @@ def test_each_family_declares_what_the_shared_code_asks(name):
                    "image_size", "shipped_tokenizer", "check_pack_sizes", "pack_compact", "read_entry",
                    "rebuild_entry", "entry_nbytes", "training_loss", "new_model", "new_checkpoint", "export",
                    "random_bundle"):
-        assert getattr(type(fam), method) is not getattr(Family, method, None) or method in ("check_files",), \
-            f"{name} leaves {method} to the base"
+        assert getattr(type(fam), method) is not getattr(Family, method, None), f"{name} leaves {method} to the base"
     model = fam.new_model(fam.tiny_config, seed=0)
     assert fam.owns(model) and family_of_model(model) is fam
     assert fam.config_from_dict(json.loads(json.dumps(model.cfg.to_dict()))) == model.cfg
