@@ -26,6 +26,8 @@ from runtime.dataset import open_dataset
 from runtime.errors import BadInputError
 from runtime.policy import padded_history
 from runtime.retrieval import ArmLayout
+from builders.metaworld_station import CAMERAS as METAWORLD_CAMERAS
+from builders.workstation import CAMERAS as SYNTHETIC_CAMERAS, JOINTS_PER_ARM, WORKSTATION_LABELS
 
 OUTCOME_COLUMNS = ("rmuscle.success", "success", "next.success")
 
@@ -79,6 +81,8 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     meta = info.meta
     features = ds.meta.features
     marked = "rmuscle.call" in features
+    _check_workstation(root, meta, spec, info.cameras,
+                       int(features[STATE]["shape"][0]) if STATE in features else None)
     names = _camera_names(root, info.cameras, spec, source.camera_map)  # checkpoint camera → dataset camera
     cams = list(names)
     state_dim = int(features[STATE]["shape"][0]) if STATE in features else None
@@ -130,6 +134,27 @@ def load_calls(root: Path, with_images: bool = True, spec=None, source: CallSour
     layout = ArmLayout.parse(settings["arm_layout"], state_dim) if settings.get("arm_layout") else (
         ArmLayout.parse(",".join(["6+1"] * int(settings["arms"])), state_dim) if settings.get("arms") else None)
     return Calls(root, meta, calls, tuple(cams), layout, notes)
+
+
+def _check_workstation(root: Path, meta: dict | None, spec, cameras: list[str], state_dim: int | None) -> None:
+    """A dataset rMuscle recorded on one workstation, given to a model that takes another's robot: refused
+    naming both (before the camera and state checks, whose hints would not help)."""
+    settings = (meta or {}).get("settings", {})
+    if spec is None or (meta or {}).get("tool") != "rmuscle" or "task" not in settings:
+        return
+    if set(spec.cameras) <= set(cameras) and spec.state_dim == state_dim:
+        return
+    where = settings.get("workstation", "synthetic")
+    robots = {"synthetic": (set(SYNTHETIC_CAMERAS), {JOINTS_PER_ARM, 2 * JOINTS_PER_ARM}),
+              "metaworld": (set(METAWORLD_CAMERAS), {4})}
+    theirs = next((k for k, (cams, dims) in robots.items()
+                   if k != where and set(spec.cameras) <= cams and spec.state_dim in dims), None)
+    if theirs is None:
+        return  # not another workstation's model: the camera and state checks say what differs
+    raise BadInputError(f"{root} was recorded on {WORKSTATION_LABELS[where]} ({settings['task']}: {state_dim}-D state, "
+                        f"cameras {', '.join(cameras)}), and the model takes {WORKSTATION_LABELS[theirs]}'s robot "
+                        f"({spec.state_dim}-D states, cameras {', '.join(spec.cameras)}): use a model trained on "
+                        f"{WORKSTATION_LABELS[where]}, or record this model's episodes with --workstation {theirs}")
 
 
 def _camera_names(root: Path, have: list[str], spec, camera_map: dict[str, str]) -> dict[str, str]:

@@ -21,13 +21,22 @@ from typing import Callable
 import numpy as np
 
 from builders.rollout import Actor, Episode, ExpertActor, PolicyActor, run_episode
-from builders.workstation import JOINTS_PER_ARM, REGIONS, StationConfig, task
+from builders.workstation import JOINTS_PER_ARM, REGIONS, WORKSTATIONS, station_config
 from runtime import __version__, dataset
 from runtime.dataset import META_FILE
 from runtime.errors import BadInputError
 from runtime.policy import EMBEDDED_CAMERAS
 
 RMUSCLE_COLUMNS = ("rmuscle.call", "rmuscle.region", "rmuscle.episode_seed", "rmuscle.success")
+
+
+# What `record` uses where an option is left out, per workstation: the embedded policy's cameras and size
+# on the synthetic one, LeRobot's Meta-World camera at a small size there.
+RECORD_DEFAULTS = {
+    "synthetic": {"image_size": 56, "cameras": EMBEDDED_CAMERAS, "fps": 10},
+    "metaworld": {"image_size": 84, "cameras": ("corner2",), "fps": 80},
+}
+ARM_LAYOUTS = {"metaworld": "3+1"}  # end-effector xyz + gripper; the synthetic robot's follows from --arms
 
 
 @dataclass
@@ -38,45 +47,68 @@ class RecordSettings:
     regions: int = 4
     seed: int = 0
     arms: int = 2
-    image_size: int = 56
-    cameras: tuple[str, ...] = EMBEDDED_CAMERAS
+    image_size: int | None = None  # None: the workstation's default (RECORD_DEFAULTS)
+    cameras: tuple[str, ...] | None = None
     n_action_steps: int = 10
-    fps: int = 10
-    max_steps: int = 220
+    fps: int | None = None
+    max_steps: int | None = None  # None: the station's episode budget (220 synthetic, 500 Meta-World)
     region_list: list[int] | None = None  # explicit regions (cluster --fill); else range(regions)
     config: str | None = None  # a checkpoint policy's named sizes and tokenizer (--config, --tokenizer)
     tokenizer: str | None = None
     lerobot_version: str | None = None  # --lerobot-version, for a checkpoint whose files cannot tell
     dtype: str | None = None  # a model policy's precision (runtime.precision); not part of the recipe
     tool_version: str = __version__
+    workstation: str = "synthetic"  # synthetic | metaworld
+    arm_layout: str | None = None  # the state's arm layout where --arms does not say it (Meta-World: 3+1)
     extra: dict = field(default_factory=dict)
 
     def __post_init__(self) -> None:
-        task(self.task)
+        if self.workstation not in WORKSTATIONS:
+            raise BadInputError(f"unknown workstation {self.workstation!r}; choose one of {', '.join(WORKSTATIONS)}")
+        for k, v in RECORD_DEFAULTS[self.workstation].items():
+            if getattr(self, k) is None:
+                setattr(self, k, v)
+        self.cameras = tuple(self.cameras)
+        if self.workstation != "synthetic":
+            self.arms = 1
+            self.arm_layout = ARM_LAYOUTS[self.workstation]
+        st = self.station()  # checks the task, cameras and sizes
+        self.task, self.max_steps = st.task, st.max_steps
         if self.episodes_per_region < 1:
             raise BadInputError(f"--episodes-per-region must be at least 1, got {self.episodes_per_region}")
-        if not 1 <= self.regions <= len(REGIONS):
-            raise BadInputError(f"--regions must be in 1..{len(REGIONS)}, got {self.regions}")
-        self.cameras = tuple(self.cameras)
+        if not 1 <= self.regions <= st.regions:
+            raise BadInputError(f"--regions must be in 1..{st.regions} for {self.task}, got {self.regions}")
+        if self.region_list is not None and not set(self.region_list) <= set(range(st.regions)):
+            raise BadInputError(f"regions {sorted(self.region_list)} are not all in 0..{st.regions - 1} for {self.task}")
 
     @property
     def runs_model(self) -> bool:
         """The policy is a model run here (the embedded one or a checkpoint), not the expert or a server."""
         return self.policy != "expert" and not self.policy.startswith(("ws://", "wss://"))
 
-    def station(self) -> StationConfig:
-        return StationConfig(task=self.task, arms=self.arms, image_size=self.image_size, cameras=self.cameras,
-                             max_steps=self.max_steps)
+    def station(self):
+        return station_config(self.workstation, self.task, arms=self.arms, image_size=self.image_size,
+                              cameras=self.cameras, max_steps=self.max_steps)
 
     def plan(self) -> list[tuple[int, int]]:
         """(region, episode seed) for every episode, in recording order (region-interleaved)."""
         regions = self.region_list if self.region_list is not None else list(range(self.regions))
-        return [(r, self.seed * 100_003 + i * len(REGIONS) + r)
-                for i in range(self.episodes_per_region) for r in regions]
+        base = self.seed * 100_003
+        if self.workstation == "synthetic":  # the region is chosen; the seed varies the scene within it
+            return [(r, base + i * len(REGIONS) + r) for i in range(self.episodes_per_region) for r in regions]
+        # Meta-World: the seed places object and goal, so the region follows from it: take seeds in order
+        st, found, k = self.station(), {r: [] for r in regions}, 0
+        while any(len(v) < self.episodes_per_region for v in found.values()):
+            r = st.region_of(base + k)
+            if r in found and len(found[r]) < self.episodes_per_region:
+                found[r].append(base + k)
+            k += 1
+        return [(r, found[r][i]) for i in range(self.episodes_per_region) for r in regions]
 
     def same_recipe(self, other: dict) -> list[str]:
-        keys = ("task", "policy", "arms", "image_size", "cameras", "n_action_steps", "fps")
+        keys = ("task", "policy", "arms", "image_size", "cameras", "n_action_steps", "fps", "workstation")
         mine = asdict(self)
+        other = {"workstation": "synthetic", **other}  # recorded before Meta-World: the synthetic workstation
         return [k for k in keys if (list(mine[k]) if isinstance(mine[k], tuple) else mine[k]) != other.get(k)]
 
 
@@ -143,17 +175,25 @@ def settings_for_policy(policy: str, **kw) -> RecordSettings:
         shape = remote.metadata.get("action_spec", {}).get("shape")
         if shape:
             kw.setdefault("n_action_steps", int(shape[0]))
+    elif policy == "embedded" and kw.get("workstation", "synthetic") != "synthetic":
+        raise BadInputError(f"the embedded policy was trained on the synthetic workstation, not on {kw['workstation']}: "
+                            "record with --policy expert, a checkpoint trained there, or ws://HOST:PORT")
     elif policy not in ("expert", "embedded"):
         from runtime.policy import load_bundle
 
         b = load_bundle(policy, config=kw.get("config"), tokenizer=kw.get("tokenizer"),
                         lerobot_version=kw.get("lerobot_version"))
-        arms = {JOINTS_PER_ARM: 1, 2 * JOINTS_PER_ARM: 2}.get(b.spec.state_dim)
-        if arms is None:
-            raise BadInputError(f"{policy} takes {b.spec.state_dim}-D states; the synthetic workstation's robot has "
-                                f"{JOINTS_PER_ARM} (one arm) or {2 * JOINTS_PER_ARM} (two arms): record this checkpoint "
-                                "on its own robot (`rmuscle serve --model CKPT --record DIR`)")
-        kw["arms"] = arms
+        if kw.get("workstation", "synthetic") == "synthetic":
+            arms = {JOINTS_PER_ARM: 1, 2 * JOINTS_PER_ARM: 2}.get(b.spec.state_dim)
+            if arms is None:
+                raise BadInputError(f"{policy} takes {b.spec.state_dim}-D states; the synthetic workstation's robot has "
+                                    f"{JOINTS_PER_ARM} (one arm) or {2 * JOINTS_PER_ARM} (two arms), Meta-World's 4 "
+                                    "(--workstation metaworld): record this checkpoint on its own robot "
+                                    "(`rmuscle serve --model CKPT --record DIR`)")
+            kw["arms"] = arms
+        elif b.spec.state_dim != 4:
+            raise BadInputError(f"{policy} takes {b.spec.state_dim}-D states; Meta-World's Sawyer has 4 (end-effector "
+                                "xyz, gripper): record it on the workstation it was trained for")
         kw.setdefault("cameras", b.spec.cameras)
         kw.setdefault("image_size", b.spec.image_size)
         kw.setdefault("n_action_steps", b.call_every)

@@ -13,7 +13,7 @@ from typing import Callable, Protocol
 
 import numpy as np
 
-from builders.workstation import ScriptedExpert, StationConfig, Workstation
+from builders.workstation import StationConfig, Workstation
 from runtime.observation import Observation
 
 
@@ -31,7 +31,7 @@ class ExpertActor:
     name = "expert"
 
     def start(self, station: Workstation, seed: int) -> None:
-        self.expert = ScriptedExpert(station)
+        self.expert = station.expert()
 
     def act(self, obs: dict, t: int, n: int) -> tuple[np.ndarray, dict]:
         return self.expert.chunk(n), {}
@@ -78,10 +78,20 @@ class Episode:
 
 def run_episode(config: StationConfig, actor: Actor, seed: int, region: int, n_action_steps: int,
                 keep_frames: bool = True, on_step: Callable[[int], None] | None = None) -> Episode:
-    station = Workstation(config)
+    """One episode on `config`'s station (synthetic or Meta-World: anything with `make()`)."""
+    station = config.make()
+    try:
+        return _run(station, actor, seed, region, n_action_steps, keep_frames, on_step)
+    finally:
+        station.close()
+
+
+def _run(station, actor: Actor, seed: int, region: int, n_action_steps: int, keep_frames: bool,
+         on_step: Callable[[int], None] | None) -> Episode:
+    config = station.config
     obs = station.reset(seed, region)
     actor.start(station, seed)
-    ep = Episode(config.task, station.family.instruction, seed, region, False, 0, 0)
+    ep = Episode(config.task, station.instruction, seed, station.region, False, 0, 0)
     chunk, pos = None, 0
     for t in range(config.max_steps):
         call = -1

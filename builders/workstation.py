@@ -76,6 +76,10 @@ class StationConfig:
     max_steps: int = 220
     station_seed: int = 0  # which workstation (table texture); episodes vary objects and lighting
 
+    workstation = "synthetic"
+    fps = 10
+    regions = len(REGIONS)
+
     def __post_init__(self) -> None:
         t = task(self.task)
         if self.arms not in (1, 2):
@@ -91,6 +95,13 @@ class StationConfig:
     @property
     def state_dim(self) -> int:
         return JOINTS_PER_ARM * self.arms
+
+    @property
+    def instruction(self) -> str:
+        return task(self.task).instruction
+
+    def make(self) -> "Workstation":
+        return Workstation(self)
 
 
 CAMERAS = ("cam_high", "cam_front", "cam_wrist")
@@ -232,6 +243,16 @@ class Workstation:
         self.region = 0
         self._bg: dict[str, np.ndarray] = {}
         self._light = np.ones(3, dtype=np.float32)
+
+    @property
+    def instruction(self) -> str:
+        return self.family.instruction
+
+    def expert(self) -> "ScriptedExpert":
+        return ScriptedExpert(self)
+
+    def close(self) -> None:
+        """Nothing to release (numpy only); the Meta-World station frees its renderer here."""
 
     # -- episode ---------------------------------------------------------------------------
     def reset(self, seed: int, region: int) -> dict:
@@ -533,3 +554,21 @@ def run_expert_episode(config: StationConfig, seed: int, region: int) -> tuple[b
     while st.t < config.max_steps and not st.success():
         st.advance(expert.action())
     return st.success(), st.t
+
+
+WORKSTATIONS = ("synthetic", "metaworld")
+WORKSTATION_LABELS = {"synthetic": "the synthetic workstation", "metaworld": "the Meta-World workstation"}
+
+
+def station_config(workstation: str, task: str, **kw):
+    """The station config of `workstation` ('synthetic' | 'metaworld') for `task`, with its own defaults for
+    whatever `kw` leaves out (None counts as left out)."""
+    kw = {k: v for k, v in kw.items() if v is not None}
+    if workstation == "synthetic":
+        return StationConfig(task=task, **kw)
+    if workstation == "metaworld":
+        from builders.metaworld_station import MetaWorldConfig
+
+        kw.pop("arms", None)  # one Sawyer arm
+        return MetaWorldConfig(task=task, **kw)
+    raise BadInputError(f"unknown workstation {workstation!r}; choose one of {', '.join(WORKSTATIONS)}")

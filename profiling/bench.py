@@ -30,6 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--config", default=None,
                    help="model size (model/cache/e2e: π0.5 `bench` by default; `xvla_bench` runs X-VLA's benchmarks, "
                         "e2e with the embedded X-VLA)")
+    p.add_argument("--workstation", choices=("synthetic", "metaworld"), default=None,
+                   help="env/e2e: where episodes run (synthetic by default; metaworld needs MUJOCO_GL=egl headless)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
@@ -50,6 +52,10 @@ def main(argv: list[str] | None = None) -> int:
         if "config" not in inspect.signature(mod.run).parameters:
             p.error(f"{args.name} has no --config option")
         kwargs["config"] = args.config
+    if args.workstation is not None:
+        if "workstation" not in inspect.signature(mod.run).parameters:
+            p.error(f"{args.name} has no --workstation option")
+        kwargs["workstation"] = args.workstation
     from runtime.precision import resolve
 
     precision = resolve(args.dtype)

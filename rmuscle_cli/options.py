@@ -55,6 +55,15 @@ class DtypeChoice(str, Enum):
     bfloat16 = "bfloat16"
 
 
+class WorkstationChoice(str, Enum):
+    synthetic = "synthetic"
+    metaworld = "metaworld"
+
+
+Workstation = Annotated[WorkstationChoice, typer.Option(
+    "--workstation", help="Where episodes run: synthetic (ours, numpy) or metaworld (MuJoCo's Meta-World, "
+                          "LeRobot's conventions; headless needs MUJOCO_GL=egl).")]
+
 Dtype = Annotated[DtypeChoice, typer.Option(
     "--dtype", help="Precision the model runs in: auto = bfloat16 where the CPU multiplies bf16 natively "
                     "(AMX-BF16/AVX512-BF16), else float32. Norms, softmax and the flow update stay float32.")]

@@ -3,6 +3,7 @@
     rmuscle record --list-tasks
     rmuscle record --task bottle_to_pad --out data/bottle --episodes-per-region 4
     rmuscle record --task handover --out data/ho --policy embedded --resume --json
+    MUJOCO_GL=egl rmuscle record --workstation metaworld --task pick-place --out data/pp --policy expert
 """
 
 from __future__ import annotations
@@ -21,10 +22,11 @@ app = typer.Typer()
 
 @app.command()
 def record(
-    task: Annotated[Optional[str], typer.Option(help="Task family (see --list-tasks).")] = None,
+    task: Annotated[Optional[str], typer.Option(help="Task family (see --list-tasks); Meta-World's as it spells them.")] = None,
+    workstation: opt.Workstation = opt.WorkstationChoice.synthetic,
     out: Annotated[Optional[Path], typer.Option(help="Output LeRobotDataset directory.")] = None,
     episodes_per_region: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Episodes per workspace region.")] = 2,
-    regions: Annotated[int, typer.Option(callback=opt.number(1, 64), help="Workspace regions (quadrants) to use, 1-4.")] = 4,
+    regions: Annotated[Optional[int], typer.Option(callback=opt.number(1, 64), help="Workspace regions to use: 1-4 (quadrants; Meta-World: of the object's start box). Default: all.")] = None,
     policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
@@ -38,17 +40,16 @@ def record(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
 ) -> None:
     """Record scripted-expert or policy episodes over regions x episodes-per-region."""
-    from builders.workstation import TASKS
-
+    ws = opt.WorkstationChoice(workstation).value
     out_console = console(json_out)
     if list_tasks:
-        rows = [{"name": t.name, "instruction": t.instruction, "arms": t.arms_needed, "description": t.description}
-                for t in TASKS.values()]
+        rows = _tasks(ws)
         if json_out:
             emit_json({"tasks": rows})
         else:
             for r in rows:
-                out_console.print(f"[bold]{r['name']}[/]  “{r['instruction']}”  ({r['arms']} arm) — {r['description']}")
+                tail = f"({r['arms']} arm) — {r['description']}" if ws == "synthetic" else "(MT10)" if r["mt10"] else ""
+                out_console.print(f"[bold]{r['name']}[/]  “{r['instruction']}”  {tail}")
         return
     if task is None or out is None:
         raise BadInputError("--task and --out are required (or pass --list-tasks)")
@@ -63,8 +64,12 @@ def record(
 
     from builders.record import record as run_record, settings_for_policy
 
-    settings = settings_for_policy(policy, task=task, episodes_per_region=episodes_per_region, regions=regions,
-                                   seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
+    if regions is None:
+        from builders.workstation import station_config
+
+        regions = station_config(ws, task).regions
+    settings = settings_for_policy(policy, task=task, workstation=ws, episodes_per_region=episodes_per_region,
+                                   regions=regions, seed=seed, arms=arms, config=config, tokenizer=str(tokenizer) if tokenizer else None,
                                    lerobot_version=lerobot_version,
                                    dtype=opt.DtypeChoice(dtype).value)
     said = opt.say_precision(dtype) if settings.runs_model else {}
@@ -83,4 +88,15 @@ def record(
         return
     rate = "n/a" if d["success_rate"] is None else f"{100 * d['success_rate']:.0f} %"
     out_console.print(f"recorded [bold]{d['recorded']}[/] episodes ({d['skipped']} already there) of "
-                      f"{task} with {policy} → {d['out']}: success {rate}, {d['frames']} frames, {d['calls']} policy calls")
+                      f"{settings.task} with {policy} → {d['out']}: success {rate}, {d['frames']} frames, {d['calls']} policy calls")
+
+
+def _tasks(workstation: str) -> list[dict]:
+    if workstation == "synthetic":
+        from builders.workstation import TASKS
+
+        return [{"name": t.name, "instruction": t.instruction, "arms": t.arms_needed, "description": t.description}
+                for t in TASKS.values()]
+    from builders.metaworld_station import MT10, instruction, task_names
+
+    return [{"name": n, "instruction": instruction(n), "mt10": n in MT10} for n in task_names()]

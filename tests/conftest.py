@@ -16,6 +16,8 @@ from runtime.pi05.config import from_name
 # `--dtype auto` must not depend on the CPU the suite runs on (AMX machines would pick bf16): tests
 # that mean bf16 ask for it, and tests/runtime/test_precision.py exercises the detection itself.
 os.environ.setdefault("RMUSCLE_NATIVE_BF16", "0")
+# The Meta-World workstation renders offscreen (Mesa's EGL); MuJoCo reads this when it is first imported.
+os.environ.setdefault("MUJOCO_GL", "egl")
 
 ROOT = Path(__file__).resolve().parents[1]
 CLIENT_VENV = ROOT / ".venv-client"
