@@ -204,11 +204,10 @@ class MetaWorldStation:
 
     # -- episode ---------------------------------------------------------------------------
     def reset(self, seed: int, region: int | None = None) -> dict:
-        """The episode of `seed`; `region` (if given) must be the seed's own, as `plan` chose it."""
+        """The episode of `seed`. The seed places the objects, so it decides the region (`self.region`); the
+        synthetic station's `region` argument has no say here (`RecordSettings.plan` picks seeds by region)."""
         self._obs = seeded_reset(self.env, seed)
         self.region = region_of_vector(self.config.task, self.env._last_rand_vec)
-        if region is not None and region != self.region:
-            raise BadInputError(f"seed {seed} places {self.config.task} in region {self.region}, not {region}")
         self.t, self._success = 0, False
         return self.observation()
 

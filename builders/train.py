@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from builders.workstation import SPEED, TASKS, ScriptedExpert, StationConfig, Workstation
+from builders.workstation import SPEED, ScriptedExpert, StationConfig, Workstation, station_config
 from runtime.policy import EMBEDDED_CAMERAS
 from runtime.family import family_of_model
 
@@ -29,6 +29,7 @@ NOISE = 0.35  # the largest DART noise, as a fraction of each joint's speed limi
 # are offsets of the chunk's targets that last the chunk (a cached call's error looks the same). 0.25
 # rather than 0.1 narrowed Default's closed-loop gap (docs/benchmark_history.md, embedded).
 CHUNK_OFFSET = 0.25
+MW_COLLECT_STEPS = 250  # a Meta-World demonstration's step cap (the expert needs 40-140)
 OFFSET_JOINTS = np.array([1, 1, 1, 1, 0, 0, 0], np.float32)  # base, shoulder, wrist, lift; never the gripper
 
 
@@ -44,7 +45,7 @@ class Demos:
 def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_size: int = 56,
                   cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0, noise: float = NOISE,
                   chunk_offset: float = CHUNK_OFFSET, on_episode: Callable[[int, int], None] | None = None,
-                  workers: int = 1) -> Demos:
+                  workers: int = 1, workstation: str = "synthetic") -> Demos:
     """DART-style demonstrations: the robot executes the expert's action plus joint noise (a third of
     the episodes clean, the rest at a per-episode scale up to `noise` x the joint speed limit; the
     gripper is never perturbed), and every frame is labelled with the clean expert's chunk from the
@@ -54,14 +55,15 @@ def collect_demos(tasks: list[str], episodes_per_task: int, chunk: int, image_si
 
     `workers` > 1 runs episodes in that many processes (started by spawn: a calling script needs
     the `if __name__ == "__main__":` guard); the result is the same, bit for bit."""
-    return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset, seed * 1_000_003),
-                    episodes_per_task, on_episode, workers)
+    return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset, seed * 1_000_003,
+                              workstation=workstation), episodes_per_task, on_episode, workers)
 
 
 def collect_on_policy(policy_for: Callable[[str], object], tasks: list[str], episodes_per_task: int, chunk: int,
                       image_size: int = 56, cameras: tuple[str, ...] = EMBEDDED_CAMERAS, seed: int = 0,
                       noise: float = NOISE, chunk_offset: float = CHUNK_OFFSET, expert_share: float = 0.25,
-                      on_episode: Callable[[int, int], None] | None = None, workers: int = 1) -> Demos:
+                      on_episode: Callable[[int, int], None] | None = None, workers: int = 1,
+                      workstation: str = "synthetic") -> Demos:
     """DAgger: a policy drives (`policy_for(task)` → anything with `infer(Observation,
     episode_start=)`), executing each predicted chunk whole, with `collect_demos`' noise and chunk
     offsets; every frame is labelled with the expert's chunk from the state reached. A share of the
@@ -73,7 +75,7 @@ def collect_on_policy(policy_for: Callable[[str], object], tasks: list[str], epi
     `policy_for` must pickle (e.g. `profiling.baselines.PolicyFactory`): each worker process makes
     its own policies, one per task family, and keeps them for all its episodes."""
     return _collect(_Episodes(tuple(tasks), chunk, image_size, tuple(cameras), noise, chunk_offset,
-                              5_000_000 + seed * 1_000_003, policy_for, expert_share),
+                              5_000_000 + seed * 1_000_003, policy_for, expert_share, workstation),
                     episodes_per_task, on_episode, workers)
 
 
@@ -90,11 +92,17 @@ class _Episodes:
     seed_base: int
     policy_for: Callable[[str], object] | None = None
     expert_share: float = 0.25
+    workstation: str = "synthetic"
 
     def __post_init__(self):
         self.policies: dict[str, object] = {}  # one per task family, made when its first episode starts
 
+    def instructions(self) -> list[str]:
+        return [station_config(self.workstation, t).instruction for t in self.tasks]
+
     def run(self, ti: int, e: int) -> dict | None:
+        if self.workstation == "metaworld":
+            return self._run_metaworld(ti, e)
         name, chunk = self.tasks[ti], self.chunk
         ep_seed = self.seed_base + ti * 100_000 + e
         cfg = StationConfig(task=name, image_size=self.image_size, cameras=self.cameras)
@@ -120,6 +128,41 @@ class _Episodes:
             act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
             obs, _ = station.step(act.astype(np.float32))
         if not frames["state"]:  # the scene started solved: nothing to learn from
+            return None
+        return {"images": {c: np.stack(v) for c, v in frames["images"].items()}, "state": np.stack(frames["state"]),
+                "actions": np.stack(frames["actions"]), "task": np.full(len(frames["state"]), ti)}
+
+    def _run_metaworld(self, ti: int, e: int) -> dict | None:
+        """The same recipe on Meta-World, whose actions are end-effector velocities in [-1, 1]: the noise and the
+        chunk offsets perturb the executed xyz (never the gripper); labels are the expert's chunk from the state
+        reached. Episodes stop at success or MW_COLLECT_STEPS (a lost noisy episode teaches little after that)."""
+        name, chunk = self.tasks[ti], self.chunk
+        ep_seed = self.seed_base + ti * 100_000 + e
+        cfg = station_config("metaworld", name, image_size=self.image_size, cameras=self.cameras,
+                             max_steps=MW_COLLECT_STEPS)
+        rng = np.random.default_rng(ep_seed)
+        scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * self.noise
+        xyz = np.array([1, 1, 1, 0], np.float32)
+        offset = np.zeros(4, np.float32)
+        station = cfg.make()
+        try:
+            obs = station.reset(ep_seed)
+            expert = station.expert()
+            drive = self._driver(name, ep_seed) if self.policy_for else None
+            frames = {"images": {c: [] for c in self.cameras}, "state": [], "actions": []}
+            while station.t < cfg.max_steps and not station.success():
+                for c in self.cameras:
+                    frames["images"][c].append(obs["images"][c])
+                frames["state"].append(obs["state"])
+                frames["actions"].append(expert.chunk(chunk))
+                if scale and station.t % chunk == 0:
+                    offset = rng.normal(0, 1, 4).astype(np.float32) * xyz * scale * self.chunk_offset * (rng.random() < 0.5)
+                target = expert.action() if drive is None else drive(station, obs, expert)
+                act = target + offset + rng.normal(0, 1, 4).astype(np.float32) * xyz * scale
+                obs, _ = station.step(np.clip(act, -1, 1).astype(np.float32))
+        finally:
+            station.close()
+        if not frames["state"]:
             return None
         return {"images": {c: np.stack(v) for c, v in frames["images"].items()}, "state": np.stack(frames["state"]),
                 "actions": np.stack(frames["actions"]), "task": np.full(len(frames["state"]), ti)}
@@ -205,7 +248,7 @@ def _collect(episodes: _Episodes, episodes_per_task: int, on_episode: Callable[[
     return Demos({c: np.concatenate([r["images"][c] for r in results]) for c in cams},
                  np.concatenate([r["state"] for r in results]).astype(np.float32),
                  np.concatenate([r["actions"] for r in results]).astype(np.float32),
-                 np.concatenate([r["task"] for r in results]), [TASKS[t].instruction for t in episodes.tasks])
+                 np.concatenate([r["task"] for r in results]), episodes.instructions())
 
 
 def concat_demos(*parts: Demos) -> Demos:
@@ -243,7 +286,7 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
     g = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
     n = len(demos.state)
-    loss_of = family_of_model(model).training_loss(model, demos, normalizer, tokenizer, g, EMBEDDED_CAMERAS)
+    loss_of = family_of_model(model).training_loss(model, demos, normalizer, tokenizer, g, tuple(demos.images))
     opt = torch.optim.AdamW(model.parameters(), lr=lr, betas=(0.9, 0.95), weight_decay=0.01)
     warm = max(1, steps // 20)
     sched = torch.optim.lr_scheduler.LambdaLR(
@@ -270,13 +313,14 @@ def train(model, demos: Demos, normalizer, tokenizer, steps: int, batch: int = 6
 
 
 
-def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict) -> Path:
+def export_embedded(model, normalizer_stats: dict, out: Path, action_dim: int, state_dim: int, meta: dict,
+                    cameras: tuple[str, ...] = EMBEDDED_CAMERAS) -> Path:
     """LeRobot layout (config.json, model.safetensors, policy pre/post-processor files), the family's shipped
     tokenizer, and a training card."""
     out = Path(out)
     tmp = out.with_name(out.name + ".tmp")
     shutil.rmtree(tmp, ignore_errors=True)
-    family_of_model(model).export(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=EMBEDDED_CAMERAS,
+    family_of_model(model).export(model, tmp, action_dim=action_dim, state_dim=state_dim, cameras=cameras,
                                   normalizer_stats=normalizer_stats)
     (tmp / "training.json").write_text(json.dumps(meta, indent=2))
     shutil.rmtree(out, ignore_errors=True)

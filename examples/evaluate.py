@@ -4,6 +4,7 @@
     python examples/evaluate.py --quick --out /tmp/eval
     python examples/evaluate.py --quick --dtype bfloat16 --out /tmp/eval16   # auto: bf16 where the CPU has it
     python examples/evaluate.py --config xvla_bench --out reports/eval_xvla   # the embedded X-VLA
+    MUJOCO_GL=egl python examples/evaluate.py --workstation metaworld --model CKPT --out reports/eval_mw
 
 Writes eval.json, eval.md and success_latency.png. The same numbers come from
 `python -m profiling.bench e2e --json`.
@@ -37,6 +38,10 @@ def main() -> None:
                    help="latency config: bench (the embedded π0.5's table) or xvla_bench (the embedded X-VLA's)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the policies run in (auto: bfloat16 where the CPU multiplies it natively)")
+    p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
+                   help="where the closed loop runs (metaworld: MT10's first three tasks, MUJOCO_GL=egl headless)")
+    p.add_argument("--model", default=None,
+                   help="the closed loop's policy (default: the config's family's embedded one; Meta-World needs one)")
     args = p.parse_args()
     if args.refs_per_region < 1:
         p.error("--refs-per-region must be at least 1")
@@ -48,14 +53,15 @@ def main() -> None:
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
     r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
                      bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region, config=args.config,
-                     dtype=precision.dtype,
+                     dtype=precision.dtype, workstation=args.workstation, model=args.model,
                      on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
     print()
     (args.out / "eval.json").write_text(json.dumps(r, indent=2))
     (args.out / "eval.md").write_text(evaluate.markdown(r))
     plots.success_latency({m: {**v, "latency_ms": v["latency_ms"]} for m, v in r["methods"].items()},
                           args.out / "success_latency.png",
-                          title=f"success (embedded {family_of_config_name(args.config).label}) vs {args.config} latency")
+                          title=f"success ({args.model or 'embedded ' + family_of_config_name(args.config).label}, "
+                                f"{args.workstation}) vs {args.config} latency")
     print(evaluate.markdown(r))
 
 

@@ -45,19 +45,30 @@ import torch
 from builders.rollout import PolicyActor, run_episode
 from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_policy, concat_demos, export_embedded,
                             quantile_stats, train)
-from builders.workstation import StationConfig
+from builders.metaworld_station import MT10
+from builders.workstation import station_config
 from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, PolicyFactory
 from runtime.family import family_named, family_of_model, names
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer
 
 TASKS = ["bottle_to_pad", "stack_blocks", "handover"]
+# what each workstation trains on: its tasks, the cameras and image side the model takes, the state/action size
+WORKSTATION_SETUP = {
+    "synthetic": {"tasks": TASKS, "cameras": EMBEDDED_CAMERAS, "image_size": None, "dim": 14},
+    "metaworld": {"tasks": list(MT10), "cameras": ("corner2",), "image_size": 84, "dim": 4},
+}
 # each family declares its embedded config, directory and the recipe its shipped weights were trained with (the
 # defaults of the options below): runtime/<family>/family.py
 
 
-def new_model(family: str, config: str, seed: int):
-    return family_named(family).new_model(config, seed=seed)
+def new_model(args):
+    """A fresh model of the family and config, fitted to the workstation's robot (cameras, image side, sizes)."""
+    spec, ws = family_named(args.family), WORKSTATION_SETUP[args.workstation]
+    if args.workstation == "synthetic":
+        return spec.new_model(args.config, seed=args.seed)
+    return spec.new_model(spec.fitted_config(args.config, ws["cameras"], ws["dim"], ws["dim"], ws["image_size"]),
+                          seed=args.seed)
 
 
 def tokenizer_for(model):
@@ -68,11 +79,12 @@ def image_size(model) -> int:
     return family_of_model(model).image_size(model.cfg)
 
 
-def evaluate(path: Path, episodes: int, seed: int = 50_000) -> dict:
+def evaluate(path: Path, episodes: int, seed: int = 50_000, workstation: str = "synthetic",
+             tasks: list[str] | None = None) -> dict:
     bundle = load_bundle(path)
     out = {}
-    for name in TASKS:
-        cfg = StationConfig(task=name, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras)
+    for name in tasks or TASKS:
+        cfg = station_config(workstation, name, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras)
         wins = [run_episode(cfg, PolicyActor(DensePolicy(bundle, seed=s)), seed + s, s % 4, bundle.cfg.chunk_size,
                             keep_frames=False).success for s in range(episodes)]
         out[name] = sum(wins) / len(wins)
@@ -86,7 +98,7 @@ def base_training(args, model, demos, norm, log) -> dict:
     steps = args.steps
     # Runs with --stop-after too: it draws from the global torch RNG, which the real run then continues.
     stamps: list[float] = []  # time the steady state: the first steps pay for warm-up
-    train(new_model(args.family, args.config, args.seed), demos, norm, tokenizer_for(model), steps=60, batch=args.batch,
+    train(new_model(args), demos, norm, tokenizer_for(model), steps=60, batch=args.batch,
           lr=args.lr, seed=args.seed, on_step=lambda step, loss: stamps.append(time.perf_counter()))
     per_step = (stamps[-1] - stamps[19]) / (len(stamps) - 20)
     cut = args.stop_after is not None
@@ -174,6 +186,9 @@ def main() -> None:
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes that collect episodes (one torch thread each; the same episodes for any number)")
     p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla")
+    p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
+                   help="where the demonstrations run: metaworld trains on MT10 (--tasks), camera corner2 at 84², 4-D")
+    p.add_argument("--tasks", default=None, help="comma-separated tasks (default: the synthetic three, or MT10)")
     args = p.parse_args()
     spec = family_named(args.family)
     args.config = args.config or spec.embedded_config
@@ -185,15 +200,20 @@ def main() -> None:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:
         p.error("--dagger-rounds must be 0 or more and --expert-share in [0, 1]")
+    if args.workstation != "synthetic" and args.dagger_rounds:
+        p.error("--workstation metaworld trains on expert demonstrations only so far: pass --dagger-rounds 0")
     if args.init is not None and not (args.init / "model.safetensors").is_file():
         p.error(f"--init {args.init}: no model.safetensors there (train one first, or leave --init out)")
+    ws = WORKSTATION_SETUP[args.workstation]
+    args.tasks = args.tasks.split(",") if args.tasks else list(ws["tasks"])
     torch.manual_seed(args.seed)
     torch.set_num_threads(args.threads)
     t0 = time.time()
     init = load_bundle(args.init) if args.init else None
-    model = init.model if init else new_model(args.family, args.config, args.seed)
-    demos = collect_demos(TASKS, args.episodes, model.cfg.chunk_size, image_size(model), EMBEDDED_CAMERAS,
-                          seed=args.seed, chunk_offset=args.chunk_offset, workers=args.workers, on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
+    model = init.model if init else new_model(args)
+    demos = collect_demos(args.tasks, args.episodes, model.cfg.chunk_size, image_size(model), ws["cameras"],
+                          seed=args.seed, chunk_offset=args.chunk_offset, workers=args.workers, workstation=args.workstation,
+                          on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
     print(f"\n{len(demos.state)} frames in {time.time() - t0:.0f} s", flush=True)
     if init:  # keep the checkpoint's normaliser: its weights were trained in those units
         norm = init.normalizer
@@ -212,14 +232,15 @@ def main() -> None:
         meta = {"init": str(args.init), "base": json.loads(card.read_text()) if card.is_file() else None}
     else:
         meta = base_training(args, model, demos, norm, log)
-    meta.update({"config": model.cfg.name, "tasks": TASKS, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
+    meta.update({"config": model.cfg.name, "workstation": args.workstation, "tasks": args.tasks, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
     if args.dagger_rounds:
         meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)
     meta["seconds"] = time.time() - t0  # the whole training, wall clock: demonstrations, rounds, steps
-    export_embedded(model, stats_lerobot, args.out, action_dim=14, state_dim=14, meta=meta)
+    export_embedded(model, stats_lerobot, args.out, action_dim=ws["dim"], state_dim=ws["dim"], meta=meta,
+                    cameras=ws["cameras"])
     if args.eval_episodes > 0:
-        meta["dense_success"] = evaluate(args.out, args.eval_episodes)
+        meta["dense_success"] = evaluate(args.out, args.eval_episodes, workstation=args.workstation, tasks=args.tasks)
         meta["eval_episodes_per_task"] = args.eval_episodes
         (args.out / "training.json").write_text(json.dumps(meta, indent=2))
     print(json.dumps(meta, indent=2))

@@ -25,13 +25,16 @@ TASKS = ("bottle_to_pad", "stack_blocks", "handover")
 REFS_PER_REGION = 2  # reference episodes per workspace region (4 regions) in each family's pack
 
 
-def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REFS_PER_REGION) -> Path:
+def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REFS_PER_REGION,
+                   workstation: str = "synthetic") -> Path:
     """Reference executions of the policy itself → a pack (masks at Slow's ρn serve every preset)."""
     from builders.build_pack import build_pack
     from builders.record import RecordSettings, record
+    from builders.workstation import station_config
 
+    regions = station_config(workstation, task).regions
     record(root / f"{task}-refs", RecordSettings(task=task, policy=str(bundle.source), episodes_per_region=episodes_per_region,
-                                                  regions=4, seed=7, image_size=bundle.spec.image_size,
+                                                  regions=regions, seed=7, workstation=workstation, image_size=bundle.spec.image_size,
                                                   cameras=bundle.spec.cameras, n_action_steps=bundle.cfg.chunk_size,
                                                   dtype=bundle.cfg.dtype))
     build_pack(root / f"{task}-refs", str(root / f"{task}.zarr"), bundle, preset="slow")
@@ -39,7 +42,8 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REF
 
 
 def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
-                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None, model: str = "embedded") -> dict:
+                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None, model: str = "embedded",
+                 workstation: str = "synthetic") -> dict:
     """Closed-loop success of `methods` with the embedded policy (or `model`) run in `dtype` (None: as
     shipped, float32); the episodes' seeds depend on neither, so two precisions or two model families
     pair episode by episode."""
@@ -52,8 +56,8 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     out = {}
     try:
         for task in tasks:
-            pack = open_pack(reference_pack(task, bundle, d, episodes_per_region=refs_per_region))
-            res = sweep(bundle, pack, task, episodes, methods,
+            pack = open_pack(reference_pack(task, bundle, d, episodes_per_region=refs_per_region, workstation=workstation))
+            res = sweep(bundle, pack, task, episodes, methods, workstation=workstation,
                         on_episode=(lambda m, i, n, task=task: on_episode(task, m, i, n)) if on_episode else None)
             out[task] = {m: r.as_dict() for m, r in res.items()}
     finally:
@@ -144,17 +148,30 @@ def pooled(per_task: dict) -> dict:
 
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
-        refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench") -> dict:
+        refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench",
+        workstation: str = "synthetic", model: str | None = None) -> dict:
     """`config` names the latency config and so the family: "xvla_bench" gives the embedded X-VLA's closed-loop
-    table, latency on `xvla_bench`."""
+    table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (MT10's first
+    three tasks by default) with `model`, a policy trained there: none ships yet, so it must be named."""
     t0 = time.perf_counter()
-    tasks = tuple(tasks) if tasks else (TASKS[:1] if quick else TASKS)
+    if workstation == "synthetic":
+        default_tasks = TASKS
+    else:
+        from builders.metaworld_station import MT10
+
+        default_tasks = MT10[:3]
+        if model is None:
+            from runtime.errors import BadInputError
+
+            raise BadInputError("--workstation metaworld needs --model CKPT, a policy trained on Meta-World "
+                                "(examples/train_embedded.py --workstation metaworld): no embedded one ships yet")
+    tasks = tuple(tasks) if tasks else (default_tasks[:1] if quick else default_tasks)
     episodes = episodes or (6 if quick else 50)
     from runtime.family import family_of_config_name
 
-    model = family_of_config_name(config).embedded  # the closed loop runs the config's family's embedded policy
+    model = model or family_of_config_name(config).embedded  # the config's family's embedded policy, by default
     per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype,
-                            model=model)
+                            model=model, workstation=workstation)
     by_method = pooled(per_task)
     bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype,
                           config=config)
@@ -165,7 +182,7 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes, "reference_episodes_per_region": refs_per_region,
             "seconds": time.perf_counter() - t0, "machine": machine(), "dtype": dtype, "model": str(model),
-            "bench_config": config}
+            "bench_config": config, "workstation": workstation}
 
 
 def _calls(v: float | None) -> str:

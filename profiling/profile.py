@@ -46,7 +46,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         raise BadInputError(f"{dataset} holds one reference episode: coverage needs references from other episodes of "
                             "the task (record at least 2)")
     if sweep_episodes and "episodes_per_region" not in calls.meta.get("settings", {}):  # not `rmuscle record`'s
-        raise BadInputError("--sweep runs episodes on the synthetic workstation; on your robot, serve with --record "
+        raise BadInputError("--sweep runs episodes on the workstation `rmuscle record` used; on your robot, serve with --record "
                             "and compare outcomes (`rmuscle label`)")
     progress = (lambda i, n: on_progress("calls", i, n)) if on_progress else None
     acts = cov.collect(calls, bundle, max_calls, on_call=progress)
@@ -71,6 +71,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         "format": FORMAT, "format_version": VERSION, "tool_version": __version__,
         "model_fingerprint": bundle.fingerprint(), "dtype": bundle.cfg.dtype, "model_config": bundle.cfg.name, "model_source": bundle.source,
         "dataset": str(dataset), "task": calls.task_name or tasks[0], "instruction": tasks[0], "notes": calls.notes,
+        "workstation": calls.meta.get("settings", {}).get("workstation", "synthetic"),
         "calls": len(acts), "pairs": len(pairs), "targets": {"coverage_p": coverage_p, "coverage_n": coverage_n},
         "rho_p": rho_p, "rho_n": rho_n, "fractions": f, "token_coverage": tokens, "neuron_coverage": neurons,
         "overlap": overlap, "group_masks": groups,
@@ -165,7 +166,8 @@ def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None
         build_pack(dataset, str(d / "pack.zarr"), bundle, preset="slow")  # ρn 0.75 masks serve every preset
         pack = open_pack(d / "pack.zarr")
         cb = (lambda m, i, n: on_progress(f"sweep {m}", i, n)) if on_progress else None
-        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb)
+        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb,
+                        workstation=prof.get("workstation", "synthetic"))
         return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
     finally:
         shutil.rmtree(d, ignore_errors=True)

@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from builders.rollout import PolicyActor, run_episode
-from builders.workstation import StationConfig
+from builders.workstation import station_config
 from profiling.baselines import METHODS, make_policy
 
 
@@ -58,9 +58,11 @@ class MethodResult:
                 "outcomes": list(self.outcomes)}
 
 
-def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int = 220,
-          on_episode: Callable[[str, int, int], None] | None = None) -> dict[str, MethodResult]:
-    cfg = StationConfig(task=task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras, max_steps=max_steps)
+def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int | None = None,
+          on_episode: Callable[[str, int, int], None] | None = None, workstation: str = "synthetic") -> dict[str, MethodResult]:
+    """`max_steps`: None is the station's own episode budget (220 synthetic, 500 Meta-World)."""
+    cfg = station_config(workstation, task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras,
+                         max_steps=max_steps)
     out = {}
     for method in methods:
         policy = make_policy(method, bundle, pack)

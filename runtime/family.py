@@ -112,6 +112,11 @@ class Family:
         """A seeded random model of a named config (or a config)."""
         raise NotImplementedError
 
+    def fitted_config(self, config: str, cameras: tuple[str, ...], state_dim: int, action_dim: int,
+                      image_size: int | None):
+        """A named config's sizes fitted to a robot: its cameras, state and action sizes, image side."""
+        raise NotImplementedError
+
     def new_checkpoint(self, out: Path, config: str, cameras: tuple[str, ...], state_dim: int, action_dim: int,
                        image_size: int | None, seed: int, stats: dict):
         """`rmuscle new-checkpoint`: a random model fitted to the robot, exported to `out` → (model, image size)."""

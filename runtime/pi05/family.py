@@ -168,14 +168,11 @@ class Pi05Family(Family):
 
         return Pi05.from_config(config, seed=seed)
 
-    def new_checkpoint(self, out, config, cameras, state_dim, action_dim, image_size, seed, stats):
-        """A random model at `config`'s sizes fitted to the robot, exported to `out` → (model, image size)."""
+    def fitted_config(self, config, cameras, state_dim, action_dim, image_size):
         import dataclasses
 
         from runtime.errors import BadInputError
-        from runtime.pi05.checkpoint import export_checkpoint
         from runtime.pi05.config import from_name
-        from runtime.pi05.model import Pi05
 
         cfg = from_name(config)
         if image_size is not None:
@@ -183,8 +180,15 @@ class Pi05Family(Family):
                 raise BadInputError(f"--image-size {image_size}: π0.5's SigLIP needs a multiple of its patch, "
                                     f"{cfg.vision.patch_size}")
             cfg = cfg.replace(vision=dataclasses.replace(cfg.vision, image_size=image_size))
-        cfg = cfg.replace(num_cameras=len(cameras), max_state_dim=max(cfg.max_state_dim, state_dim),
-                          max_action_dim=max(cfg.max_action_dim, action_dim))
+        return cfg.replace(num_cameras=len(cameras), max_state_dim=max(cfg.max_state_dim, state_dim),
+                           max_action_dim=max(cfg.max_action_dim, action_dim))
+
+    def new_checkpoint(self, out, config, cameras, state_dim, action_dim, image_size, seed, stats):
+        """A random model at `config`'s sizes fitted to the robot, exported to `out` → (model, image size)."""
+        from runtime.pi05.checkpoint import export_checkpoint
+        from runtime.pi05.model import Pi05
+
+        cfg = self.fitted_config(config, cameras, state_dim, action_dim, image_size)
         model = Pi05.from_config(cfg, seed=seed)
         export_checkpoint(model, out, action_dim=action_dim, state_dim=state_dim, cameras=cameras, normalizer_stats=stats)
         return model, cfg.vision.image_size

@@ -161,16 +161,20 @@ class XVLAFamily(Family):
 
         return XVLA.from_config(config, seed=seed)
 
+    def fitted_config(self, config, cameras, state_dim, action_dim, image_size):
+        from runtime.xvla.config import xvla_config
+
+        cfg = xvla_config("xvla_tiny" if config == "tiny" else config)
+        return cfg.replace(action_mode="auto", action_dim=action_dim, max_action_dim=max(cfg.max_action_dim, action_dim),
+                           max_state_dim=max(cfg.max_state_dim, state_dim), num_image_views=len(cameras),
+                           image_size=image_size or cfg.image_size)
+
     def new_checkpoint(self, out, config, cameras, state_dim, action_dim, image_size, seed, stats):
         """A random model at `config`'s sizes fitted to the robot, exported to `out` → (model, image size)."""
         from runtime.xvla.checkpoint import export_xvla_checkpoint
-        from runtime.xvla.config import xvla_config
         from runtime.xvla.model import XVLA
 
-        cfg = xvla_config("xvla_tiny" if config == "tiny" else config)
-        cfg = cfg.replace(action_mode="auto", action_dim=action_dim, max_action_dim=max(cfg.max_action_dim, action_dim),
-                          max_state_dim=max(cfg.max_state_dim, state_dim), num_image_views=len(cameras),
-                          image_size=image_size or cfg.image_size)
+        cfg = self.fitted_config(config, cameras, state_dim, action_dim, image_size)
         model = XVLA.from_config(cfg, seed=seed)
         export_xvla_checkpoint(model, out, state_dim=state_dim, cameras=cameras, normalizer_stats=stats)
         return model, cfg.image_size

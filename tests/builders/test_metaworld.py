@@ -140,3 +140,55 @@ def test_unknown_workstations_and_regions_are_refused():
         RecordSettings(task="reach", workstation="libero")
     with pytest.raises(BadInputError, match="--regions must be in 1..2 for drawer-open-v3"):
         RecordSettings(task="drawer-open", workstation="metaworld", regions=3)
+
+
+def test_clean_metaworld_demos_are_the_experts_episode_and_noisy_ones_leave_its_path():
+    from builders.train import collect_demos
+
+    clean = collect_demos(["reach"], 2, chunk=5, image_size=16, cameras=("corner2",), noise=0.0, workstation="metaworld")
+    noisy = collect_demos(["reach"], 2, chunk=5, image_size=16, cameras=("corner2",), noise=0.35, workstation="metaworld")
+    assert clean.instructions == ["Reach a goal position"] and clean.images["corner2"].shape[1:] == (16, 16, 3)
+    assert clean.state.shape[1] == 4 and clean.actions.shape[1:] == (5, 4)
+    st = MetaWorldConfig(task="reach", image_size=16).make()
+    try:  # episode 0 is clean in both; episode 1's noise moves the arm off the expert's path
+        st.reset(0)  # collect_demos' seed 0, task 0, episode 0
+        n = 0
+        expert = st.expert()
+        while not st.success() and st.t < 250:
+            st.advance(expert.action())
+            n += 1
+    finally:
+        st.close()
+    a = clean.actions[:n]
+    assert np.array_equal(a[:-1, 1:], a[1:, :-1])  # a clean chunk is the rollout ahead
+    assert np.array_equal(clean.state[:n], noisy.state[:n])
+    assert not np.allclose(clean.state[n: n + 20], noisy.state[n: n + 20])
+
+
+def test_train_embedded_trains_a_metaworld_policy_that_loads_and_acts(tmp_path):
+    import os
+    import subprocess
+    from pathlib import Path
+
+    from runtime.policy import DensePolicy, load_bundle
+    from runtime.observation import Observation
+
+    script = Path(__file__).resolve().parents[2] / "examples" / "train_embedded.py"
+    env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
+    run = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--tasks", "reach", "--episodes", "1",
+                          "--batch", "4", "--steps", "4", "--stop-after", "4", "--dagger-rounds", "0", "--eval-episodes", "0",
+                          "--threads", "1", "--workers", "1", "--out", str(tmp_path / "mw")], env=env, capture_output=True,
+                         text=True)
+    assert run.returncode == 0, run.stderr[-2000:]
+    card = json.loads((tmp_path / "mw" / "training.json").read_text())
+    assert card["workstation"] == "metaworld" and card["tasks"] == ["reach"] and card["steps"] == 4
+    bundle = load_bundle(tmp_path / "mw")
+    assert bundle.spec.cameras == ("corner2",) and bundle.spec.state_dim == 4 and bundle.spec.image_size == 84
+    st = MetaWorldConfig(task="reach", image_size=84).make()
+    obs = st.reset(1)
+    st.close()
+    out = DensePolicy(bundle, seed=0).infer(Observation(obs["images"], obs["state"], obs["task"]))
+    assert out["actions"].shape == (bundle.cfg.chunk_size, 4) and np.isfinite(out["actions"]).all()
+    bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--dagger-rounds", "1"], env=env,
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--dagger-rounds 0" in bad.stderr
