@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from builders.workstation import SPEED, ScriptedExpert, StationConfig, Workstation, station_config
+from builders.workstation import SPEED, ScriptedExpert, Workstation, station_config
 from runtime.policy import EMBEDDED_CAMERAS
 from runtime.family import family_of_model
 
@@ -101,52 +101,17 @@ class _Episodes:
         return [station_config(self.workstation, t).instruction for t in self.tasks]
 
     def run(self, ti: int, e: int) -> dict | None:
-        if self.workstation == "metaworld":
-            return self._run_metaworld(ti, e)
         name, chunk = self.tasks[ti], self.chunk
         ep_seed = self.seed_base + ti * 100_000 + e
-        cfg = StationConfig(task=name, image_size=self.image_size, cameras=self.cameras)
+        cfg = station_config(self.workstation, name, image_size=self.image_size, cameras=self.cameras,
+                             max_steps=MW_COLLECT_STEPS if self.workstation == "metaworld" else None)
         rng = np.random.default_rng(ep_seed)
         scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * self.noise
-        speed = np.tile(SPEED, cfg.arms)
-        sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
-        offset_sigma = (scale / self.noise if self.noise else 0.0) * self.chunk_offset * np.tile(OFFSET_JOINTS, cfg.arms)
-        offset = np.zeros_like(speed)
-        station = Workstation(cfg)
-        obs = station.reset(ep_seed, e % 4)
-        expert = ScriptedExpert(station)
-        drive = self._driver(name, ep_seed) if self.policy_for else None
-        frames = {"images": {c: [] for c in self.cameras}, "state": [], "actions": []}
-        while station.t < cfg.max_steps and not station.success():
-            for c in self.cameras:
-                frames["images"][c].append(obs["images"][c])
-            frames["state"].append(obs["state"])
-            frames["actions"].append(expert.chunk(chunk))
-            if scale and station.t % chunk == 0:
-                offset = rng.normal(0, 1, speed.shape) * offset_sigma * (rng.random() < 0.5)
-            target = expert.action() if drive is None else drive(station, obs, expert)
-            act = station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
-            obs, _ = station.step(act.astype(np.float32))
-        if not frames["state"]:  # the scene started solved: nothing to learn from
-            return None
-        return {"images": {c: np.stack(v) for c, v in frames["images"].items()}, "state": np.stack(frames["state"]),
-                "actions": np.stack(frames["actions"]), "task": np.full(len(frames["state"]), ti)}
-
-    def _run_metaworld(self, ti: int, e: int) -> dict | None:
-        """The same recipe on Meta-World, whose actions are end-effector velocities in [-1, 1]: the noise and the
-        chunk offsets perturb the executed xyz (never the gripper); labels are the expert's chunk from the state
-        reached. Episodes stop at success or MW_COLLECT_STEPS (a lost noisy episode teaches little after that)."""
-        name, chunk = self.tasks[ti], self.chunk
-        ep_seed = self.seed_base + ti * 100_000 + e
-        cfg = station_config("metaworld", name, image_size=self.image_size, cameras=self.cameras,
-                             max_steps=MW_COLLECT_STEPS)
-        rng = np.random.default_rng(ep_seed)
-        scale = 0.0 if e % 3 == 0 else rng.uniform(0.3, 1.0) * self.noise
-        xyz = np.array([1, 1, 1, 0], np.float32)
-        offset = np.zeros(4, np.float32)
+        offset_sigma, execute = self._perturbation(cfg, scale)
+        offset = np.zeros_like(offset_sigma)
         station = cfg.make()
         try:
-            obs = station.reset(ep_seed)
+            obs = station.reset(ep_seed, e % 4)  # Meta-World: the seed decides the region
             expert = station.expert()
             drive = self._driver(name, ep_seed) if self.policy_for else None
             frames = {"images": {c: [] for c in self.cameras}, "state": [], "actions": []}
@@ -156,16 +121,33 @@ class _Episodes:
                 frames["state"].append(obs["state"])
                 frames["actions"].append(expert.chunk(chunk))
                 if scale and station.t % chunk == 0:
-                    offset = rng.normal(0, 1, 4).astype(np.float32) * xyz * scale * self.chunk_offset * (rng.random() < 0.5)
+                    offset = rng.normal(0, 1, offset_sigma.shape) * offset_sigma * (rng.random() < 0.5)
                 target = expert.action() if drive is None else drive(station, obs, expert)
-                act = target + offset + rng.normal(0, 1, 4).astype(np.float32) * xyz * scale
-                obs, _ = station.step(np.clip(act, -1, 1).astype(np.float32))
+                obs, _ = station.step(execute(station, target, offset, rng).astype(np.float32))
         finally:
             station.close()
-        if not frames["state"]:
+        if not frames["state"]:  # the scene started solved: nothing to learn from
             return None
         return {"images": {c: np.stack(v) for c, v in frames["images"].items()}, "state": np.stack(frames["state"]),
                 "actions": np.stack(frames["actions"]), "task": np.full(len(frames["state"]), ti)}
+
+    def _perturbation(self, cfg, scale: float) -> tuple[np.ndarray, Callable]:
+        """The workstation's DART noise at `scale`: the chunk offsets' sigma, and the executed action from a
+        target, an offset and the generator. Synthetic: joint targets, the joints' speed limits, the gripper
+        unperturbed. Meta-World, whose actions are end-effector velocities in [-1, 1]: the xyz perturbed, the
+        gripper not; episodes stop at success or MW_COLLECT_STEPS (a lost noisy episode teaches little after that)."""
+        if self.workstation == "metaworld":
+            xyz = np.array([1, 1, 1, 0], np.float64)
+            sigma = scale * xyz
+            return (scale * self.chunk_offset * xyz,
+                    lambda station, target, offset, rng: np.clip(target + offset + rng.normal(0, 1, 4) * sigma, -1, 1))
+        speed = np.tile(SPEED, cfg.arms)
+        sigma = scale * speed * np.tile([1, 1, 1, 1, 1, 1, 0], cfg.arms)
+        offset_sigma = (scale / self.noise if self.noise else 0.0) * self.chunk_offset * np.tile(OFFSET_JOINTS, cfg.arms)
+
+        def execute(station, target, offset, rng):
+            return station.q + np.clip(target + offset - station.q, -speed, speed) + rng.normal(0, 1, speed.shape) * sigma
+        return offset_sigma, execute
 
     def _driver(self, name: str, ep_seed: int) -> Callable:
         from runtime.observation import Observation
