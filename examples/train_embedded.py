@@ -65,10 +65,10 @@ WORKSTATION_SETUP = {
 def new_model(args):
     """A fresh model of the family and config, fitted to the workstation's robot (cameras, image side, sizes)."""
     spec, ws = family_named(args.family), WORKSTATION_SETUP[args.workstation]
-    if args.workstation == "synthetic":
+    if args.workstation == "synthetic" and args.image_size is None:
         return spec.new_model(args.config, seed=args.seed)
-    return spec.new_model(spec.fitted_config(args.config, ws["cameras"], ws["dim"], ws["dim"], ws["image_size"]),
-                          seed=args.seed)
+    return spec.new_model(spec.fitted_config(args.config, ws["cameras"], ws["dim"], ws["dim"],
+                                             args.image_size or ws["image_size"]), seed=args.seed)
 
 
 def tokenizer_for(model):
@@ -116,22 +116,25 @@ def base_training(args, model, demos, norm, log) -> dict:
 def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
     """Rounds of DAgger: the current policy drives, the expert labels, training goes on over all the
     demonstrations so far (a fresh warm-up and cosine schedule each round, at --dagger-lr). Every
-    round but the last is kept too, as OUT-roundN, to compare rounds closed-loop."""
+    round but the last is kept too, as OUT-roundN (the base training as OUT-round0), to compare rounds closed-loop."""
     from profiling.evaluate import reference_pack
 
-    rounds = []
+    ws, rounds = WORKSTATION_SETUP[args.workstation], []
+    dims = {"action_dim": ws["dim"], "state_dim": ws["dim"], "cameras": ws["cameras"]}
     for r in range(args.dagger_rounds):
         t0 = time.time()
         with tempfile.TemporaryDirectory(prefix="rmuscle-dagger-") as tmp:
             # The driving policy is its own copy: cache wrappers must not touch the model in training.
-            ckpt = export_embedded(model, stats_lerobot, Path(tmp) / "policy", action_dim=14, state_dim=14, meta={})
+            ckpt = export_embedded(model, stats_lerobot, Path(tmp) / "policy", meta={}, **dims)
             packs = ()
             method = args.dagger_policy[min(r, len(args.dagger_policy) - 1)]  # the last one drives later rounds
             if method not in PACK_FREE:
                 bundle = load_bundle(ckpt)
-                packs = tuple((t, str(reference_pack(t, bundle, Path(tmp)))) for t in TASKS)
-            fresh = collect_on_policy(PolicyFactory(method, str(ckpt), packs, seed=r), TASKS, args.dagger_episodes,
-                                      model.cfg.chunk_size, image_size(model), EMBEDDED_CAMERAS, seed=args.seed + r,
+                packs = tuple((t, str(reference_pack(t, bundle, Path(tmp), workstation=args.workstation)))
+                              for t in args.tasks)
+            fresh = collect_on_policy(PolicyFactory(method, str(ckpt), packs, seed=r), args.tasks, args.dagger_episodes,
+                                      model.cfg.chunk_size, image_size(model), ws["cameras"], seed=args.seed + r,
+                                      workstation=args.workstation,
                                       chunk_offset=args.chunk_offset, expert_share=args.expert_share, workers=args.workers,
                                       on_episode=lambda i, n: print(f"\rdagger round {r + 1}: episodes {i}/{n}", end="", flush=True))
         demos = concat_demos(demos, fresh)
@@ -143,8 +146,8 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
                        "expert_share": args.expert_share, "collect_seconds": time.time() - t0 - result.seconds,
                        "train_seconds": result.seconds, "loss_last_100": float(np.mean(result.losses[-100:]))})
         if r + 1 < args.dagger_rounds:
-            export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round{r + 1}"), action_dim=14,
-                            state_dim=14, meta={**meta, "dagger": {"rounds": list(rounds)}})
+            export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round{r + 1}"),
+                            meta={**meta, "dagger": {"rounds": list(rounds)}}, **dims)
     return {"rounds": rounds}
 
 
@@ -188,6 +191,8 @@ def main() -> None:
     p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla")
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
                    help="where the demonstrations run: metaworld trains on MT10 (--tasks), camera corner2 at 84², 4-D")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="camera side the model is fitted to (default: the config's; Meta-World 84)")
     p.add_argument("--tasks", default=None, help="comma-separated tasks (default: the synthetic three, or MT10)")
     args = p.parse_args()
     spec = family_named(args.family)
@@ -200,8 +205,8 @@ def main() -> None:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:
         p.error("--dagger-rounds must be 0 or more and --expert-share in [0, 1]")
-    if args.workstation != "synthetic" and args.dagger_rounds:
-        p.error("--workstation metaworld trains on expert demonstrations only so far: pass --dagger-rounds 0")
+    if args.image_size is not None and (args.image_size < 14 or args.image_size % 14):
+        p.error(f"--image-size {args.image_size}: a multiple of 14 (the vision patch), e.g. 84, 112 or 168")
     if args.init is not None and not (args.init / "model.safetensors").is_file():
         p.error(f"--init {args.init}: no model.safetensors there (train one first, or leave --init out)")
     ws = WORKSTATION_SETUP[args.workstation]
@@ -234,6 +239,9 @@ def main() -> None:
         meta = base_training(args, model, demos, norm, log)
     meta.update({"config": model.cfg.name, "workstation": args.workstation, "tasks": args.tasks, "episodes_per_task": args.episodes, "frames": int(len(demos.state)),
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
+    if args.dagger_rounds and not init:  # the base policy too, to measure what the rounds add closed-loop
+        export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round0"), meta=meta,
+                        action_dim=ws["dim"], state_dim=ws["dim"], cameras=ws["cameras"])
     if args.dagger_rounds:
         meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)
     meta["seconds"] = time.time() - t0  # the whole training, wall clock: demonstrations, rounds, steps

@@ -165,7 +165,7 @@ def test_clean_metaworld_demos_are_the_experts_episode_and_noisy_ones_leave_its_
     assert not np.allclose(clean.state[n: n + 20], noisy.state[n: n + 20])
 
 
-def test_train_embedded_trains_a_metaworld_policy_that_loads_and_acts(tmp_path):
+def test_train_embedded_trains_a_metaworld_policy_with_dagger_that_loads_and_acts(tmp_path):
     import os
     import subprocess
     from pathlib import Path
@@ -176,19 +176,23 @@ def test_train_embedded_trains_a_metaworld_policy_that_loads_and_acts(tmp_path):
     script = Path(__file__).resolve().parents[2] / "examples" / "train_embedded.py"
     env = {**os.environ, "PYTHONPATH": str(script.parents[1])}
     run = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--tasks", "reach", "--episodes", "1",
-                          "--batch", "4", "--steps", "4", "--stop-after", "4", "--dagger-rounds", "0", "--eval-episodes", "0",
-                          "--threads", "1", "--workers", "1", "--out", str(tmp_path / "mw")], env=env, capture_output=True,
-                         text=True)
+                          "--batch", "4", "--steps", "4", "--stop-after", "4", "--dagger-rounds", "1",
+                          "--dagger-episodes", "1", "--dagger-steps", "2", "--dagger-policy", "vanilla", "--image-size", "56",
+                          "--eval-episodes", "0", "--threads", "1", "--workers", "1", "--out", str(tmp_path / "mw")],
+                         env=env, capture_output=True, text=True)
     assert run.returncode == 0, run.stderr[-2000:]
     card = json.loads((tmp_path / "mw" / "training.json").read_text())
     assert card["workstation"] == "metaworld" and card["tasks"] == ["reach"] and card["steps"] == 4
+    (dagger,) = card["dagger"]["rounds"]  # the policy drove an episode on Meta-World and the expert labelled it
+    assert dagger["policy"] == "vanilla" and dagger["new_frames"] > 0 and dagger["frames"] == card["frames"] + dagger["new_frames"]
+    assert "dagger" not in json.loads((tmp_path / "mw-round0" / "training.json").read_text())  # the base, kept
     bundle = load_bundle(tmp_path / "mw")
-    assert bundle.spec.cameras == ("corner2",) and bundle.spec.state_dim == 4 and bundle.spec.image_size == 84
-    st = MetaWorldConfig(task="reach", image_size=84).make()
+    assert bundle.spec.cameras == ("corner2",) and bundle.spec.state_dim == 4 and bundle.spec.image_size == 56
+    st = MetaWorldConfig(task="reach", image_size=56).make()
     obs = st.reset(1)
     st.close()
     out = DensePolicy(bundle, seed=0).infer(Observation(obs["images"], obs["state"], obs["task"]))
     assert out["actions"].shape == (bundle.cfg.chunk_size, 4) and np.isfinite(out["actions"]).all()
-    bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--dagger-rounds", "1"], env=env,
+    bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--image-size", "100"], env=env,
                          capture_output=True, text=True)
-    assert bad.returncode == 2 and "--dagger-rounds 0" in bad.stderr
+    assert bad.returncode == 2 and "multiple of 14" in bad.stderr
