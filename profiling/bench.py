@@ -32,6 +32,8 @@ def main(argv: list[str] | None = None) -> int:
                         "e2e with the embedded X-VLA)")
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default=None,
                    help="env/e2e: where episodes run (synthetic by default; metaworld needs MUJOCO_GL=egl headless)")
+    p.add_argument("--model", default=None,
+                   help="e2e: the policy the closed loop runs (a checkpoint directory; Meta-World needs one trained there)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
@@ -56,13 +58,21 @@ def main(argv: list[str] | None = None) -> int:
         if "workstation" not in inspect.signature(mod.run).parameters:
             p.error(f"{args.name} has no --workstation option")
         kwargs["workstation"] = args.workstation
+    if args.model is not None:
+        if "model" not in inspect.signature(mod.run).parameters:
+            p.error(f"{args.name} has no --model option")
+        kwargs["model"] = args.model
+    from runtime.errors import BadInputError
     from runtime.precision import resolve
 
     precision = resolve(args.dtype)
     if "dtype" in inspect.signature(mod.run).parameters:
         kwargs["dtype"] = precision.dtype
     # the others run no model (env) or every precision themselves (precision), and report their own dtype
-    result = mod.run(quick=args.quick, **kwargs)
+    try:
+        result = mod.run(quick=args.quick, **kwargs)
+    except BadInputError as e:
+        p.error(str(e))
     result.setdefault("dtype", precision.dtype)
     result.setdefault("dtype_reason", precision.reason)
     if args.json:

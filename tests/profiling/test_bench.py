@@ -130,3 +130,23 @@ def test_depth_bench_times_one_dense_and_one_default_call_with_peak_rss():
     assert r["dense_ms"] > 0 and r["default_ms"] > 0 and r["entry_bytes"] > 0
     assert r["peak_rss_gb"] >= r["rss_after_model_gb"] > 0 and r["rss_after_calls_gb"] > 0 and r["rss_model_resident_gb"] > 0
     assert 0 < r["action_rel_l2"] < 1  # Default really ran its caches, and stayed near dense
+
+
+def test_e2e_on_metaworld_without_a_policy_trained_there_is_a_usage_error(capsys, monkeypatch):
+    """The evaluation's refusal reached the user as a traceback; it is the one usage line, and --model is passed on."""
+    import pytest
+
+    from profiling import evaluate
+    from profiling.bench import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["e2e", "--workstation", "metaworld", "--json"])
+    assert exc.value.code == 2 and "needs --model CKPT" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(["env", "--model", "x"])
+    assert exc.value.code == 2 and "env has no --model option" in capsys.readouterr().err
+    seen = {}
+    monkeypatch.setattr(evaluate, "run", lambda quick=False, dtype="float32", workstation="synthetic", model=None:
+                        seen.update(workstation=workstation, model=model) or {"methods": {}})
+    assert main(["e2e", "--workstation", "metaworld", "--model", "/ckpt", "--json"]) == 0
+    assert seen == {"workstation": "metaworld", "model": "/ckpt"}
