@@ -48,6 +48,7 @@ from builders.train import (CHUNK_OFFSET, NOISE, collect_demos, collect_on_polic
 from builders.metaworld_station import MT10
 from builders.workstation import station_config
 from profiling.baselines import ABLATIONS, METHODS, PACK_FREE, PolicyFactory
+from runtime.errors import BadInputError
 from runtime.family import family_named, family_of_model, names
 from runtime.policy import EMBEDDED_CAMERAS, DensePolicy, load_bundle
 from runtime.preprocess import Normalizer
@@ -68,7 +69,14 @@ def new_model(args):
     if args.workstation == "synthetic" and args.image_size is None:
         return spec.new_model(args.config, seed=args.seed)
     return spec.new_model(spec.fitted_config(args.config, ws["cameras"], ws["dim"], ws["dim"],
-                                             args.image_size or ws["image_size"]), seed=args.seed)
+                                             ws["image_size"] if args.image_size is None else args.image_size),
+                          seed=args.seed)
+
+
+def robot_sizes(workstation: str) -> dict:
+    """export_embedded's action_dim, state_dim and cameras for the workstation's robot."""
+    ws = WORKSTATION_SETUP[workstation]
+    return {"action_dim": ws["dim"], "state_dim": ws["dim"], "cameras": ws["cameras"]}
 
 
 def tokenizer_for(model):
@@ -119,8 +127,7 @@ def dagger(args, model, demos, norm, stats_lerobot, log, meta: dict) -> dict:
     round but the last is kept too, as OUT-roundN (the base training as OUT-round0), to compare rounds closed-loop."""
     from profiling.evaluate import reference_pack
 
-    ws, rounds = WORKSTATION_SETUP[args.workstation], []
-    dims = {"action_dim": ws["dim"], "state_dim": ws["dim"], "cameras": ws["cameras"]}
+    ws, dims, rounds = WORKSTATION_SETUP[args.workstation], robot_sizes(args.workstation), []
     for r in range(args.dagger_rounds):
         t0 = time.time()
         with tempfile.TemporaryDirectory(prefix="rmuscle-dagger-") as tmp:
@@ -205,8 +212,8 @@ def main() -> None:
         p.error("--chunk-offset must be 0 or more (0: no chunk offsets)")
     if args.dagger_rounds < 0 or not 0 <= args.expert_share <= 1:
         p.error("--dagger-rounds must be 0 or more and --expert-share in [0, 1]")
-    if args.image_size is not None and (args.image_size < 14 or args.image_size % 14):
-        p.error(f"--image-size {args.image_size}: a multiple of 14 (the vision patch), e.g. 84, 112 or 168")
+    if args.image_size is not None and args.image_size < 1:  # which sizes a vision takes, its family says
+        p.error(f"--image-size must be 1 or more, got {args.image_size}")
     if args.init is not None and not (args.init / "model.safetensors").is_file():
         p.error(f"--init {args.init}: no model.safetensors there (train one first, or leave --init out)")
     ws = WORKSTATION_SETUP[args.workstation]
@@ -215,7 +222,10 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     t0 = time.time()
     init = load_bundle(args.init) if args.init else None
-    model = init.model if init else new_model(args)
+    try:  # the family refuses an --image-size its vision cannot take
+        model = init.model if init else new_model(args)
+    except BadInputError as e:
+        p.error(str(e))
     demos = collect_demos(args.tasks, args.episodes, model.cfg.chunk_size, image_size(model), ws["cameras"],
                           seed=args.seed, chunk_offset=args.chunk_offset, workers=args.workers, workstation=args.workstation,
                           on_episode=lambda i, n: print(f"\rdemos {i}/{n}", end="", flush=True))
@@ -241,12 +251,11 @@ def main() -> None:
                  "dart_noise": NOISE, "chunk_offset": args.chunk_offset, "seed": args.seed, "torch": torch.__version__})
     if args.dagger_rounds and not init:  # the base policy too, to measure what the rounds add closed-loop
         export_embedded(model, stats_lerobot, args.out.with_name(f"{args.out.name}-round0"), meta=meta,
-                        action_dim=ws["dim"], state_dim=ws["dim"], cameras=ws["cameras"])
+                        **robot_sizes(args.workstation))
     if args.dagger_rounds:
         meta["dagger"] = dagger(args, model, demos, norm, stats_lerobot, log, meta)
     meta["seconds"] = time.time() - t0  # the whole training, wall clock: demonstrations, rounds, steps
-    export_embedded(model, stats_lerobot, args.out, action_dim=ws["dim"], state_dim=ws["dim"], meta=meta,
-                    cameras=ws["cameras"])
+    export_embedded(model, stats_lerobot, args.out, meta=meta, **robot_sizes(args.workstation))
     if args.eval_episodes > 0:
         meta["dense_success"] = evaluate(args.out, args.eval_episodes, workstation=args.workstation, tasks=args.tasks)
         meta["eval_episodes_per_task"] = args.eval_episodes

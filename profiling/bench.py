@@ -50,18 +50,11 @@ def main(argv: list[str] | None = None) -> int:
         kwargs["kind"] = args.name
     else:
         mod = importlib.import_module(BENCHMARKS[args.name])
-    if args.config is not None:
-        if "config" not in inspect.signature(mod.run).parameters:
-            p.error(f"{args.name} has no --config option")
-        kwargs["config"] = args.config
-    if args.workstation is not None:
-        if "workstation" not in inspect.signature(mod.run).parameters:
-            p.error(f"{args.name} has no --workstation option")
-        kwargs["workstation"] = args.workstation
-    if args.model is not None:
-        if "model" not in inspect.signature(mod.run).parameters:
-            p.error(f"{args.name} has no --model option")
-        kwargs["model"] = args.model
+    for option in ("config", "workstation", "model"):  # passed on to the benchmarks whose run() takes them
+        if getattr(args, option) is not None:
+            if option not in inspect.signature(mod.run).parameters:
+                p.error(f"{args.name} has no --{option} option")
+            kwargs[option] = getattr(args, option)
     from runtime.errors import BadInputError
     from runtime.precision import resolve
 

@@ -195,4 +195,4 @@ def test_train_embedded_trains_a_metaworld_policy_with_dagger_that_loads_and_act
     assert out["actions"].shape == (bundle.cfg.chunk_size, 4) and np.isfinite(out["actions"]).all()
     bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--image-size", "100"], env=env,
                          capture_output=True, text=True)
-    assert bad.returncode == 2 and "multiple of 14" in bad.stderr
+    assert bad.returncode == 2 and "--image-size 100: π0.5's SigLIP needs a multiple of its patch, 14" in bad.stderr
