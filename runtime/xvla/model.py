@@ -112,21 +112,34 @@ class XFFN(nn.Module):
 
 
 class XAttention(nn.Module):
+    """Multi-head self-attention; `recorder(module, k, v)` sees every call's keys and values."""
+
     def __init__(self, width: int, num_heads: int):
         super().__init__()
         self.num_heads = num_heads
         self.qkv = nn.Linear(width, 3 * width)
         self.proj = nn.Linear(width, width)
+        self.recorder = None
+
+    def heads(self, x: Tensor) -> Tensor:  # [B, N, D] → q, k, v stacked [3, B, H, N, Dh]
+        B, N, D = x.shape
+        return self.qkv(x).view(B, N, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)
+
+    def attend(self, q: Tensor, k: Tensor, v: Tensor) -> Tensor:  # q [B, H, Nq, Dh], k, v [B, H, Nk, Dh] → [B, Nq, D]
+        if self.recorder is not None:
+            self.recorder(self, k, v)
+        B, H, Nq, Dh = q.shape
+        return self.proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, Nq, H * Dh))
 
     def forward(self, x: Tensor) -> Tensor:  # [B, N, D]
-        B, N, D = x.shape
-        q, k, v = self.qkv(x).view(B, N, 3, self.num_heads, D // self.num_heads).permute(2, 0, 3, 1, 4)  # [B, H, N, Dh]
-        a = F.scaled_dot_product_attention(q, k, v)
-        return self.proj(a.transpose(1, 2).reshape(B, N, D))
+        return self.attend(*self.heads(x))
 
 
 class XBlock(nn.Module):
-    """Pre-LN block: x + attn(LN(x)), then x + mlp(LN(x)); every row attends to every row."""
+    """Pre-LN block: x + attn(LN(x)), then x + mlp(LN(x)); every row attends to every row.
+
+    `heads` (q, k, v) are the rows' own, when computed ahead (block 0's step-invariant rows); `extra_kv` are
+    keys and values of rows not in x that x's rows attend to as well (a reference's, for skipped context rows)."""
 
     def __init__(self, cfg: XVLAConfig):
         super().__init__()
@@ -135,9 +148,23 @@ class XBlock(nn.Module):
         self.norm2 = nn.LayerNorm(cfg.hidden_size)
         self.mlp = XFFN(cfg.hidden_size, cfg.mlp_dim)
 
-    def forward(self, x: Tensor) -> Tensor:
-        x = x + self.attn(self.norm1(x))
+    def forward(self, x: Tensor, heads: tuple[Tensor, Tensor, Tensor] | None = None,
+                extra_kv: tuple[Tensor, Tensor] | None = None) -> Tensor:
+        q, k, v = self.attn.heads(self.norm1(x)) if heads is None else heads
+        if extra_kv is not None:
+            k, v = torch.cat([k, extra_kv[0]], dim=2), torch.cat([v, extra_kv[1]], dim=2)
+        x = x + self.attn.attend(q, k, v)
         return x + self.mlp(self.norm2(x))
+
+
+@dataclass
+class StepInvariant:
+    """What every flow step of a call shares: the rows after the action rows, and block 0's heads of them.
+    Only the action rows depend on the step, and they first reach the other rows in block 0's attention."""
+
+    rest: Tensor  # [B, R, D]: context rows (position embedded), then the soft prompts; R = Tv + Ta + Ls
+    heads: Tensor  # [3, B, H, R, Dh]: block 0's q, k, v of `rest`
+    num_actions: int  # C
 
 
 class SoftPromptedTransformer(nn.Module):
@@ -167,21 +194,48 @@ class SoftPromptedTransformer(nn.Module):
             parts = [self.vlm_proj(ctx.vlm_features), self.aux_visual_proj(ctx.aux_visual_inputs)]
         return torch.cat(parts, dim=1)
 
-    def forward(self, context_rows: Tensor, x_t: Tensor, proprio: Tensor, t: Tensor, domain_id: Tensor) -> Tensor:
-        """One flow step. context_rows [B, Tv+Ta, D], x_t [B, C, A], proprio [B, dim_proprio], t [B]
-        → predicted clean actions [B, C, A] (before the action space's post-processing)."""
+    def step_invariant(self, context_rows: Tensor, domain_id: Tensor, num_actions: int) -> StepInvariant:
+        """context_rows [B, Tv + Ta, D] → the rows every step shares, block 0's heads of them computed once."""
+        B, V = context_rows.shape[:2]
+        C = num_actions
+        if C + V > self.pos_emb.shape[1]:
+            raise ConfigError(f"sequence of {C + V} rows exceeds max_len_seq={self.pos_emb.shape[1]}")
+        rest = context_rows + self.pos_emb[:, C:C + V]
+        if self.cfg.len_soft_prompts > 0:
+            rest = torch.cat([rest, self.soft_prompt_hub(domain_id).view(B, self.cfg.len_soft_prompts, -1)], dim=1)
+        block = self.blocks[0]
+        return StepInvariant(rest, block.attn.heads(block.norm1(rest)), C)
+
+    def action_rows(self, x_t: Tensor, proprio: Tensor, t: Tensor, domain_id: Tensor) -> Tensor:
+        """x_t [B, C, A], proprio [B, dim_proprio], t [B] → the action rows [B, C, D], position embedded."""
         B, C = x_t.shape[:2]
         time = timestep_embedding(t, self.cfg.dim_time)[:, None].expand(B, C, -1)  # [B, C, dim_time]
         tokens = torch.cat([x_t, proprio[:, None].expand(B, C, proprio.shape[-1]), time], dim=-1)
-        x = torch.cat([self.action_encoder(tokens, domain_id), context_rows], dim=1)  # [B, C + Tv + Ta, D]
-        if x.shape[1] > self.pos_emb.shape[1]:
-            raise ConfigError(f"sequence of {x.shape[1]} rows exceeds max_len_seq={self.pos_emb.shape[1]}")
-        x = x + self.pos_emb[:, : x.shape[1]]
-        if self.cfg.len_soft_prompts > 0:
-            x = torch.cat([x, self.soft_prompt_hub(domain_id).view(B, self.cfg.len_soft_prompts, -1)], dim=1)  # [B, N, D]
-        for block in self.blocks:
+        return self.action_encoder(tokens, domain_id) + self.pos_emb[:, :C]
+
+    def action_heads(self, x: Tensor, num_actions: int) -> Tensor:
+        """Block 0's q, k, v [3, B, H, C, Dh] of the first `num_actions` rows of x [B, N, D]. The GEMM runs over
+        at least 16 rows: under 12 rows (not a multiple of 4) MKL's fp32 GEMM takes a kernel that rounds unlike
+        the one over the whole sequence, and the action rows must come out as LeRobot's do."""
+        block = self.blocks[0]
+        return block.attn.heads(block.norm1(x[:, :max(num_actions, 16)]))[:, :, :, :num_actions]
+
+    def decode(self, x: Tensor, domain_id: Tensor) -> Tensor:  # the action rows [B, C, D] → [B, C, A]
+        return self.action_decoder(self.norm(x), domain_id)
+
+    def forward(self, context_rows: Tensor, x_t: Tensor, proprio: Tensor, t: Tensor, domain_id: Tensor,
+                inv: StepInvariant | None = None) -> Tensor:
+        """One flow step. context_rows [B, Tv+Ta, D], x_t [B, C, A], proprio [B, dim_proprio], t [B]
+        → predicted clean actions [B, C, A] (before the action space's post-processing). `inv` is this
+        call's `step_invariant` (computed here when None): block 0 then computes only the action rows' heads."""
+        C = x_t.shape[1]
+        inv = self.step_invariant(context_rows, domain_id, C) if inv is None else inv
+        x = torch.cat([self.action_rows(x_t, proprio, t, domain_id), inv.rest], dim=1)  # [B, N, D]
+        heads = torch.cat([self.action_heads(x, C), inv.heads], dim=3)
+        x = self.blocks[0](x, heads=tuple(heads))
+        for block in self.blocks[1:]:
             x = block(x)
-        return self.action_decoder(self.norm(x[:, :C]), domain_id)
+        return self.decode(x[:, :C], domain_id)
 
 
 # ----------------------------------------------------------------------------- model
@@ -267,17 +321,22 @@ class XVLA(nn.Module):
         return Context(enc, views[:, 1:].reshape(B, -1, feats.shape[-1]))
 
     def denoise(self, ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor, steps: int | None = None,
-                step_hook=None, start_step: int = 0, start_action: Tensor | None = None) -> Tensor:
+                step_hook=None, start_step: int = 0, start_action: Tensor | None = None, transformer_step=None) -> Tensor:
         """The flow sampler from x1 = noise [B, C, A] at t = 1 down to t = 1/T; returns the last
         prediction [B, C, A] before post-processing. `self.flow.step` counts 0..T-1 for wrappers.
 
         X-VLA predicts the clean action at each step, and x_t mixes the noise with the latest prediction.
         `step_hook(step, x_t, predict) → prediction` may skip `predict()` (the baselines' way in, as
         `Pi05.denoise`'s); `start_step` with `start_action` resumes after that many steps from the
-        prediction the last of them made (NIRVANA)."""
+        prediction the last of them made (NIRVANA). `transformer_step(inv, x_t, proprio, t, domain_id) → prediction`
+        replaces the transformer's step (the caches' way in); the call's `StepInvariant` is computed once here."""
         steps = max(1, int(steps or self.cfg.num_steps))
         B = noise.shape[0]
         rows = self.transformer.project_context(ctx, domain_id)  # [B, Tv + Ta, D]
+        inv = self.transformer.step_invariant(rows, domain_id, noise.shape[1])
+        if transformer_step is None:
+            def transformer_step(inv, x_t, proprio, t, domain_id):
+                return self.transformer(rows, x_t, proprio, t, domain_id, inv)
         action = torch.zeros_like(noise) if start_action is None else start_action.to(noise.dtype)
         self.flow.num_steps = steps
         try:
@@ -290,7 +349,7 @@ class XVLA(nn.Module):
                 proprio_m, x_t_m = self.action_space.preprocess(proprio, x_t)
 
                 def predict(x_t_m=x_t_m, proprio_m=proprio_m, t=t):
-                    return self.transformer(rows, x_t_m, proprio_m, t, domain_id)
+                    return transformer_step(inv, x_t_m, proprio_m, t, domain_id)
 
                 action = predict() if step_hook is None else step_hook(s, x_t, predict)
         finally:

@@ -96,6 +96,21 @@ def test_generate_actions_match_with_fixed_and_drawn_noise(pair):
     assert _diff(fixed, other) > 1e-3  # the noise matters, so the comparison is not vacuous
 
 
+def test_dense_loop_is_bit_identical_to_lerobots(pair):
+    """The step-invariant rows (context, soft prompts and block 0's heads of them) computed once per call
+    change no bit of the chunk: batch 2 and batch 1 as the server calls it."""
+    cfg, policy, ours, _ = pair
+    inputs = xvla_inputs(cfg)
+    for batch in (2, 1):
+        call = [t[:batch] for t in inputs]
+        with torch.no_grad():
+            torch.manual_seed(5)
+            theirs = policy.model.generate_actions(*call, steps=cfg.num_steps)
+            torch.manual_seed(5)
+            mine = ours.generate_actions(*call)
+        assert torch.equal(theirs, mine), (batch, _diff(theirs, mine))
+
+
 def test_training_loss_matches(pair):
     cfg, policy, ours, _ = pair
     inputs = xvla_inputs(cfg)
