@@ -1,19 +1,21 @@
 """Both caches inside X-VLA's denoising loop (paper §6.1: its visual features are concatenated
 with the denoising actions, so visual-token and neuron sparsity apply together per step).
 
-In every block's FFN at every flow step s, the sequence splits into
-[action rows C | context rows V = Tv + Ta | soft-prompt rows Ls]:
+The sequence splits into [action rows C | context rows V = Tv + Ta | soft-prompt rows Ls]:
 
-* context rows (Context Cache): rank by input drift against the reference's same block and
-  step, `RMS(x − x̄_s) / max(RMS(x), 1e-6)`; recompute the top ⌈ρp·V⌉, reuse ȳ_s for the rest;
+* context rows (Context Cache, token sparsity): once per call, rank the context rows entering
+  block 0 by drift against the reference's, `RMS(x − x̄) / max(RMS(x), 1e-6)`, and keep the top
+  ⌈ρp·V⌉. Only kept rows run through the loop (norms, Q/K/V and output projections, FFN); the
+  others exist only as keys and values, block 0's from this call (they do not depend on the
+  step), later blocks' the reference's at the same block and step;
 * action rows (Action Cache): dense at each group's anchor step, else
   `ŷ = y_anchor + (h[:, M] − h_anchor[:, M]) @ W_fc2[:, M]ᵀ` with h evaluated only on the
   reference's group-shared neurons M (fc1 rows and bias gathered once per entry);
-* soft-prompt rows: always recomputed (a handful of rows).
+* soft-prompt rows: always kept (a handful of rows).
 
-Attention, norms and projections stay dense. At ρp = ρn = 1 a call is the dense call.
-A pack stores compact inputs (Florence-2's context, proprio, domain, the reference's noise);
-`reconstruct_xvla_entry` replays the reference densely to rebuild x̄, ȳ and the masks.
+At ρp = ρn = 1 a call is the dense call. A pack stores compact inputs (Florence-2's context,
+proprio, domain, the reference's noise); `reconstruct_xvla_entry` replays the reference densely to
+rebuild x̄, the keys and values and the masks.
 """
 
 from __future__ import annotations
@@ -29,10 +31,8 @@ from runtime.caches import PassThrough, build_masks, contributions, drift, selec
 from runtime.errors import CacheEntryError
 from runtime.flow import FlowState
 from runtime.ratios import Ratios, groups_for, top_count
-from runtime.xvla.model import XFFN, XVLA, Context, base_xffn, capture_xffn
+from runtime.xvla.model import XFFN, XVLA, Context, StepInvariant, base_xffn, capture_xffn
 from runtime.xvla.config import XVLAConfig
-
-
 @dataclass
 class XVLACompact:
     """What a pack stores per reference call: enough to replay it densely."""
@@ -55,28 +55,33 @@ class XVLACompact:
 
 @dataclass
 class XVLAEntry:
-    """A reconstructed entry: per block and step the context rows' FFN inputs x̄ and outputs ȳ,
-    per block and group the ranked neuron masks of the action rows."""
+    """A reconstructed entry: the context rows entering block 0 (x̄, what drift ranks), per later block and
+    step the context rows' keys and values (what skipped rows lend the kept ones), per block and group the
+    ranked neuron masks of the action rows."""
 
     config_fingerprint: str
-    x_ref: Tensor  # [depth, T, V, D]
-    y_ref: Tensor  # [depth, T, V, D]
+    rows_ref: Tensor  # [V, D] context rows entering block 0, position embedded (the same at every step)
+    k_ref: Tensor  # [depth − 1, T, H, V, Dh] blocks 1.. keys of the context rows, every step
+    v_ref: Tensor  # [depth − 1, T, H, V, Dh]
     masks: list[list[Tensor]]  # [block][group] int64 [K], most important first
     mask_ratio: float
     _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → weights
 
     def nbytes(self) -> int:
-        return (self.x_ref.numel() * self.x_ref.element_size() * 2
+        return (sum(t.numel() * t.element_size() for t in (self.rows_ref, self.k_ref, self.v_ref))
                 + sum(m.numel() * m.element_size() for ms in self.masks for m in ms))
 
     def check(self, cfg: XVLAConfig, num_context: int, steps: int) -> None:
         if self.config_fingerprint != cfg.fingerprint():
             raise CacheEntryError(f"reference entry was built for X-VLA config {self.config_fingerprint}, this model is "
                                   f"{cfg.name} ({cfg.fingerprint()}); rebuild the entry or pack for it")
-        want = (cfg.depth, steps, num_context, cfg.hidden_size)
-        if tuple(self.x_ref.shape) != want or tuple(self.y_ref.shape) != want:
-            raise CacheEntryError(f"reference entry rows {tuple(self.x_ref.shape)}, this call needs {want} "
-                                  "(blocks, steps, context rows, width): the views, prompt length or steps differ")
+        H = cfg.num_heads
+        want = (cfg.depth - 1, steps, H, num_context, cfg.hidden_size // H)
+        if (tuple(self.rows_ref.shape) != (num_context, cfg.hidden_size) or tuple(self.k_ref.shape) != want
+                or tuple(self.v_ref.shape) != want):
+            raise CacheEntryError(f"reference entry keys {tuple(self.k_ref.shape)}, this call needs {want} "
+                                  "(later blocks, steps, heads, context rows, head width): the views, prompt length "
+                                  "or steps differ")
 
 
 def reference_noise(cfg: XVLAConfig, seed: int) -> Tensor:
@@ -102,33 +107,62 @@ def compact_call(model: XVLA, compact: XVLACompact) -> tuple[Context, Tensor, Te
     return ctx, compact.proprio[None].to(dt), torch.tensor([compact.domain_id]), compact.noise[None].to(dt)
 
 
+@dataclass
+class DenseCapture:
+    """A dense replay of one call: what an entry keeps of it, and what validate and profile compare."""
+
+    prediction: Tensor  # [1, C, A]
+    rows: Tensor  # [V, D] context rows entering block 0
+    k: Tensor  # [depth − 1, T, H, V, Dh] blocks 1.. keys of the context rows, per step
+    v: Tensor  # [depth − 1, T, H, V, Dh]
+    contributions: Tensor  # [T, depth, F] action rows' per-neuron contributions
+
+    def kv_rows(self) -> Tensor:  # see `kv_rows`
+        return kv_rows(self.k, self.v)
+
+
+def kv_rows(k: Tensor, v: Tensor) -> Tensor:
+    """Keys and values [depth − 1, T, H, V, Dh] → per (block ≥ 1, step) cell, block-major, each context row's
+    keys and values [cells, V, 2D]: what the Context Cache reuses of a skipped row."""
+    k, v = (t.flatten(0, 1).transpose(1, 2).flatten(2) for t in (k, v))  # [cells, V, D]
+    return torch.cat([k, v], dim=-1)
+
+
 @torch.no_grad()
-def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Replay a call densely from its own x1 → (prediction [1, C, A], context rows' FFN inputs x and
-    outputs y [depth, T, V, D], action rows' contributions [T, depth, F])."""
+def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -> DenseCapture:
+    """Replay a call densely from its own x1, every block's attention and FFN recorded at every step."""
     cfg = model.cfg
     ctx, proprio, domain_id, x1 = compact_call(model, compact)
     C, V = x1.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
-    with _dense(model), capture_xffn(model) as records:
-        pred = model.denoise(ctx, proprio, domain_id, x1, steps)
-    T = model.flow.num_steps
-    x = torch.empty(cfg.depth, T, V, cfg.hidden_size, dtype=model.dtype)
-    y = torch.empty_like(x)
+    blocks = model.transformer.blocks
+    kv: list[tuple[int, int, Tensor, Tensor]] = []
+    for i, b in enumerate(blocks[1:], start=1):
+        b.attn.recorder = lambda _m, k, v, i=i: kv.append((i, model.flow.step, k[0, :, C:C + V], v[0, :, C:C + V]))
+    try:
+        with _dense(model), capture_xffn(model) as records:
+            pred = model.denoise(ctx, proprio, domain_id, x1, steps)
+    finally:
+        for b in blocks:
+            b.attn.recorder = None
+    T, H = model.flow.num_steps, cfg.num_heads
+    k = torch.empty(cfg.depth - 1, T, H, V, cfg.hidden_size // H, dtype=model.dtype)
+    v = torch.empty_like(k)
+    for i, s, ki, vi in kv:
+        k[i - 1, s], v[i - 1, s] = ki, vi
     c = torch.zeros(T, cfg.depth, cfg.mlp_dim)
-    w2 = [base_xffn(b.mlp).fc2.weight.float() for b in model.transformer.blocks]
+    w2 = [base_xffn(b.mlp).fc2.weight.float() for b in blocks]
     for r in records:
-        x[r.block, r.step] = r.x[0, C:C + V]
-        y[r.block, r.step] = r.y[0, C:C + V]
         c[r.step, r.block] = contributions(r.h[:, :C].float(), w2[r.block]).sum(0)
-    return pred, x, y, c
+    rows = model.transformer.step_invariant(model.transformer.project_context(ctx, domain_id), domain_id, C).rest[0, :V]
+    return DenseCapture(pred, rows.clone(), k, v, c)
 
 
 def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5, num_groups: int = 2,
                            steps: int | None = None) -> XVLAEntry:
-    """Replay the reference densely, capturing every block FFN at every step."""
-    _, x_ref, y_ref, c = dense_capture(model, compact, steps)
-    masks = build_masks(c, rho_n, groups_for(x_ref.shape[1], num_groups))
-    return XVLAEntry(model.cfg.fingerprint(), x_ref, y_ref, masks, rho_n)
+    """Replay the reference densely, keeping its block-0 context rows, later blocks' keys and values, masks."""
+    cap = dense_capture(model, compact, steps)
+    masks = build_masks(cap.contributions, rho_n, groups_for(cap.contributions.shape[0], num_groups))
+    return XVLAEntry(model.cfg.fingerprint(), cap.rows, cap.k, cap.v, masks, rho_n)
 
 
 @dataclass
@@ -151,15 +185,12 @@ class GatheredFFN:
 
 @dataclass
 class _CallState:
-    x_ref: Tensor | None  # [T, V, D] for this block, or None (context rows dense)
-    y_ref: Tensor | None
-    k: int  # context rows recomputed per step
-    action: dict[int, tuple[int, GatheredFFN]] | None  # step → (group, weights), or None (action rows dense)
+    action: dict[int, tuple[int, GatheredFFN]]  # step → (group, weights)
     anchors: set[int]
 
 
 class XVLACacheFFN(nn.Module):
-    """A block FFN that recomputes only drifted context rows and runs masked action rows."""
+    """A block FFN whose first `num_actions` rows run on the reference's neuron masks between anchor steps."""
 
     def __init__(self, inner: XFFN, flow: FlowState, num_actions: int):
         super().__init__()
@@ -168,41 +199,28 @@ class XVLACacheFFN(nn.Module):
         self.num_actions = num_actions
         self.state: _CallState | None = None
         self._anchor: dict[int, Tensor] = {}  # group → y_anchor − h_anchor[:, M] W_Mᵀ  [C, D]
-        self.rows_recomputed: dict[int, int] = {}  # step → context rows recomputed
         self.neurons_used: dict[int, int] = {}  # step → neurons evaluated for the action rows
 
-    def forward(self, x: Tensor) -> Tensor:  # x [1, N, D]
+    def forward(self, x: Tensor) -> Tensor:  # x [1, N, D]: action rows first
         st, s = self.state, self.flow.step
         if st is None:
             return self.inner(x)
         C = self.num_actions
-        V = st.x_ref.shape[1] if st.x_ref is not None else 0
-        xa, xv, xs = x[0, :C], x[0, C:C + V], x[0, C + V:]  # [C, D], [V, D], [Ls, D]
-        idx = select_rows(drift(xv, st.x_ref[s]), st.k) if V else None
-        action = st.action.get(s) if st.action is not None else None
-        masked = action is not None and s not in st.anchors
-        rows = [xv.index_select(0, idx) if V else xv, xs] + ([] if masked else [xa])
-        h = self.inner.activation(torch.cat(rows))  # one GEMM pair for every densely computed row
-        y = self.inner.fc2(h)
-        k, Ls = (st.k if V else 0), xs.shape[0]
-        out = torch.empty_like(x)
-        if V:
-            out[0, C:C + V] = st.y_ref[s]
-            out[0, C:C + V].index_copy_(0, idx, y[:k])
-        out[0, C + V:] = y[k:k + Ls]
-        if masked:
-            group, w = action
-            h_m = F.gelu(F.linear(xa, w.w1, w.b1), approximate="tanh")  # [C, K]
-            out[0, :C] = self._anchor[group] + F.linear(h_m, w.w2)
-            self.neurons_used[s] = h_m.shape[-1]
-        else:
-            ya = y[k + Ls:]
-            out[0, :C] = ya
+        action = st.action.get(s)
+        if action is None or s in st.anchors:
+            h = self.inner.activation(x)
+            out = self.inner.fc2(h)
             if action is not None:  # an anchor: keep y_a − h_a,M W_Mᵀ for the group's other steps
                 group, w = action
-                self._anchor[group] = ya - F.linear(h[k + Ls:].index_select(-1, w.idx), w.w2)
+                self._anchor[group] = out[0, :C] - F.linear(h[0, :C].index_select(-1, w.idx), w.w2)
             self.neurons_used[s] = self.inner.fc1.out_features
-        self.rows_recomputed[s] = k
+            return out
+        group, w = action
+        out = torch.empty_like(x)
+        out[0, C:] = self.inner(x[0, C:])
+        h_m = F.gelu(F.linear(x[0, :C], w.w1, w.b1), approximate="tanh")  # [C, K]
+        out[0, :C] = self._anchor[group] + F.linear(h_m, w.w2)
+        self.neurons_used[s] = h_m.shape[-1]
         return out
 
 
@@ -220,8 +238,46 @@ def _dense(model: XVLA) -> PassThrough:
 
 
 @dataclass
+class TokenPlan:
+    """One call's token sparsity: which rows of the step-invariant `rest` run through the loop, and the
+    reference's keys and values standing in for the skipped context rows at blocks 1.."""
+
+    keep: Tensor  # [k + Ls] positions in rest: the kept context rows (ascending), then the soft prompts
+    k_skip: Tensor | None  # [depth − 1, T, H, V − k, Dh], None when every row is kept
+    v_skip: Tensor | None
+
+    @classmethod
+    def choose(cls, inv: StepInvariant, entry: XVLAEntry, k: int) -> TokenPlan:
+        V, R = entry.rows_ref.shape[0], inv.rest.shape[1]
+        idx = select_rows(drift(inv.rest[0, :V], entry.rows_ref), k)
+        keep = torch.cat([idx, torch.arange(V, R)])
+        if k == V:
+            return cls(keep, None, None)
+        skipped = torch.ones(V, dtype=torch.bool)
+        skipped[idx] = False
+        skip = skipped.nonzero().squeeze(1)
+        return cls(keep, entry.k_ref.index_select(3, skip), entry.v_ref.index_select(3, skip))
+
+
+def sparse_step(model: XVLA, plan: TokenPlan, inv: StepInvariant, x_t: Tensor, proprio: Tensor, t: Tensor,
+                domain_id: Tensor) -> Tensor:
+    """One flow step over [action rows | kept rows of rest] (batch 1) → predicted clean actions [1, C, A].
+    Block 0 attends to all of this call's rows (their keys and values are step-invariant); blocks 1.. to the
+    kept rows and the reference's keys and values of the skipped ones."""
+    tr, s, C = model.transformer, model.flow.step, inv.num_actions
+    x = torch.cat([tr.action_rows(x_t, proprio, t, domain_id), inv.rest.index_select(1, plan.keep)], dim=1)
+    q, k, v = inv.heads.unbind(0)  # [1, H, R, Dh]
+    qa, ka, va = tr.action_heads(x, C).unbind(0)  # [1, H, C, Dh]
+    x = tr.blocks[0](x, heads=(torch.cat([qa, q.index_select(2, plan.keep)], dim=2), torch.cat([ka, k], dim=2),
+                               torch.cat([va, v], dim=2)))
+    for b, block in enumerate(tr.blocks[1:]):
+        x = block(x, extra_kv=None if plan.k_skip is None else (plan.k_skip[b, s][None], plan.v_skip[b, s][None]))
+    return tr.decode(x[:, :C], domain_id)
+
+
+@dataclass
 class XVLACallStats:
-    rows_recomputed: list[dict[int, int]]  # per block: step → context rows recomputed
+    rows_recomputed: list[dict[int, int]]  # per block: step → context rows run through the block
     context_rows: int  # V
     neurons_used: list[dict[int, int]]  # per block: step → neurons evaluated for the action rows
     denoise_ms: float
@@ -259,7 +315,7 @@ class CachedXVLA:
             raise CacheEntryError(f"cached calls take batch 1 (one robot, one reference), got batch {noise.shape[0]}")
         T = max(1, int(steps or cfg.num_steps))
         V = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
-        gather_ms = 0.0
+        gather_ms, k, step = 0.0, V, None
         if entry is not None:
             if ratios is None:
                 raise CacheEntryError("a cached call needs ratios with its reference entry")
@@ -269,67 +325,69 @@ class CachedXVLA:
                                       "rebuild the entry at a higher rho_n or choose a faster preset")
             if use_action:
                 gather_ms = self.prepare(entry, ratios.rho_n)
-            groups = groups_for(T, self.num_groups)
-            kn = top_count(ratios.rho_n, cfg.mlp_dim)
-            k = top_count(ratios.rho_p, V)
-            for bi, w in enumerate(self.wrappers):
-                action = ({s: (g, entry._gathered[(bi, g, kn)]) for g, st in enumerate(groups) for s in st}
-                          if use_action else None)
-                w.state = _CallState(entry.x_ref[bi] if use_context else None, entry.y_ref[bi] if use_context else None,
-                                     k, action, {st[0] for st in groups})
+                groups = groups_for(T, self.num_groups)
+                kn = top_count(ratios.rho_n, cfg.mlp_dim)
+                for bi, w in enumerate(self.wrappers):
+                    w.state = _CallState({s: (g, entry._gathered[(bi, g, kn)]) for g, st in enumerate(groups) for s in st},
+                                         {st[0] for st in groups})
+            if use_context:
+                k, plans = top_count(ratios.rho_p, V), []
+
+                def sparse(inv, x_t, proprio, t, domain_id):
+                    if not plans:  # the call's selection, once: the rows entering block 0 do not change with the step
+                        plans.append(TokenPlan.choose(inv, entry, k))
+                    return sparse_step(self.model, plans[0], inv, x_t, proprio, t, domain_id)
+                step = sparse
         t0 = time.perf_counter()
         try:
-            out = self.model.denoise(ctx, proprio, domain_id, noise, T)
+            out = self.model.denoise(ctx, proprio, domain_id, noise, T, transformer_step=step)
         finally:
-            rows = [dict(w.rows_recomputed) if w.state is not None and w.state.x_ref is not None else {s: V for s in range(T)}
-                    for w in self.wrappers]
             neurons = [dict(w.neurons_used) if w.state is not None else {s: cfg.mlp_dim for s in range(T)}
                        for w in self.wrappers]
             for w in self.wrappers:
                 w.state = None
                 w._anchor.clear()
-                w.rows_recomputed.clear()
                 w.neurons_used.clear()
+        rows = [{s: k for s in range(T)} for _ in self.wrappers]
         return out, XVLACallStats(rows, V, neurons, 1e3 * (time.perf_counter() - t0), gather_ms)
 
 
 @torch.no_grad()
 def calibrate_xvla(model: XVLA, ratios: Ratios, context_rows: int, timer=None, seed: int = 0):
-    """X-VLA's `runtime.caches.calibrate`: one block FFN over a step group (its anchor, then the masked
-    steps) at the served sequence [C action | V context | Ls prompts], each cache alone through the
-    wrapper against the dense FFN, on synthetic rows of the model's dtype."""
+    """X-VLA's `runtime.caches.calibrate` at the served sequence [C action | V context | Ls prompts], on synthetic
+    rows of the model's dtype, each cache alone against dense: the Context Cache as a later block over the kept
+    rows with the skipped rows' keys and values, the Action Cache as one block FFN over a step group (its
+    anchor, then the masked steps) through the wrapper."""
     from runtime.caches import Calibration, PhaseCheck, median_ms
 
     timer = timer or median_ms
     cfg = model.cfg
     g = torch.Generator().manual_seed(seed)
-    inner = base_xffn(model.transformer.blocks[0].mlp)
+    block = model.transformer.blocks[-1]
+    inner = base_xffn(block.mlp)
     dt = inner.fc1.weight.dtype
-    C, V, T = cfg.chunk_size, context_rows, cfg.num_steps
+    C, V, T, Ls, H = cfg.chunk_size, context_rows, cfg.num_steps, cfg.len_soft_prompts, cfg.num_heads
     rand = lambda *shape: torch.randn(*shape, generator=g).to(dt)  # noqa: E731
-    x = rand(1, C + V + cfg.len_soft_prompts, cfg.hidden_size)
+    x = rand(1, C + V + Ls, cfg.hidden_size)
     flow = FlowState(num_steps=T)
     group = groups_for(T)[0]
-    k = top_count(ratios.rho_n, cfg.mlp_dim)
-    w = GatheredFFN.gather(inner, torch.randperm(cfg.mlp_dim, generator=g)[:k].sort().values)
-
-    def steps(ffn, state):
-        def run():
-            out = []
-            for s in group:
-                flow.step = s
-                ffn.state = state
-                out.append(ffn(x))
-            ffn._anchor.clear()
-            return out
-        return run
-
-    def dense():
-        return [inner(x) for _ in group]
-
+    kept = top_count(ratios.rho_p, V)
+    xk = x[:, :C + kept + Ls].contiguous()
+    skipped = rand(2, 1, H, V - kept, cfg.hidden_size // H)
+    w = GatheredFFN.gather(inner, torch.randperm(cfg.mlp_dim, generator=g)[:top_count(ratios.rho_n, cfg.mlp_dim)].sort().values)
     wrapper = XVLACacheFFN(inner, flow, C)
-    ref = rand(T, V, cfg.hidden_size)
-    context = _CallState(ref, ref, top_count(ratios.rho_p, V), None, {group[0]})
-    action = _CallState(None, None, 0, {s: (0, w) for s in group}, {group[0]})
-    return Calibration(ratios, PhaseCheck(timer(steps(wrapper, context)), timer(dense)),
-                       PhaseCheck(timer(steps(wrapper, action)), timer(dense)))
+    action = _CallState({s: (0, w) for s in group}, {group[0]})
+
+    def masked():
+        out = []
+        for s in group:
+            flow.step = s
+            wrapper.state = action
+            out.append(wrapper(x))
+        wrapper._anchor.clear()
+        return out
+
+    with _dense(model):
+        context = PhaseCheck(timer(lambda: [block(xk, extra_kv=tuple(skipped)) for _ in group]),
+                             timer(lambda: [block(x) for _ in group]))
+    return Calibration(ratios, context, PhaseCheck(timer(masked), timer(lambda: [inner(x) for _ in group])))

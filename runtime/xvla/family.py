@@ -1,6 +1,6 @@
 """X-VLA declared as a family (runtime/family.py): LeRobot's `xvla` checkpoints, packs of Florence-2's context with
-proprio and domain (a replay of the reference's loop rebuilds x̄, ȳ and the masks), both caches inside the
-denoising loop.
+proprio and domain (a replay of the reference's loop rebuilds x̄, the context rows' keys and values and the masks),
+both caches inside the denoising loop.
 
 Torch-free at import: each method imports what it runs.
 """
@@ -130,7 +130,7 @@ class XVLAFamily(Family):
         return pack.compact_inputs(i)
 
     def rebuild_entry(self, model, stored, rho_n: float, i: int):
-        """A dense replay of the reference's loop: x̄, ȳ and the masks at ρn."""
+        """A dense replay of the reference's loop: x̄, the context rows' keys and values and the masks at ρn."""
         from runtime.xvla.caches import reconstruct_xvla_entry
 
         return reconstruct_xvla_entry(model, stored, rho_n)

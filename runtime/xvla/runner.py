@@ -45,23 +45,24 @@ class XVLARunner(Runner):
                                  [min(d.values(), default=0) for d in st.neurons_used], 0.0, st.denoise_ms, st.gather_ms)
 
     def fidelity_call(self, pack: Pack, i: int, ref, ratios: Ratios) -> FidelityCall:
-        """Entry i from its compact inputs: the dense loop from its reference noise (every block FFN recorded at every
-        step), the dense loop from other noise, and the cached loop from `ref`; chunks post-processed."""
-        from runtime.xvla.caches import compact_call, dense_capture
+        """Entry i from its compact inputs: the dense loop from its reference noise (every block recorded at every
+        step), the dense loop from other noise, and the cached loop from `ref`; chunks post-processed. The Context
+        Cache's cells are (block ≥ 1, step): the rows it ranks (those entering block 0) and the keys and values a
+        skipped row lends from the reference there."""
+        from runtime.xvla.caches import compact_call, dense_capture, kv_rows
 
         model = self.model
         cur = pack.compact_inputs(i)
         other = torch.randn(cur.noise.shape, generator=torch.Generator().manual_seed(i + 1))
         with torch.inference_mode():
-            dense, x, y, c = dense_capture(model, cur)
+            cap = dense_capture(model, cur)
             ctx, proprio, domain, noise = compact_call(model, cur)
             resampled = model.denoise(ctx, proprio, domain, other[None].to(noise.dtype))
             approx, _ = self.cached.denoise(ctx, proprio, domain, noise, ref, ratios)
         post = model.action_space.postprocess
-        cells = [(b, t) for b in range(x.shape[0]) for t in range(x.shape[1])]
-        return FidelityCall(post(dense), post(resampled), post(approx), [x[b, t] for b, t in cells],
-                            [y[b, t] for b, t in cells], [ref.x_ref[b, t] for b, t in cells],
-                            [ref.y_ref[b, t] for b, t in cells], c, ref.masks)
+        y, y_ref = cap.kv_rows(), kv_rows(ref.k_ref, ref.v_ref)
+        return FidelityCall(post(cap.prediction), post(resampled), post(approx), [cap.rows] * len(y), list(y),
+                            [ref.rows_ref] * len(y), list(y_ref), cap.contributions, ref.masks)
 
     def consistency(self, pack: Pack, entries, min_overlap: float) -> tuple[dict, list[str], str]:
         """X-VLA entries against this checkpoint: proprio re-made from the stored states (its normaliser) and the
@@ -78,19 +79,20 @@ class XVLARunner(Runner):
         return cons, failed, "proprio, domain"
 
     def capture(self, obs: Observation, noise: torch.Tensor) -> Capture:
-        """The dense loop with every block FFN recorded at every step: the "layers" are (block, step) pairs,
-        block-major, over the context rows."""
+        """The dense loop with every block recorded at every step: the "layers" are (block ≥ 1, step) pairs,
+        block-major; x the context rows entering block 0 (what the Context Cache ranks), y their keys and values."""
         from runtime.xvla.caches import compact_from_call, dense_capture
 
         front = self.front(obs)
         inputs, ctx = front.inputs
-        _, x, y, contrib = dense_capture(self.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
-        return Capture(front.key, list(x.flatten(0, 1)), list(y.flatten(0, 1)), contrib)
+        cap = dense_capture(self.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
+        y = cap.kv_rows()
+        return Capture(front.key, [cap.rows] * len(y), list(y), cap.contributions)
 
     # -- packs (builders/build_pack.py) ------------------------------------------------------------
     def pack_entry(self, obs: Observation, seed: int, ratios: Ratios, groups) -> dict[str, np.ndarray]:
         """One call's own pack columns: Florence-2's context (its retrieval key and compact input), proprio and
-        domain; a replay of the loop from the entry's seeded noise rebuilds x̄, ȳ and the masks at deploy."""
+        domain; a replay of the loop from the entry's seeded noise rebuilds x̄, the keys and values and the masks at deploy."""
         front = self.front(obs)
         inputs, _ = front.inputs
         return {col.FEATURES: front.key.reshape(-1, self.model.cfg.projection_dim).astype(np.float16),

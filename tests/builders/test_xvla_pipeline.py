@@ -195,7 +195,7 @@ def test_profile_gives_xvla_coverage_curves_and_a_ratio_choice(station):
     out = profile(d / "eps", model=str(ckpt), max_calls=16, fidelity_calls=2)
     b = load_bundle(str(ckpt))
     assert out["calls"] == 16 and out["pairs"] > 0
-    assert len(out["token_coverage"]["per_layer"]) == b.cfg.depth * b.cfg.num_steps  # (block, step) pairs
+    assert len(out["token_coverage"]["per_layer"]) == (b.cfg.depth - 1) * b.cfg.num_steps  # (block ≥ 1, step) pairs
     curve = out["token_coverage"]["mean"]["input_ranked"]
     assert all(a <= b + 1e-9 for a, b in zip(curve, curve[1:])) and curve[-1] == pytest.approx(1.0)
     assert 0 < out["rho_p"] <= 1 and 0 < out["rho_n"] <= 1 and out["choice"]["ok"] in (True, False)

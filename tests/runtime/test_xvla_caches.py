@@ -3,13 +3,16 @@ ratios ask for, and refusals of entries that do not fit the call."""
 
 from __future__ import annotations
 
+import copy
+
 import pytest
 import torch
 
+from runtime.caches import drift, select_rows
 from runtime.errors import CacheEntryError
 from runtime.ratios import PRESETS, Ratios, top_count
 from runtime.xvla.model import XVLA
-from runtime.xvla.config import xvla_config
+from runtime.xvla.config import xvla_config, xvla_entry_nbytes
 from runtime.xvla.caches import CachedXVLA, compact_from_call, compact_call, reconstruct_xvla_entry
 from tests.runtime.test_xvla import xvla_inputs
 
@@ -35,6 +38,8 @@ def test_ratio_one_is_the_dense_call(setup):
     dense = model.denoise(*call)
     out, stats = cached.denoise(*call, entry, Ratios(1.0, 1.0))
     assert (out - dense).abs().max().item() < 1e-5
+    alone, _ = cached.denoise(*call, entry, Ratios(1.0, 1.0), use_action=False)
+    assert torch.equal(alone, dense)  # every row kept: the sparse step is the dense step, bit for bit
     V = stats.context_rows
     assert all(r == {s: V for s in range(10)} for r in stats.rows_recomputed)
 
@@ -95,4 +100,35 @@ def test_compact_entry_is_small_and_sixteen_bit(setup):
     assert small.vlm_features.dtype == torch.float16
     assert small.nbytes() < ref.nbytes()
     rebuilt = reconstruct_xvla_entry(model, small, rho_n=0.5)
-    assert rebuilt.x_ref.shape[:2] == (model.cfg.depth, model.cfg.num_steps)
+    cfg = model.cfg
+    assert rebuilt.k_ref.shape[:2] == (cfg.depth - 1, cfg.num_steps)
+    assert rebuilt.nbytes() == xvla_entry_nbytes(cfg, rebuilt.rows_ref.shape[0], 4, 0.5)
+
+
+def test_skipped_rows_lend_the_references_keys_and_kept_rows_their_own(setup):
+    """Token sparsity: the kept rows are the most drifted, only they (with the action rows and prompts) run
+    through the blocks, and the skipped rows enter later blocks only as the reference's keys and values."""
+    model, cached, ref, call = setup
+    cfg = model.cfg
+    entry = reconstruct_xvla_entry(model, ref, rho_n=0.5)
+    r = Ratios(0.4, 0.5)
+    seen = []
+    ffn = model.transformer.blocks[1].mlp.inner
+    ffn.recorder = lambda _m, x, h, y: seen.append(x.shape[1])
+    try:
+        out, stats = cached.denoise(*call, entry, r, use_action=False)
+    finally:
+        ffn.recorder = None
+    V = stats.context_rows
+    k = top_count(r.rho_p, V)
+    assert set(seen) == {cfg.chunk_size + k + cfg.len_soft_prompts} and len(seen) == cfg.num_steps
+    rows = model.transformer.step_invariant(model.transformer.project_context(call[0], call[2]), call[2],
+                                            cfg.chunk_size).rest[0, :V]
+    kept = select_rows(drift(rows, entry.rows_ref), k)
+    skipped = torch.tensor([i for i in range(V) if i not in set(kept.tolist())])
+    for rows_changed, changes in ((kept, False), (skipped, True)):
+        poisoned = copy.copy(entry)
+        poisoned.k_ref, poisoned.v_ref = entry.k_ref.clone(), entry.v_ref.clone()
+        poisoned.k_ref[:, :, :, rows_changed] += 1.0
+        again, _ = cached.denoise(*call, poisoned, r, use_action=False)
+        assert torch.equal(again, out) != changes, rows_changed
