@@ -23,7 +23,7 @@ BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache"
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m profiling.bench", description=__doc__.splitlines()[0])
-    p.add_argument("name", choices=sorted(BENCHMARKS))
+    p.add_argument("name", choices=sorted([*BENCHMARKS, "breakdown"]))
     p.add_argument("--quick", action="store_true", help="fewer repetitions (under 2 minutes here)")
     p.add_argument("--json", action="store_true", help="print one JSON object only")
     p.add_argument("--load", action="store_true", help="serve: concurrent openpi-client sessions (latency, errors, RSS)")
@@ -44,10 +44,12 @@ def main(argv: list[str] | None = None) -> int:
     family = family_of_config_name(args.config) if args.config is not None else None
     own = family is not None and importlib.util.find_spec(f"profiling.bench_{family.name}") is not None
     if own and args.name != "e2e":
-        if args.name not in ("model", "cache"):
-            p.error(f"--config {args.config}: {family.label} has the model, cache and e2e benchmarks")
+        if args.name not in ("model", "cache", "breakdown"):
+            p.error(f"--config {args.config}: {family.label} has the model, cache, breakdown and e2e benchmarks")
         mod = importlib.import_module(f"profiling.bench_{family.name}")
         kwargs["kind"] = args.name
+    elif args.name == "breakdown":
+        p.error("breakdown is X-VLA's: pass --config xvla or xvla_bench")
     else:
         mod = importlib.import_module(BENCHMARKS[args.name])
     for option in ("config", "workstation", "model"):  # passed on to the benchmarks whose run() takes them

@@ -1,13 +1,19 @@
-"""X-VLA benchmarks: `python -m profiling.bench model|cache --config xvla_bench`.
+"""X-VLA benchmarks: `python -m profiling.bench model|cache|breakdown --config xvla_bench`.
 
 * model: our dense X-VLA against LeRobot's XVLAPolicy (the same weights, loaded into ours),
   interleaved; and against `torch.compile` of LeRobot's per-step transformer (the paper's
   X-VLA baseline), where compile works on this machine.
 * cache: dense vs Fast/Default/Slow with both caches in the denoising loop. The denoise bound
-  is Amdahl's `1/((1−f)+f·r)` with f the measured block-FFN share of the dense loop and r the
-  fraction of FFN row·neuron work still done: context rows at ρp, soft prompts in full, action
-  rows in full at the anchors and at ρn elsewhere. End to end adds Florence-2, which the caches
-  leave alone. Weights are random (seeded): action errors describe this model, not a policy.
+  is Amdahl's `1/((1−f)+f·r)` with f the measured share of the dense loop spent in the blocks
+  and r the fraction of block work still done: every per-row operation (norms, projections,
+  FFN) and the attention's queries scale with the rows run, [C action | ⌈ρp·V⌉ context | Ls
+  prompts] of N; the FFN share of it further with the action rows at ρn between anchors.
+  End to end adds Florence-2, which the caches leave alone. Weights are random (seeded):
+  action errors describe this model, not a policy.
+* breakdown: where a dense call's time goes (Florence-2's vision tower and encoder, the encoder's
+  FFN; per loop: norms, Q/K/V and output projections, attention core, FFN, the step-invariant
+  part, the rest), the step-invariant reuse measured against recomputing it every step, and the
+  Amdahl bound of each reuse from those shares.
 
 "prefill" in the JSON keys is X-VLA's once-per-call Florence-2 encode, for the same keys as π0.5's.
 """
@@ -40,14 +46,31 @@ def moved(images: torch.Tensor, seed: int) -> torch.Tensor:
     return torch.stack(perturbed(list(images.unbind(1)), seed), dim=1)
 
 
-def ffn_share(model: XVLA, ctx, proprio, domain, noise) -> float:
-    """Measured share of the dense denoising loop spent in the block FFNs."""
+def loop_shares(model: XVLA, ctx, proprio, domain, noise) -> dict[str, float]:
+    """Measured shares of the dense denoising loop spent in the blocks and, within them, in the block FFNs."""
     timer = ModuleTimer()
-    with torch.inference_mode(), timer.track({"ffn": [b.mlp for b in model.transformer.blocks]}):
+    blocks = model.transformer.blocks
+    with torch.inference_mode(), timer.track({"blocks": list(blocks), "ffn": [b.mlp for b in blocks]}):
         t = time.perf_counter()
         model.denoise(ctx, proprio, domain, noise)
         total = 1e3 * (time.perf_counter() - t)
-    return timer.totals["ffn"] / total
+    return {k: v / total for k, v in timer.totals.items()}
+
+
+def ffn_share(model: XVLA, ctx, proprio, domain, noise) -> float:
+    """Measured share of the dense denoising loop spent in the block FFNs."""
+    return loop_shares(model, ctx, proprio, domain, noise)["ffn"]
+
+
+def block_work(cfg, V: int, k: int, kn: int, ffn_in_blocks: float, use_action: bool = True) -> float:
+    """Fraction of the dense blocks' work a cached loop still does: rows [C | k of V | Ls] of N through
+    everything per row and the attention's queries; in the FFN (`ffn_in_blocks` of the blocks' time) the
+    action rows only at ρn between the anchors when `use_action`."""
+    C, Ls, T = cfg.chunk_size, cfg.len_soft_prompts, cfg.num_steps
+    N = C + V + Ls
+    anchors = len(groups_for(T))
+    action = C * (anchors + (T - anchors) * kn / cfg.mlp_dim) / T if use_action else C
+    return (1 - ffn_in_blocks) * (C + k + Ls) / N + ffn_in_blocks * (action + k + Ls) / N
 
 
 def run(quick: bool = False, config: str = "xvla_bench", dtype: str = "float32", kind: str = "model",
@@ -56,7 +79,10 @@ def run(quick: bool = False, config: str = "xvla_bench", dtype: str = "float32",
     tens of seconds)."""
     cfg = xvla_config(config).replace(dtype=dtype)
     calls = 3 if quick else 7
-    out = _model(cfg, calls, compile) if kind == "model" else _cache(cfg, calls)
+    if kind not in ("model", "cache", "breakdown"):
+        raise ValueError(f"kind {kind!r}: model, cache or breakdown")
+    out = {"model": lambda: _model(cfg, calls, compile), "cache": lambda: _cache(cfg, calls),
+           "breakdown": lambda: _breakdown(cfg, calls)}[kind]()
     out.update({"kind": kind, "config": cfg.name, "dtype": dtype, "machine": machine()})
     return out
 
@@ -177,7 +203,7 @@ def _cache(cfg, calls: int) -> dict:
         ctx = model.encode(ids, cur_images, mask)
         encode_ms = 1e3 * (time.perf_counter() - t)
     noise = model.draw_noise(1, torch.Generator().manual_seed(2))
-    f = ffn_share(model, ctx, proprio, domain, noise)
+    f = loop_shares(model, ctx, proprio, domain, noise)
     cached = CachedXVLA(model)
     gather_ms = {name: cached.prepare(entry, r.rho_n) for name, r in PRESETS.items()}
     out: dict = {}
@@ -195,7 +221,7 @@ def _cache(cfg, calls: int) -> dict:
     return out
 
 
-def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, noise, calls: int, f: float) -> dict:
+def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, noise, calls: int, f: dict) -> dict:
     times = {m: {"prefill": [], "denoise": []} for m in ["dense", *PRESETS]}
     actions, stats = {}, {}
     with torch.inference_mode():
@@ -213,17 +239,15 @@ def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, 
     med = {m: {k: median(v) for k, v in d.items()} for m, d in times.items()}
     dense = med["dense"]
     dense_total = dense["prefill"] + dense["denoise"]
-    C, V, Ls, T = cfg.chunk_size, stats["dense"].context_rows, cfg.len_soft_prompts, cfg.num_steps
-    anchors = len(groups_for(T))
+    C, V, Ls = cfg.chunk_size, stats["dense"].context_rows, cfg.len_soft_prompts
     out: dict = {"calls": calls, "dense_prefill_ms": dense["prefill"], "dense_denoise_ms": dense["denoise"],
-                 "dense_ms": dense_total, "ffn_share_denoise": f, "context_rows": V, "action_rows": C,
-                 "soft_prompt_rows": Ls}
+                 "dense_ms": dense_total, "block_share_denoise": f["blocks"], "ffn_share_denoise": f["ffn"],
+                 "context_rows": V, "action_rows": C, "soft_prompt_rows": Ls}
     ref = actions["dense"]
     for name, r in PRESETS.items():
         k, kn = top_count(r.rho_p, V), top_count(r.rho_n, cfg.mlp_dim)
-        action_work = C * (anchors + (T - anchors) * kn / cfg.mlp_dim) / T
-        r_d = (k + Ls + action_work) / (C + V + Ls)
-        db = amdahl(f, r_d)
+        r_d = block_work(cfg, V, k, kn, f["ffn"] / f["blocks"])
+        db = amdahl(f["blocks"], r_d)
         m = med[name]
         e2e = m["prefill"] + m["denoise"]
         out[name] = {
@@ -251,8 +275,11 @@ def table(r: dict) -> list[tuple[str, str, str]]:
             rows.append(("denoise ms vs LeRobot compiled", f"{r['ours_denoise_ms_beside_compiled']:.1f}",
                          f"{r['lerobot_compiled_denoise_ms']:.1f}"))
         return rows
+    if r["kind"] == "breakdown":
+        return _breakdown_table(r)
     rows = [("dense encode / denoise ms", f"{r['dense_prefill_ms']:.1f} / {r['dense_denoise_ms']:.1f}", ""),
-            ("block FFN share of denoise", f"{100 * r['ffn_share_denoise']:.1f} %", "")]
+            ("blocks / block FFN share of denoise",
+             f"{100 * r['block_share_denoise']:.1f} % / {100 * r['ffn_share_denoise']:.1f} %", "")]
     for name in PRESETS:
         p = r[name]
         rows += [(f"{name}: denoise speedup (bound)", f"{p['denoise_speedup']:.2f}x", f"{p['denoise_bound']:.2f}x"),
@@ -260,4 +287,140 @@ def table(r: dict) -> list[tuple[str, str, str]]:
                  (f"{name}: action rel. L2 vs dense", f"{p['action_rel_l2']:.3f}", "")]
     if r["disturbed"]:
         rows.append(("DISTURBED (speedup above its bound)", f"after {r['attempts']} runs", "; ".join(r["disturbed"])[:120]))
+    return rows
+
+
+class _MethodTimer:
+    """Adds the wall time of instance methods to a ModuleTimer's totals, less what tracked modules inside them took
+    (those stay in their own rows); `subtract` labels whose time inside the method is moved to the method's row."""
+
+    def __init__(self, timer: ModuleTimer):
+        self.timer = timer
+        self.saved: list = []
+
+    def wrap(self, obj, name: str, label: str, subtract: tuple[str, ...] = ()) -> None:
+        inner, totals = getattr(obj, name), self.timer.totals
+        totals.setdefault(label, 0.0)
+
+        def timed(*a, **k):
+            before = {lab: totals.get(lab, 0.0) for lab in subtract}
+            t = time.perf_counter()
+            out = inner(*a, **k)
+            dt = 1e3 * (time.perf_counter() - t)
+            inside = sum(totals.get(lab, 0.0) - before[lab] for lab in subtract)
+            if label == "step_invariant":  # its modules' time belongs to it, not to the loop's rows
+                for lab in subtract:
+                    totals[lab] = before[lab]
+                totals[label] += dt
+            else:
+                totals[label] += dt - inside
+            return out
+
+        setattr(obj, name, timed)
+        self.saved.append((obj, name))
+
+    def restore(self) -> None:
+        for obj, name in self.saved:
+            delattr(obj, name)  # back to the class's method
+        self.saved.clear()
+
+
+ENCODE_PARTS = ("vision", "encoder", "encoder_ffn")
+
+
+def _breakdown(cfg, calls: int) -> dict:
+    """Median over `calls` rounds of each part's ms (its share of an instrumented call times the plain call's
+    time), the plain loop against one recomputing the step-invariant part every step, then the Amdahl bound of
+    each reuse."""
+    model = XVLA.from_config(cfg, seed=0)
+    ids, images, mask, domain, proprio = bench_inputs(cfg)
+    proprio = proprio.to(model.dtype)
+    tr, vlm = model.transformer, model.vlm
+    encoder = vlm.language_model.model.encoder
+    enc_ffn = list({id(m): m for layer in encoder.layers for m in (layer.fc1, layer.activation_fn, layer.fc2)}.values())
+    blocks = list(tr.blocks)
+    noise = model.draw_noise(1, torch.Generator().manual_seed(2))
+    parts: dict[str, list[float]] = {}
+    with torch.inference_mode():
+        ctx = model.encode(ids, images, mask)
+        rows = tr.project_context(ctx, domain)
+        per_step = lambda inv, x_t, p, t, d: tr(rows, x_t, p, t, d)  # noqa: E731 — the invariant part every step
+        for i in range(calls + 1):  # the first round warms up
+            timer = ModuleTimer()  # one instrumented call gives the parts; the hooks' cost stays out of the totals
+            methods = _MethodTimer(timer)
+            mods = {"encoder": [encoder], "encoder_ffn": enc_ffn,
+                    "blocks": blocks, "norms": [n for b in blocks for n in (b.norm1, b.norm2)],
+                    "qkv": [b.attn.qkv for b in blocks], "proj": [b.attn.proj for b in blocks],
+                    "ffn": [b.mlp for b in blocks]}
+            with timer.track(mods):
+                for b in blocks:
+                    methods.wrap(b.attn, "attend", "attention_core", subtract=("proj",))
+                methods.wrap(tr, "step_invariant", "step_invariant", subtract=("norms", "qkv"))
+                methods.wrap(vlm.vision_tower, "forward_features_unpool", "vision")  # DaViT, bypassing its forward()
+                try:
+                    t = time.perf_counter()
+                    model.encode(ids, images, mask)
+                    t1 = time.perf_counter()
+                    model.denoise(ctx, proprio, domain, noise)
+                    t2 = time.perf_counter()
+                finally:
+                    methods.restore()
+            share = {k: v / (1e3 * (t1 - t) if k in ENCODE_PARTS else 1e3 * (t2 - t1)) for k, v in timer.totals.items()}
+            t = time.perf_counter()
+            model.encode(ids, images, mask)
+            t1 = time.perf_counter()
+            model.denoise(ctx, proprio, domain, noise)
+            t2 = time.perf_counter()
+            model.denoise(ctx, proprio, domain, noise, transformer_step=per_step)
+            t3 = time.perf_counter()
+            if i:
+                enc, den = 1e3 * (t1 - t), 1e3 * (t2 - t1)
+                got = {k: v * (enc if k in ENCODE_PARTS else den) for k, v in share.items()}
+                got.update(encode=enc, denoise=den, unhoisted=1e3 * (t3 - t2))
+                for key, v in got.items():
+                    parts.setdefault(key, []).append(v)
+    m = {k: median(v) for k, v in parts.items()}
+    enc, den = m["encode"], m["denoise"]
+    loop = ("norms", "qkv", "attention_core", "proj", "ffn", "step_invariant")
+    out: dict = {"calls": calls, "encode_ms": enc, "denoise_ms": den, "e2e_ms": enc + den,
+                 "encode": {"vision_ms": m["vision"], "encoder_ms": m["encoder"], "encoder_ffn_ms": m["encoder_ffn"],
+                            "other_ms": enc - m["vision"] - m["encoder"]},
+                 "denoise": {f"{k}_ms": m[k] for k in loop} | {"other_ms": den - sum(m[k] for k in loop),
+                                                               "blocks_ms": m["blocks"]},
+                 "denoise_unhoisted_ms": m["unhoisted"], "hoist_speedup": m["unhoisted"] / den,
+                 "hoist_bound": (den + (cfg.num_steps - 1) * m["step_invariant"]) / den}
+    C, Ls, L = cfg.chunk_size, cfg.len_soft_prompts, cfg.tokenizer_max_length
+    V = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
+    f_b, in_b = m["blocks"] / den, m["ffn"] / m["blocks"]
+    img = ctx.vlm_features.shape[1] - L  # the main view's image rows in Florence-2's encoder (then the prompt)
+    f_e = m["encoder_ffn"] / enc
+    out.update({"context_rows": V, "action_rows": C, "soft_prompt_rows": Ls, "encoder_rows": img + L,
+                "block_share_denoise": f_b, "ffn_share_denoise": m["ffn"] / den, "encoder_ffn_share_encode": f_e})
+    bounds = {}
+    for name, r in PRESETS.items():
+        k, kn = top_count(r.rho_p, V), top_count(r.rho_n, cfg.mlp_dim)
+        tokens = amdahl(f_b, block_work(cfg, V, k, kn, in_b, use_action=False))
+        action = amdahl(f_b, block_work(cfg, V, V, kn, in_b))
+        both = amdahl(f_b, block_work(cfg, V, k, kn, in_b))
+        enc_cache = amdahl(f_e, (top_count(r.rho_p, img) + L) / (img + L))  # the encoder FFN's rows at ρp
+        bounds[name] = {"rho_p": r.rho_p, "rho_n": r.rho_n, "denoise_token_sparsity": tokens,
+                        "denoise_action_cache": action, "denoise_both": both,
+                        "e2e_both": (enc + den) / (enc + den / both), "encode_context_cache": enc_cache,
+                        "e2e_both_and_encode_cache": (enc + den) / (enc / enc_cache + den / both)}
+    out["bounds"] = bounds
+    return out
+
+
+def _breakdown_table(r: dict) -> list[tuple[str, str, str]]:
+    rows = [("encode ms (vision tower / encoder / its FFN)", f"{r['encode_ms']:.1f}",
+             f"{r['encode']['vision_ms']:.1f} / {r['encode']['encoder_ms']:.1f} / {r['encode']['encoder_ffn_ms']:.1f}"),
+            ("denoise ms (step-invariant part recomputed each step)", f"{r['denoise_ms']:.1f}",
+             f"{r['denoise_unhoisted_ms']:.1f}")]
+    rows += [(f"  {k.removesuffix('_ms')} ms", f"{v:.1f}", f"{100 * v / r['denoise_ms']:.1f} %")
+             for k, v in r["denoise"].items()]
+    rows.append(("step-invariant reuse speedup (bound)", f"{r['hoist_speedup']:.3f}x", f"{r['hoist_bound']:.3f}x"))
+    for name, b in r["bounds"].items():
+        rows.append((f"{name}: bounds tokens / action / both (e2e)",
+                     f"{b['denoise_token_sparsity']:.2f}x / {b['denoise_action_cache']:.2f}x / {b['denoise_both']:.2f}x",
+                     f"{b['e2e_both']:.2f}x; +encode cache {b['e2e_both_and_encode_cache']:.2f}x"))
     return rows

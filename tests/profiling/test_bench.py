@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from builders.episodes import load_calls
 from profiling.bench_pack import record_replay_episodes
@@ -105,7 +106,7 @@ def test_xvla_cache_bench_bounds_follow_the_work_the_ratios_leave():
     assert 0 < fracs[0] < fracs[1] < fracs[2] < 1
     for n in ("fast", "default", "slow"):
         p = r[n]
-        assert p["denoise_bound"] == bench_cache.amdahl(r["ffn_share_denoise"], p["work_fraction"])
+        assert p["denoise_bound"] == bench_cache.amdahl(r["block_share_denoise"], p["work_fraction"])
         assert 1 < p["e2e_bound"] < p["denoise_bound"]  # the encode is not cached
     over = {f"{n} {ph}" for n in ("fast", "default", "slow") for ph in ("denoise", "e2e")
             if r[n][ph + "_speedup"] > bench_cache.DISTURBED * r[n][ph + "_bound"]}
@@ -113,13 +114,30 @@ def test_xvla_cache_bench_bounds_follow_the_work_the_ratios_leave():
     assert r["entry_compact_bytes"] < r["entry_reconstructed_bytes"]
 
 
-def test_bench_config_option_picks_the_xvla_benchmarks():
-    import pytest
+def test_xvla_breakdown_parts_add_up_and_bound_each_reuse():
+    from profiling import bench_xvla
+    from profiling.bench_cache import amdahl
 
+    r = bench_xvla.run(quick=True, config="xvla_tiny", kind="breakdown")
+    d = r["denoise"]
+    assert sum(v for k, v in d.items() if k != "blocks_ms") == pytest.approx(r["denoise_ms"])
+    assert all(d[k] > 0 for k in ("norms_ms", "qkv_ms", "attention_core_ms", "proj_ms", "ffn_ms", "step_invariant_ms"))
+    assert 0 < r["encode"]["encoder_ffn_ms"] < r["encode"]["encoder_ms"] < r["encode_ms"] and r["encode"]["vision_ms"] > 0
+    assert r["hoist_bound"] > 1 and r["denoise_unhoisted_ms"] > 0
+    for b in r["bounds"].values():  # each reuse alone is bounded by both together
+        assert 1 < b["denoise_action_cache"] < b["denoise_both"] and 1 < b["denoise_token_sparsity"] < b["denoise_both"]
+        assert b["e2e_both"] < b["e2e_both_and_encode_cache"] <= amdahl(1.0, 1 / b["denoise_both"])
+    assert r["bounds"]["fast"]["denoise_both"] > r["bounds"]["default"]["denoise_both"] > r["bounds"]["slow"]["denoise_both"]
+
+
+def test_bench_config_option_picks_the_xvla_benchmarks():
     from profiling.bench import main
 
     with pytest.raises(SystemExit) as exc:
         main(["serve", "--config", "xvla_tiny"])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit) as exc:
+        main(["breakdown", "--config", "tiny"])  # π0.5 has no breakdown benchmark
     assert exc.value.code == 2
 
 
