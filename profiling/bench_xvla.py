@@ -326,12 +326,13 @@ class _MethodTimer:
 
 
 ENCODE_PARTS = ("vision", "encoder", "encoder_ffn")
+LOOP_PARTS = ("norms", "qkv", "attention_core", "proj", "ffn", "step_invariant")
 
 
 def _breakdown(cfg, calls: int) -> dict:
-    """Median over `calls` rounds of each part's ms (its share of an instrumented call times the plain call's
-    time), the plain loop against one recomputing the step-invariant part every step, then the Amdahl bound of
-    each reuse."""
+    """The median of `calls` rounds (by end-to-end time): each part's ms (its share of an instrumented call times
+    the plain call's time), the plain loop against one recomputing the step-invariant part every step, then the
+    Amdahl bound of each reuse."""
     model = XVLA.from_config(cfg, seed=0)
     ids, images, mask, domain, proprio = bench_inputs(cfg)
     proprio = proprio.to(model.dtype)
@@ -376,17 +377,19 @@ def _breakdown(cfg, calls: int) -> dict:
             if i:
                 enc, den = 1e3 * (t1 - t), 1e3 * (t2 - t1)
                 got = {k: v * (enc if k in ENCODE_PARTS else den) for k, v in share.items()}
-                got.update(encode=enc, denoise=den, unhoisted=1e3 * (t3 - t2))
+                got.update(encode=enc, denoise=den, unhoisted=1e3 * (t3 - t2),
+                           encode_other=enc - got["vision"] - got["encoder"],
+                           denoise_other=den - sum(got[k] for k in LOOP_PARTS))
                 for key, v in got.items():
                     parts.setdefault(key, []).append(v)
-    m = {k: median(v) for k, v in parts.items()}
+    rounds = parts["encode"]
+    mid = sorted(range(len(rounds)), key=lambda i: parts["encode"][i] + parts["denoise"][i])[len(rounds) // 2]
+    m = {k: v[mid] for k, v in parts.items()}  # the median round's parts, so that they add up
     enc, den = m["encode"], m["denoise"]
-    loop = ("norms", "qkv", "attention_core", "proj", "ffn", "step_invariant")
     out: dict = {"calls": calls, "encode_ms": enc, "denoise_ms": den, "e2e_ms": enc + den,
                  "encode": {"vision_ms": m["vision"], "encoder_ms": m["encoder"], "encoder_ffn_ms": m["encoder_ffn"],
-                            "other_ms": enc - m["vision"] - m["encoder"]},
-                 "denoise": {f"{k}_ms": m[k] for k in loop} | {"other_ms": den - sum(m[k] for k in loop),
-                                                               "blocks_ms": m["blocks"]},
+                            "other_ms": m["encode_other"]},
+                 "denoise": {f"{k}_ms": m[k] for k in LOOP_PARTS} | {"other_ms": m["denoise_other"], "blocks_ms": m["blocks"]},
                  "denoise_unhoisted_ms": m["unhoisted"], "hoist_speedup": m["unhoisted"] / den,
                  "hoist_bound": (den + (cfg.num_steps - 1) * m["step_invariant"]) / den}
     C, Ls, L = cfg.chunk_size, cfg.len_soft_prompts, cfg.tokenizer_max_length

@@ -254,7 +254,7 @@ def test_baselines_run_on_xvla_in_the_same_harness(station):
     assert np.abs(run(make_policy("dp_cache", b)) - vanilla).max() > 1e-6  # skipped steps reuse a prediction
 
 
-def test_xvla_calibration_times_its_ffn_and_a_slower_cache_runs_dense(station, monkeypatch):
+def test_xvla_calibration_times_both_caches_and_a_slower_cache_runs_dense(station, monkeypatch):
     from runtime.caches import Calibration, PhaseCheck
     from runtime.xvla.runner import XVLARunner
 

@@ -122,7 +122,9 @@ def test_xvla_breakdown_parts_add_up_and_bound_each_reuse():
     d = r["denoise"]
     assert sum(v for k, v in d.items() if k != "blocks_ms") == pytest.approx(r["denoise_ms"])
     assert all(d[k] > 0 for k in ("norms_ms", "qkv_ms", "attention_core_ms", "proj_ms", "ffn_ms", "step_invariant_ms"))
-    assert 0 < r["encode"]["encoder_ffn_ms"] < r["encode"]["encoder_ms"] < r["encode_ms"] and r["encode"]["vision_ms"] > 0
+    e = r["encode"]
+    assert e["vision_ms"] + e["encoder_ms"] + e["other_ms"] == pytest.approx(r["encode_ms"])
+    assert 0 < e["encoder_ffn_ms"] < e["encoder_ms"] and e["vision_ms"] > 0
     assert r["hoist_bound"] > 1 and r["denoise_unhoisted_ms"] > 0
     for b in r["bounds"].values():  # each reuse alone is bounded by both together
         assert 1 < b["denoise_action_cache"] < b["denoise_both"] and 1 < b["denoise_token_sparsity"] < b["denoise_both"]
