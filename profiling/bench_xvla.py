@@ -291,29 +291,26 @@ def table(r: dict) -> list[tuple[str, str, str]]:
 
 
 class _MethodTimer:
-    """Adds the wall time of instance methods to a ModuleTimer's totals, less what tracked modules inside them took
-    (those stay in their own rows); `subtract` labels whose time inside the method is moved to the method's row."""
+    """Adds the wall time of instance methods to a ModuleTimer's totals. Tracked modules that run inside a method
+    either keep their own rows (`exclude`: their time is taken out of the method's) or hand it to the method's row
+    (`absorb`: taken out of theirs)."""
 
     def __init__(self, timer: ModuleTimer):
         self.timer = timer
         self.saved: list = []
 
-    def wrap(self, obj, name: str, label: str, subtract: tuple[str, ...] = ()) -> None:
+    def wrap(self, obj, name: str, label: str, exclude: tuple[str, ...] = (), absorb: tuple[str, ...] = ()) -> None:
         inner, totals = getattr(obj, name), self.timer.totals
         totals.setdefault(label, 0.0)
 
         def timed(*a, **k):
-            before = {lab: totals.get(lab, 0.0) for lab in subtract}
+            before = {lab: totals.get(lab, 0.0) for lab in (*exclude, *absorb)}
             t = time.perf_counter()
             out = inner(*a, **k)
             dt = 1e3 * (time.perf_counter() - t)
-            inside = sum(totals.get(lab, 0.0) - before[lab] for lab in subtract)
-            if label == "step_invariant":  # its modules' time belongs to it, not to the loop's rows
-                for lab in subtract:
-                    totals[lab] = before[lab]
-                totals[label] += dt
-            else:
-                totals[label] += dt - inside
+            for lab in absorb:
+                totals[lab] = before[lab]
+            totals[label] += dt - sum(totals.get(lab, 0.0) - before[lab] for lab in exclude)
             return out
 
         setattr(obj, name, timed)
@@ -355,8 +352,8 @@ def _breakdown(cfg, calls: int) -> dict:
                     "ffn": [b.mlp for b in blocks]}
             with timer.track(mods):
                 for b in blocks:
-                    methods.wrap(b.attn, "attend", "attention_core", subtract=("proj",))
-                methods.wrap(tr, "step_invariant", "step_invariant", subtract=("norms", "qkv"))
+                    methods.wrap(b.attn, "attend", "attention_core", exclude=("proj",))
+                methods.wrap(tr, "step_invariant", "step_invariant", absorb=("norms", "qkv"))
                 methods.wrap(vlm.vision_tower, "forward_features_unpool", "vision")  # DaViT, bypassing its forward()
                 try:
                     t = time.perf_counter()

@@ -33,6 +33,8 @@ from runtime.flow import FlowState
 from runtime.ratios import Ratios, groups_for, top_count
 from runtime.xvla.model import XFFN, XVLA, Context, StepInvariant, base_xffn, capture_xffn
 from runtime.xvla.config import XVLAConfig
+
+
 @dataclass
 class XVLACompact:
     """What a pack stores per reference call: enough to replay it densely."""
@@ -116,9 +118,6 @@ class DenseCapture:
     k: Tensor  # [depth − 1, T, H, V, Dh] blocks 1.. keys of the context rows, per step
     v: Tensor  # [depth − 1, T, H, V, Dh]
     contributions: Tensor  # [T, depth, F] action rows' per-neuron contributions
-
-    def kv_rows(self) -> Tensor:  # see `kv_rows`
-        return kv_rows(self.k, self.v)
 
 
 def kv_rows(k: Tensor, v: Tensor) -> Tensor:

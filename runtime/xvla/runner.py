@@ -60,7 +60,7 @@ class XVLARunner(Runner):
             resampled = model.denoise(ctx, proprio, domain, other[None].to(noise.dtype))
             approx, _ = self.cached.denoise(ctx, proprio, domain, noise, ref, ratios)
         post = model.action_space.postprocess
-        y, y_ref = cap.kv_rows(), kv_rows(ref.k_ref, ref.v_ref)
+        y, y_ref = kv_rows(cap.k, cap.v), kv_rows(ref.k_ref, ref.v_ref)
         return FidelityCall(post(cap.prediction), post(resampled), post(approx), [cap.rows] * len(y), list(y),
                             [ref.rows_ref] * len(y), list(y_ref), cap.contributions, ref.masks)
 
@@ -81,18 +81,19 @@ class XVLARunner(Runner):
     def capture(self, obs: Observation, noise: torch.Tensor) -> Capture:
         """The dense loop with every block recorded at every step: the "layers" are (block ≥ 1, step) pairs,
         block-major; x the context rows entering block 0 (what the Context Cache ranks), y their keys and values."""
-        from runtime.xvla.caches import compact_from_call, dense_capture
+        from runtime.xvla.caches import compact_from_call, dense_capture, kv_rows
 
         front = self.front(obs)
         inputs, ctx = front.inputs
         cap = dense_capture(self.model, compact_from_call(ctx, inputs.proprio, inputs.domain_id, noise))
-        y = cap.kv_rows()
+        y = kv_rows(cap.k, cap.v)
         return Capture(front.key, [cap.rows] * len(y), list(y), cap.contributions)
 
     # -- packs (builders/build_pack.py) ------------------------------------------------------------
     def pack_entry(self, obs: Observation, seed: int, ratios: Ratios, groups) -> dict[str, np.ndarray]:
         """One call's own pack columns: Florence-2's context (its retrieval key and compact input), proprio and
-        domain; a replay of the loop from the entry's seeded noise rebuilds x̄, the keys and values and the masks at deploy."""
+        domain; a replay of the loop from the entry's seeded noise rebuilds x̄, the keys and values and the masks at
+        deploy."""
         front = self.front(obs)
         inputs, _ = front.inputs
         return {col.FEATURES: front.key.reshape(-1, self.model.cfg.projection_dim).astype(np.float16),
