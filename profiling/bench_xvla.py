@@ -63,14 +63,14 @@ def ffn_share(model: XVLA, ctx, proprio, domain, noise) -> float:
 
 
 def block_work(cfg, V: int, k: int, kn: int, ffn_in_blocks: float, use_action: bool = True) -> float:
-    """Fraction of the dense blocks' work a cached loop still does: rows [C | k of V | Ls] of N through
-    everything per row and the attention's queries; in the FFN (`ffn_in_blocks` of the blocks' time) the
-    action rows only at ρn between the anchors when `use_action`."""
+    """Fraction of the dense blocks' work a cached loop still does: rows [C | k of the V + Ls ranked] of N
+    through everything per row and the attention's queries; in the FFN (`ffn_in_blocks` of the blocks' time)
+    the action rows only at ρn between the anchors when `use_action`."""
     C, Ls, T = cfg.chunk_size, cfg.len_soft_prompts, cfg.num_steps
     N = C + V + Ls
     anchors = len(groups_for(T))
     action = C * (anchors + (T - anchors) * kn / cfg.mlp_dim) / T if use_action else C
-    return (1 - ffn_in_blocks) * (C + k + Ls) / N + ffn_in_blocks * (action + k + Ls) / N
+    return (1 - ffn_in_blocks) * (C + k) / N + ffn_in_blocks * (action + k) / N
 
 
 def run(quick: bool = False, config: str = "xvla_bench", dtype: str = "float32", kind: str = "model",
@@ -239,13 +239,14 @@ def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, 
     med = {m: {k: median(v) for k, v in d.items()} for m, d in times.items()}
     dense = med["dense"]
     dense_total = dense["prefill"] + dense["denoise"]
-    C, V, Ls = cfg.chunk_size, stats["dense"].context_rows, cfg.len_soft_prompts
+    C, Ls = cfg.chunk_size, cfg.len_soft_prompts
+    V = stats["dense"].context_rows - Ls  # the Context Cache ranks the context rows and the soft prompts
     out: dict = {"calls": calls, "dense_prefill_ms": dense["prefill"], "dense_denoise_ms": dense["denoise"],
                  "dense_ms": dense_total, "block_share_denoise": f["blocks"], "ffn_share_denoise": f["ffn"],
                  "context_rows": V, "action_rows": C, "soft_prompt_rows": Ls}
     ref = actions["dense"]
     for name, r in PRESETS.items():
-        k, kn = top_count(r.rho_p, V), top_count(r.rho_n, cfg.mlp_dim)
+        k, kn = top_count(r.rho_p, V + Ls), top_count(r.rho_n, cfg.mlp_dim)
         r_d = block_work(cfg, V, k, kn, f["ffn"] / f["blocks"])
         db = amdahl(f["blocks"], r_d)
         m = med[name]
@@ -255,7 +256,7 @@ def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, 
             "denoise_speedup": dense["denoise"] / m["denoise"], "denoise_bound": db,
             "denoise_frac_of_bound": dense["denoise"] / m["denoise"] / db,
             "e2e_speedup": dense_total / e2e, "e2e_bound": dense_total / (dense["prefill"] + dense["denoise"] / db),
-            "work_fraction": r_d, "rows_fraction": k / V, "neuron_fraction": kn / cfg.mlp_dim,
+            "work_fraction": r_d, "rows_fraction": k / (V + Ls), "neuron_fraction": kn / cfg.mlp_dim,
             "action_rel_l2": ((actions[name] - ref).norm() / ref.norm()).item(),
         }
     return out
@@ -398,9 +399,9 @@ def _breakdown(cfg, calls: int) -> dict:
                 "block_share_denoise": f_b, "ffn_share_denoise": m["ffn"] / den, "encoder_ffn_share_encode": f_e})
     bounds = {}
     for name, r in PRESETS.items():
-        k, kn = top_count(r.rho_p, V), top_count(r.rho_n, cfg.mlp_dim)
+        k, kn = top_count(r.rho_p, V + Ls), top_count(r.rho_n, cfg.mlp_dim)  # the ranked rows: context, prompts
         tokens = amdahl(f_b, block_work(cfg, V, k, kn, in_b, use_action=False))
-        action = amdahl(f_b, block_work(cfg, V, V, kn, in_b))
+        action = amdahl(f_b, block_work(cfg, V, V + Ls, kn, in_b))
         both = amdahl(f_b, block_work(cfg, V, k, kn, in_b))
         enc_cache = amdahl(f_e, (top_count(r.rho_p, img) + L) / (img + L))  # the encoder FFN's rows at ρp
         bounds[name] = {"rho_p": r.rho_p, "rho_n": r.rho_n, "denoise_token_sparsity": tokens,

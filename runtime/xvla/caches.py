@@ -1,17 +1,18 @@
 """Both caches inside X-VLA's denoising loop (paper §6.1: its visual features are concatenated
 with the denoising actions, so visual-token and neuron sparsity apply together per step).
 
-The sequence splits into [action rows C | context rows V = Tv + Ta | soft-prompt rows Ls]:
+The sequence splits into [action rows C | ranked rows R: context rows V = Tv + Ta, then soft prompts Ls]:
 
-* context rows (Context Cache, token sparsity): once per call, rank the context rows entering
-  block 0 by drift against the reference's, `RMS(x − x̄) / max(RMS(x), 1e-6)`, and keep the top
-  ⌈ρp·V⌉. Only kept rows run through the loop (norms, Q/K/V and output projections, FFN); the
+* ranked rows (Context Cache, token sparsity): once per call, rank the rows entering block 0 after
+  the action rows by drift against the reference's, `RMS(x − x̄) / max(RMS(x), 1e-6)`, and keep the
+  top ⌈ρp·R⌉. Only kept rows run through the loop (norms, Q/K/V and output projections, FFN); the
   others exist only as keys and values, block 0's from this call (they do not depend on the
-  step), later blocks' the reference's at the same block and step;
+  step), later blocks' the reference's at the same block and step. The soft prompts enter block 0
+  as the domain's learned rows, the reference's own (drift 0), so they are the first rows skipped;
+  like a skipped context row, they change in later blocks only through what they attend to;
 * action rows (Action Cache): dense at each group's anchor step, else
   `ŷ = y_anchor + (h[:, M] − h_anchor[:, M]) @ W_fc2[:, M]ᵀ` with h evaluated only on the
-  reference's group-shared neurons M (fc1 rows and bias gathered once per entry);
-* soft-prompt rows: always kept (a handful of rows).
+  reference's group-shared neurons M (fc1 rows and bias gathered once per entry).
 
 At ρp = ρn = 1 a call is the dense call. A pack stores compact inputs (Florence-2's context,
 proprio, domain, the reference's noise); `reconstruct_xvla_entry` replays the reference densely to
@@ -57,14 +58,14 @@ class XVLACompact:
 
 @dataclass
 class XVLAEntry:
-    """A reconstructed entry: the context rows entering block 0 (x̄, what drift ranks), per later block and
-    step the context rows' keys and values (what skipped rows lend the kept ones), per block and group the
-    ranked neuron masks of the action rows."""
+    """A reconstructed entry: the ranked rows entering block 0 (x̄, what drift ranks: context rows, then soft
+    prompts), per later block and step their keys and values (what skipped rows lend the kept ones), per block
+    and group the ranked neuron masks of the action rows."""
 
     config_fingerprint: str
-    rows_ref: Tensor  # [V, D] context rows entering block 0, position embedded (the same at every step)
-    k_ref: Tensor  # [depth − 1, T, H, V, Dh] blocks 1.. keys of the context rows, every step
-    v_ref: Tensor  # [depth − 1, T, H, V, Dh]
+    rows_ref: Tensor  # [R, D] ranked rows entering block 0, position embedded (the same at every step)
+    k_ref: Tensor  # [depth − 1, T, H, R, Dh] blocks 1.. keys of the ranked rows, every step
+    v_ref: Tensor  # [depth − 1, T, H, R, Dh]
     masks: list[list[Tensor]]  # [block][group] int64 [K], most important first
     mask_ratio: float
     _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → weights
@@ -73,13 +74,13 @@ class XVLAEntry:
         return (sum(t.numel() * t.element_size() for t in (self.rows_ref, self.k_ref, self.v_ref))
                 + sum(m.numel() * m.element_size() for ms in self.masks for m in ms))
 
-    def check(self, cfg: XVLAConfig, num_context: int, steps: int) -> None:
+    def check(self, cfg: XVLAConfig, num_ranked: int, steps: int) -> None:
         if self.config_fingerprint != cfg.fingerprint():
             raise CacheEntryError(f"reference entry was built for X-VLA config {self.config_fingerprint}, this model is "
                                   f"{cfg.name} ({cfg.fingerprint()}); rebuild the entry or pack for it")
         H = cfg.num_heads
-        want = (cfg.depth - 1, steps, H, num_context, cfg.hidden_size // H)
-        if (tuple(self.rows_ref.shape) != (num_context, cfg.hidden_size) or tuple(self.k_ref.shape) != want
+        want = (cfg.depth - 1, steps, H, num_ranked, cfg.hidden_size // H)
+        if (tuple(self.rows_ref.shape) != (num_ranked, cfg.hidden_size) or tuple(self.k_ref.shape) != want
                 or tuple(self.v_ref.shape) != want):
             raise CacheEntryError(f"reference entry keys {tuple(self.k_ref.shape)}, this call needs {want} "
                                   "(later blocks, steps, heads, context rows, head width): the views, prompt length "
@@ -114,16 +115,16 @@ class DenseCapture:
     """A dense replay of one call: what an entry keeps of it, and what validate and profile compare."""
 
     prediction: Tensor  # [1, C, A]
-    rows: Tensor  # [V, D] context rows entering block 0
-    k: Tensor  # [depth − 1, T, H, V, Dh] blocks 1.. keys of the context rows, per step
-    v: Tensor  # [depth − 1, T, H, V, Dh]
+    rows: Tensor  # [R, D] ranked rows entering block 0 (context rows, then soft prompts)
+    k: Tensor  # [depth − 1, T, H, R, Dh] blocks 1.. keys of the ranked rows, per step
+    v: Tensor  # [depth − 1, T, H, R, Dh]
     contributions: Tensor  # [T, depth, F] action rows' per-neuron contributions
 
 
 def kv_rows(k: Tensor, v: Tensor) -> Tensor:
-    """Keys and values [depth − 1, T, H, V, Dh] → per (block ≥ 1, step) cell, block-major, each context row's
-    keys and values [cells, V, 2D]: what the Context Cache reuses of a skipped row."""
-    k, v = (t.flatten(0, 1).transpose(1, 2).flatten(2) for t in (k, v))  # [cells, V, D]
+    """Keys and values [depth − 1, T, H, R, Dh] → per (block ≥ 1, step) cell, block-major, each ranked row's
+    keys and values [cells, R, 2D]: what the Context Cache reuses of a skipped row."""
+    k, v = (t.flatten(0, 1).transpose(1, 2).flatten(2) for t in (k, v))  # [cells, R, D]
     return torch.cat([k, v], dim=-1)
 
 
@@ -132,11 +133,12 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     """Replay a call densely from its own x1, every block's attention and FFN recorded at every step."""
     cfg = model.cfg
     ctx, proprio, domain_id, x1 = compact_call(model, compact)
-    C, V = x1.shape[1], ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
+    C = x1.shape[1]
+    R = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1] + cfg.len_soft_prompts
     blocks = model.transformer.blocks
     kv: list[tuple[int, int, Tensor, Tensor]] = []
     for i, b in enumerate(blocks[1:], start=1):
-        b.attn.recorder = lambda _m, k, v, i=i: kv.append((i, model.flow.step, k[0, :, C:C + V], v[0, :, C:C + V]))
+        b.attn.recorder = lambda _m, k, v, i=i: kv.append((i, model.flow.step, k[0, :, C:C + R], v[0, :, C:C + R]))
     try:
         with _dense(model), capture_xffn(model) as records:
             pred = model.denoise(ctx, proprio, domain_id, x1, steps)
@@ -144,7 +146,7 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
         for b in blocks:
             b.attn.recorder = None
     T, H = model.flow.num_steps, cfg.num_heads
-    k = torch.empty(cfg.depth - 1, T, H, V, cfg.hidden_size // H, dtype=model.dtype)
+    k = torch.empty(cfg.depth - 1, T, H, R, cfg.hidden_size // H, dtype=model.dtype)
     v = torch.empty_like(k)
     for i, s, ki, vi in kv:
         k[i - 1, s], v[i - 1, s] = ki, vi
@@ -152,13 +154,13 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     w2 = [base_xffn(b.mlp).fc2.weight.float() for b in blocks]
     for r in records:
         c[r.step, r.block] = contributions(r.h[:, :C].float(), w2[r.block]).sum(0)
-    rows = model.transformer.step_invariant(model.transformer.project_context(ctx, domain_id), domain_id, C).rest[0, :V]
+    rows = model.transformer.step_invariant(model.transformer.project_context(ctx, domain_id), domain_id, C).rest[0]
     return DenseCapture(pred, rows.clone(), k, v, c)
 
 
 def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5, num_groups: int = 2,
                            steps: int | None = None) -> XVLAEntry:
-    """Replay the reference densely, keeping its block-0 context rows, later blocks' keys and values, masks."""
+    """Replay the reference densely, keeping its block-0 ranked rows, later blocks' keys and values, masks."""
     cap = dense_capture(model, compact, steps)
     masks = build_masks(cap.contributions, rho_n, groups_for(cap.contributions.shape[0], num_groups))
     return XVLAEntry(model.cfg.fingerprint(), cap.rows, cap.k, cap.v, masks, rho_n)
@@ -239,21 +241,20 @@ def _dense(model: XVLA) -> PassThrough:
 @dataclass
 class TokenPlan:
     """One call's token sparsity: which rows of the step-invariant `rest` run through the loop, and the
-    reference's keys and values standing in for the skipped context rows at blocks 1.."""
+    reference's keys and values standing in for the skipped rows at blocks 1.."""
 
-    keep: Tensor  # [k + Ls] positions in rest: the kept context rows (ascending), then the soft prompts
-    k_skip: Tensor | None  # [depth − 1, T, H, V − k, Dh], None when every row is kept
+    keep: Tensor  # [k] positions in rest of the kept rows, ascending
+    k_skip: Tensor | None  # [depth − 1, T, H, R − k, Dh], None when every row is kept
     v_skip: Tensor | None
 
     @classmethod
     def choose(cls, inv: StepInvariant, entry: XVLAEntry, k: int) -> TokenPlan:
-        V, R = entry.rows_ref.shape[0], inv.rest.shape[1]
-        idx = select_rows(drift(inv.rest[0, :V], entry.rows_ref), k)
-        keep = torch.cat([idx, torch.arange(V, R)])
-        if k == V:
+        R = inv.rest.shape[1]
+        keep = select_rows(drift(inv.rest[0], entry.rows_ref), k)
+        if k == R:
             return cls(keep, None, None)
-        skipped = torch.ones(V, dtype=torch.bool)
-        skipped[idx] = False
+        skipped = torch.ones(R, dtype=torch.bool)
+        skipped[keep] = False
         skip = skipped.nonzero().squeeze(1)
         return cls(keep, entry.k_ref.index_select(3, skip), entry.v_ref.index_select(3, skip))
 
@@ -276,8 +277,8 @@ def sparse_step(model: XVLA, plan: TokenPlan, inv: StepInvariant, x_t: Tensor, p
 
 @dataclass
 class XVLACallStats:
-    rows_recomputed: list[dict[int, int]]  # per block: step → context rows run through the block
-    context_rows: int  # V
+    rows_recomputed: list[dict[int, int]]  # per block: step → ranked rows run through the block
+    context_rows: int  # R: the rows the Context Cache ranks (context rows and soft prompts)
     neurons_used: list[dict[int, int]]  # per block: step → neurons evaluated for the action rows
     denoise_ms: float
     gather_ms: float
@@ -313,12 +314,12 @@ class CachedXVLA:
         if noise.shape[0] != 1:
             raise CacheEntryError(f"cached calls take batch 1 (one robot, one reference), got batch {noise.shape[0]}")
         T = max(1, int(steps or cfg.num_steps))
-        V = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1]
-        gather_ms, k, step = 0.0, V, None
+        R = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1] + cfg.len_soft_prompts
+        gather_ms, k, step = 0.0, R, None
         if entry is not None:
             if ratios is None:
                 raise CacheEntryError("a cached call needs ratios with its reference entry")
-            entry.check(cfg, V, T)
+            entry.check(cfg, R, T)
             if use_action and ratios.rho_n > entry.mask_ratio + 1e-9:
                 raise CacheEntryError(f"rho_n {ratios.rho_n} exceeds the {entry.mask_ratio} its masks were built with; "
                                       "rebuild the entry at a higher rho_n or choose a faster preset")
@@ -330,7 +331,7 @@ class CachedXVLA:
                     w.state = _CallState({s: (g, entry._gathered[(bi, g, kn)]) for g, st in enumerate(groups) for s in st},
                                          {st[0] for st in groups})
             if use_context:
-                k, plans = top_count(ratios.rho_p, V), []
+                k, plans = top_count(ratios.rho_p, R), []
 
                 def sparse(inv, x_t, proprio, t, domain_id):
                     if not plans:  # the call's selection, once: the rows entering block 0 do not change with the step
@@ -348,12 +349,13 @@ class CachedXVLA:
                 w._anchor.clear()
                 w.neurons_used.clear()
         rows = [{s: k for s in range(T)} for _ in self.wrappers]
-        return out, XVLACallStats(rows, V, neurons, 1e3 * (time.perf_counter() - t0), gather_ms)
+        return out, XVLACallStats(rows, R, neurons, 1e3 * (time.perf_counter() - t0), gather_ms)
 
 
 @torch.no_grad()
 def calibrate_xvla(model: XVLA, ratios: Ratios, context_rows: int, timer=None, seed: int = 0):
-    """X-VLA's `runtime.caches.calibrate` at the served sequence [C action | V context | Ls prompts], on synthetic
+    """X-VLA's `runtime.caches.calibrate` at the served sequence [C action | V context | Ls prompts] (`context_rows`
+    V; the Context Cache ranks the V + Ls), on synthetic
     rows of the model's dtype, each cache alone against dense: the Context Cache as a later block over the kept
     rows with the skipped rows' keys and values, the Action Cache as one block FFN over a step group (its
     anchor, then the masked steps) through the wrapper."""
@@ -370,9 +372,9 @@ def calibrate_xvla(model: XVLA, ratios: Ratios, context_rows: int, timer=None, s
     x = rand(1, C + V + Ls, cfg.hidden_size)
     flow = FlowState(num_steps=T)
     group = groups_for(T)[0]
-    kept = top_count(ratios.rho_p, V)
-    xk = x[:, :C + kept + Ls].contiguous()
-    skipped = rand(2, 1, H, V - kept, cfg.hidden_size // H)
+    kept = top_count(ratios.rho_p, V + Ls)  # of the ranked rows: context rows and soft prompts
+    xk = x[:, :C + kept].contiguous()
+    skipped = rand(2, 1, H, V + Ls - kept, cfg.hidden_size // H)
     w = GatheredFFN.gather(inner, torch.randperm(cfg.mlp_dim, generator=g)[:top_count(ratios.rho_n, cfg.mlp_dim)].sort().values)
     wrapper = XVLACacheFFN(inner, flow, C)
     action = _CallState({s: (0, w) for s in group}, {group[0]})

@@ -80,7 +80,8 @@ class XVLARunner(Runner):
 
     def capture(self, obs: Observation, noise: torch.Tensor) -> Capture:
         """The dense loop with every block recorded at every step: the "layers" are (block ≥ 1, step) pairs,
-        block-major; x the context rows entering block 0 (what the Context Cache ranks), y their keys and values."""
+        block-major; x the rows entering block 0 that the Context Cache ranks (context rows, soft prompts), y their keys
+        and values."""
         from runtime.xvla.caches import compact_from_call, dense_capture, kv_rows
 
         front = self.front(obs)

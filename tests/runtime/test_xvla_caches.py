@@ -102,12 +102,13 @@ def test_compact_entry_is_small_and_sixteen_bit(setup):
     rebuilt = reconstruct_xvla_entry(model, small, rho_n=0.5)
     cfg = model.cfg
     assert rebuilt.k_ref.shape[:2] == (cfg.depth - 1, cfg.num_steps)
-    assert rebuilt.nbytes() == xvla_entry_nbytes(cfg, rebuilt.rows_ref.shape[0], 4, 0.5)
+    assert rebuilt.nbytes() == xvla_entry_nbytes(cfg, rebuilt.rows_ref.shape[0] - cfg.len_soft_prompts, 4, 0.5)
 
 
 def test_skipped_rows_lend_the_references_keys_and_kept_rows_their_own(setup):
-    """Token sparsity: the kept rows are the most drifted, only they (with the action rows and prompts) run
-    through the blocks, and the skipped rows enter later blocks only as the reference's keys and values."""
+    """Token sparsity: the kept rows are the most drifted, only they (with the action rows) run through the
+    blocks, and the skipped rows enter later blocks only as the reference's keys and values. The soft prompts
+    are ranked too: the reference's own rows at block 0 (the same domain), they are skipped first."""
     model, cached, ref, call = setup
     cfg = model.cfg
     entry = reconstruct_xvla_entry(model, ref, rho_n=0.5)
@@ -119,13 +120,17 @@ def test_skipped_rows_lend_the_references_keys_and_kept_rows_their_own(setup):
         out, stats = cached.denoise(*call, entry, r, use_action=False)
     finally:
         ffn.recorder = None
-    V = stats.context_rows
-    k = top_count(r.rho_p, V)
-    assert set(seen) == {cfg.chunk_size + k + cfg.len_soft_prompts} and len(seen) == cfg.num_steps
+    R = stats.context_rows
+    V = R - cfg.len_soft_prompts
+    k = top_count(r.rho_p, R)
+    assert set(seen) == {cfg.chunk_size + k} and len(seen) == cfg.num_steps
     rows = model.transformer.step_invariant(model.transformer.project_context(call[0], call[2]), call[2],
-                                            cfg.chunk_size).rest[0, :V]
+                                            cfg.chunk_size).rest[0]
+    assert torch.equal(rows[V:], entry.rows_ref[V:])  # the prompts: drift 0
     kept = select_rows(drift(rows, entry.rows_ref), k)
-    skipped = torch.tensor([i for i in range(V) if i not in set(kept.tolist())])
+    assert int(kept.max()) < V  # k < V here, so no prompt is kept
+    skipped = torch.tensor([i for i in range(R) if i not in set(kept.tolist())])
+    assert set(range(V, R)) <= set(skipped.tolist())
     for rows_changed, changes in ((kept, False), (skipped, True)):
         poisoned = copy.copy(entry)
         poisoned.k_ref, poisoned.v_ref = entry.k_ref.clone(), entry.v_ref.clone()
