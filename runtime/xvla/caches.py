@@ -244,6 +244,8 @@ class TokenPlan:
     reference's keys and values standing in for the skipped rows at blocks 1.."""
 
     keep: Tensor  # [k] positions in rest of the kept rows, ascending
+    rows: Tensor  # [1, k, D] the kept rows of rest
+    q: Tensor  # [1, H, k, Dh] block 0's queries of them (step-invariant, as its keys and values)
     k_skip: Tensor | None  # [depth − 1, T, H, R − k, Dh], None when every row is kept
     v_skip: Tensor | None
 
@@ -251,12 +253,13 @@ class TokenPlan:
     def choose(cls, inv: StepInvariant, entry: XVLAEntry, k: int) -> TokenPlan:
         R = inv.rest.shape[1]
         keep = select_rows(drift(inv.rest[0], entry.rows_ref), k)
+        rows, q = inv.rest.index_select(1, keep), inv.heads[0].index_select(2, keep)
         if k == R:
-            return cls(keep, None, None)
+            return cls(keep, rows, q, None, None)
         skipped = torch.ones(R, dtype=torch.bool)
         skipped[keep] = False
         skip = skipped.nonzero().squeeze(1)
-        return cls(keep, entry.k_ref.index_select(3, skip), entry.v_ref.index_select(3, skip))
+        return cls(keep, rows, q, entry.k_ref.index_select(3, skip), entry.v_ref.index_select(3, skip))
 
 
 def sparse_step(model: XVLA, plan: TokenPlan, inv: StepInvariant, x_t: Tensor, proprio: Tensor, t: Tensor,
@@ -265,11 +268,10 @@ def sparse_step(model: XVLA, plan: TokenPlan, inv: StepInvariant, x_t: Tensor, p
     Block 0 attends to all of this call's rows (their keys and values are step-invariant); blocks 1.. to the
     kept rows and the reference's keys and values of the skipped ones."""
     tr, s, C = model.transformer, model.flow.step, inv.num_actions
-    x = torch.cat([tr.action_rows(x_t, proprio, t, domain_id), inv.rest.index_select(1, plan.keep)], dim=1)
-    q, k, v = inv.heads.unbind(0)  # [1, H, R, Dh]
+    x = torch.cat([tr.action_rows(x_t, proprio, t, domain_id), plan.rows], dim=1)
+    _, k, v = inv.heads.unbind(0)  # [1, H, R, Dh]
     qa, ka, va = tr.action_heads(x, C).unbind(0)  # [1, H, C, Dh]
-    x = tr.blocks[0](x, heads=(torch.cat([qa, q.index_select(2, plan.keep)], dim=2), torch.cat([ka, k], dim=2),
-                               torch.cat([va, v], dim=2)))
+    x = tr.blocks[0](x, heads=(torch.cat([qa, plan.q], dim=2), torch.cat([ka, k], dim=2), torch.cat([va, v], dim=2)))
     for b, block in enumerate(tr.blocks[1:]):
         x = block(x, extra_kv=None if plan.k_skip is None else (plan.k_skip[b, s][None], plan.v_skip[b, s][None]))
     return tr.decode(x[:, :C], domain_id)
