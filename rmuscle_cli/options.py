@@ -64,6 +64,18 @@ Workstation = Annotated[WorkstationChoice, typer.Option(
     "--workstation", help="Where episodes run: synthetic (ours, numpy) or metaworld (MuJoCo's Meta-World, "
                           "LeRobot's conventions; headless needs MUJOCO_GL=egl).")]
 
+Ray = Annotated[Optional[str], typer.Option(
+    "--ray", envvar="RMUSCLE_RAY_ADDRESS", metavar="auto|ADDRESS",
+    help="Run the independent units (packs, episodes, sweep points) on Ray: auto joins `ray start`'s instance or "
+         "starts a local one over every core; an address joins that cluster. Needs pip install 'rmuscle[ray]'.")]
+Workers = Annotated[Optional[int], typer.Option(callback=number(1, 100_000),
+                                                help="Ray workers at most (default: one per CPU of the cluster).")]
+UnitThreads = Annotated[Optional[int], typer.Option(
+    "--unit-threads", callback=number(1, 1024),
+    help="Threads each unit runs on, here and on every Ray worker (default: this machine's). Results are bit "
+         "for bit the same for the same value, wherever the units ran.")]
+Resume = Annotated[bool, typer.Option(
+    "--resume", help="Keep the units a stopped run already wrote, run only the rest.")]
 Dtype = Annotated[DtypeChoice, typer.Option(
     "--dtype", help="Precision the model runs in: auto = bfloat16 where the CPU multiplies bf16 natively "
                     "(AMX-BF16/AVX512-BF16), else float32. Norms, softmax and the flow update stay float32.")]

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import sys
+from contextlib import contextmanager
 from typing import Any
 
 from rich.console import Console
@@ -96,3 +97,21 @@ def storage_options(url: str) -> dict | None:
     if str(url).startswith("s3://") and os.environ.get("RMUSCLE_S3_ENDPOINT"):
         return {"client_kwargs": {"endpoint_url": os.environ["RMUSCLE_S3_ENDPOINT"]}}
     return None
+
+
+@contextmanager
+def unit_progress(what: str):
+    """A bar over units of work (builders/units.py): done of total, running and failed, across a Ray cluster
+    as in one process → the `on_progress` callback to hand the run."""
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    with Progress(TextColumn(what), BarColumn(), MofNCompleteColumn(), TextColumn("{task.fields[state]}"),
+                  TimeRemainingColumn(), console=progress_console(), transient=True) as bar:
+        task = bar.add_task(what, total=None, state="")
+
+        def update(p) -> None:
+            state = f"{p.running} running on {p.workers} worker(s)" + (f", {p.failed} failed" if p.failed else "") + (
+                f", {p.retried} retried" if p.retried else "") + (f", {p.resumed} kept" if p.resumed else "")
+            bar.update(task, completed=p.done, total=p.total, state=state)
+
+        yield update

@@ -11,6 +11,7 @@ only the manifest can catch it).
 from __future__ import annotations
 
 import hashlib
+import json
 from dataclasses import dataclass
 from typing import Any
 
@@ -155,6 +156,12 @@ class Pack:
     def pack_id(self) -> str:
         """Name and version, as the server and `inspect` show a pack (never a filesystem path)."""
         return f"{self.task}@v{self.version}"
+
+    def content_digest(self) -> str:
+        """One hash of every array's content (the manifest's checksums): two builds of the same inputs agree,
+        wherever they ran; attributes that say when or where (timestamps, paths) do not enter it."""
+        manifest = self.attrs["manifest"]
+        return hashlib.sha256(json.dumps({k: manifest[k]["sha256"] for k in sorted(manifest)}).encode()).hexdigest()
 
     @property
     def precision(self) -> str:
