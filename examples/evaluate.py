@@ -5,15 +5,17 @@
     python examples/evaluate.py --quick --dtype bfloat16 --out /tmp/eval16   # auto: bf16 where the CPU has it
     python examples/evaluate.py --config xvla_bench --out reports/eval_xvla   # the embedded X-VLA
     MUJOCO_GL=egl python examples/evaluate.py --workstation metaworld --model CKPT --out reports/eval_mw
+    python examples/evaluate.py --ray auto --out reports/eval          # the closed loop on a Ray cluster
+    python examples/evaluate.py --ray auto --out reports/eval --resume # after a stop: only unfinished units
 
-Writes eval.json, eval.md and success_latency.png. The same numbers come from
-`python -m profiling.bench e2e --json`.
+Writes eval.json, eval.md, success.json (the success table alone: the same with and without Ray) and
+success_latency.png; each episode's result as it ends under OUT/units, the reference packs under
+OUT/work. The same numbers come from `python -m profiling.bench e2e --json`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -42,6 +44,14 @@ def main() -> None:
                    help="where the closed loop runs (metaworld: MT10's first three tasks, MUJOCO_GL=egl headless)")
     p.add_argument("--model", default=None,
                    help="the closed loop's policy (default: the config's family's embedded one; Meta-World needs one)")
+    p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
+                   help="run the episodes on Ray: auto joins `ray start`'s instance or starts a local one; an address "
+                        "joins that cluster (default: RMUSCLE_RAY_ADDRESS, else no Ray)")
+    p.add_argument("--workers", type=int, default=None, help="Ray workers at most (default: one per CPU)")
+    p.add_argument("--unit-threads", type=int, default=None,
+                   help="threads each episode runs on, here and on every Ray worker (default: this machine's); "
+                        "the success table is bit for bit the same for the same value")
+    p.add_argument("--resume", action="store_true", help="keep the episodes already written under --out, run the rest")
     args = p.parse_args()
     if args.refs_per_region < 1:
         p.error("--refs-per-region must be at least 1")
@@ -51,12 +61,18 @@ def main() -> None:
     print(f"model precision: {precision.describe()}", file=sys.stderr)
     args.out.mkdir(parents=True, exist_ok=True)
     methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
-    r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
-                     bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region, config=args.config,
-                     dtype=precision.dtype, workstation=args.workstation, model=args.model,
-                     on_episode=lambda t, m, i, n: print(f"\r{t} {m} {i}/{n}   ", end="", flush=True))
-    print()
-    (args.out / "eval.json").write_text(json.dumps(r, indent=2))
+    from builders.units import ray_address
+    from rmuscle_cli.output import unit_progress
+    from runtime.jsonio import write_json_atomic
+
+    with unit_progress("episodes") as on_progress:
+        r = evaluate.run(quick=args.quick, tasks=args.tasks, episodes=args.episodes, methods=methods,
+                         bench_episodes=args.bench_episodes, refs_per_region=args.refs_per_region, config=args.config,
+                         dtype=precision.dtype, workstation=args.workstation, model=args.model, out=args.out,
+                         ray=ray_address(args.ray), resume=args.resume, workers=args.workers, on_progress=on_progress,
+                         threads=args.unit_threads)
+    write_json_atomic(args.out / "eval.json", r)
+    write_json_atomic(args.out / "success.json", evaluate.success_table(r))
     (args.out / "eval.md").write_text(evaluate.markdown(r))
     plots.success_latency({m: {**v, "latency_ms": v["latency_ms"]} for m, v in r["methods"].items()},
                           args.out / "success_latency.png",

@@ -65,6 +65,45 @@ def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | N
     return out
 
 
+def pack_unit(cache: dict, task: str, model: str, dtype: str | None, root: str, refs_per_region: int,
+              workstation: str) -> dict:
+    """A task's reference pack as a unit: recorded and built afresh under `root` → its path and content digest."""
+    from builders.units import worker_bundle
+    from runtime.pack import open_pack
+
+    bundle = worker_bundle(cache, model, dtype)
+    root_path = Path(root)
+    for left in (root_path / f"{task}-refs", root_path / f"{task}.zarr"):  # a try its worker died in
+        shutil.rmtree(left, ignore_errors=True)
+    path = reference_pack(task, bundle, root_path, episodes_per_region=refs_per_region, workstation=workstation)
+    return {"pack": str(path), "content": open_pack(path).content_digest()}
+
+
+def units_quality(tasks, episodes: int, methods, out: Path, refs_per_region: int = REFS_PER_REGION,
+                  dtype: str | None = None, model: str = "embedded", workstation: str = "synthetic",
+                  ray: str | None = None, resume: bool = False, workers: int | None = None,
+                  on_progress: Callable | None = None, threads: int | None = None) -> tuple[dict, dict]:
+    """`tiny_quality` as units (builders/units.py) under `out`: first one pack per task, then one unit per
+    (task, method, episode), each written as it ends, here or on Ray → (per-task table, each pack's digest).
+    The same table with or without Ray and for any number of workers; `resume` redoes only unfinished units."""
+    from builders.units import Unit, run_units
+    from profiling.sweep import episode_units, summarise_units
+
+    out = Path(out)
+    if not resume:
+        for d in (out / "units", out / "work"):
+            shutil.rmtree(d, ignore_errors=True)
+    packs = run_units([Unit(f"pack-{t}", "profiling.evaluate:pack_unit",
+                            {"task": t, "model": model, "dtype": dtype, "root": str(out / "work"),
+                             "refs_per_region": refs_per_region, "workstation": workstation}, group=model)
+                       for t in tasks], out / "units", ray, resume, on_progress, workers=workers, threads=threads)
+    units = [u for t in tasks for u in episode_units(model, dtype, packs[f"pack-{t}"]["pack"], t, episodes, methods,
+                                                     workstation=workstation)]
+    results = run_units(units, out / "units", ray, resume, on_progress, workers=workers, threads=threads)
+    table = {t: {m: r.as_dict() for m, r in summarise_units(results, t, episodes, methods).items()} for t in tasks}
+    return table, {t: packs[f"pack-{t}"]["content"] for t in tasks}
+
+
 def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3, dtype: str | None = None,
                   config: str = "bench") -> dict:
     """Per-call latency of each method on `bench` (`xvla_bench` for X-VLA), replaying `episodes` held-out episodes.
@@ -149,10 +188,15 @@ def pooled(per_task: dict) -> dict:
 def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
         refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench",
-        workstation: str = "synthetic", model: str | None = None) -> dict:
+        workstation: str = "synthetic", model: str | None = None, out: Path | None = None, ray: str | None = None,
+        resume: bool = False, workers: int | None = None, on_progress: Callable | None = None,
+        threads: int | None = None) -> dict:
     """`config` names the latency config and so the family: "xvla_bench" gives the embedded X-VLA's closed-loop
     table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (MT10's first
-    three tasks by default) with `model`, a policy trained there: none ships yet, so it must be named."""
+    three tasks by default) with `model`, a policy trained there: none ships yet, so it must be named.
+
+    With `out` the closed loop runs as units written under it (resumable; `ray` runs them on a cluster, see
+    `units_quality`); the latency replay then runs here alone, after every unit has ended."""
     t0 = time.perf_counter()
     if workstation == "synthetic":
         default_tasks = TASKS
@@ -170,11 +214,17 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     from runtime.family import family_of_config_name
 
     model = model or family_of_config_name(config).embedded  # the config's family's embedded policy, by default
-    per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region, dtype=dtype,
-                            model=model, workstation=workstation)
+    digests = None
+    if out is None:
+        per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region,
+                                dtype=dtype, model=model, workstation=workstation)
+    else:
+        per_task, digests = units_quality(tasks, episodes, methods, out, refs_per_region, dtype, model, workstation,
+                                          ray, resume, workers, on_progress, threads)
     by_method = pooled(per_task)
     bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype,
                           config=config)
+    bench["timed"] = "in the driver process alone, after the closed loop"
     for m, r in by_method.items():
         r["latency_ms"] = bench[m]["latency_ms"]  # the bench-config per-call latency
         r["speedup"] = bench[m]["speedup"]
@@ -182,7 +232,18 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     return {"methods": by_method, "per_task": per_task, "bench": bench, "quick": quick, "tasks": list(tasks),
             "episodes_per_method_and_task": episodes, "reference_episodes_per_region": refs_per_region,
             "seconds": time.perf_counter() - t0, "machine": machine(), "dtype": dtype, "model": str(model),
-            "bench_config": config, "workstation": workstation}
+            "bench_config": config, "workstation": workstation, "ray": ray, "pack_digests": digests}
+
+
+def success_table(r: dict) -> dict:
+    """What `run` gives that is a function of the seeds alone (no timing): the same with and without Ray."""
+    keep = ("success_rate", "success_ci95", "episodes", "avg_calls", "avg_calls_all", "stalls", "outcomes", "hit_rate",
+            "vs_vanilla")
+    return {"methods": {m: {k: v[k] for k in keep if k in v} for m, v in r["methods"].items()},
+            "per_task": {t: {m: {k: v[k] for k in keep if k in v} for m, v in ms.items()} for t, ms in r["per_task"].items()},
+            "tasks": r["tasks"], "episodes_per_method_and_task": r["episodes_per_method_and_task"],
+            "reference_episodes_per_region": r["reference_episodes_per_region"], "dtype": r["dtype"],
+            "model": r["model"], "workstation": r["workstation"], "pack_digests": r.get("pack_digests")}
 
 
 def _calls(v: float | None) -> str:

@@ -6,7 +6,9 @@ Writes `profile.json` (schema: `builders.profile_format.PROFILE_SCHEMA`, documen
 
 from __future__ import annotations
 
+import shutil
 import time
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
 
@@ -24,10 +26,14 @@ DEFAULT_RATIOS = (0.4, 0.5)
 def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n: float = 0.84,
             max_calls: int = 200, compare: Path | None = None, sweep_episodes: int = 0, plots: Path | None = None,
             on_progress: Callable[[str, int, int], None] | None = None, fidelity_calls: int = 12,
-            max_error_vs_noise: float | None = None, source=None, dtype: str | None = None) -> dict:
+            max_error_vs_noise: float | None = None, source=None, dtype: str | None = None,
+            work: Path | None = None, ray: str | None = None, resume: bool = False, workers: int | None = None,
+            threads: int | None = None) -> dict:
     """`model`: 'embedded', a checkpoint directory or a `Bundle`; `source`: a `CallSource` for
     datasets rMuscle did not record; `max_error_vs_noise` None: validate's default threshold; `dtype`
-    the precision to run in (None: the model's as given)."""
+    the precision to run in (None: the model's as given). With `work` (a folder every worker reads) the
+    fidelity candidates and the sweep's episodes run as units (builders/units.py), here or on `ray`,
+    their results written there as each ends (`resume` keeps them); the same profile either way."""
     from builders.episodes import load_calls
     from runtime.policy import load_bundle
 
@@ -91,7 +97,8 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
         if on_progress:
             on_progress("fidelity", 0, 1)
-        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source)
+        par = None if work is None else _Units(Path(work), ray, resume, workers, on_progress, threads)
+        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source, par)
         if on_progress:
             on_progress("fidelity", 1, 1)
         out["choice"] = _choose(out["fidelity"]["ratios"])
@@ -99,7 +106,8 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         out["coverage_at_chosen"] = {"p": cov.value_at(f, tokens["mean"]["input_ranked"], out["rho_p"]),
                                      "n": cov.value_at(f, neurons["mean"], out["rho_n"])}
     if sweep_episodes:
-        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress)
+        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress,
+                                 None if work is None else _Units(Path(work), ray, resume, workers, on_progress, threads))
     out["seconds"] = time.perf_counter() - t0
     if plots is not None:
         out["plots"] = write_plots(out, Path(plots))
@@ -107,32 +115,94 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
     return out
 
 
-def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th, source=None) -> dict:
+@dataclass(frozen=True)
+class _Units:
+    """Where profile's units run (builders/units.py) and what they share: `work`, read by every worker."""
+
+    work: Path
+    ray: str | None
+    resume: bool
+    workers: int | None
+    on_progress: Callable | None
+    threads: int | None = None
+
+    def run(self, what: str, units: list) -> dict:
+        from builders.units import run_units
+
+        report = (lambda p: self.on_progress(what, p.done, p.total)) if self.on_progress else None
+        return run_units(units, self.work / "units", self.ray, self.resume, report, workers=self.workers,
+                         threads=self.threads)
+
+    def pack(self, name: str, build: Callable[[str], object]) -> str:
+        """A scratch pack under `work`, built here (kept when resuming and it opens)."""
+        from runtime.errors import RMuscleError
+        from runtime.pack import open_pack
+
+        path = self.work / f"{name}.zarr"
+        if self.resume and path.exists():
+            try:
+                open_pack(path)
+                return str(path)
+            except RMuscleError:
+                pass
+        shutil.rmtree(path, ignore_errors=True)
+        build(str(path))
+        return str(path)
+
+
+def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th, source=None,
+                       units: _Units | None = None) -> dict:
     """`validate`'s fidelity check for each candidate (ρp, ρn) on a scratch pack built from the
-    dataset (masks at the largest ρn): whether it passes what decides, and the measured figures."""
-    import shutil
+    dataset (masks at the largest ρn): whether it passes what decides, and the measured figures.
+    With `units`, one unit per candidate."""
     import tempfile
 
     from builders.build_pack import build_pack
-    from profiling.validate import fidelity
     from runtime.pack import open_pack
     from runtime.ratios import Ratios
 
+    top = Ratios(max(p for p, _ in candidates.values()), max(n for _, n in candidates.values()))
+    build = lambda path: build_pack(dataset, path, bundle, ratios=top, source=source)  # noqa: E731
+    if units is not None:
+        from builders.units import Unit, bundle_args
+
+        pack = units.pack("fidelity", build)
+        done = units.run("fidelity", [Unit(f"fidelity-{name}", "profiling.profile:fidelity_unit",
+                                           {"pack": pack, "name": name, "rho_p": p, "rho_n": n, "thresholds": asdict(th),
+                                            **bundle_args(bundle)}, group=pack)
+                                      for name, (p, n) in candidates.items()])
+        return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": list(done.values())}
     d = Path(tempfile.mkdtemp(prefix="rmuscle-fidelity-"))
     try:
-        top = Ratios(max(p for p, _ in candidates.values()), max(n for _, n in candidates.values()))
-        build_pack(dataset, str(d / "pack.zarr"), bundle, ratios=top, source=source)
+        build(str(d / "pack.zarr"))
         pack = open_pack(d / "pack.zarr")
-        out = []
-        for name, (p, n) in candidates.items():
-            check = fidelity(pack, bundle, th, ratios=(p, n))
-            out.append({"name": name, "rho_p": p, "rho_n": n, "ok": check.ok, "detail": check.detail,
-                        "warnings": check.warnings, "error_vs_noise": check.data.get("error_vs_noise"),
-                        "min_cosine": check.data.get("min_cosine"), "token_coverage": check.data.get("token_coverage"),
-                        "neuron_coverage": check.data.get("neuron_coverage")})
+        out = [_fidelity_point(pack, bundle, th, name, p, n) for name, (p, n) in candidates.items()]
         return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": out}
     finally:
         shutil.rmtree(d, ignore_errors=True)
+
+
+def _fidelity_point(pack, bundle, th, name: str, p: float, n: float) -> dict:
+    from profiling.validate import fidelity
+
+    check = fidelity(pack, bundle, th, ratios=(p, n))
+    return {"name": name, "rho_p": p, "rho_n": n, "ok": check.ok, "detail": check.detail,
+            "warnings": check.warnings, "error_vs_noise": check.data.get("error_vs_noise"),
+            "min_cosine": check.data.get("min_cosine"), "token_coverage": check.data.get("token_coverage"),
+            "neuron_coverage": check.data.get("neuron_coverage")}
+
+
+def fidelity_unit(cache: dict, pack: str, name: str, rho_p: float, rho_n: float, thresholds: dict, model: str,
+                  dtype: str | None = None, config: str | None = None, tokenizer: str | None = None,
+                  lerobot_version: str | None = None) -> dict:
+    """One fidelity candidate as a unit: the model and the scratch pack load once per worker."""
+    from builders.units import cached, worker_bundle
+    from profiling.validate import Thresholds
+    from runtime.pack import open_pack
+
+    bundle = worker_bundle(cache, model, dtype, config, tokenizer, lerobot_version)
+    return _fidelity_point(cached(cache, ("pack", pack), lambda: open_pack(pack)), bundle, Thresholds(**thresholds),
+                           name, rho_p, rho_n)
 
 
 def _choose(results: list[dict]) -> dict:
@@ -152,22 +222,33 @@ def _choose(results: list[dict]) -> dict:
             "ok": True, "reason": f"the coverage choice fails validate's fidelity check: {chosen['detail']}"}
 
 
-def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None) -> dict:
-    """Closed-loop episodes per method, with a pack built from the dataset (masks at Slow's ρn)."""
-    import shutil
+def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None, units: _Units | None = None) -> dict:
+    """Closed-loop episodes per method, with a pack built from the dataset (masks at Slow's ρn); with `units`,
+    one unit per (method, episode)."""
     import tempfile
 
     from builders.build_pack import build_pack
     from profiling.sweep import sweep
     from runtime.pack import open_pack
 
+    workstation = prof.get("workstation", "synthetic")
+    if units is not None:
+        from builders.units import bundle_args
+        from profiling.baselines import METHODS
+        from profiling.sweep import episode_units, summarise_units
+
+        pack = units.pack("sweep", lambda path: build_pack(dataset, path, bundle, preset="slow"))
+        args = bundle_args(bundle)
+        done = units.run("sweep", episode_units(args.pop("model"), args.pop("dtype"), pack, prof["task"], episodes,
+                                                workstation=workstation, prefix="sweep-", load=args))
+        results = summarise_units(done, prof["task"], episodes, METHODS, prefix="sweep-")
+        return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
     d = Path(tempfile.mkdtemp(prefix="rmuscle-sweep-"))
     try:
         build_pack(dataset, str(d / "pack.zarr"), bundle, preset="slow")  # ρn 0.75 masks serve every preset
         pack = open_pack(d / "pack.zarr")
         cb = (lambda m, i, n: on_progress(f"sweep {m}", i, n)) if on_progress else None
-        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb,
-                        workstation=prof.get("workstation", "synthetic"))
+        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb, workstation=workstation)
         return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
     finally:
         shutil.rmtree(d, ignore_errors=True)

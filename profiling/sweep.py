@@ -58,31 +58,82 @@ class MethodResult:
                 "outcomes": list(self.outcomes)}
 
 
+def episode(bundle, pack, task: str, method: str, index: int, seed: int = 20_000, max_steps: int | None = None,
+            workstation: str = "synthetic") -> dict:
+    """Episode `index` of `method`: seed `seed + index`, region `index % 4`, a policy made for it alone, so
+    that it is a pure function of its arguments (the same outcome in any process, in any order) →
+    success, calls, stalled, per-call latency and hits."""
+    cfg = station_config(workstation, task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras,
+                         max_steps=max_steps)
+    policy = make_policy(method, bundle, pack)
+    try:
+        ep = run_episode(cfg, _Starting(PolicyActor(policy, name=method)), seed + index, index % 4,
+                         bundle.cfg.chunk_size, keep_frames=False)
+    finally:
+        policy.close()
+    return {"success": bool(ep.success), "calls": int(ep.calls), "stalled": bool(ep.stalled),
+            "latency_ms": [float(i["policy_timing"]["infer_ms"]) for i in ep.call_info],
+            "hits": [bool(i.get("rmuscle", {}).get("hit")) for i in ep.call_info if "rmuscle" in i]}
+
+
+def summarise(method: str, episodes: list[dict]) -> MethodResult:
+    """A method's episodes, in seed order → its row."""
+    outcomes = [e["success"] for e in episodes]
+    calls = [e["calls"] for e in episodes]
+    lat = [ms for e in episodes for ms in e["latency_ms"]]
+    hits = [h for e in episodes for h in e["hits"]]
+    won = [c for c, o in zip(calls, outcomes) if o]
+    return MethodResult(method, len(episodes), sum(outcomes), float(np.mean(won)) if won else None,
+                        float(np.median(lat)), float(np.percentile(lat, 90)), float(np.mean(hits)) if hits else None,
+                        outcomes, float(np.mean(calls)), sum(e["stalled"] for e in episodes))
+
+
 def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 20_000, max_steps: int | None = None,
           on_episode: Callable[[str, int, int], None] | None = None, workstation: str = "synthetic") -> dict[str, MethodResult]:
     """`max_steps`: None is the station's own episode budget (220 synthetic, 500 Meta-World)."""
-    cfg = station_config(workstation, task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras,
-                         max_steps=max_steps)
     out = {}
     for method in methods:
-        policy = make_policy(method, bundle, pack)
-        actor = PolicyActor(policy, name=method)
-        outcomes, calls, lat, hits, stalls = [], [], [], [], 0
+        eps = []
         for e in range(episodes):
-            ep = run_episode(cfg, _Starting(actor), seed + e, e % 4, bundle.cfg.chunk_size, keep_frames=False)
-            outcomes.append(bool(ep.success))
-            calls.append(ep.calls)
-            stalls += ep.stalled
-            lat += [i["policy_timing"]["infer_ms"] for i in ep.call_info]
-            hits += [bool(i.get("rmuscle", {}).get("hit")) for i in ep.call_info if "rmuscle" in i]
+            eps.append(episode(bundle, pack, task, method, e, seed, max_steps, workstation))
             if on_episode:
                 on_episode(method, e + 1, episodes)
-        policy.close()
-        won = [c for c, o in zip(calls, outcomes) if o]
-        out[method] = MethodResult(method, episodes, sum(outcomes), float(np.mean(won)) if won else None,
-                                   float(np.median(lat)), float(np.percentile(lat, 90)),
-                                   float(np.mean(hits)) if hits else None, outcomes, float(np.mean(calls)), stalls)
+        out[method] = summarise(method, eps)
     return out
+
+
+def episode_unit(cache: dict, model: str, dtype: str | None, pack: str | None, task: str, method: str, index: int,
+                 seed: int = 20_000, max_steps: int | None = None, workstation: str = "synthetic",
+                 config: str | None = None, tokenizer: str | None = None, lerobot_version: str | None = None) -> dict:
+    """`episode` as a unit (builders/units.py): the model and the pack load once per worker."""
+    from builders.units import cached, worker_bundle
+    from runtime.pack import open_pack
+
+    bundle = worker_bundle(cache, model, dtype, config, tokenizer, lerobot_version)
+    opened = cached(cache, ("pack", pack), lambda: open_pack(pack)) if pack else None
+    return episode(bundle, opened, task, method, index, seed, max_steps, workstation)
+
+
+def episode_units(model: str, dtype: str | None, pack: str | None, task: str, episodes: int, methods=METHODS,
+                  seed: int = 20_000, max_steps: int | None = None, workstation: str = "synthetic", prefix: str = "",
+                  load: dict | None = None):
+    """One unit per (method, episode), named PREFIXTASK-METHOD-EPISODE, grouped by pack; `load` the model's
+    other load options (`builders.units.bundle_args`)."""
+    from builders.units import Unit
+
+    return [Unit(_unit_name(prefix, task, m, e), "profiling.sweep:episode_unit",
+                 {"model": model, "dtype": dtype, "pack": pack, "task": task, "method": m, "index": e, "seed": seed,
+                  "max_steps": max_steps, "workstation": workstation, **(load or {})}, group=f"{model}|{dtype}|{pack}")
+            for m in methods for e in range(episodes)]
+
+
+def summarise_units(results: dict[str, dict], task: str, episodes: int, methods=METHODS, prefix: str = "") -> dict[str, MethodResult]:
+    """`episode_units`' results → each method's row, as `sweep` gives it."""
+    return {m: summarise(m, [results[_unit_name(prefix, task, m, e)] for e in range(episodes)]) for m in methods}
+
+
+def _unit_name(prefix: str, task: str, method: str, index: int) -> str:
+    return f"{prefix}{task}-{method}-{index:04d}"
 
 
 class _Starting:

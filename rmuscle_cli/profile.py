@@ -2,6 +2,11 @@
 
     rmuscle profile data/bottle --out profile.json --plots plots/
     rmuscle profile data/bottle --compare data/stack --sweep --json
+    rmuscle profile data/bottle --sweep --ray auto            # candidates and episodes as units on Ray
+
+With --ray (or --work-dir) the fidelity candidates and the sweep's episodes run as units whose results
+are written under the work folder (default: beside --out, PROFILE.work/) as each ends; --resume keeps them.
+On a cluster the work folder must be storage every node reads.
 """
 
 from __future__ import annotations
@@ -42,6 +47,12 @@ def profile(
     max_error_vs_noise: Annotated[float, typer.Option(callback=opt.number(0, 100, lo_open=True), 
         help="Warn above this median cached-vs-dense action error, in units of the change a new flow noise makes.")] = 0.5,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+    ray: opt.Ray = None,
+    workers: opt.Workers = None,
+    unit_threads: opt.UnitThreads = None,
+    resume: opt.Resume = False,
+    work_dir: Annotated[Optional[Path], typer.Option(
+        help="Where the units' scratch packs and results go (default with --ray or --resume: PROFILE.work beside --out).")] = None,
 ) -> None:
     """Measure coverage and choose the recomputation ratios for this model and workstation."""
     from runtime.jsonio import check_writable
@@ -70,8 +81,13 @@ def profile(
                 bars[what] = p.add_task(what, total=n)
             p.update(bars[what], completed=i, total=n)
 
+        from builders.units import ray_address
+
+        address = ray_address(ray)
+        work = work_dir or (out.with_name(out.stem + ".work") if address or resume else None)
         prof = run(dataset, bundle, coverage_p, coverage_n, max_calls, compare, sweep_episodes if sweep else 0, plots, progress,
-                   fidelity_calls, max_error_vs_noise, source)
+                   fidelity_calls, max_error_vs_noise, source, work=work, ray=address, resume=resume, workers=workers,
+                   threads=unit_threads)
     write(prof, out)
     summary = {"rho_p": prof["rho_p"], "rho_n": prof["rho_n"], "choice": prof.get("choice"),
                "coverage_at_chosen": prof["coverage_at_chosen"],
