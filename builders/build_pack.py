@@ -286,3 +286,24 @@ def _profile_summary(prof: dict | None) -> dict | None:
         return None
     keep = ("rho_p", "rho_n", "coverage_p", "coverage_n", "targets", "model_fingerprint", "coverage_at_chosen")
     return {k: prof[k] for k in keep if k in prof}
+
+
+def build_pack_unit(cache: dict, dataset: str, out: str, model: str, dtype: str, config: str | None = None,
+                    tokenizer: str | None = None, lerobot_version: str | None = None, profile: str | None = None,
+                    preset: str | None = None, task: str | None = None, storage_options: dict | None = None,
+                    source: dict | None = None, arms: str | None = None, base: str | None = None, admit: str = "all",
+                    max_new_episodes: int | None = None, overwrite: bool = False) -> dict:
+    """`build_pack` as a unit (builders/units.py): the model loads once per worker; `dtype` is the driver's
+    resolved precision (never "auto": every node builds in the same one) → the summary and the pack's digest."""
+    from builders.units import worker_bundle
+    from runtime.pack import open_pack
+
+    bundle = worker_bundle(cache, model, dtype, config, tokenizer, lerobot_version)
+    src = source or {}
+    call_source = CallSource(src.get("call_every"), *(tuple(src[k]) if src.get(k) is not None else None
+                                                     for k in ("success_episodes", "failed_episodes")),
+                             dict(src.get("camera_map") or {}))
+    summary = build_pack(Path(dataset), out, bundle, Path(profile) if profile else None, preset, task, storage_options,
+                         source=call_source, arms=arms, base=base, admit=admit, max_new_episodes=max_new_episodes,
+                         overwrite=overwrite)
+    return {**summary.as_dict(), "content": open_pack(out, storage_options).content_digest()}

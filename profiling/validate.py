@@ -330,3 +330,12 @@ def validate(url: str, model: str | None = "embedded", thresholds: Thresholds | 
     if bundle is not None:
         checks.append(fidelity(pack, bundle, th))
     return ValidationReport(str(url), checks)
+
+
+def validate_unit(cache: dict, url: str, model: str, dtype: str, thresholds: dict, storage_options: dict | None = None,
+                  config: str | None = None, tokenizer: str | None = None, lerobot_version: str | None = None) -> dict:
+    """`validate` as a unit (builders/units.py): the model loads once per worker → the report's dict."""
+    from builders.units import worker_bundle
+
+    bundle = worker_bundle(cache, model, dtype, config, tokenizer, lerobot_version)
+    return validate(url, bundle, Thresholds(**thresholds), storage_options).as_dict()

@@ -2,6 +2,11 @@
 
     rmuscle build-pack data/bottle --out packs/bottle.zarr --preset default
     rmuscle build-pack data/bottle --out s3://bucket/bottle.zarr --profile profile.json --json
+    rmuscle build-pack data/bottle data/stack --out packs/ --preset default --ray auto   # packs/bottle.zarr, packs/stack.zarr
+
+With several datasets `--out` is a folder (or URL prefix) and each pack is named after its dataset's folder;
+they build as independent units, in this process or on Ray (`--ray`), resumable with `--resume` (a local
+`--out` keeps each finished build's summary under OUT/.rmuscle-units).
 """
 
 from __future__ import annotations
@@ -27,8 +32,9 @@ class Admit(str, Enum):
 
 @app.command("build-pack")
 def build_pack(
-    dataset: Annotated[Path, typer.Argument(help="A LeRobotDataset v3: lerobot-record's, or rMuscle's.")],
-    out: Annotated[str, typer.Option(help="Pack path or fsspec URL (s3://…).")],
+    datasets: Annotated[list[Path], typer.Argument(
+        metavar="DATASET...", help="LeRobotDatasets v3 (lerobot-record's, or rMuscle's); one pack each.")],
+    out: Annotated[str, typer.Option(help="Pack path or fsspec URL (s3://…); with several datasets, the folder of the packs.")],
     model: opt.Model = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
@@ -52,6 +58,10 @@ def build_pack(
     overwrite: Annotated[bool, typer.Option(
         "--overwrite", help="Replace a pack already at --out (anything else there is never replaced).")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+    ray: opt.Ray = None,
+    workers: opt.Workers = None,
+    unit_threads: opt.UnitThreads = None,
+    resume: opt.Resume = False,
 ) -> None:
     """Build compact inputs and group-shared neuron masks for every recorded policy call."""
     if profile is not None and preset is not None:
@@ -60,6 +70,11 @@ def build_pack(
         from builders.profile_format import read_profile
 
         read_profile(profile)  # its schema, before the model loads (its fingerprint is checked against the model's)
+    if len(datasets) > 1 or ray or resume:
+        return _build_units(datasets, out, model, config, tokenizer, lerobot_version, dtype, call_every, success_episodes,
+                            failed_episodes, camera_map, arms, base, admit, max_new_episodes, profile, preset, task,
+                            overwrite, json_out, ray, workers, resume, unit_threads)
+    dataset = datasets[0]
     from builders.pack_writer import check_target
 
     prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map, arms,
@@ -88,3 +103,66 @@ def build_pack(
     out_console.print(f"pack [bold]{d['pack']}[/] (v{d['version']}, arms {d['arm_layout']}): {d['entries']} entries from {d['episodes']} episodes of "
                       f"{d['task']}, ρp={d['rho_p']} ρn={d['rho_n']}, {d['bytes'] / 1e6:.2f} MB "
                       f"({d['s_per_entry'] * 1e3:.0f} ms per entry, {d['dtype']})")
+
+
+def pack_targets(datasets: list[Path], out: str) -> list[str]:
+    """Where each dataset's pack goes: `out` itself for one dataset, else OUT/<dataset folder>.zarr."""
+    if len(datasets) == 1:
+        return [out]
+    names = [d.resolve().name for d in datasets]
+    if len(set(names)) != len(names):
+        raise BadInputError(f"several datasets share a folder name ({', '.join(sorted(n for n in set(names) if names.count(n) > 1))}); "
+                            "each pack is named after its dataset's folder: rename one, or build them apart")
+    return [f"{out.rstrip('/')}/{n}.zarr" for n in names]
+
+
+def _build_units(datasets, out, model, config, tokenizer, lerobot_version, dtype, call_every, success_episodes,
+                 failed_episodes, camera_map, arms, base, admit, max_new_episodes, profile, preset, task, overwrite,
+                 json_out, ray, workers, resume, threads) -> None:
+    """Each dataset's pack as a unit (builders/units.py): checked here before any build, built here or on Ray."""
+    from dataclasses import asdict
+
+    from builders.pack_writer import check_target
+    from builders.units import Unit, ray_address, run_units
+    from rmuscle_cli.output import unit_progress
+    from runtime.precision import resolve
+
+    targets = pack_targets(datasets, out)
+    local_out = "://" not in out or out.startswith("file://")
+    if resume and not local_out:
+        raise BadInputError("--resume keeps the finished builds' summaries beside the packs: it needs a local --out")
+    units = []
+    precision = resolve(opt.DtypeChoice(dtype).value).dtype  # the driver's: every node builds in the same one
+    for dataset, target in zip(datasets, targets):
+        prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
+                           arms, lerobot_version=lerobot_version)
+        m = prep.model
+        units.append(Unit(f"pack-{Path(target).name.removesuffix('.zarr')}", "builders.build_pack:build_pack_unit", {
+            "dataset": str(dataset.resolve()), "out": target, "dtype": precision,
+            "model": str(Path(m.model).resolve()) if Path(m.model).exists() else m.model,
+            "config": m.config, "tokenizer": str(m.tokenizer) if m.tokenizer else None,
+            "lerobot_version": m.lerobot_version, "profile": str(profile.resolve()) if profile else None,
+            "preset": preset.value if preset else None, "task": task, "storage_options": storage_options(target),
+            "source": asdict(prep.source), "arms": arms, "base": base, "admit": Admit(admit).value,
+            "max_new_episodes": max_new_episodes, "overwrite": overwrite}, group=f"{m.model}|{precision}"))
+    folder = Path(out.removeprefix("file://"))
+    units_dir = (folder if len(datasets) > 1 else folder.parent) / ".rmuscle-units" if local_out else None
+    kept = set()
+    if resume and units_dir is not None:
+        from builders.units import kept_result
+
+        kept = {u.name for u in units if kept_result(units_dir, u, threads) is not None}
+    for u, target in zip(units, targets):
+        if u.name not in kept:
+            check_target(target, overwrite, storage_options(target))  # before any build
+    with unit_progress("building packs") as on_progress:
+        results = run_units(units, units_dir, ray_address(ray), resume, on_progress, workers=workers, threads=threads)
+    packs = list(results.values())
+    if json_out:
+        emit_json({"packs": packs})
+        return
+    out_console = console(json_out)
+    for d in packs:
+        out_console.print(f"pack [bold]{d['pack']}[/] (v{d['version']}): {d['entries']} entries from {d['episodes']} "
+                          f"episodes of {d['task']}, ρp={d['rho_p']} ρn={d['rho_n']}, {d['bytes'] / 1e6:.2f} MB, "
+                          f"content {d['content'][:12]}", highlight=False)

@@ -2,6 +2,7 @@
 
     rmuscle validate packs/bottle.zarr
     rmuscle validate packs/bottle.zarr --model path/to/ckpt --min-action-cosine 0.99 --json
+    rmuscle validate packs/*.zarr --ray auto        # several packs: one unit each, here or on Ray
 
 Exit 0 when every check passes (warnings name measured figures whose meaning depends on the policy),
 1 with a report of each failure, 2 when the pack is unreadable.
@@ -22,7 +23,7 @@ app = typer.Typer()
 
 @app.command()
 def validate(
-    pack: Annotated[str, typer.Argument(help="Pack path or fsspec URL.")],
+    packs: Annotated[list[str], typer.Argument(metavar="PACK...", help="Pack paths or fsspec URLs.")],
     model: Annotated[Optional[str], typer.Option(
         help="Model the pack must match: 'embedded', 'embedded-xvla' or a checkpoint (default: the one that built it).")] = None,
     config: opt.Config = None,
@@ -45,8 +46,11 @@ def validate(
     strict: Annotated[bool, typer.Option(
         "--strict", help="Fail (instead of warn) on the measured action figures: error vs noise, cosine, gripper.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object only.")] = False,
+    ray: opt.Ray = None,
+    workers: opt.Workers = None,
+    unit_threads: opt.UnitThreads = None,
 ) -> None:
-    """Check a pack; exit 1 listing each failed check."""
+    """Check packs; exit 1 listing each failed check."""
     from profiling.validate import Thresholds, validate as run
 
     th = Thresholds(min_entries=min_entries, fallback_cosine=fallback_cosine, min_retrieval_share=min_retrieval_share,
@@ -56,6 +60,10 @@ def validate(
     out = console(json_out)
     from runtime.pack import open_pack
 
+    if len(packs) > 1 or ray:
+        return _validate_units(packs, model, config, tokenizer, lerobot_version, dtype, th, json_out, ray, workers,
+                               unit_threads)
+    pack = packs[0]
     opened = open_pack(pack, storage_options(pack))  # a pack that cannot be read is refused before the model loads
     prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version)
     bundle, said = opt.load_model(prep, dtype)
@@ -64,13 +72,60 @@ def validate(
     if json_out:
         emit_json({**report.as_dict(), **said})
     else:
-        for c in report.checks:
-            out.print(f"{'[green]pass[/]' if c.ok else '[red]FAIL[/]'}  {c.name:<20} {c.detail}", markup=True, highlight=False)
-            for w in c.warnings:
-                out.print(f"[yellow]warn[/]  {c.name:<20} {w}", highlight=False)
-            if not c.ok and c.remedy:
-                out.print(f"[cyan]fix[/]   {c.name:<20} {c.remedy}", highlight=False)
+        _print_checks(out, report.as_dict()["checks"])
     if not report.ok:
-        failed = report.failures()
-        raise CheckFailedError(f"{pack}: {len(failed)} check(s) failed: " + "; ".join(
-            f"{c.name} ({c.detail}" + (f"; fix: {c.remedy})" if c.remedy else ")") for c in failed))
+        raise CheckFailedError(_failed_line(pack, report.as_dict()["checks"]))
+
+
+def _print_checks(out, checks: list[dict]) -> None:
+    for c in checks:
+        out.print(f"{'[green]pass[/]' if c['ok'] else '[red]FAIL[/]'}  {c['name']:<20} {c['detail']}", markup=True,
+                  highlight=False)
+        for w in c["warnings"]:
+            out.print(f"[yellow]warn[/]  {c['name']:<20} {w}", highlight=False)
+        if not c["ok"] and c["remedy"]:
+            out.print(f"[cyan]fix[/]   {c['name']:<20} {c['remedy']}", highlight=False)
+
+
+def _failed_line(pack: str, checks: list[dict]) -> str:
+    failed = [c for c in checks if not c["ok"]]
+    return f"{pack}: {len(failed)} check(s) failed: " + "; ".join(
+        f"{c['name']} ({c['detail']}" + (f"; fix: {c['remedy']})" if c["remedy"] else ")") for c in failed)
+
+
+def _validate_units(packs, model, config, tokenizer, lerobot_version, dtype, th, json_out: bool, ray, workers,
+                    threads) -> None:
+    """Each pack's checks as a unit (builders/units.py), here or on Ray; every pack is opened and its model
+    chosen here first, so an unreadable pack is refused before any model loads."""
+    from dataclasses import asdict
+    from pathlib import Path
+
+    from builders.units import Unit, ray_address, run_units
+    from rmuscle_cli.output import unit_progress
+    from runtime.pack import open_pack
+    from runtime.precision import resolve
+
+    precision = resolve(opt.DtypeChoice(dtype).value).dtype  # the driver's: every node checks in the same one
+    units = []
+    for i, pack in enumerate(packs):
+        opened = open_pack(pack, storage_options(pack))
+        m = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version).model
+        units.append(Unit(f"validate-{i:03d}-{Path(pack.rstrip('/')).name}", "profiling.validate:validate_unit", {
+            "url": pack, "model": str(Path(m.model).resolve()) if Path(m.model).exists() else m.model,
+            "dtype": precision, "thresholds": asdict(th), "storage_options": storage_options(pack), "config": m.config,
+            "tokenizer": str(m.tokenizer) if m.tokenizer else None, "lerobot_version": m.lerobot_version},
+            group=f"{m.model}|{precision}"))
+    with unit_progress("validating packs") as on_progress:
+        reports = list(run_units(units, None, ray_address(ray), on_progress=on_progress, workers=workers,
+                                 threads=threads).values())
+    out = console(json_out)
+    if json_out:
+        emit_json({"ok": all(r["ok"] for r in reports), "packs": reports})
+    else:
+        for r in reports:
+            out.print(f"[bold]{r['pack']}[/]", highlight=False)
+            _print_checks(out, r["checks"])
+    failed = [r for r in reports if not r["ok"]]
+    if failed:
+        raise CheckFailedError(f"{len(failed)} of {len(reports)} packs failed: "
+                               + " | ".join(_failed_line(r["pack"], r["checks"]) for r in failed))
