@@ -97,11 +97,26 @@ def units_quality(tasks, episodes: int, methods, out: Path, refs_per_region: int
                             {"task": t, "model": model, "dtype": dtype, "root": str(out / "work"),
                              "refs_per_region": refs_per_region, "workstation": workstation}, group=model)
                        for t in tasks], out / "units", ray, resume, on_progress, workers=workers, threads=threads)
+    driver: dict = {}  # the model, when the driver calibrates
     units = [u for t in tasks for u in episode_units(model, dtype, packs[f"pack-{t}"]["pack"], t, episodes, methods,
-                                                     workstation=workstation)]
+                                                     workstation=workstation,
+                                                     calibrated=_driver_calibrations(driver, model, dtype, packs[f"pack-{t}"]["pack"], methods))]
     results = run_units(units, out / "units", ray, resume, on_progress, workers=workers, threads=threads)
     table = {t: {m: r.as_dict() for m, r in summarise_units(results, t, episodes, methods).items()} for t in tasks}
     return table, {t: packs[f"pack-{t}"]["content"] for t in tasks}
+
+
+def _driver_calibrations(cache: dict, model: str, dtype: str | None, pack: str, methods) -> dict:
+    """`profiling.sweep.calibrations` measured here, in the driver alone (nothing when the precision does not calibrate)."""
+    from runtime.deploy import DeployConfig
+
+    if dtype is not None and not DeployConfig().calibrating(dtype):
+        return {}
+    from builders.units import worker_bundle
+    from profiling.sweep import calibrations
+    from runtime.pack import open_pack
+
+    return calibrations(worker_bundle(cache, model, dtype), open_pack(pack), methods)
 
 
 def bench_latency(calls_per_episode: int = 8, methods=METHODS, episodes: int = 3, dtype: str | None = None,

@@ -237,10 +237,13 @@ def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None
         from profiling.baselines import METHODS
         from profiling.sweep import episode_units, summarise_units
 
+        from profiling.sweep import calibrations
+
         pack = units.pack("sweep", lambda path: build_pack(dataset, path, bundle, preset="slow"))
         args = bundle_args(bundle)
         done = units.run("sweep", episode_units(args.pop("model"), args.pop("dtype"), pack, prof["task"], episodes,
-                                                workstation=workstation, prefix="sweep-", load=args))
+                                                workstation=workstation, prefix="sweep-", load=args,
+                                                calibrated=calibrations(bundle, open_pack(pack), METHODS)))
         results = summarise_units(done, prof["task"], episodes, METHODS, prefix="sweep-")
         return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
     d = Path(tempfile.mkdtemp(prefix="rmuscle-sweep-"))

@@ -58,14 +58,34 @@ class MethodResult:
                 "outcomes": list(self.outcomes)}
 
 
+def calibrations(bundle, pack, methods) -> dict[str, list[dict]]:
+    """Each cached method's cache calibration (`runtime.deploy.DeployConfig.calibrate`: timed, on in bf16),
+    measured once here → method → `Calibration.as_dict`s, for `episode`'s `calibrated`; {} where nothing
+    calibrates. A timing decision, made once, so that no two episodes of a run decide it apart."""
+    from runtime.deploy import DeployConfig
+
+    if pack is None or not DeployConfig().calibrating(bundle.precision.dtype):
+        return {}
+    out = {}
+    for method in methods:
+        policy = make_policy(method, bundle, pack)
+        try:
+            engine = getattr(policy, "engine", None)
+            if engine is not None and engine.calibrations:
+                out[method] = [c.as_dict() for c in engine.calibrations.values()]
+        finally:
+            policy.close()
+    return out
+
+
 def episode(bundle, pack, task: str, method: str, index: int, seed: int = 20_000, max_steps: int | None = None,
-            workstation: str = "synthetic") -> dict:
+            workstation: str = "synthetic", calibrated: list[dict] | None = None) -> dict:
     """Episode `index` of `method`: seed `seed + index`, region `index % 4`, a policy made for it alone, so
     that it is a pure function of its arguments (the same outcome in any process, in any order) →
-    success, calls, stalled, per-call latency and hits."""
+    success, calls, stalled, per-call latency and hits. `calibrated`: the method's `calibrations`."""
     cfg = station_config(workstation, task, image_size=bundle.spec.image_size, cameras=bundle.spec.cameras,
                          max_steps=max_steps)
-    policy = make_policy(method, bundle, pack)
+    policy = make_policy(method, bundle, pack, deploy_overrides={"calibrated": tuple(calibrated)} if calibrated else None)
     try:
         ep = run_episode(cfg, _Starting(PolicyActor(policy, name=method)), seed + index, index % 4,
                          bundle.cfg.chunk_size, keep_frames=False)
@@ -92,10 +112,11 @@ def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 2
           on_episode: Callable[[str, int, int], None] | None = None, workstation: str = "synthetic") -> dict[str, MethodResult]:
     """`max_steps`: None is the station's own episode budget (220 synthetic, 500 Meta-World)."""
     out = {}
+    calibrated = calibrations(bundle, pack, methods)
     for method in methods:
         eps = []
         for e in range(episodes):
-            eps.append(episode(bundle, pack, task, method, e, seed, max_steps, workstation))
+            eps.append(episode(bundle, pack, task, method, e, seed, max_steps, workstation, calibrated.get(method)))
             if on_episode:
                 on_episode(method, e + 1, episodes)
         out[method] = summarise(method, eps)
@@ -104,26 +125,29 @@ def sweep(bundle, pack, task: str, episodes: int, methods=METHODS, seed: int = 2
 
 def episode_unit(cache: dict, model: str, dtype: str | None, pack: str | None, task: str, method: str, index: int,
                  seed: int = 20_000, max_steps: int | None = None, workstation: str = "synthetic",
-                 config: str | None = None, tokenizer: str | None = None, lerobot_version: str | None = None) -> dict:
+                 config: str | None = None, tokenizer: str | None = None, lerobot_version: str | None = None,
+                 calibrated: list[dict] | None = None) -> dict:
     """`episode` as a unit (builders/units.py): the model and the pack load once per worker."""
     from builders.units import cached, worker_bundle
     from runtime.pack import open_pack
 
     bundle = worker_bundle(cache, model, dtype, config, tokenizer, lerobot_version)
     opened = cached(cache, ("pack", pack), lambda: open_pack(pack)) if pack else None
-    return episode(bundle, opened, task, method, index, seed, max_steps, workstation)
+    return episode(bundle, opened, task, method, index, seed, max_steps, workstation, calibrated)
 
 
 def episode_units(model: str, dtype: str | None, pack: str | None, task: str, episodes: int, methods=METHODS,
                   seed: int = 20_000, max_steps: int | None = None, workstation: str = "synthetic", prefix: str = "",
-                  load: dict | None = None):
+                  load: dict | None = None, calibrated: dict[str, list[dict]] | None = None):
     """One unit per (method, episode), named PREFIXTASK-METHOD-EPISODE, grouped by pack; `load` the model's
-    other load options (`builders.units.bundle_args`)."""
+    other load options (`builders.units.bundle_args`); `calibrated` the driver's `calibrations`."""
     from builders.units import Unit
 
     return [Unit(_unit_name(prefix, task, m, e), "profiling.sweep:episode_unit",
                  {"model": model, "dtype": dtype, "pack": pack, "task": task, "method": m, "index": e, "seed": seed,
-                  "max_steps": max_steps, "workstation": workstation, **(load or {})}, group=f"{model}|{dtype}|{pack}")
+                  "max_steps": max_steps, "workstation": workstation, **(load or {}),
+                  **({"calibrated": calibrated[m]} if calibrated and m in calibrated else {})},
+                 group=f"{model}|{dtype}|{pack}")
             for m in methods for e in range(episodes)]
 
 

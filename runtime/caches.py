@@ -93,6 +93,12 @@ class Calibration:
         return {"rho_p": self.ratios.rho_p, "rho_n": self.ratios.rho_n, "context": self.context.as_dict(),
                 "action": self.action.as_dict()}
 
+    @classmethod
+    def from_dict(cls, d: dict) -> "Calibration":
+        """`as_dict`'s inverse: a calibration measured elsewhere (once, by a run's driver) and handed on."""
+        phase = lambda p: PhaseCheck(float(p["cached_ms"]), float(p["dense_ms"]))  # noqa: E731
+        return cls(Ratios(float(d["rho_p"]), float(d["rho_n"])), phase(d["context"]), phase(d["action"]))
+
     def describe(self) -> str:
         off = [f"{name} cache off (cached {c.cached_ms:.2f} ms ≥ dense {c.dense_ms:.2f} ms)"
                for name, c in (("context", self.context), ("action", self.action)) if not c.pays]

@@ -82,6 +82,9 @@ class DeployConfig:
     # Time each cache's FFN against dense at each served ratio set, once, and run dense whichever does
     # not pay ("on" | "off" | "auto": on in bfloat16, where emulated GEMMs can make the masked path slower).
     calibrate: str = "auto"
+    # Calibrations measured elsewhere (`Calibration.as_dict`s), used instead of timing here at their ratios: a
+    # run's units take the driver's, so a timing decision never differs between the processes of one run.
+    calibrated: tuple[dict, ...] = ()
     # At a pack's load, beyond its checksums and value ranges: "sample" rebuilds SPOT_CHECK_ENTRIES entries from
     # their stored inputs (π0.5: the masks, one dense call each; X-VLA: proprio and domain), "full" every entry,
     # "none" nothing (`serve --verify`; serve defaults to sample).
@@ -336,7 +339,8 @@ class Engine:
         if not self.cfg.calibrating(self.bundle.precision.dtype):
             return None
         if ratios not in self.calibrations:
-            self.calibrations[ratios] = self.runner.calibrate(ratios, pack)
+            given = [c for c in map(Calibration.from_dict, self.cfg.calibrated) if c.ratios == ratios]
+            self.calibrations[ratios] = given[0] if given else self.runner.calibrate(ratios, pack)
             log.info("cache calibration %s", self.calibrations[ratios].describe())
         return self.calibrations[ratios]
 

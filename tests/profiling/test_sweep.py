@@ -51,3 +51,31 @@ def test_reference_pack_records_the_asked_episodes_per_region(tmp_path):
     pack = open_pack(reference_pack("stack_blocks", load_bundle("embedded"), tmp_path, episodes_per_region=1))
     assert len(np.unique(pack.array("entries/episode"))) == 4
     assert sorted(np.unique(pack.array("entries/region"))) == [0, 1, 2, 3]
+
+
+def test_episodes_take_the_drivers_calibration_and_never_time_their_own(tmp_path, monkeypatch):
+    """bf16 turns a cache off by timing it: a run's episodes (on any worker) take the one decision its driver
+    measured, so no two episodes of a run decide it apart; float32 does not calibrate at all."""
+    from profiling.baselines import make_policy
+    from profiling.evaluate import reference_pack
+    from profiling.sweep import calibrations, episode
+    from runtime.caches import Calibration
+    from runtime.pack import open_pack
+    from runtime.pi05.runner import Pi05Runner
+    from runtime.policy import load_bundle
+
+    bundle = load_bundle("embedded", dtype="bfloat16")
+    pack = open_pack(reference_pack("bottle_to_pad", bundle, tmp_path, episodes_per_region=1))
+    measured = calibrations(bundle, pack, ("vanilla", "rmuscle_default"))
+    assert list(measured) == ["rmuscle_default"] and len(measured["rmuscle_default"]) == 1
+    off = {"cached_ms": 2.0, "dense_ms": 1.0}
+    forced = [{**measured["rmuscle_default"][0], "context": off, "action": off}]
+    monkeypatch.setattr(Pi05Runner, "calibrate", lambda *a: pytest.fail("an episode timed its own calibration"))
+    policy = make_policy("rmuscle_default", bundle, pack, deploy_overrides={"calibrated": tuple(forced)})
+    try:
+        assert list(policy.engine.calibrations.values()) == [Calibration.from_dict(forced[0])]
+    finally:
+        policy.close()
+    ep = episode(bundle, pack, "bottle_to_pad", "rmuscle_default", 0, max_steps=30, calibrated=forced)
+    assert ep["calls"] >= 1
+    assert calibrations(load_bundle("embedded", dtype="float32"), pack, ("rmuscle_default",)) == {}
