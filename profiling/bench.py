@@ -18,7 +18,7 @@ from runtime.family import family_of_config_name
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
               "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate",
               "precision": "profiling.bench_precision", "depth": "profiling.bench_depth", "refusal": "profiling.bench_refusal",
-              "lerobot": "profiling.bench_lerobot"}
+              "lerobot": "profiling.bench_lerobot", "scale": "profiling.bench_scale"}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -265,3 +265,17 @@ def test_a_two_pack_build_on_two_nodes_has_the_local_builds_hashes(cluster, two_
                 "--fidelity-calls", "2", "--min-entries", "0", "--unit-threads", "1", "--json")
     strip = lambda out: [[(c["name"], c["ok"]) for c in p["checks"]] for p in json.loads(out)["packs"]]  # noqa: E731
     assert strip(r.stdout) == strip(here.stdout)
+
+
+def test_a_profile_sweep_on_two_nodes_chooses_what_one_process_chooses(cluster, two_datasets, tmp_path):
+    """The fidelity candidates and the sweep's episodes as units: the same ratios, figures and outcomes."""
+    from profiling.profile import profile
+
+    runs = {}
+    for where, ray in (("here", None), ("ray", cluster.address)):
+        prof = profile(two_datasets / "bottle", "embedded", max_calls=20, sweep_episodes=1, fidelity_calls=2,
+                       dtype="float32", work=tmp_path / where, ray=ray, workers=2, threads=1)
+        runs[where] = ((prof["rho_p"], prof["rho_n"]), prof["fidelity"],
+                       {m: r["outcomes"] for m, r in prof["sweep"]["methods"].items()})
+    assert runs["ray"] == runs["here"]
+    assert len(list((tmp_path / "ray" / "units").glob("sweep-*.json"))) == len(runs["here"][2])
