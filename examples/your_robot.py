@@ -145,7 +145,6 @@ def compare(out: Path, episodes: int, tasks: tuple[str, ...]) -> dict:
     from builders.record import RecordSettings, record
     from builders.rollout import PolicyActor, run_episode
     from builders.serving import ServeOptions, assemble
-    from builders.workstation import StationConfig
     from profiling.evaluate import REFS_PER_REGION
     from profiling.sweep import mcnemar, sweep
     from runtime.client import WebsocketPolicy
