@@ -87,11 +87,32 @@ def cached(cache: dict, key, make: Callable):
     return cache[key]
 
 
+def shared_path(url) -> str:
+    """A path as a unit gets it: a local one made absolute (a worker need not run in the driver's working
+    folder), a URL as given."""
+    url = str(url)
+    if "://" in url and not url.startswith("file://"):
+        return url
+    return str(Path(url.removeprefix("file://")).resolve())
+
+
+def load_args(model: str, dtype: str | None, config: str | None = None, tokenizer=None,
+              lerobot_version: str | None = None) -> dict:
+    """`worker_bundle`'s arguments, JSON: a model that is a local folder and the tokenizer as absolute paths,
+    a model name ("embedded") as given."""
+    return {"model": shared_path(model) if Path(str(model)).exists() else str(model), "dtype": dtype, "config": config,
+            "tokenizer": shared_path(tokenizer) if tokenizer else None, "lerobot_version": lerobot_version}
+
+
 def bundle_args(bundle) -> dict:
-    """How a worker loads `bundle` again (`worker_bundle`'s arguments, JSON): its source, load options, precision."""
+    """How a worker loads `bundle` again (`worker_bundle`'s arguments): its source, load options, precision."""
     opts = bundle.meta.get("load_options") or {}
-    return {"model": bundle.source, "dtype": bundle.cfg.dtype, "config": opts.get("config"),
-            "tokenizer": opts.get("tokenizer"), "lerobot_version": opts.get("lerobot_version")}
+    return load_args(bundle.source, bundle.cfg.dtype, opts.get("config"), opts.get("tokenizer"), opts.get("lerobot_version"))
+
+
+def _bundle_key(model: str, dtype: str | None = None, config: str | None = None, tokenizer: str | None = None,
+                lerobot_version: str | None = None) -> tuple:
+    return ("bundle", model, dtype, config, tokenizer, lerobot_version)
 
 
 def worker_bundle(cache: dict, model: str, dtype: str | None = None, config: str | None = None,
@@ -99,9 +120,15 @@ def worker_bundle(cache: dict, model: str, dtype: str | None = None, config: str
     """The model a unit runs, loaded once per worker."""
     from runtime.policy import load_bundle
 
-    return cached(cache, ("bundle", model, dtype, config, tokenizer, lerobot_version),
+    return cached(cache, _bundle_key(model, dtype, config, tokenizer, lerobot_version),
                   lambda: load_bundle(model, config=config, tokenizer=tokenizer, dtype=dtype,
                                       lerobot_version=lerobot_version))
+
+
+def holding(bundle) -> dict:
+    """A cache for `run_units`' local worker that already holds the caller's `bundle`: units run here reuse it
+    instead of loading the model again."""
+    return {_bundle_key(**bundle_args(bundle)): bundle}
 
 
 def default_threads() -> int:
@@ -148,11 +175,12 @@ def kept_result(out: Path | None, unit: Unit, threads: int | None = None) -> dic
 
 def run_units(units: Iterable[Unit], out: Path | None = None, ray: str | None = None, resume: bool = False,
               on_progress: Callable[[Progress], None] | None = None, retries: int = 2,
-              workers: int | None = None, threads: int | None = None) -> dict[str, dict]:
+              workers: int | None = None, threads: int | None = None, cache: dict | None = None) -> dict[str, dict]:
     """Every unit's result, by name, in the order given. `ray` None runs them here, one after another (no Ray
     import); "auto" joins the Ray instance `ray start` made or starts a local one over every core; any other
     value is a cluster address. `workers` caps the Ray workers (default: as many as the cluster's CPUs hold
-    at `threads` each); `threads` (default `default_threads()`) is what every unit runs on, anywhere."""
+    at `threads` each); `threads` (default `default_threads()`) is what every unit runs on, anywhere. `cache`:
+    the local worker's, when a caller runs several runs here (what it loaded stays for the next)."""
     units = list(units)
     threads = threads or default_threads()
     names = [u.name for u in units]
@@ -177,7 +205,7 @@ def run_units(units: Iterable[Unit], out: Path | None = None, ray: str | None = 
 
     if pending:
         if ray is None:
-            cache: dict = {}
+            cache = {} if cache is None else cache
             with _threads(threads):
                 for unit in pending:
                     progress.running = 1

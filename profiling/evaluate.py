@@ -86,22 +86,24 @@ def units_quality(tasks, episodes: int, methods, out: Path, refs_per_region: int
     """`tiny_quality` as units (builders/units.py) under `out`: first one pack per task, then one unit per
     (task, method, episode), each written as it ends, here or on Ray → (per-task table, each pack's digest).
     The same table with or without Ray and for any number of workers; `resume` redoes only unfinished units."""
-    from builders.units import Unit, run_units
+    from builders.units import Unit, load_args, run_units
     from profiling.sweep import episode_units, summarise_units
 
-    out = Path(out)
+    out = Path(out).resolve()  # every worker reads the packs under it
+    model = load_args(model, dtype)["model"]
+    local: dict = {}  # what units run here load (the model), kept across this function's runs and the driver's own
     if not resume:
         for d in (out / "units", out / "work"):
             shutil.rmtree(d, ignore_errors=True)
     packs = run_units([Unit(f"pack-{t}", "profiling.evaluate:pack_unit",
                             {"task": t, "model": model, "dtype": dtype, "root": str(out / "work"),
                              "refs_per_region": refs_per_region, "workstation": workstation}, group=model)
-                       for t in tasks], out / "units", ray, resume, on_progress, workers=workers, threads=threads)
-    driver: dict = {}  # the model, when the driver calibrates
+                       for t in tasks], out / "units", ray, resume, on_progress, workers=workers, threads=threads,
+                      cache=local)
     units = [u for t in tasks for u in episode_units(model, dtype, packs[f"pack-{t}"]["pack"], t, episodes, methods,
                                                      workstation=workstation,
-                                                     calibrated=_driver_calibrations(driver, model, dtype, packs[f"pack-{t}"]["pack"], methods))]
-    results = run_units(units, out / "units", ray, resume, on_progress, workers=workers, threads=threads)
+                                                     calibrated=_driver_calibrations(local, model, dtype, packs[f"pack-{t}"]["pack"], methods))]
+    results = run_units(units, out / "units", ray, resume, on_progress, workers=workers, threads=threads, cache=local)
     table = {t: {m: r.as_dict() for m, r in summarise_units(results, t, episodes, methods).items()} for t in tasks}
     return table, {t: packs[f"pack-{t}"]["content"] for t in tasks}
 

@@ -87,6 +87,12 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         "sweep": None,
     }
     out = plain(out)
+    if work is not None:
+        from builders.units import holding
+
+        par = _Units(Path(work), ray, resume, workers, on_progress, threads, holding(bundle))
+    else:
+        par = None
     if fidelity_calls:
         from profiling.validate import Thresholds
         from runtime.ratios import PRESETS
@@ -97,7 +103,6 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
         if on_progress:
             on_progress("fidelity", 0, 1)
-        par = None if work is None else _Units(Path(work), ray, resume, workers, on_progress, threads)
         out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source, par)
         if on_progress:
             on_progress("fidelity", 1, 1)
@@ -106,8 +111,7 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         out["coverage_at_chosen"] = {"p": cov.value_at(f, tokens["mean"]["input_ranked"], out["rho_p"]),
                                      "n": cov.value_at(f, neurons["mean"], out["rho_n"])}
     if sweep_episodes:
-        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress,
-                                 None if work is None else _Units(Path(work), ray, resume, workers, on_progress, threads))
+        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress, par)
     out["seconds"] = time.perf_counter() - t0
     if plots is not None:
         out["plots"] = write_plots(out, Path(plots))
@@ -125,13 +129,14 @@ class _Units:
     workers: int | None
     on_progress: Callable | None
     threads: int | None = None
+    cache: dict | None = None  # the local worker's, holding the driver's model (`builders.units.holding`)
 
     def run(self, what: str, units: list) -> dict:
         from builders.units import run_units
 
         report = (lambda p: self.on_progress(what, p.done, p.total)) if self.on_progress else None
         return run_units(units, self.work / "units", self.ray, self.resume, report, workers=self.workers,
-                         threads=self.threads)
+                         threads=self.threads, cache=self.cache)
 
     def pack(self, name: str, build: Callable[[str], object]) -> str:
         """A scratch pack under `work`, built here (kept when resuming and it opens)."""

@@ -123,28 +123,29 @@ def _build_units(datasets, out, model, config, tokenizer, lerobot_version, dtype
     from dataclasses import asdict
 
     from builders.pack_writer import check_target
-    from builders.units import Unit, ray_address, run_units
+    from builders.units import Unit, load_args, ray_address, run_units, shared_path
     from rmuscle_cli.output import unit_progress
-    from runtime.precision import resolve
 
-    targets = pack_targets(datasets, out)
+    targets = [shared_path(t) for t in pack_targets(datasets, out)]
     local_out = "://" not in out or out.startswith("file://")
     if resume and not local_out:
         raise BadInputError("--resume keeps the finished builds' summaries beside the packs: it needs a local --out")
     units = []
-    precision = resolve(opt.DtypeChoice(dtype).value).dtype  # the driver's: every node builds in the same one
+    precision = None
     for dataset, target in zip(datasets, targets):
         prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
                            arms, lerobot_version=lerobot_version)
+        for line in prep.choices:
+            opt.say(line)
+        precision = precision or opt.say_precision(dtype)["dtype"]  # the driver's: every node builds in the same one
         m = prep.model
+        load = load_args(m.model, precision, m.config, m.tokenizer, m.lerobot_version)
         units.append(Unit(f"pack-{Path(target).name.removesuffix('.zarr')}", "builders.build_pack:build_pack_unit", {
-            "dataset": str(dataset.resolve()), "out": target, "dtype": precision,
-            "model": str(Path(m.model).resolve()) if Path(m.model).exists() else m.model,
-            "config": m.config, "tokenizer": str(m.tokenizer) if m.tokenizer else None,
-            "lerobot_version": m.lerobot_version, "profile": str(profile.resolve()) if profile else None,
+            "dataset": str(dataset.resolve()), "out": target, **load,
+            "profile": str(profile.resolve()) if profile else None,
             "preset": preset.value if preset else None, "task": task, "storage_options": storage_options(target),
             "source": asdict(prep.source), "arms": arms, "base": base, "admit": Admit(admit).value,
-            "max_new_episodes": max_new_episodes, "overwrite": overwrite}, group=f"{m.model}|{precision}"))
+            "max_new_episodes": max_new_episodes, "overwrite": overwrite}, group=f"{load['model']}|{precision}"))
     folder = Path(out.removeprefix("file://"))
     units_dir = (folder if len(datasets) > 1 else folder.parent) / ".rmuscle-units" if local_out else None
     kept = set()

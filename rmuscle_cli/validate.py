@@ -100,21 +100,22 @@ def _validate_units(packs, model, config, tokenizer, lerobot_version, dtype, th,
     from dataclasses import asdict
     from pathlib import Path
 
-    from builders.units import Unit, ray_address, run_units
+    from builders.units import Unit, load_args, ray_address, run_units, shared_path
     from rmuscle_cli.output import unit_progress
     from runtime.pack import open_pack
-    from runtime.precision import resolve
 
-    precision = resolve(opt.DtypeChoice(dtype).value).dtype  # the driver's: every node checks in the same one
-    units = []
+    units, precision = [], None
     for i, pack in enumerate(packs):
         opened = open_pack(pack, storage_options(pack))
-        m = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version).model
+        prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version)
+        for line in prep.choices:
+            opt.say(line)
+        precision = precision or opt.say_precision(dtype)["dtype"]  # the driver's: every node checks in the same one
+        m = prep.model
+        load = load_args(m.model, precision, m.config, m.tokenizer, m.lerobot_version)
         units.append(Unit(f"validate-{i:03d}-{Path(pack.rstrip('/')).name}", "profiling.validate:validate_unit", {
-            "url": pack, "model": str(Path(m.model).resolve()) if Path(m.model).exists() else m.model,
-            "dtype": precision, "thresholds": asdict(th), "storage_options": storage_options(pack), "config": m.config,
-            "tokenizer": str(m.tokenizer) if m.tokenizer else None, "lerobot_version": m.lerobot_version},
-            group=f"{m.model}|{precision}"))
+            "url": shared_path(pack), **load, "thresholds": asdict(th), "storage_options": storage_options(pack)},
+            group=f"{load['model']}|{precision}"))
     with unit_progress("validating packs") as on_progress:
         reports = list(run_units(units, None, ray_address(ray), on_progress=on_progress, workers=workers,
                                  threads=threads).values())
