@@ -42,6 +42,13 @@ def threads_of(cache: dict) -> dict:
     return {"threads": torch.get_num_threads()}
 
 
+def held_bundle(cache: dict, model: str, dtype: str) -> dict:
+    from builders.units import worker_bundle
+
+    held = next(iter(cache.values()), None)
+    return {"same": held is not None and worker_bundle(cache, model, dtype) is held}
+
+
 def raises(cache: dict) -> dict:
     raise ValueError("a bad input in this unit")
 
@@ -113,6 +120,30 @@ def test_without_resume_every_unit_runs_again(tmp_path):
     run_units(squares(2, log), out=tmp_path / "u")
     run_units(squares(2, log), out=tmp_path / "u")
     assert len(log.read_text().splitlines()) == 4
+
+
+def test_units_get_absolute_local_paths_and_urls_as_given(tmp_path, monkeypatch):
+    """A worker on another node does not run in the driver's working folder."""
+    from builders.units import load_args, shared_path
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "ckpt").mkdir()
+    assert shared_path("packs/a.zarr") == str(tmp_path / "packs" / "a.zarr")
+    assert shared_path("s3://bucket/a.zarr") == "s3://bucket/a.zarr"
+    args = load_args("ckpt", "float32", tokenizer="tok/tokenizer.model")
+    assert args["model"] == str(tmp_path / "ckpt") and args["tokenizer"] == str(tmp_path / "tok" / "tokenizer.model")
+    assert load_args("embedded", None)["model"] == "embedded"
+
+
+def test_a_local_run_reuses_the_model_its_caller_holds():
+    import types
+
+    from builders.units import holding
+
+    bundle = types.SimpleNamespace(source="embedded", cfg=types.SimpleNamespace(dtype="float32"), meta={})
+    rs = run_units([Unit("b", "tests.builders.test_units:held_bundle", {"model": "embedded", "dtype": "float32"})],
+                   cache=holding(bundle))
+    assert rs["b"]["same"]
 
 
 def test_ray_without_the_extra_is_refused_naming_it(monkeypatch):
