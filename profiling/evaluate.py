@@ -41,30 +41,6 @@ def reference_pack(task: str, bundle, root: Path, episodes_per_region: int = REF
     return root / f"{task}.zarr"
 
 
-def tiny_quality(tasks, episodes: int, methods=METHODS, on_episode: Callable | None = None,
-                 refs_per_region: int = REFS_PER_REGION, dtype: str | None = None, model: str = "embedded",
-                 workstation: str = "synthetic") -> dict:
-    """Closed-loop success of `methods` with the embedded policy (or `model`) run in `dtype` (None: as
-    shipped, float32); the episodes' seeds depend on neither, so two precisions or two model families
-    pair episode by episode."""
-    from profiling.sweep import sweep
-    from runtime.pack import open_pack
-    from runtime.policy import load_bundle
-
-    bundle = load_bundle(model, dtype=dtype)
-    d = Path(tempfile.mkdtemp(prefix="rmuscle-eval-"))
-    out = {}
-    try:
-        for task in tasks:
-            pack = open_pack(reference_pack(task, bundle, d, episodes_per_region=refs_per_region, workstation=workstation))
-            res = sweep(bundle, pack, task, episodes, methods, workstation=workstation,
-                        on_episode=(lambda m, i, n, task=task: on_episode(task, m, i, n)) if on_episode else None)
-            out[task] = {m: r.as_dict() for m, r in res.items()}
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
-    return out
-
-
 def pack_unit(cache: dict, task: str, model: str, dtype: str | None, root: str, refs_per_region: int,
               workstation: str) -> dict:
     """A task's reference pack as a unit: recorded and built afresh under `root` → its path and content digest."""
@@ -83,9 +59,11 @@ def units_quality(tasks, episodes: int, methods, out: Path, refs_per_region: int
                   dtype: str | None = None, model: str = "embedded", workstation: str = "synthetic",
                   ray: str | None = None, resume: bool = False, workers: int | None = None,
                   on_progress: Callable | None = None, threads: int | None = None) -> tuple[dict, dict]:
-    """`tiny_quality` as units (builders/units.py) under `out`: first one pack per task, then one unit per
-    (task, method, episode), each written as it ends, here or on Ray → (per-task table, each pack's digest).
-    The same table with or without Ray and for any number of workers; `resume` redoes only unfinished units."""
+    """Closed-loop success of `methods` with `model` run in `dtype` (None: as shipped), as units
+    (builders/units.py) under `out`: first one reference pack per task, then one unit per (task, method,
+    episode), each written as it ends, here or on Ray → (per-task table, each pack's digest). The episodes'
+    seeds depend on neither model nor precision, so two precisions or two families pair episode by episode;
+    the same table with or without Ray and for any number of workers; `resume` redoes only unfinished units."""
     from builders.units import Unit, load_args, run_units
     from profiling.sweep import episode_units, summarise_units
 
@@ -202,7 +180,7 @@ def pooled(per_task: dict) -> dict:
     return out
 
 
-def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, episodes: int | None = None,
+def run(quick: bool = False, tasks=None, episodes: int | None = None,
         methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
         refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench",
         workstation: str = "synthetic", model: str | None = None, out: Path | None = None, ray: str | None = None,
@@ -212,8 +190,8 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (MT10's first
     three tasks by default) with `model`, a policy trained there: none ships yet, so it must be named.
 
-    With `out` the closed loop runs as units written under it (resumable; `ray` runs them on a cluster, see
-    `units_quality`); the latency replay then runs here alone, after every unit has ended."""
+    The closed loop runs as units written under `out` (None: a scratch folder; resumable; `ray` runs them on a
+    cluster, see `units_quality`); the latency replay then runs here alone, after every unit has ended."""
     t0 = time.perf_counter()
     if workstation == "synthetic":
         default_tasks = TASKS
@@ -231,13 +209,13 @@ def run(quick: bool = False, on_episode: Callable | None = None, tasks=None, epi
     from runtime.family import family_of_config_name
 
     model = model or family_of_config_name(config).embedded  # the config's family's embedded policy, by default
-    digests = None
-    if out is None:
-        per_task = tiny_quality(tasks, episodes, methods, on_episode=on_episode, refs_per_region=refs_per_region,
-                                dtype=dtype, model=model, workstation=workstation)
-    else:
-        per_task, digests = units_quality(tasks, episodes, methods, out, refs_per_region, dtype, model, workstation,
-                                          ray, resume, workers, on_progress, threads)
+    scratch = Path(tempfile.mkdtemp(prefix="rmuscle-eval-")) if out is None else None
+    try:
+        per_task, digests = units_quality(tasks, episodes, methods, out or scratch, refs_per_region, dtype, model,
+                                          workstation, ray, resume, workers, on_progress, threads)
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
     by_method = pooled(per_task)
     bench = bench_latency(4 if quick else 10, methods, episodes=bench_episodes or (1 if quick else 3), dtype=dtype,
                           config=config)

@@ -7,7 +7,9 @@ Writes `profile.json` (schema: `builders.profile_format.PROFILE_SCHEMA`, documen
 from __future__ import annotations
 
 import shutil
+import tempfile
 import time
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Callable
@@ -31,9 +33,9 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
             threads: int | None = None) -> dict:
     """`model`: 'embedded', a checkpoint directory or a `Bundle`; `source`: a `CallSource` for
     datasets rMuscle did not record; `max_error_vs_noise` None: validate's default threshold; `dtype`
-    the precision to run in (None: the model's as given). With `work` (a folder every worker reads) the
-    fidelity candidates and the sweep's episodes run as units (builders/units.py), here or on `ray`,
-    their results written there as each ends (`resume` keeps them); the same profile either way."""
+    the precision to run in (None: the model's as given). The fidelity candidates and the sweep's episodes
+    run as units (builders/units.py), here or on `ray`, their results written under `work` (a folder every
+    worker reads; None: a scratch folder) as each ends (`resume` keeps them); the same profile either way."""
     from builders.episodes import load_calls
     from runtime.policy import load_bundle
 
@@ -87,31 +89,30 @@ def profile(dataset: Path, model="embedded", coverage_p: float = 0.8, coverage_n
         "sweep": None,
     }
     out = plain(out)
-    if work is not None:
-        from builders.units import holding
+    from builders.units import holding
 
-        par = _Units(Path(work), ray, resume, workers, on_progress, threads, holding(bundle))
-    else:
-        par = None
-    if fidelity_calls:
-        from profiling.validate import Thresholds
-        from runtime.ratios import PRESETS
+    # The candidates' and the sweep's units and scratch packs: under `work`, else a folder of this run's own.
+    with nullcontext(work) if work is not None else tempfile.TemporaryDirectory(prefix="rmuscle-profile-") as where:
+        par = _Units(Path(where), ray, resume, workers, on_progress, threads, holding(bundle))
+        if fidelity_calls:
+            from profiling.validate import Thresholds
+            from runtime.ratios import PRESETS
 
-        th = Thresholds(fidelity_calls=fidelity_calls)
-        if max_error_vs_noise is not None:
-            th.max_error_vs_noise = max_error_vs_noise
-        candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
-        if on_progress:
-            on_progress("fidelity", 0, 1)
-        out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source, par)
-        if on_progress:
-            on_progress("fidelity", 1, 1)
-        out["choice"] = _choose(out["fidelity"]["ratios"])
-        out["rho_p"], out["rho_n"] = out["choice"]["rho_p"], out["choice"]["rho_n"]
-        out["coverage_at_chosen"] = {"p": cov.value_at(f, tokens["mean"]["input_ranked"], out["rho_p"]),
-                                     "n": cov.value_at(f, neurons["mean"], out["rho_n"])}
-    if sweep_episodes:
-        out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, on_progress, par)
+            th = Thresholds(fidelity_calls=fidelity_calls)
+            if max_error_vs_noise is not None:
+                th.max_error_vs_noise = max_error_vs_noise
+            candidates = {"chosen": (rho_p, rho_n), **{k: (r.rho_p, r.rho_n) for k, r in PRESETS.items()}}
+            if on_progress:
+                on_progress("fidelity", 0, 1)
+            out["fidelity"] = fidelity_of_ratios(dataset, bundle, candidates, th, source, par)
+            if on_progress:
+                on_progress("fidelity", 1, 1)
+            out["choice"] = _choose(out["fidelity"]["ratios"])
+            out["rho_p"], out["rho_n"] = out["choice"]["rho_p"], out["choice"]["rho_n"]
+            out["coverage_at_chosen"] = {"p": cov.value_at(f, tokens["mean"]["input_ranked"], out["rho_p"]),
+                                         "n": cov.value_at(f, neurons["mean"], out["rho_n"])}
+        if sweep_episodes:
+            out["sweep"] = run_sweep(dataset, bundle, out, sweep_episodes, par)
     out["seconds"] = time.perf_counter() - t0
     if plots is not None:
         out["plots"] = write_plots(out, Path(plots))
@@ -155,36 +156,21 @@ class _Units:
         return str(path)
 
 
-def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th, source=None,
-                       units: _Units | None = None) -> dict:
-    """`validate`'s fidelity check for each candidate (ρp, ρn) on a scratch pack built from the
-    dataset (masks at the largest ρn): whether it passes what decides, and the measured figures.
-    With `units`, one unit per candidate."""
-    import tempfile
-
+def fidelity_of_ratios(dataset: Path, bundle, candidates: dict[str, tuple[float, float]], th, source,
+                       units: _Units) -> dict:
+    """`validate`'s fidelity check for each candidate (ρp, ρn), one unit each, on a scratch pack built from the
+    dataset (masks at the largest ρn): whether it passes what decides, and the measured figures."""
     from builders.build_pack import build_pack
-    from runtime.pack import open_pack
+    from builders.units import Unit, bundle_args
     from runtime.ratios import Ratios
 
     top = Ratios(max(p for p, _ in candidates.values()), max(n for _, n in candidates.values()))
-    build = lambda path: build_pack(dataset, path, bundle, ratios=top, source=source)  # noqa: E731
-    if units is not None:
-        from builders.units import Unit, bundle_args
-
-        pack = units.pack("fidelity", build)
-        done = units.run("fidelity", [Unit(f"fidelity-{name}", "profiling.profile:fidelity_unit",
-                                           {"pack": pack, "name": name, "rho_p": p, "rho_n": n, "thresholds": asdict(th),
-                                            **bundle_args(bundle)}, group=pack)
-                                      for name, (p, n) in candidates.items()])
-        return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": list(done.values())}
-    d = Path(tempfile.mkdtemp(prefix="rmuscle-fidelity-"))
-    try:
-        build(str(d / "pack.zarr"))
-        pack = open_pack(d / "pack.zarr")
-        out = [_fidelity_point(pack, bundle, th, name, p, n) for name, (p, n) in candidates.items()]
-        return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": out}
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
+    pack = units.pack("fidelity", lambda path: build_pack(dataset, path, bundle, ratios=top, source=source))
+    done = units.run("fidelity", [Unit(f"fidelity-{name}", "profiling.profile:fidelity_unit",
+                                       {"pack": pack, "name": name, "rho_p": p, "rho_n": n, "thresholds": asdict(th),
+                                        **bundle_args(bundle)}, group=pack)
+                                  for name, (p, n) in candidates.items()])
+    return {"calls": th.fidelity_calls, "max_error_vs_noise": th.max_error_vs_noise, "ratios": list(done.values())}
 
 
 def _fidelity_point(pack, bundle, th, name: str, p: float, n: float) -> dict:
@@ -227,39 +213,22 @@ def _choose(results: list[dict]) -> dict:
             "ok": True, "reason": f"the coverage choice fails validate's fidelity check: {chosen['detail']}"}
 
 
-def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, on_progress=None, units: _Units | None = None) -> dict:
-    """Closed-loop episodes per method, with a pack built from the dataset (masks at Slow's ρn); with `units`,
-    one unit per (method, episode)."""
-    import tempfile
-
+def run_sweep(dataset: Path, bundle, prof: dict, episodes: int, units: _Units) -> dict:
+    """Closed-loop episodes per method, one unit per (method, episode), with a pack built from the dataset
+    (masks at Slow's ρn, which serve every preset)."""
     from builders.build_pack import build_pack
-    from profiling.sweep import sweep
+    from builders.units import bundle_args
+    from profiling.baselines import METHODS
+    from profiling.sweep import calibrations, episode_units, summarise_units
     from runtime.pack import open_pack
 
-    workstation = prof.get("workstation", "synthetic")
-    if units is not None:
-        from builders.units import bundle_args
-        from profiling.baselines import METHODS
-        from profiling.sweep import episode_units, summarise_units
-
-        from profiling.sweep import calibrations
-
-        pack = units.pack("sweep", lambda path: build_pack(dataset, path, bundle, preset="slow"))
-        args = bundle_args(bundle)
-        done = units.run("sweep", episode_units(args.pop("model"), args.pop("dtype"), pack, prof["task"], episodes,
-                                                workstation=workstation, prefix="sweep-", load=args,
-                                                calibrated=calibrations(bundle, open_pack(pack), METHODS)))
-        results = summarise_units(done, prof["task"], episodes, METHODS, prefix="sweep-")
-        return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
-    d = Path(tempfile.mkdtemp(prefix="rmuscle-sweep-"))
-    try:
-        build_pack(dataset, str(d / "pack.zarr"), bundle, preset="slow")  # ρn 0.75 masks serve every preset
-        pack = open_pack(d / "pack.zarr")
-        cb = (lambda m, i, n: on_progress(f"sweep {m}", i, n)) if on_progress else None
-        results = sweep(bundle, pack, prof["task"], episodes, on_episode=cb, workstation=workstation)
-        return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
-    finally:
-        shutil.rmtree(d, ignore_errors=True)
+    pack = units.pack("sweep", lambda path: build_pack(dataset, path, bundle, preset="slow"))
+    args = bundle_args(bundle)
+    done = units.run("sweep", episode_units(args.pop("model"), args.pop("dtype"), pack, prof["task"], episodes,
+                                            workstation=prof.get("workstation", "synthetic"), prefix="sweep-",
+                                            load=args, calibrated=calibrations(bundle, open_pack(pack), METHODS)))
+    results = summarise_units(done, prof["task"], episodes, METHODS, prefix="sweep-")
+    return {"episodes_per_method": episodes, "methods": {k: v.as_dict() for k, v in results.items()}}
 
 
 def write_plots(prof: dict, d: Path) -> dict:
