@@ -123,7 +123,7 @@ def _build_units(datasets, out, model, config, tokenizer, lerobot_version, dtype
     from dataclasses import asdict
 
     from builders.pack_writer import check_target
-    from builders.units import Unit, load_args, ray_address, run_units, shared_path
+    from builders.units import Unit, ray_address, run_units, shared_path
     from rmuscle_cli.output import unit_progress
 
     targets = [shared_path(t) for t in pack_targets(datasets, out)]
@@ -135,11 +135,8 @@ def _build_units(datasets, out, model, config, tokenizer, lerobot_version, dtype
     for dataset, target in zip(datasets, targets):
         prep = opt.prepare(dataset, model, config, tokenizer, call_every, success_episodes, failed_episodes, camera_map,
                            arms, lerobot_version=lerobot_version)
-        for line in prep.choices:
-            opt.say(line)
-        precision = precision or opt.say_precision(dtype)["dtype"]  # the driver's: every node builds in the same one
-        m = prep.model
-        load = load_args(m.model, precision, m.config, m.tokenizer, m.lerobot_version)
+        load = opt.unit_model(prep, dtype, precision)
+        precision = load["dtype"]
         units.append(Unit(f"pack-{Path(target).name.removesuffix('.zarr')}", "builders.build_pack:build_pack_unit", {
             "dataset": str(dataset.resolve()), "out": target, **load,
             "profile": str(profile.resolve()) if profile else None,

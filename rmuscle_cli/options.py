@@ -155,6 +155,17 @@ def prepare_pack(attrs: dict, url: str, model: str | None, config: str | None, t
     return prep
 
 
+def unit_model(prep: Prepared, dtype: DtypeChoice | str, precision: str | None) -> dict:
+    """A prepared model as a unit loads it (`builders.units.load_args`), its choices said here; `precision` the
+    run's, once resolved (None: resolve it and say it now: every node runs in the driver's)."""
+    from builders.units import load_args
+
+    for line in prep.choices:
+        say(line)
+    m = prep.model
+    return load_args(m.model, precision or say_precision(dtype)["dtype"], m.config, m.tokenizer, m.lerobot_version)
+
+
 def load_model(prep: Prepared, dtype: DtypeChoice | str = "auto"):
     """The prepared model, loaded (said: its precision, and a recorded model whose weights changed since) →
     (bundle, the JSON keys of what was said)."""

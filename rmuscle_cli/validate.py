@@ -100,7 +100,7 @@ def _validate_units(packs, model, config, tokenizer, lerobot_version, dtype, th,
     from dataclasses import asdict
     from pathlib import Path
 
-    from builders.units import Unit, load_args, ray_address, run_units, shared_path
+    from builders.units import Unit, ray_address, run_units, shared_path
     from rmuscle_cli.output import unit_progress
     from runtime.pack import open_pack
 
@@ -108,11 +108,8 @@ def _validate_units(packs, model, config, tokenizer, lerobot_version, dtype, th,
     for i, pack in enumerate(packs):
         opened = open_pack(pack, storage_options(pack))
         prep = opt.prepare_pack(opened.attrs, pack, model, config, tokenizer, lerobot_version)
-        for line in prep.choices:
-            opt.say(line)
-        precision = precision or opt.say_precision(dtype)["dtype"]  # the driver's: every node checks in the same one
-        m = prep.model
-        load = load_args(m.model, precision, m.config, m.tokenizer, m.lerobot_version)
+        load = opt.unit_model(prep, dtype, precision)
+        precision = load["dtype"]
         units.append(Unit(f"validate-{i:03d}-{Path(pack.rstrip('/')).name}", "profiling.validate:validate_unit", {
             "url": shared_path(pack), **load, "thresholds": asdict(th), "storage_options": storage_options(pack)},
             group=f"{load['model']}|{precision}"))
