@@ -33,6 +33,7 @@ class ServeOptions:
     verify: str = "sample"  # runtime.deploy.DeployConfig.verify: sample | full | none
     camera_map: dict[str, str] = field(default_factory=dict)  # robot camera → checkpoint camera
     lerobot_version: str | None = None  # --lerobot-version, for a checkpoint whose files cannot tell
+    skip_steps: int = 0  # runtime.deploy.DeployConfig.skip_steps
 
     def model_args(self) -> list[str]:
         """The model options again, for the learner's child processes."""
@@ -102,7 +103,7 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     # Packs a learner adds later are served at the preset when one was given, else at their own ratios.
     deploy = DeployConfig(fallback_cosine=opts.fallback_cosine, dense=opts.dense, ratios=base,
                           pack_ratios={p.url: served(p) for p in packs}, ratios_source=source, calibrate=opts.calibrate,
-                          verify=opts.verify)
+                          verify=opts.verify, skip_steps=opts.skip_steps)
     registry = PackRegistry(packs)
     recorder = learner = None
     if opts.learn and opts.record is None:

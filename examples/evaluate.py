@@ -31,7 +31,8 @@ def main() -> None:
     p.add_argument("--tasks", nargs="*", default=None, help="task families (default: all three)")
     p.add_argument("--episodes", type=int, default=None, help="episodes per method and task (default 50)")
     p.add_argument("--methods", nargs="*", default=None,
-                   help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}; vanilla is always run)")
+                   help=f"methods (default: {' '.join(METHODS + tuple(ABLATIONS))}, the last only where the family "
+                        "skips steps; vanilla is always run)")
     p.add_argument("--bench-episodes", type=int, default=None,
                    help="held-out episodes the bench-config latency replay runs (default 3; more narrow its interval)")
     p.add_argument("--refs-per-region", type=int, default=evaluate.REFS_PER_REGION,
@@ -60,7 +61,7 @@ def main() -> None:
     precision = resolve(args.dtype)
     print(f"model precision: {precision.describe()}", file=sys.stderr)
     args.out.mkdir(parents=True, exist_ok=True)
-    methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else METHODS + tuple(ABLATIONS)
+    methods = tuple(dict.fromkeys(["vanilla", *args.methods])) if args.methods else None
     from builders.units import ray_address
     from rmuscle_cli.output import unit_progress
     from runtime.jsonio import write_json_atomic

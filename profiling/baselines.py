@@ -10,7 +10,9 @@
 * `rmuscle_no_repo` — rMuscle without the cache repository: the reference of each call is the
   previous call of the same episode (its prefill states and its own masks); the first call is dense.
 * `rmuscle_context_only|action_only` (ablations, not in `METHODS`) — Default with only one cache on hits;
-  `rmuscle_fallback_0.8` — Default at the paper's fallback threshold, 0.8, not the pack's calibrated one.
+  `rmuscle_fallback_0.8` — Default at the paper's fallback threshold, 0.8, not the pack's calibrated one;
+  `rmuscle_default_skip` — Default combined with step skipping: on hits, the 4 steps (of 10, as many as
+  DP-Cache skips) where the reference's prediction moved least reuse the previous prediction (X-VLA).
 
 Every method runs on either model family through its runner (runtime/family.py). All return
 `{"actions", "policy_timing", ...}` from `infer(obs, episode_start)`. Work a real
@@ -28,14 +30,16 @@ import torch
 from runtime.arrays import to_numpy
 from runtime.deploy import CachedPolicy, DeployConfig, PackIndex, Session, choose_entry
 from runtime.family import runner_for
+from runtime.flow import ReuseSteps
 from runtime.policy import Bundle, DensePolicy, PolicyBase, padded_history
 from runtime.ratios import PRESETS, Ratios
 
 METHODS = ("vanilla", "dp_cache", "nirvana", "rmuscle_fast", "rmuscle_default", "rmuscle_slow", "rmuscle_no_repo")
 # Ablations of Default: the same deploy runtime with one of the two caches switched off on hits.
 # `rmuscle_fallback_0.8`: Default at the paper's fixed fallback threshold instead of each pack's calibrated one.
+# `rmuscle_default_skip`: Default with step skipping on hits (DeployConfig.skip_steps).
 ABLATIONS = {"rmuscle_context_only": {"use_action": False}, "rmuscle_action_only": {"use_context": False},
-             "rmuscle_fallback_0.8": {"fallback_cosine": 0.8}}
+             "rmuscle_fallback_0.8": {"fallback_cosine": 0.8}, "rmuscle_default_skip": {"skip_steps": 4}}
 PACK_FREE = ("vanilla", "dp_cache", "rmuscle_no_repo")  # the methods `make_policy` builds without a pack
 DP_CACHE_STEPS = frozenset({0, 1, 2, 6, 8, 9})
 
@@ -61,18 +65,16 @@ class _Base(PolicyBase):
                 "policy_timing": {"infer_ms": 1e3 * (time.perf_counter() - t0), **extra}}
 
 
-class DPCacheSteps:
+class DPCacheSteps(ReuseSteps):
     """DP-Cache as a sampler hook: only `steps` are computed; every other step reuses the latest
     computed velocity (the first step is always computed)."""
 
     def __init__(self, steps=DP_CACHE_STEPS):
+        super().__init__()
         self.steps = frozenset(steps)
-        self._last: torch.Tensor | None = None
 
-    def __call__(self, step: int, x_t: torch.Tensor, velocity) -> torch.Tensor:
-        if step == 0 or self._last is None or step in self.steps:
-            self._last = velocity()
-        return self._last
+    def reuses(self, step: int) -> bool:
+        return step not in self.steps
 
 
 class NirvanaPolicy(_Base):
@@ -149,6 +151,11 @@ class NoRepoPolicy(_Base):
         self._entry = self.runner.entry_from_call(front, noise, self.ratios.rho_n)
         self.runner.prepare(self._entry, self.ratios.rho_n)
         return reply
+
+
+def default_methods(family) -> tuple[str, ...]:
+    """The evaluation's methods unless named: METHODS and every ablation `family` (runtime.family.Family) runs."""
+    return METHODS + tuple(m for m, o in ABLATIONS.items() if family.skips_steps or not o.get("skip_steps"))
 
 
 def make_policy(method: str, bundle: Bundle, pack=None, seed: int = 0, dp_steps=DP_CACHE_STEPS,

@@ -27,6 +27,10 @@ import torch
 from profiling.bench_cache import DISTURBED, MAX_ATTEMPTS, amdahl, perturbed
 from profiling.timing import ModuleTimer, machine, median
 from runtime.ratios import PRESETS, groups_for, top_count
+
+# The presets, and Default combined with step skipping: 4 of the 10 steps (as many as DP-Cache skips), chosen by
+# the reference (runtime/xvla/caches.py) → (ratios, steps skipped).
+CACHED = {**{name: (r, 0) for name, r in PRESETS.items()}, "default_skip": (PRESETS["default"], 4)}
 from runtime.xvla.model import XVLA
 from runtime.xvla.config import xvla_config
 
@@ -62,13 +66,15 @@ def ffn_share(model: XVLA, ctx, proprio, domain, noise) -> float:
     return loop_shares(model, ctx, proprio, domain, noise)["ffn"]
 
 
-def block_work(cfg, V: int, k: int, kn: int, ffn_in_blocks: float, use_action: bool = True) -> float:
-    """Fraction of the dense blocks' work a cached loop still does: rows [C | k of the V + Ls ranked] of N
-    through everything per row and the attention's queries; in the FFN (`ffn_in_blocks` of the blocks' time)
-    the action rows only at ρn between the anchors when `use_action`."""
-    C, Ls, T = cfg.chunk_size, cfg.len_soft_prompts, cfg.num_steps
+def block_work(cfg, V: int, k: int, kn: int, ffn_in_blocks: float, use_action: bool = True, skipped: int = 0) -> float:
+    """Fraction of the dense blocks' work a cached loop still does per step it computes: rows [C | k of the V + Ls
+    ranked] of N through everything per row and the attention's queries; in the FFN (`ffn_in_blocks` of the
+    blocks' time) the action rows only at ρn between the anchors when `use_action` (`skipped` steps, never
+    anchors, run nothing)."""
+    C, Ls = cfg.chunk_size, cfg.len_soft_prompts
+    T = cfg.num_steps - skipped
     N = C + V + Ls
-    anchors = len(groups_for(T))
+    anchors = len(groups_for(cfg.num_steps))
     action = C * (anchors + (T - anchors) * kn / cfg.mlp_dim) / T if use_action else C
     return (1 - ffn_in_blocks) * (C + k) / N + ffn_in_blocks * (action + k) / N
 
@@ -205,16 +211,16 @@ def _cache(cfg, calls: int) -> dict:
     noise = model.draw_noise(1, torch.Generator().manual_seed(2))
     f = loop_shares(model, ctx, proprio, domain, noise)
     cached = CachedXVLA(model)
-    gather_ms = {name: cached.prepare(entry, r.rho_n) for name, r in PRESETS.items()}
+    gather_ms = {name: cached.prepare(entry, r.rho_n) for name, (r, _) in CACHED.items()}
     out: dict = {}
     for attempt in range(1, MAX_ATTEMPTS + 1):
         out = _measure_cache(cfg, model, cached, entry, (ids, cur_images, mask), ctx, proprio, domain, noise, calls, f)
-        over = [f"{n} {ph} {p[ph + '_speedup']:.2f}x > bound {p[ph + '_bound']:.2f}x" for n in PRESETS
-                for ph in ("denoise", "e2e") if (p := out[n])[ph + "_speedup"] > DISTURBED * p[ph + "_bound"]]
+        over = [f"{n} {ph} {p[ph + '_speedup']:.2f}x > bound {p[ph + '_bound']:.2f}x"
+                for ph in ("denoise", "e2e") for n in CACHED if (p := out[n])[ph + "_speedup"] > DISTURBED * p[ph + "_bound"]]
         out.update({"attempts": attempt, "disturbed": over})
         if not over:
             break
-    for name in PRESETS:
+    for name in CACHED:
         out[name]["gather_ms"] = gather_ms[name]
     out.update({"reconstruct_ms": reconstruct_ms, "first_encode_ms": encode_ms,
                 "entry_compact_bytes": ref.half().nbytes(), "entry_reconstructed_bytes": entry.nbytes()})
@@ -222,7 +228,7 @@ def _cache(cfg, calls: int) -> dict:
 
 
 def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, noise, calls: int, f: dict) -> dict:
-    times = {m: {"prefill": [], "denoise": []} for m in ["dense", *PRESETS]}
+    times = {m: {"prefill": [], "denoise": []} for m in ["dense", *CACHED]}
     actions, stats = {}, {}
     with torch.inference_mode():
         for i in range(calls + 1):  # interleaved; the first round warms up
@@ -230,8 +236,9 @@ def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, 
             model.encode(*enc_inputs)  # what every method pays before its loop
             enc = 1e3 * (time.perf_counter() - t)
             for method in times:
-                a, st = cached.denoise(ctx, proprio, domain, noise, None if method == "dense" else entry,
-                                       PRESETS.get(method, PRESETS["default"]))
+                ratios, skip = CACHED.get(method, (PRESETS["default"], 0))
+                a, st = cached.denoise(ctx, proprio, domain, noise, None if method == "dense" else entry, ratios,
+                                       skip_steps=skip)
                 actions[method], stats[method] = a, st
                 if i:
                     times[method]["prefill"].append(enc)
@@ -245,14 +252,15 @@ def _measure_cache(cfg, model, cached, entry, enc_inputs, ctx, proprio, domain, 
                  "dense_ms": dense_total, "block_share_denoise": f["blocks"], "ffn_share_denoise": f["ffn"],
                  "context_rows": V, "action_rows": C, "soft_prompt_rows": Ls}
     ref = actions["dense"]
-    for name, r in PRESETS.items():
+    for name, (r, skip) in CACHED.items():
         k, kn = top_count(r.rho_p, V + Ls), top_count(r.rho_n, cfg.mlp_dim)
-        r_d = block_work(cfg, V, k, kn, f["ffn"] / f["blocks"])
-        db = amdahl(f["blocks"], r_d)
+        r_d = block_work(cfg, V, k, kn, f["ffn"] / f["blocks"], skipped=skip)
+        # a skipped step runs nothing of the loop: the bound scales the per-step time by the steps computed
+        db = amdahl(f["blocks"], r_d) * cfg.num_steps / (cfg.num_steps - skip)
         m = med[name]
         e2e = m["prefill"] + m["denoise"]
         out[name] = {
-            "rho_p": r.rho_p, "rho_n": r.rho_n, "denoise_ms": m["denoise"], "e2e_ms": e2e,
+            "rho_p": r.rho_p, "rho_n": r.rho_n, "steps_skipped": stats[name].steps_skipped, "denoise_ms": m["denoise"], "e2e_ms": e2e,
             "denoise_speedup": dense["denoise"] / m["denoise"], "denoise_bound": db,
             "denoise_frac_of_bound": dense["denoise"] / m["denoise"] / db,
             "e2e_speedup": dense_total / e2e, "e2e_bound": dense_total / (dense["prefill"] + dense["denoise"] / db),
@@ -281,7 +289,7 @@ def table(r: dict) -> list[tuple[str, str, str]]:
     rows = [("dense encode / denoise ms", f"{r['dense_prefill_ms']:.1f} / {r['dense_denoise_ms']:.1f}", ""),
             ("blocks / block FFN share of denoise",
              f"{100 * r['block_share_denoise']:.1f} % / {100 * r['ffn_share_denoise']:.1f} %", "")]
-    for name in PRESETS:
+    for name in (n for n in CACHED if n in r):
         p = r[name]
         rows += [(f"{name}: denoise speedup (bound)", f"{p['denoise_speedup']:.2f}x", f"{p['denoise_bound']:.2f}x"),
                  (f"{name}: end-to-end speedup (bound)", f"{p['e2e_speedup']:.2f}x", f"{p['e2e_bound']:.2f}x"),

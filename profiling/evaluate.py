@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from profiling.baselines import ABLATIONS, METHODS
+from profiling.baselines import METHODS, default_methods
 from profiling.timing import machine, median
 
 TASKS = ("bottle_to_pad", "stack_blocks", "handover")
@@ -181,7 +181,7 @@ def pooled(per_task: dict) -> dict:
 
 
 def run(quick: bool = False, tasks=None, episodes: int | None = None,
-        methods=METHODS + tuple(ABLATIONS), bench_episodes: int | None = None,
+        methods=None, bench_episodes: int | None = None,
         refs_per_region: int = REFS_PER_REGION, dtype: str = "float32", config: str = "bench",
         workstation: str = "synthetic", model: str | None = None, out: Path | None = None, ray: str | None = None,
         resume: bool = False, workers: int | None = None, on_progress: Callable | None = None,
@@ -208,7 +208,9 @@ def run(quick: bool = False, tasks=None, episodes: int | None = None,
     episodes = episodes or (6 if quick else 50)
     from runtime.family import family_of_config_name
 
-    model = model or family_of_config_name(config).embedded  # the config's family's embedded policy, by default
+    family = family_of_config_name(config)
+    model = model or family.embedded  # the config's family's embedded policy, by default
+    methods = tuple(methods) if methods else default_methods(family)
     scratch = Path(tempfile.mkdtemp(prefix="rmuscle-eval-")) if out is None else None
     try:
         per_task, digests = units_quality(tasks, episodes, methods, out or scratch, refs_per_region, dtype, model,

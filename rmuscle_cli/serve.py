@@ -52,6 +52,9 @@ def serve(
     rho_p: Annotated[Optional[float], typer.Option(callback=opt.number(0, 1, lo_open=True), help="Explicit visual-row ratio (overrides the preset or the pack's).")] = None,
     rho_n: Annotated[Optional[float], typer.Option(callback=opt.number(0, 1, lo_open=True), help="Explicit neuron ratio (overrides the preset or the pack's).")] = None,
     dense: Annotated[bool, typer.Option("--dense", help="Serve the plain dense model (baseline).")] = False,
+    skip_steps: Annotated[int, typer.Option(callback=opt.number(0, 1_000), help=(
+        "On hits, also skip this many denoising steps (they reuse the previous prediction): those where the "
+        "reference's own prediction moved least, never a step group's anchor. X-VLA; 0: none."))] = 0,
     calibrate: Annotated[Calibrate, typer.Option(
         help="Time each cache against dense at the served ratios at start-up and run dense where it does not pay "
              "(auto: in bfloat16).")] = Calibrate.auto,
@@ -110,7 +113,8 @@ def serve(
     opts = ServeOptions(model, config, tokenizer, list(pack or []), pack_dir, preset.value if preset else None, rho_p,
                         rho_n, dense, fallback_cosine, record, record_fps, learn, learn_min_episodes, learn_batch,
                         seed=seed, dtype=opt.DtypeChoice(dtype).value, calibrate=Calibrate(calibrate).value,
-                        verify=Verify(verify).value, camera_map=cameras, lerobot_version=lerobot_version)
+                        verify=Verify(verify).value, camera_map=cameras, lerobot_version=lerobot_version,
+                        skip_steps=skip_steps)
     live = Live(Text("waiting for clients"), console=progress_console(), refresh_per_second=4, transient=False)
     stats = {"calls": 0, "hits": 0}
 

@@ -76,6 +76,9 @@ class DeployConfig:
     dense: bool = False  # baseline: never use a pack
     use_context: bool = True  # Context Cache on hits (off: dense prefill; an ablation)
     use_action: bool = True  # Action Cache on hits (off: dense denoise; an ablation)
+    # rMuscle with step skipping: on hits, this many denoising steps reuse the previous prediction, those where the
+    # reference's own prediction moved least (never step 0 or a step group's anchor); families whose entries hold it
+    skip_steps: int = 0
     max_prepared: int = 2  # entries per pack holding gathered expert weights (large: ~100 MB each on `bench`)
     pack_ratios: dict[str, Ratios] = field(default_factory=dict)  # per pack URL; before `ratios`
     ratios_source: str = "given"  # where `ratios`/`pack_ratios` came from, for the startup line and metadata
@@ -250,6 +253,7 @@ class Engine:
     def __init__(self, bundle: Bundle, cfg: DeployConfig, packs: list[Pack] | PackRegistry = (), threaded: bool = False):
         self.bundle, self.cfg = bundle, cfg
         self.runner = runner_for(bundle)  # the family's calls, reconstructions and gathers
+        self.runner.check_skip_steps(cfg.skip_steps)
         self.registry = packs if isinstance(packs, PackRegistry) else PackRegistry(list(packs))
         self.stores: dict[str, PackStore] = {}
         self.jobs: collections.deque[tuple[str, PackStore, int]] = collections.deque()
@@ -679,6 +683,7 @@ class CallReport:
     rows_recomputed: list[int] = field(default_factory=list)
     visual_rows: int = 0
     neurons_used: list[int] = field(default_factory=list)
+    steps_skipped: list[int] = field(default_factory=list)  # denoising steps that reused the previous prediction
     retrieval_ms: float = 0.0
     manage_ms: float = 0.0
     gather_ms: float = 0.0
@@ -787,7 +792,7 @@ class CachedPolicy(PolicyBase):
             reference=m.index if m else None, cosine=m.cosine if m else None, joint_distance=m.joint_distance if m else None,
             episode=int(index.episode[m.index]) if m else None, step=int(index.step[m.index]) if m else None,
             rows_recomputed=stats.rows_recomputed, visual_rows=stats.visual_rows, neurons_used=stats.neurons_used,
-            retrieval_ms=found.ms, manage_ms=manage_ms, gather_ms=stats.gather_ms,
+            steps_skipped=stats.steps_skipped, retrieval_ms=found.ms, manage_ms=manage_ms, gather_ms=stats.gather_ms,
             stall_resets=self.session.stall_resets, stalled=stalled, window=window,
             cache=store.state() if store is not None else None, caches_off=use.caches_off)
         timing = {"vit_ms": front.front_ms, "prefill_ms": stats.prefill_ms, "denoise_ms": stats.denoise_ms,
@@ -835,7 +840,8 @@ class CachedPolicy(PolicyBase):
         client's: marked faulty, and this call runs dense → (actions, stats, the use that ran)."""
         ratios = store.index.ratios if store is not None else None
         try:
-            actions, stats = self.runner.run(front, use.entry, ratios, noise, use.context, use.action)
+            actions, stats = self.runner.run(front, use.entry, ratios, noise, use.context, use.action,
+                                             self.cfg.skip_steps if use.entry is not None else 0)
         except Exception as exc:  # noqa: BLE001 - with an entry: the pack's fault
             if use.entry is None:
                 raise

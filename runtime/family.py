@@ -38,6 +38,7 @@ class Family:
     embedded_config: str  # the named config its embedded policy was trained at
     embedded_recipe: dict  # examples/train_embedded.py's defaults for it
     nirvana_prefix: int  # NIRVANA's reused denoise steps (paper §6.1)
+    skips_steps: bool = False  # its entries hold the reference's per-step predictions (DeployConfig.skip_steps)
     takes_config: bool  # whether `--config NAME` applies to its checkpoints (else config.json records every size)
     pack_schema: dict[str, tuple[str, tuple[str, ...]]]  # its pack columns → (dtype, shape); runtime/pack.py
     pack_sizes: tuple[str, ...]  # the `sizes` attributes its packs record

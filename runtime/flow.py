@@ -11,3 +11,20 @@ class FlowState:
 
     step: int = -1
     num_steps: int = 0
+
+
+class ReuseSteps:
+    """A sampler hook (`step_hook(step, x_t, predict)`): the steps in `skip` reuse the latest computed prediction
+    instead of running the model; step 0 always computes."""
+
+    def __init__(self, skip=()):
+        self.skip = frozenset(skip)
+        self._last = None
+
+    def reuses(self, step: int) -> bool:
+        return step in self.skip
+
+    def __call__(self, step: int, x_t, predict):
+        if step == 0 or self._last is None or not self.reuses(step):
+            self._last = predict()
+        return self._last

@@ -11,7 +11,7 @@ and the baselines call it and never ask which family they hold:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -65,6 +65,7 @@ class RunStats:
     prefill_ms: float
     denoise_ms: float
     gather_ms: float
+    steps_skipped: list[int] = field(default_factory=list)  # denoising steps that reused the previous prediction
 
 
 def tensor_bytes(tensors) -> int:
@@ -80,6 +81,16 @@ class Runner:
     def __init__(self, bundle, cached):
         self.bundle, self.model, self.cached = bundle, bundle.model, cached
         self.family = bundle.family_spec  # asked of the registry once, not at every reconstruction
+
+    def check_skip_steps(self, n: int) -> None:
+        """Refuse a step-skipping request this family's entries cannot serve."""
+        from runtime.errors import ConfigError
+
+        if n < 0:
+            raise ConfigError(f"skip_steps {n}: give 0 or more steps")
+        if n and not self.family.skips_steps:
+            raise ConfigError(f"skip_steps {n}: {self.family.label} entries hold no per-step predictions of their "
+                              "reference to choose skipped steps from; serve it with skip_steps 0")
 
     def prepare(self, entry, rho_n: float) -> float:
         """Gather an entry's masked weights (idempotent, in a gap) → ms spent."""

@@ -53,7 +53,8 @@ class Pi05Runner(Runner):
         return torch.randn(1, cfg.chunk_size, cfg.max_action_dim, generator=gen)
 
     def run(self, front: Front, entry, ratios: Ratios | None, noise: torch.Tensor, use_context: bool = True,
-            use_action: bool = True) -> tuple[torch.Tensor, RunStats]:
+            use_action: bool = True, skip_steps: int = 0) -> tuple[torch.Tensor, RunStats]:
+        self.check_skip_steps(skip_steps)
         inputs, feats = front.inputs
         actions, st = self.cached.run(inputs.as_args(), entry, ratios, noise, use_context, use_action, features=feats)
         return actions, RunStats(st.rows_recomputed, st.visual_rows, [min(d.values(), default=0) for d in st.neurons_used],

@@ -14,7 +14,11 @@ The sequence splits into [action rows C | ranked rows R: context rows V = Tv + T
   `ŷ = y_anchor + (h[:, M] − h_anchor[:, M]) @ W_fc2[:, M]ᵀ` with h evaluated only on the
   reference's group-shared neurons M (fc1 rows and bias gathered once per entry).
 
-At ρp = ρn = 1 a call is the dense call. A pack stores compact inputs (Florence-2's context,
+* steps (with `skip_steps`, rMuscle and step skipping combined): the reference's dense replay records how much
+  its prediction moved at each step; the `skip_steps` steps where it moved least (never step 0 nor a group's
+  anchor) reuse the call's previous prediction instead of running the transformer, as DP-Cache's skipped steps do.
+
+At ρp = ρn = 1 (and no skipped step) a call is the dense call. A pack stores compact inputs (Florence-2's context,
 proprio, domain, the reference's noise); `reconstruct_xvla_entry` replays the reference densely to
 rebuild x̄, the keys and values and the masks.
 """
@@ -30,7 +34,7 @@ from torch import Tensor, nn
 
 from runtime.caches import PassThrough, build_masks, contributions, drift, select_rows
 from runtime.errors import CacheEntryError
-from runtime.flow import FlowState
+from runtime.flow import FlowState, ReuseSteps
 from runtime.ratios import Ratios, groups_for, top_count
 from runtime.xvla.model import XFFN, XVLA, Context, StepInvariant, base_xffn, capture_xffn
 from runtime.xvla.config import XVLAConfig
@@ -68,11 +72,13 @@ class XVLAEntry:
     v_ref: Tensor  # [depth − 1, T, H, R, Dh]
     masks: list[list[Tensor]]  # [block][group] int64 [K], most important first
     mask_ratio: float
+    step_change: Tensor | None = None  # [T] the reference's prediction's relative change at each step (inf at 0)
     _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → weights
 
     def nbytes(self) -> int:
         return (sum(t.numel() * t.element_size() for t in (self.rows_ref, self.k_ref, self.v_ref))
-                + sum(m.numel() * m.element_size() for ms in self.masks for m in ms))
+                + sum(m.numel() * m.element_size() for ms in self.masks for m in ms)
+                + (0 if self.step_change is None else self.step_change.numel() * self.step_change.element_size()))
 
     def check(self, cfg: XVLAConfig, num_ranked: int, steps: int) -> None:
         if self.config_fingerprint != cfg.fingerprint():
@@ -119,6 +125,7 @@ class DenseCapture:
     k: Tensor  # [depth − 1, T, H, R, Dh] blocks 1.. keys of the ranked rows, per step
     v: Tensor  # [depth − 1, T, H, R, Dh]
     contributions: Tensor  # [T, depth, F] action rows' per-neuron contributions
+    step_change: Tensor  # [T] relative change of the prediction from the previous step (inf at step 0)
 
 
 def kv_rows(k: Tensor, v: Tensor) -> Tensor:
@@ -139,9 +146,15 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     kv: list[tuple[int, int, Tensor, Tensor]] = []
     for i, b in enumerate(blocks[1:], start=1):
         b.attn.recorder = lambda _m, k, v, i=i: kv.append((i, model.flow.step, k[0, :, C:C + R], v[0, :, C:C + R]))
+    preds: list[Tensor] = []
+
+    def keep(_step, _x_t, predict):
+        preds.append(predict())
+        return preds[-1]
+
     try:
         with _dense(model), capture_xffn(model) as records:
-            pred = model.denoise(ctx, proprio, domain_id, x1, steps)
+            pred = model.denoise(ctx, proprio, domain_id, x1, steps, step_hook=keep)
     finally:
         for b in blocks:
             b.attn.recorder = None
@@ -155,7 +168,23 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     for r in records:
         c[r.step, r.block] = contributions(r.h[:, :C].float(), w2[r.block]).sum(0)
     rows = model.transformer.step_invariant(model.transformer.project_context(ctx, domain_id), domain_id, C).rest[0]
-    return DenseCapture(pred, rows.clone(), k, v, c)
+    return DenseCapture(pred, rows.clone(), k, v, c, step_changes(preds))
+
+
+def step_changes(preds: list[Tensor]) -> Tensor:
+    """Per-step predictions → [T] each one's relative L2 change from the one before (inf at step 0)."""
+    change = [float("inf")] + [((p.float() - q.float()).norm() / p.float().norm().clamp_min(1e-12)).item()
+                               for q, p in zip(preds, preds[1:])]
+    return torch.tensor(change, dtype=torch.float32)
+
+
+def skipped_steps(step_change: Tensor, n: int, anchors: set[int]) -> frozenset[int]:
+    """The `n` steps whose reference prediction moved least, never step 0 nor an anchor (ties: the earlier step)."""
+    free = [s for s in range(1, step_change.numel()) if s not in anchors]
+    if n > len(free):
+        raise CacheEntryError(f"skip_steps {n}: only {len(free)} of {step_change.numel()} steps can be skipped "
+                              "(step 0 and each step group's anchor always run)")
+    return frozenset(sorted(free, key=lambda s: (float(step_change[s]), s))[:n])
 
 
 def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5, num_groups: int = 2,
@@ -163,7 +192,7 @@ def reconstruct_xvla_entry(model: XVLA, compact: XVLACompact, rho_n: float = 0.5
     """Replay the reference densely, keeping its block-0 ranked rows, later blocks' keys and values, masks."""
     cap = dense_capture(model, compact, steps)
     masks = build_masks(cap.contributions, rho_n, groups_for(cap.contributions.shape[0], num_groups))
-    return XVLAEntry(model.cfg.fingerprint(), cap.rows, cap.k, cap.v, masks, rho_n)
+    return XVLAEntry(model.cfg.fingerprint(), cap.rows, cap.k, cap.v, masks, rho_n, cap.step_change)
 
 
 @dataclass
@@ -279,11 +308,12 @@ def sparse_step(model: XVLA, plan: TokenPlan, inv: StepInvariant, x_t: Tensor, p
 
 @dataclass
 class XVLACallStats:
-    rows_recomputed: list[dict[int, int]]  # per block: step → ranked rows run through the block
+    rows_recomputed: list[dict[int, int]]  # per block: step → ranked rows run through the block (skipped steps absent)
     context_rows: int  # R: the rows the Context Cache ranks (context rows and soft prompts)
     neurons_used: list[dict[int, int]]  # per block: step → neurons evaluated for the action rows
     denoise_ms: float
     gather_ms: float
+    steps_skipped: list[int] = field(default_factory=list)  # steps that reused the previous prediction
 
     def as_dict(self) -> dict:
         return dict(self.__dict__)
@@ -310,14 +340,15 @@ class CachedXVLA:
     @torch.no_grad()
     def denoise(self, ctx: Context, proprio: Tensor, domain_id: Tensor, noise: Tensor, entry: XVLAEntry | None,
                 ratios: Ratios | None, use_context: bool = True, use_action: bool = True,
-                steps: int | None = None) -> tuple[Tensor, XVLACallStats]:
-        """One call's denoising loop (batch 1) → (prediction before post-processing [1, C, A], stats)."""
+                steps: int | None = None, skip_steps: int = 0) -> tuple[Tensor, XVLACallStats]:
+        """One call's denoising loop (batch 1) → (prediction before post-processing [1, C, A], stats). With an
+        entry, `skip_steps` steps reuse the previous prediction: those where the reference's moved least."""
         cfg = self.model.cfg
         if noise.shape[0] != 1:
             raise CacheEntryError(f"cached calls take batch 1 (one robot, one reference), got batch {noise.shape[0]}")
         T = max(1, int(steps or cfg.num_steps))
         R = ctx.vlm_features.shape[1] + ctx.aux_visual_inputs.shape[1] + cfg.len_soft_prompts
-        gather_ms, k, step = 0.0, R, None
+        gather_ms, k, step, skip = 0.0, R, None, frozenset()
         if entry is not None:
             if ratios is None:
                 raise CacheEntryError("a cached call needs ratios with its reference entry")
@@ -340,9 +371,14 @@ class CachedXVLA:
                         plans.append(TokenPlan.choose(inv, entry, k))
                     return sparse_step(self.model, plans[0], inv, x_t, proprio, t, domain_id)
                 step = sparse
+            if skip_steps:
+                if entry.step_change is None:
+                    raise CacheEntryError("this entry holds no per-step reference predictions; rebuild it to skip steps")
+                skip = skipped_steps(entry.step_change, skip_steps, {st[0] for st in groups_for(T, self.num_groups)})
         t0 = time.perf_counter()
         try:
-            out = self.model.denoise(ctx, proprio, domain_id, noise, T, transformer_step=step)
+            out = self.model.denoise(ctx, proprio, domain_id, noise, T, step_hook=ReuseSteps(skip) if skip else None,
+                                     transformer_step=step)
         finally:
             neurons = [dict(w.neurons_used) if w.state is not None else {s: cfg.mlp_dim for s in range(T)}
                        for w in self.wrappers]
@@ -350,8 +386,9 @@ class CachedXVLA:
                 w.state = None
                 w._anchor.clear()
                 w.neurons_used.clear()
-        rows = [{s: k for s in range(T)} for _ in self.wrappers]
-        return out, XVLACallStats(rows, R, neurons, 1e3 * (time.perf_counter() - t0), gather_ms)
+        rows = [{s: k for s in range(T) if s not in skip} for _ in self.wrappers]
+        neurons = [{s: n for s, n in d.items() if s not in skip} for d in neurons]
+        return out, XVLACallStats(rows, R, neurons, 1e3 * (time.perf_counter() - t0), gather_ms, sorted(skip))
 
 
 @torch.no_grad()

@@ -179,7 +179,7 @@ def xvla_config(name_or_config: str | XVLAConfig) -> XVLAConfig:
 def xvla_entry_nbytes(cfg: XVLAConfig, context_rows: int, bytes_per_value: int = 4, rho_n: float = 0.5,
                       num_groups: int = 2) -> int:
     """M_entry of X-VLA: the ranked rows entering block 0 (the `context_rows` and the soft prompts), their keys and
-    values at every later block and step, plus int64 masks per block/group."""
+    values at every later block and step, plus int64 masks per block/group and the float32 change per step."""
     ranked = context_rows + cfg.len_soft_prompts
     states = (2 * (cfg.depth - 1) * cfg.num_steps + 1) * ranked * cfg.hidden_size * bytes_per_value
-    return states + cfg.depth * num_groups * top_count(rho_n, cfg.mlp_dim) * 8
+    return states + cfg.depth * num_groups * top_count(rho_n, cfg.mlp_dim) * 8 + 4 * cfg.num_steps

@@ -30,6 +30,7 @@ class XVLAFamily(Family):
     bench_config = "xvla_bench"
     embedded_config = "xvla_embedded"
     nirvana_prefix = 4  # NIRVANA's reused denoise steps for X-VLA (paper §6.1)
+    skips_steps = True  # its entries are dense replays: each step's prediction is recorded (step_change)
     takes_config = False  # its config.json records every size
     # Florence-2's context (encoder rows, then the other views' image rows), proprio and domain
     pack_schema = {

@@ -35,14 +35,16 @@ class XVLARunner(Runner):
         return self.model.draw_noise(1, gen)
 
     def run(self, front: Front, entry, ratios: Ratios | None, noise: torch.Tensor, use_context: bool = True,
-            use_action: bool = True) -> tuple[torch.Tensor, RunStats]:
+            use_action: bool = True, skip_steps: int = 0) -> tuple[torch.Tensor, RunStats]:
         inputs, ctx = front.inputs
         with torch.inference_mode():
             pred, st = self.cached.denoise(ctx, inputs.proprio.to(self.model.dtype), inputs.domain_id,
-                                           noise.to(self.model.dtype), entry, ratios, use_context, use_action)
+                                           noise.to(self.model.dtype), entry, ratios, use_context, use_action,
+                                           skip_steps=skip_steps)
             actions = self.model.action_space.postprocess(pred)
         return actions, RunStats([max(d.values(), default=0) for d in st.rows_recomputed], st.context_rows,
-                                 [min(d.values(), default=0) for d in st.neurons_used], 0.0, st.denoise_ms, st.gather_ms)
+                                 [min(d.values(), default=0) for d in st.neurons_used], 0.0, st.denoise_ms, st.gather_ms,
+                                 st.steps_skipped)
 
     def fidelity_call(self, pack: Pack, i: int, ref, ratios: Ratios) -> FidelityCall:
         """Entry i from its compact inputs: the dense loop from its reference noise (every block recorded at every

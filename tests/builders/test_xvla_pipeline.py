@@ -254,6 +254,30 @@ def test_baselines_run_on_xvla_in_the_same_harness(station):
     assert np.abs(run(make_policy("dp_cache", b)) - vanilla).max() > 1e-6  # skipped steps reuse a prediction
 
 
+def test_default_with_step_skipping_skips_on_hits_only_and_pi05_refuses_it(station):
+    from profiling.baselines import ABLATIONS, METHODS, default_methods, make_policy
+    from runtime.errors import ConfigError
+    from runtime.pi05.family import FAMILY as PI05_FAMILY
+
+    d, ckpt, pack = station
+    b = load_bundle(str(ckpt))
+    policy = make_policy("rmuscle_default_skip", b, pack)
+    first = policy.infer(_obs(d, b, 3, 0), episode_start=True)
+    r = first["rmuscle"]
+    assert r["hit"] and len(r["steps_skipped"]) == 4 and not {0, 5} & set(r["steps_skipped"])
+    assert np.all(np.isfinite(first["actions"]))
+    plain = make_policy("rmuscle_default", b, pack).infer(_obs(d, b, 3, 0), episode_start=True)
+    assert plain["rmuscle"]["steps_skipped"] == [] and not np.array_equal(plain["actions"], first["actions"])
+    dense = CachedPolicy(b, [], DeployConfig(PRESETS["default"], skip_steps=4)).infer(_obs(d, b, 3, 0), True)
+    assert not dense["rmuscle"]["hit"] and dense["rmuscle"]["steps_skipped"] == []  # a miss runs every step
+    assert "rmuscle_default_skip" in default_methods(XVLA_FAMILY)
+    assert default_methods(PI05_FAMILY) == METHODS + tuple(m for m in ABLATIONS if m != "rmuscle_default_skip")
+    with pytest.raises(ConfigError, match=r"^skip_steps 4: π0.5 entries hold no per-step predictions"):
+        Engine(embedded_bundle(), DeployConfig(PRESETS["default"], skip_steps=4))
+    r = cli.invoke(app, ["serve", "--dense", "--skip-steps", "2", "--port", "0"])  # the embedded π0.5
+    assert r.exit_code == 2 and "skip_steps 2: π0.5 entries" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+
+
 def test_xvla_calibration_times_both_caches_and_a_slower_cache_runs_dense(station, monkeypatch):
     from runtime.caches import Calibration, PhaseCheck
     from runtime.xvla.runner import XVLARunner

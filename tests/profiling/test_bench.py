@@ -108,7 +108,11 @@ def test_xvla_cache_bench_bounds_follow_the_work_the_ratios_leave():
         p = r[n]
         assert p["denoise_bound"] == bench_cache.amdahl(r["block_share_denoise"], p["work_fraction"])
         assert 1 < p["e2e_bound"] < p["denoise_bound"]  # the encode is not cached
-    over = {f"{n} {ph}" for n in ("fast", "default", "slow") for ph in ("denoise", "e2e")
+    skip = r["default_skip"]  # Default with 4 of the 10 steps skipped: the same per-step work on 6 steps
+    assert len(skip["steps_skipped"]) == 4 and r["default"]["steps_skipped"] == []
+    assert skip["denoise_bound"] > r["default"]["denoise_bound"] and skip["work_fraction"] > r["default"]["work_fraction"]
+    assert skip["denoise_bound"] == bench_cache.amdahl(r["block_share_denoise"], skip["work_fraction"]) * 10 / 6
+    over = {f"{n} {ph}" for n in ("fast", "default", "slow", "default_skip") for ph in ("denoise", "e2e")
             if r[n][ph + "_speedup"] > bench_cache.DISTURBED * r[n][ph + "_bound"]}
     assert {" ".join(d.split()[:2]) for d in r["disturbed"]} == over
     assert r["entry_compact_bytes"] < r["entry_reconstructed_bytes"]

@@ -137,3 +137,38 @@ def test_skipped_rows_lend_the_references_keys_and_kept_rows_their_own(setup):
         poisoned.k_ref[:, :, :, rows_changed] += 1.0
         again, _ = cached.denoise(*call, poisoned, r, use_action=False)
         assert torch.equal(again, out) != changes, rows_changed
+
+
+def test_step_skipping_follows_the_reference_and_spares_the_anchors(setup):
+    """rMuscle with step skipping: the reference's dense replay records how far each step moved its prediction;
+    the least-moving steps, never step 0 or an anchor, reuse the call's previous prediction. Every row kept,
+    that is the dense loop with those steps reused, bit for bit."""
+    from runtime.flow import ReuseSteps
+    from runtime.xvla.caches import skipped_steps
+
+    model, cached, ref, call = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=1.0)
+    change = entry.step_change
+    assert change.shape == (10,) and change[0] == float("inf") and bool((change[1:] > 0).all())
+    free = [s for s in range(1, 10) if s not in (0, 5)]
+    want = sorted(sorted(free, key=lambda s: float(change[s]))[:4])
+    assert sorted(skipped_steps(change, 4, {0, 5})) == want
+    out, stats = cached.denoise(*call, entry, Ratios(1.0, 1.0), use_action=False, skip_steps=4)
+    assert stats.steps_skipped == want
+    assert all(set(r) == set(range(10)) - set(want) for r in stats.rows_recomputed)
+    assert torch.equal(out, model.denoise(*call, step_hook=ReuseSteps(want)))
+    plain, _ = cached.denoise(*call, entry, Ratios(1.0, 1.0), use_action=False)
+    assert not torch.equal(out, plain)  # the skipped steps changed the chunk
+    with pytest.raises(CacheEntryError, match="only 8 of 10 steps can be skipped"):
+        cached.denoise(*call, entry, PRESETS["default"], skip_steps=9)
+
+
+def test_step_skipping_with_both_caches_keeps_the_group_anchors(setup):
+    model, cached, ref, call = setup
+    entry = reconstruct_xvla_entry(model, ref, rho_n=0.5)
+    out, stats = cached.denoise(*call, entry, PRESETS["default"], skip_steps=4)
+    assert len(stats.steps_skipped) == 4 and not {0, 5} & set(stats.steps_skipped)
+    for neurons in stats.neurons_used:
+        assert neurons[0] == neurons[5] == model.cfg.mlp_dim and not set(neurons) & set(stats.steps_skipped)
+    assert torch.isfinite(out).all()
+    assert not any(w.state for w in cached.wrappers)
