@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from runtime.flow import FlowState
+from runtime.rope import rope, rope_tables
 from runtime.pi05.config import GemmaConfig, Pi05Config, VisionConfig, resolve
 
 # LeRobot/openpi's additive mask value (finite, so fully masked pad rows never turn NaN).
@@ -156,20 +157,6 @@ class GemmaFFN(nn.Module):
         if self.recorder is not None:
             self.recorder(self, x, h, y)
         return y
-
-
-def rope(x: Tensor, cos: Tensor, sin: Tensor) -> Tensor:
-    """Rotate-half RoPE. x [B, H, R, Dh], cos/sin [B, 1, R, Dh]."""
-    x1, x2 = x.chunk(2, dim=-1)
-    return x * cos + torch.cat((-x2, x1), dim=-1) * sin
-
-
-def rope_tables(positions: Tensor, head_dim: int, theta: float, dtype: torch.dtype) -> tuple[Tensor, Tensor]:
-    """positions [B, R] → cos, sin [B, 1, R, Dh] (computed in fp32)."""
-    inv_freq = 1.0 / (theta ** (torch.arange(0, head_dim, 2, dtype=torch.int64, device=positions.device).float() / head_dim))
-    freqs = positions.float()[..., None] * inv_freq  # [B, R, Dh/2]
-    emb = torch.cat((freqs, freqs), dim=-1)[:, None]  # [B, 1, R, Dh]
-    return emb.cos().to(dtype), emb.sin().to(dtype)
 
 
 class GemmaAttention(nn.Module):

@@ -1,0 +1,358 @@
+"""GR00T N1.6 (Isaac-GR00T `gr00t/model/gr00t_n1d6/`), natively, in one file: the Eagle backbone's language model
+(Qwen3, the first `llm_layers` layers; its output after the final norm is the head's `backbone_features`) and the
+action head (`Gr00tN1d6ActionHead` over `AlternateVLDiT`). Module names follow Isaac-GR00T's (the language model
+as `transformers`' Qwen3Model, the head as diffusers' blocks), so its weights load key for key.
+
+A call: the VLM tokens vl [B, S, Dv] (after `vlln`), the state [B, 1, Ds], the embodiment id [B] and the noise x
+[B, Hc, A] at t = 0. Each of the `num_inference_timesteps` Euler steps embeds [state token | action tokens] (width
+Di), runs the DiT (even blocks cross-attend to the text tokens, idx % 4 == 0, or to the image tokens, idx % 4 == 2;
+odd blocks self-attend; AdaLN on the step's time), decodes the action tokens to a velocity and integrates.
+
+The VLM tokens do not change across the steps, so each cross-attention block's keys and values of them are computed
+once per call (`hoist`), bit-identical to computing them at every step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from runtime.groot.config import GrootConfig, groot_config
+from runtime.rope import rope, rope_tables
+
+
+# ----------------------------------------------------------------------------- the backbone's language model
+class RMSNorm(nn.Module):
+    """Qwen3's RMSNorm: normalised in fp32, the weight applied in the input's dtype."""
+
+    def __init__(self, width: int, eps: float):
+        super().__init__()
+        self.weight = nn.Parameter(torch.ones(width))
+        self.eps = eps
+
+    def forward(self, x: Tensor) -> Tensor:
+        h = x.float()
+        return self.weight * (h * torch.rsqrt(h.pow(2).mean(-1, keepdim=True) + self.eps)).to(x.dtype)
+
+
+class Qwen3Attention(nn.Module):
+    """Grouped-query attention with RMSNorm on each head's queries and keys before RoPE."""
+
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        D, H, Hkv, Dh = cfg.backbone_embedding_dim, cfg.llm_heads, cfg.llm_kv_heads, cfg.llm_head_dim
+        self.heads, self.kv_heads, self.head_dim = H, Hkv, Dh
+        self.q_proj = nn.Linear(D, H * Dh, bias=False)
+        self.k_proj = nn.Linear(D, Hkv * Dh, bias=False)
+        self.v_proj = nn.Linear(D, Hkv * Dh, bias=False)
+        self.o_proj = nn.Linear(H * Dh, D, bias=False)
+        self.q_norm = RMSNorm(Dh, cfg.rms_eps)
+        self.k_norm = RMSNorm(Dh, cfg.rms_eps)
+
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor) -> Tensor:  # mask [B, 1, N, N] bool
+        B, N, _ = x.shape
+        q = self.q_norm(self.q_proj(x).view(B, N, self.heads, self.head_dim)).transpose(1, 2)  # [B, H, N, Dh]
+        k = self.k_norm(self.k_proj(x).view(B, N, self.kv_heads, self.head_dim)).transpose(1, 2)  # [B, Hkv, N, Dh]
+        v = self.v_proj(x).view(B, N, self.kv_heads, self.head_dim).transpose(1, 2)
+        a = F.scaled_dot_product_attention(rope(q, cos, sin), rope(k, cos, sin), v, attn_mask=mask,
+                                           enable_gqa=self.heads != self.kv_heads)
+        return self.o_proj(a.transpose(1, 2).reshape(B, N, self.heads * self.head_dim))
+
+
+class Qwen3MLP(nn.Module):
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.gate_proj = nn.Linear(width, mlp_dim, bias=False)
+        self.up_proj = nn.Linear(width, mlp_dim, bias=False)
+        self.down_proj = nn.Linear(mlp_dim, width, bias=False)
+
+    def activation(self, x: Tensor) -> Tensor:  # [..., D] → [..., F]
+        return F.silu(self.gate_proj(x)) * self.up_proj(x)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.down_proj(self.activation(x))
+
+
+class Qwen3Layer(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.input_layernorm = RMSNorm(cfg.backbone_embedding_dim, cfg.rms_eps)
+        self.self_attn = Qwen3Attention(cfg)
+        self.post_attention_layernorm = RMSNorm(cfg.backbone_embedding_dim, cfg.rms_eps)
+        self.mlp = Qwen3MLP(cfg.backbone_embedding_dim, cfg.llm_mlp_dim)
+
+    def forward(self, x: Tensor, cos: Tensor, sin: Tensor, mask: Tensor) -> Tensor:
+        x = x + self.self_attn(self.input_layernorm(x), cos, sin, mask)
+        return x + self.mlp(self.post_attention_layernorm(x))
+
+
+class Qwen3Model(nn.Module):
+    """Qwen3's decoder cut to its first `llm_layers` layers (Eagle pops the rest), causal, positions 0..N−1 as
+    Eagle's forward leaves them (no position ids), keys masked where `attention_mask` is False."""
+
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.cfg = cfg
+        self.embed_tokens = nn.Embedding(cfg.vocab_size, cfg.backbone_embedding_dim)
+        self.layers = nn.ModuleList(Qwen3Layer(cfg) for _ in range(cfg.llm_layers))
+        self.norm = RMSNorm(cfg.backbone_embedding_dim, cfg.rms_eps)
+
+    def forward(self, inputs_embeds: Tensor, attention_mask: Tensor) -> Tensor:
+        """inputs_embeds [B, N, D], attention_mask [B, N] bool → the last layer's output after the final norm
+        [B, N, D] (Eagle's `hidden_states[-1]`)."""
+        B, N, _ = inputs_embeds.shape
+        causal = torch.ones(N, N, dtype=torch.bool).tril()
+        mask = (causal[None] & attention_mask[:, None, :])[:, None]  # [B, 1, N, N]
+        cos, sin = rope_tables(torch.arange(N)[None].expand(B, N), self.cfg.llm_head_dim, self.cfg.rope_theta,
+                               inputs_embeds.dtype)
+        x = inputs_embeds
+        for layer in self.layers:
+            x = layer(x, cos, sin, mask)
+        return self.norm(x)
+
+
+# ----------------------------------------------------------------------------- time
+def timestep_features(t: Tensor, dim: int = 256) -> Tensor:
+    """diffusers' `Timesteps(dim, flip_sin_to_cos=True, downscale_freq_shift=1)`: t [B] → [B, dim], cos first."""
+    half = dim // 2
+    freqs = torch.exp(-math.log(10000) * torch.arange(half, dtype=torch.float32) / (half - 1))
+    angles = t[:, None].float() * freqs[None]
+    return torch.cat([torch.cos(angles), torch.sin(angles)], dim=-1)
+
+
+class TimestepEmbedder(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.linear_1 = nn.Linear(256, width)
+        self.linear_2 = nn.Linear(width, width)
+
+    def forward(self, t: Tensor) -> Tensor:  # [B] bucket indices → [B, D]
+        x = timestep_features(t).to(self.linear_1.weight.dtype)
+        return self.linear_2(F.silu(self.linear_1(x)))
+
+
+class TimestepEncoder(nn.Module):
+    def __init__(self, width: int):
+        super().__init__()
+        self.timestep_embedder = TimestepEmbedder(width)
+
+    def forward(self, t: Tensor) -> Tensor:
+        return self.timestep_embedder(t)
+
+
+# ----------------------------------------------------------------------------- DiT
+class AdaLayerNorm(nn.Module):
+    """LayerNorm without affine, then scale and shift from the time embedding: x·(1 + scale) + shift."""
+
+    def __init__(self, width: int, eps: float):
+        super().__init__()
+        self.linear = nn.Linear(width, 2 * width)
+        self.eps = eps
+
+    def forward(self, x: Tensor, temb: Tensor) -> Tensor:  # x [B, N, D], temb [B, D]
+        scale, shift = self.linear(F.silu(temb)).chunk(2, dim=1)
+        return F.layer_norm(x, x.shape[-1:], eps=self.eps) * (1 + scale[:, None]) + shift[:, None]
+
+
+class Attention(nn.Module):
+    """diffusers' `Attention` as the DiT uses it: biased projections, keys and values from `context` when given."""
+
+    def __init__(self, width: int, heads: int, head_dim: int, context_width: int | None):
+        super().__init__()
+        self.heads, self.head_dim = heads, head_dim
+        kv_in = context_width or width
+        self.to_q = nn.Linear(width, heads * head_dim)
+        self.to_k = nn.Linear(kv_in, heads * head_dim)
+        self.to_v = nn.Linear(kv_in, heads * head_dim)
+        self.to_out = nn.ModuleList([nn.Linear(heads * head_dim, width)])
+
+    def split(self, x: Tensor) -> Tensor:  # [B, N, H·Dh] → [B, H, N, Dh]
+        B, N, _ = x.shape
+        return x.view(B, N, self.heads, self.head_dim).transpose(1, 2)
+
+    def kv(self, source: Tensor) -> tuple[Tensor, Tensor]:  # [B, S, Dkv] → keys, values [B, H, S, Dh]
+        return self.split(self.to_k(source)), self.split(self.to_v(source))
+
+    def forward(self, x: Tensor, kv: tuple[Tensor, Tensor] | None = None, mask: Tensor | None = None) -> Tensor:
+        """x [B, N, D]; kv: keys and values (None: x's own); mask [B, S] bool, True where a key is attended."""
+        k, v = self.kv(x) if kv is None else kv
+        B, N, _ = x.shape
+        attn_mask = None if mask is None else mask[:, None, None, :]
+        out = F.scaled_dot_product_attention(self.split(self.to_q(x)), k, v, attn_mask=attn_mask)
+        return self.to_out[0](out.transpose(1, 2).reshape(B, N, self.heads * self.head_dim))
+
+
+class GeluProjection(nn.Module):
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.proj = nn.Linear(width, mlp_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return F.gelu(self.proj(x), approximate="tanh")
+
+
+class FeedForward(nn.Module):
+    """diffusers' `FeedForward(activation_fn="gelu-approximate")`: net.0 projects and applies GELU-tanh, net.2 back."""
+
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.net = nn.ModuleList([GeluProjection(width, mlp_dim), nn.Identity(), nn.Linear(mlp_dim, width)])
+
+    def activation(self, x: Tensor) -> Tensor:  # [..., D] → [..., F]
+        return self.net[0](x)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net[2](self.activation(x))
+
+
+class DiTBlock(nn.Module):
+    """Isaac-GR00T's `BasicTransformerBlock` (ada_norm, no positional embedding): x + attn(AdaLN(x, t)), then
+    x + ff(LN(x)); a cross-attention block takes its keys and values from the VLM tokens."""
+
+    def __init__(self, cfg: GrootConfig, cross: bool):
+        super().__init__()
+        D = cfg.input_embedding_dim
+        self.cross = cross
+        self.eps = cfg.norm_eps
+        self.norm1 = AdaLayerNorm(D, cfg.norm_eps)
+        self.attn1 = Attention(D, cfg.num_heads, cfg.head_dim, cfg.backbone_embedding_dim if cross else None)
+        self.ff = FeedForward(D, cfg.mlp_dim)
+
+    def forward(self, x: Tensor, temb: Tensor, kv: tuple[Tensor, Tensor] | None = None,
+                mask: Tensor | None = None) -> Tensor:
+        x = x + self.attn1(self.norm1(x, temb), kv, mask)
+        return x + self.ff(F.layer_norm(x, x.shape[-1:], eps=self.eps))
+
+
+class AlternateVLDiT(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        D = cfg.input_embedding_dim
+        self.cfg = cfg
+        self.timestep_encoder = TimestepEncoder(D)
+        self.transformer_blocks = nn.ModuleList(DiTBlock(cfg, cross=i % 2 == 0) for i in range(cfg.num_layers))
+        self.proj_out_1 = nn.Linear(D, 2 * D)
+        self.proj_out_2 = nn.Linear(D, cfg.hidden_size)
+
+    def context(self, vl: Tensor, image_mask: Tensor, attention_mask: Tensor) -> list:
+        """Per block, what its attention reads of the VLM tokens vl [B, S, Dv]: (keys, values, mask) for a cross block
+        (the text tokens at idx % 4 == 0, the image tokens at idx % 4 == 2), None for a self-attention block."""
+        text, image = (~image_mask) & attention_mask, image_mask & attention_mask
+        return [(*b.attn1.kv(vl), text if self.cfg.cross_attends_text(i) else image) if b.cross else None
+                for i, b in enumerate(self.transformer_blocks)]
+
+    def forward(self, x: Tensor, t: Tensor, context: list) -> Tensor:
+        """x [B, 1 + Hc, Di], t [B] bucket indices, `context` from `context()` → [B, 1 + Hc, hidden_size]."""
+        temb = self.timestep_encoder(t)
+        for block, c in zip(self.transformer_blocks, context):
+            x = block(x, temb) if c is None else block(x, temb, c[:2], c[2])
+        shift, scale = self.proj_out_1(F.silu(temb)).chunk(2, dim=1)
+        x = F.layer_norm(x, x.shape[-1:], eps=1e-6) * (1 + scale[:, None]) + shift[:, None]
+        return self.proj_out_2(x)
+
+
+# ----------------------------------------------------------------------------- per-embodiment projections
+class CategorySpecificLinear(nn.Module):
+    """One weight [in, out] and bias per embodiment; `ids` [B] picks each sample's."""
+
+    def __init__(self, num_categories: int, in_dim: int, out_dim: int):
+        super().__init__()
+        self.W = nn.Parameter(torch.zeros(num_categories, in_dim, out_dim))
+        self.b = nn.Parameter(torch.zeros(num_categories, out_dim))
+
+    def forward(self, x: Tensor, ids: Tensor) -> Tensor:  # [B, N, in] → [B, N, out]
+        return torch.bmm(x, self.W[ids]) + self.b[ids].unsqueeze(1)
+
+
+class CategorySpecificMLP(nn.Module):
+    def __init__(self, num_categories: int, in_dim: int, hidden_dim: int, out_dim: int):
+        super().__init__()
+        self.layer1 = CategorySpecificLinear(num_categories, in_dim, hidden_dim)
+        self.layer2 = CategorySpecificLinear(num_categories, hidden_dim, out_dim)
+
+    def forward(self, x: Tensor, ids: Tensor) -> Tensor:
+        return self.layer2(F.relu(self.layer1(x, ids)), ids)
+
+
+def sinusoidal(t: Tensor, dim: int) -> Tensor:
+    """The action encoder's time encoding: t [B, N] → [B, N, dim], sin first (float32)."""
+    half = dim // 2
+    freqs = (-torch.arange(half, dtype=torch.float32) * (torch.log(torch.tensor(10000.0)) / half)).exp()
+    angles = t.float().unsqueeze(-1) * freqs
+    return torch.cat([torch.sin(angles), torch.cos(angles)], dim=-1)
+
+
+class MultiEmbodimentActionEncoder(nn.Module):
+    """actions [B, Hc, A], the step's bucket t [B] → W3(swish(W2([W1(a) | sin/cos(t)]))) [B, Hc, Di]."""
+
+    def __init__(self, action_dim: int, width: int, num_embodiments: int):
+        super().__init__()
+        self.W1 = CategorySpecificLinear(num_embodiments, action_dim, width)
+        self.W2 = CategorySpecificLinear(num_embodiments, 2 * width, width)
+        self.W3 = CategorySpecificLinear(num_embodiments, width, width)
+
+    def forward(self, actions: Tensor, t: Tensor, ids: Tensor) -> Tensor:
+        B, Hc, _ = actions.shape
+        a = self.W1(actions, ids)
+        tau = sinusoidal(t[:, None].expand(B, Hc), a.shape[-1]).to(a.dtype)
+        return self.W3(F.silu(self.W2(torch.cat([a, tau], dim=-1), ids)), ids)
+
+
+# ----------------------------------------------------------------------------- the head
+class GrootActionHead(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.cfg = cfg
+        Di = cfg.input_embedding_dim
+        self.model = AlternateVLDiT(cfg)
+        self.state_encoder = CategorySpecificMLP(cfg.max_num_embodiments, cfg.max_state_dim, cfg.hidden_size, Di)
+        self.action_encoder = MultiEmbodimentActionEncoder(cfg.max_action_dim, Di, cfg.max_num_embodiments)
+        self.action_decoder = CategorySpecificMLP(cfg.max_num_embodiments, cfg.hidden_size, cfg.hidden_size,
+                                                  cfg.max_action_dim)
+        self.vlln = nn.LayerNorm(cfg.backbone_embedding_dim) if cfg.use_vlln else nn.Identity()
+        if cfg.add_pos_embed:
+            self.position_embedding = nn.Embedding(cfg.max_seq_len, Di)
+
+    @classmethod
+    def from_config(cls, name_or_config: str | GrootConfig, seed: int = 0) -> GrootActionHead:
+        """A randomly initialised head (deterministic in `seed`, Isaac-GR00T's init scales), in eval mode."""
+        cfg = groot_config(name_or_config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            head = cls(cfg)
+            for m in head.modules():
+                if isinstance(m, CategorySpecificLinear):
+                    nn.init.normal_(m.W, std=0.02)
+            if cfg.add_pos_embed:
+                nn.init.normal_(head.position_embedding.weight, std=0.02)
+        return head.to(torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32).eval()
+
+    def bucket(self, step: int) -> int:
+        """Step s of N → its time bucket, int(s / N · buckets), as Isaac-GR00T discretises t = 0, 1/N, …"""
+        return int(step / float(self.cfg.num_inference_timesteps) * self.cfg.num_timestep_buckets)
+
+    @torch.no_grad()
+    def get_action(self, backbone_features: Tensor, image_mask: Tensor, attention_mask: Tensor, state: Tensor,
+                   embodiment_id: Tensor, noise: Tensor, hoist: bool = True) -> Tensor:
+        """backbone_features [B, S, Dv] (before vlln), image_mask / attention_mask [B, S] bool, state [B, 1, Ds],
+        embodiment_id [B], noise [B, Hc, A] → actions [B, Hc, A] after `num_inference_timesteps` Euler steps.
+        `hoist` False recomputes the cross-attention keys and values at every step (the unhoisted reference)."""
+        cfg = self.cfg
+        vl = self.vlln(backbone_features)
+        state_features = self.state_encoder(state, embodiment_id)  # [B, 1, Di]
+        context = self.model.context(vl, image_mask, attention_mask) if hoist else None
+        actions, B, Hc = noise, noise.shape[0], noise.shape[1]
+        dt = 1.0 / cfg.num_inference_timesteps
+        for s in range(cfg.num_inference_timesteps):
+            t = torch.full((B,), self.bucket(s), dtype=torch.long)
+            tokens = self.action_encoder(actions, t, embodiment_id)
+            if cfg.add_pos_embed:
+                tokens = tokens + self.position_embedding(torch.arange(Hc)).unsqueeze(0)
+            x = torch.cat([state_features, tokens], dim=1)
+            out = self.model(x, t, context if hoist else self.model.context(vl, image_mask, attention_mask))
+            velocity = self.action_decoder(out, embodiment_id)[:, -Hc:]
+            actions = actions + dt * velocity
+        return actions

@@ -1,0 +1,211 @@
+"""GR00T N1.6's action head, piece by piece against LeRobot 0.4.4's GR00T action-head modules (N1.5's, the same
+diffusers blocks, AdaLN, time encoders and per-embodiment projections) with the same weights, and whole against a
+re-statement of Isaac-GR00T's `AlternateVLDiT` loop over those modules; the hoisted cross-attention keys and
+values against recomputing them at every step."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from runtime.errors import ConfigError
+from runtime.groot.config import GrootConfig, groot_config
+from runtime.groot.model import GrootActionHead
+
+TOL = 1e-5
+
+
+@pytest.fixture(scope="module")
+def head():
+    return GrootActionHead.from_config("groot_tiny", seed=0)
+
+
+def _randomise(module, seed: int):
+    """Every parameter random (LeRobot's zero-initialised biases would hide a swapped bias)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(0.2 * torch.randn(p.shape, generator=g))
+    return module
+
+
+def _lerobot_dit(cfg: GrootConfig):
+    from lerobot.policies.groot.action_head.cross_attention_dit import DiT
+
+    return DiT(num_attention_heads=cfg.num_heads, attention_head_dim=cfg.head_dim, output_dim=cfg.hidden_size,
+               num_layers=cfg.num_layers, positional_embeddings=None, norm_type="ada_norm", final_dropout=True,
+               interleave_self_attention=True, cross_attention_dim=cfg.backbone_embedding_dim).eval()
+
+
+def _inputs(cfg: GrootConfig, B: int = 2, S: int = 11, seed: int = 1):
+    g = torch.Generator().manual_seed(seed)
+    vl = torch.randn(B, S, cfg.backbone_embedding_dim, generator=g)
+    image_mask = torch.zeros(B, S, dtype=torch.bool)
+    image_mask[:, 2:7] = True  # image tokens inside the prompt, as Eagle lays them out
+    attention_mask = torch.ones(B, S, dtype=torch.bool)
+    attention_mask[1, -2:] = False  # the second sample is padded
+    state = torch.randn(B, 1, cfg.max_state_dim, generator=g)
+    noise = torch.randn(B, cfg.action_horizon, cfg.max_action_dim, generator=g)
+    return vl, image_mask, attention_mask, state, torch.tensor([0, 2]), noise
+
+
+def test_dit_blocks_time_encoder_and_output_match_lerobots(head):
+    """Our DiT's state dict is LeRobot's (Isaac-GR00T's) key for key; each block, cross and self, gives its output."""
+    cfg = head.cfg
+    theirs = _randomise(_lerobot_dit(cfg), 3)
+    ours = head.model
+    missing, unexpected = ours.load_state_dict(theirs.state_dict(), strict=True)
+    assert not missing and not unexpected
+    vl, image_mask, attention_mask, *_ = _inputs(cfg)
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(2, 1 + cfg.action_horizon, cfg.input_embedding_dim, generator=g)
+    t = torch.tensor([0, 750])
+    with torch.no_grad():
+        temb = ours.timestep_encoder(t)
+        assert (temb - theirs.timestep_encoder(t)).abs().max() < TOL
+        ctx = ours.context(vl, image_mask, attention_mask)
+        for i, (a, b) in enumerate(zip(ours.transformer_blocks, theirs.transformer_blocks)):
+            if i % 2:
+                want = b(x, temb=temb)
+                got = a(x, temb)
+            else:  # LeRobot's block hands `attention_mask` to the cross-attention: the mask of the tokens attended
+                want = b(x, attention_mask=ctx[i][2], encoder_hidden_states=vl, temb=temb)
+                got = a(x, temb, ctx[i][:2], ctx[i][2])
+            assert (got - want).abs().max() < TOL, i
+
+
+def test_per_embodiment_projections_match_lerobots(head):
+    from lerobot.policies.groot.action_head.flow_matching_action_head import (
+        CategorySpecificMLP, MultiEmbodimentActionEncoder)
+
+    cfg = head.cfg
+    ids = torch.tensor([2, 0])
+    g = torch.Generator().manual_seed(7)
+    pairs = [(head.state_encoder, CategorySpecificMLP(cfg.max_num_embodiments, cfg.max_state_dim, cfg.hidden_size,
+                                                      cfg.input_embedding_dim), (torch.randn(2, 1, cfg.max_state_dim, generator=g), ids)),
+             (head.action_decoder, CategorySpecificMLP(cfg.max_num_embodiments, cfg.hidden_size, cfg.hidden_size,
+                                                       cfg.max_action_dim), (torch.randn(2, 5, cfg.hidden_size, generator=g), ids)),
+             (head.action_encoder, MultiEmbodimentActionEncoder(cfg.max_action_dim, cfg.input_embedding_dim,
+                                                                cfg.max_num_embodiments),
+              (torch.randn(2, 5, cfg.max_action_dim, generator=g), torch.tensor([250, 500]), ids))]
+    for ours, theirs, args in pairs:
+        _randomise(theirs, 11)
+        assert set(ours.state_dict()) == set(theirs.state_dict())
+        saved = {k: v.clone() for k, v in ours.state_dict().items()}
+        ours.load_state_dict(theirs.state_dict(), strict=True)
+        with torch.no_grad():
+            assert (ours(*args) - theirs(*args)).abs().max() < TOL, type(theirs).__name__
+        ours.load_state_dict(saved)
+
+
+def _restated_get_action(head: GrootActionHead, theirs_dit, vl, image_mask, attention_mask, state, ids, noise):
+    """Isaac-GR00T's `Gr00tN1d6ActionHead.get_action` and `AlternateVLDiT.forward`, re-stated from its source over
+    LeRobot's DiT modules: the masks per block, the time buckets, the state token first, the Euler update."""
+    cfg = head.cfg
+    vl = head.vlln(vl)
+    state_features = head.state_encoder(state, ids)
+    actions = noise
+    image_attention_mask = image_mask & attention_mask
+    non_image_attention_mask = (~image_mask) & attention_mask
+    dt = 1.0 / cfg.num_inference_timesteps
+    for t in range(cfg.num_inference_timesteps):
+        t_discretized = int(t / float(cfg.num_inference_timesteps) * cfg.num_timestep_buckets)
+        timesteps = torch.full((noise.shape[0],), fill_value=t_discretized)
+        features = head.action_encoder(actions, timesteps, ids)
+        features = features + head.position_embedding(torch.arange(features.shape[1])).unsqueeze(0)
+        h = torch.cat((state_features, features), dim=1)
+        temb = theirs_dit.timestep_encoder(timesteps)
+        for idx, block in enumerate(theirs_dit.transformer_blocks):
+            if idx % 2 == 1:
+                h = block(h, attention_mask=None, encoder_hidden_states=None, temb=temb)
+            else:
+                mask = non_image_attention_mask if idx % (2 * cfg.attend_text_every_n_blocks) == 0 else image_attention_mask
+                h = block(h, attention_mask=mask, encoder_hidden_states=vl, temb=temb)
+        shift, scale = theirs_dit.proj_out_1(torch.nn.functional.silu(temb)).chunk(2, dim=1)
+        h = theirs_dit.norm_out(h) * (1 + scale[:, None]) + shift[:, None]
+        pred = head.action_decoder(theirs_dit.proj_out_2(h), ids)
+        actions = actions + dt * pred[:, -cfg.action_horizon:]
+    return actions
+
+
+def test_whole_head_matches_a_restatement_of_isaac_groots_loop(head):
+    """What the pieces do not check: which blocks read the text and which the image tokens, the padding mask, the
+    time buckets per step, the state token's place and the Euler integration over the 4 steps."""
+    cfg = head.cfg
+    theirs = _randomise(_lerobot_dit(cfg), 13)
+    head.model.load_state_dict(theirs.state_dict(), strict=True)
+    _randomise(head.vlln, 17)
+    inputs = _inputs(cfg)
+    with torch.no_grad():
+        want = _restated_get_action(head, theirs, *inputs)
+        got = head.get_action(*inputs)
+    assert got.shape == (2, cfg.action_horizon, cfg.max_action_dim)
+    assert (got - want).abs().max() < TOL
+    # the two cross-attention kinds read different tokens: swapping the image mask changes the chunk
+    vl, image_mask, *rest = inputs
+    with torch.no_grad():
+        assert (head.get_action(vl, ~image_mask, *rest) - got).abs().max() > 1e-3
+
+
+def test_hoisted_cross_attention_keys_and_values_are_bit_identical(head):
+    inputs = _inputs(head.cfg, seed=4)
+    calls = []
+    for b in head.model.transformer_blocks:
+        b.attn1.to_k.register_forward_hook(lambda *_: calls.append(1))
+    try:
+        with torch.no_grad():
+            calls.clear()
+            hoisted = head.get_action(*inputs)
+            per_call = len(calls)
+            calls.clear()
+            every_step = head.get_action(*inputs, hoist=False)
+            per_step = len(calls)
+    finally:
+        for b in head.model.transformer_blocks:
+            b.attn1.to_k._forward_hooks.clear()
+    assert torch.equal(hoisted, every_step)
+    cross = sum(b.cross for b in head.model.transformer_blocks)
+    # cross blocks project the VLM tokens once per call; self blocks project their own rows at every step
+    assert per_call == cross + (head.cfg.num_layers - cross) * head.cfg.num_inference_timesteps
+    assert per_step == head.cfg.num_layers * head.cfg.num_inference_timesteps
+
+
+def test_named_sizes_and_refusals():
+    n16 = groot_config("groot_n16")
+    assert (n16.num_layers, n16.input_embedding_dim, n16.backbone_embedding_dim, n16.num_inference_timesteps) == (32, 1536, 2048, 4)
+    assert [n16.cross_attends_text(i) for i in (0, 2, 4, 6)] == [True, False, True, False]
+    assert groot_config("groot_bench").input_embedding_dim == 1536 and groot_config("groot_bench").num_layers == 4
+    with pytest.raises(ConfigError, match="unknown GR00T config 'huge'"):
+        groot_config("huge")
+    with pytest.raises(ConfigError, match="num_heads × head_dim"):
+        GrootConfig(name="bad", num_heads=3)
+
+
+def test_truncated_language_model_matches_transformers_qwen3(head):
+    """Eagle's LLM: transformers' Qwen3Model with the same weights, its last hidden state (after the final norm, as
+    Eagle's `hidden_states[-1]`), causal, with right padding in the second sample."""
+    from transformers import Qwen3Config
+    from transformers import Qwen3Model as HFQwen3
+
+    from runtime.groot.model import Qwen3Model
+
+    cfg = head.cfg
+    hf_cfg = Qwen3Config(vocab_size=cfg.vocab_size, hidden_size=cfg.backbone_embedding_dim,
+                         intermediate_size=cfg.llm_mlp_dim, num_hidden_layers=cfg.llm_layers,
+                         num_attention_heads=cfg.llm_heads, num_key_value_heads=cfg.llm_kv_heads,
+                         head_dim=cfg.llm_head_dim, rope_theta=cfg.rope_theta, rms_norm_eps=cfg.rms_eps,
+                         attn_implementation="eager")
+    theirs = _randomise(HFQwen3(hf_cfg), 19).eval()
+    ours = Qwen3Model(cfg)
+    missing, unexpected = ours.load_state_dict(theirs.state_dict(), strict=True)
+    assert not missing and not unexpected
+    g = torch.Generator().manual_seed(23)
+    ids = torch.randint(0, cfg.vocab_size, (2, 9), generator=g)
+    mask = torch.ones(2, 9, dtype=torch.bool)
+    mask[1, 6:] = False
+    with torch.no_grad():
+        embeds = theirs.embed_tokens(ids)
+        want = theirs(inputs_embeds=embeds, attention_mask=mask.long()).last_hidden_state
+        got = ours(embeds, mask)
+    assert (got - want).abs().max() < TOL
+    assert (got[1, :6] - ours(embeds[1:, :6], mask[1:, :6])[0]).abs().max() < TOL  # padding changes no real row
