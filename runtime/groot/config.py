@@ -1,6 +1,7 @@
 """GR00T N1.6's sizes: the action head's (Isaac-GR00T's `Gr00tN1d6Config`, the fields its action head reads) and
 the Eagle backbone's language model (Qwen3-1.7B cut to its first `llm_layers` = `select_layer` layers, width
-`backbone_embedding_dim`), and the named sizes. The backbone's SigLIP2 tower and connector are not here yet.
+`backbone_embedding_dim`) and vision tower (SigLIP2 at native aspect, its 16 × 16 position grid resized to each
+image's patch grid, then a 2 × 2 pixel-unshuffle and an MLP connector to the LLM's width), and the named sizes.
 
 No torch here: a command's arguments are checked without loading it.
 """
@@ -45,13 +46,23 @@ class GrootConfig:
     vocab_size: int = 151936
     rope_theta: float = 1_000_000.0
     rms_eps: float = 1e-6
+    # Eagle's SigLIP2 vision tower (its last layer, after post_layernorm) and the connector `mlp1`
+    vit_hidden: int = 1152
+    vit_layers: int = 27
+    vit_heads: int = 16
+    vit_mlp_dim: int = 4304
+    patch_size: int = 14
+    vit_grid: int = 16  # the learned position embeddings' grid side (num_patches = vit_grid²)
+    unshuffle: int = 2  # pixel-unshuffle factor: each output token holds unshuffle² patches
+    vit_eps: float = 1e-6
     dtype: str = "float32"
 
     def __post_init__(self) -> None:
         for n in ("hidden_size", "input_embedding_dim", "backbone_embedding_dim", "num_layers", "num_heads", "head_dim",
                   "attend_text_every_n_blocks", "max_state_dim", "max_action_dim", "action_horizon", "max_seq_len",
                   "max_num_embodiments", "num_inference_timesteps", "num_timestep_buckets", "llm_layers", "llm_heads",
-                  "llm_kv_heads", "llm_head_dim", "llm_mlp_dim", "vocab_size"):
+                  "llm_kv_heads", "llm_head_dim", "llm_mlp_dim", "vocab_size", "vit_hidden", "vit_layers", "vit_heads",
+                  "vit_mlp_dim", "patch_size", "vit_grid", "unshuffle"):
             v = getattr(self, n)
             if not isinstance(v, int) or v <= 0:
                 raise ConfigError(f"GrootConfig.{n} must be a positive int, got {v!r}")
@@ -89,7 +100,8 @@ GROOT_CONFIGS: dict[str, GrootConfig] = {
     "groot_tiny": GrootConfig(name="groot_tiny", hidden_size=32, input_embedding_dim=48, backbone_embedding_dim=40,
                               num_layers=4, num_heads=2, head_dim=24, max_state_dim=8, max_action_dim=8,
                               action_horizon=8, max_seq_len=64, max_num_embodiments=3, llm_layers=2, llm_heads=4,
-                              llm_kv_heads=2, llm_head_dim=8, llm_mlp_dim=64, vocab_size=96),
+                              llm_kv_heads=2, llm_head_dim=8, llm_mlp_dim=64, vocab_size=96, vit_hidden=16,
+                              vit_layers=2, vit_heads=2, vit_mlp_dim=32, patch_size=4, vit_grid=4),
     # The released widths, few blocks: cache benches on 2 cores.
     "groot_bench": GrootConfig(name="groot_bench", num_layers=4),
     # The released N1.6 head.

@@ -1,6 +1,6 @@
-"""GR00T N1.6 (Isaac-GR00T `gr00t/model/gr00t_n1d6/`), natively, in one file: the Eagle backbone's language model
-(Qwen3, the first `llm_layers` layers; its output after the final norm is the head's `backbone_features`) and the
-action head (`Gr00tN1d6ActionHead` over `AlternateVLDiT`). Module names follow Isaac-GR00T's (the language model
+"""GR00T N1.6 (Isaac-GR00T `gr00t/model/gr00t_n1d6/`), natively, in one file: the Eagle backbone's vision tower
+(SigLIP2 at native aspect) and connector (2 × 2 pixel-unshuffle, MLP), its language model (Qwen3, the first
+`llm_layers` layers; its output after the final norm is the head's `backbone_features`) and the action head (`Gr00tN1d6ActionHead` over `AlternateVLDiT`). Module names follow Isaac-GR00T's (the language model
 as `transformers`' Qwen3Model, the head as diffusers' blocks), so its weights load key for key.
 
 A call: the VLM tokens vl [B, S, Dv] (after `vlln`), the state [B, 1, Ds], the embodiment id [B] and the noise x
@@ -22,6 +22,109 @@ from torch import Tensor, nn
 
 from runtime.groot.config import GrootConfig, groot_config
 from runtime.rope import rope, rope_tables
+
+
+# ----------------------------------------------------------------------------- the backbone's vision tower
+def patchify(images: Tensor, patch: int) -> Tensor:
+    """images [B, C, H, W] → patches [B, (H/p)·(W/p), p·p·C], row-major, each patch (p, p, C) as SigLIP2's
+    image processor flattens it."""
+    B, C, H, W = images.shape
+    x = images.reshape(B, C, H // patch, patch, W // patch, patch).permute(0, 2, 4, 3, 5, 1)
+    return x.reshape(B, (H // patch) * (W // patch), patch * patch * C)
+
+
+class SiglipEmbeddings(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.grid = cfg.vit_grid
+        self.patch_embedding = nn.Linear(3 * cfg.patch_size ** 2, cfg.vit_hidden)
+        self.position_embedding = nn.Embedding(cfg.vit_grid ** 2, cfg.vit_hidden)
+
+    def positions(self, h: int, w: int) -> Tensor:
+        """The grid × grid position embeddings resized to h × w patches (bilinear, antialiased, in fp32) → [h·w, D]."""
+        table = self.position_embedding.weight
+        grid = table.reshape(self.grid, self.grid, -1).permute(2, 0, 1)[None].float()
+        resized = F.interpolate(grid, size=(h, w), mode="bilinear", align_corners=False, antialias=True)
+        return resized.reshape(table.shape[-1], h * w).transpose(0, 1).to(table.dtype)
+
+    def forward(self, patches: Tensor, h: int, w: int) -> Tensor:  # [B, h·w, p·p·3] → [B, h·w, D]
+        return self.patch_embedding(patches.to(self.patch_embedding.weight.dtype)) + self.positions(h, w)
+
+
+class SiglipAttention(nn.Module):
+    def __init__(self, width: int, heads: int):
+        super().__init__()
+        self.heads = heads
+        self.q_proj, self.k_proj, self.v_proj = (nn.Linear(width, width) for _ in range(3))
+        self.out_proj = nn.Linear(width, width)
+
+    def forward(self, x: Tensor) -> Tensor:
+        B, N, D = x.shape
+        q, k, v = (p(x).view(B, N, self.heads, D // self.heads).transpose(1, 2) for p in (self.q_proj, self.k_proj, self.v_proj))
+        return self.out_proj(F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(B, N, D))
+
+
+class SiglipMLP(nn.Module):
+    def __init__(self, width: int, mlp_dim: int):
+        super().__init__()
+        self.fc1 = nn.Linear(width, mlp_dim)
+        self.fc2 = nn.Linear(mlp_dim, width)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc2(F.gelu(self.fc1(x), approximate="tanh"))
+
+
+class SiglipLayer(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.layer_norm1 = nn.LayerNorm(cfg.vit_hidden, eps=cfg.vit_eps)
+        self.self_attn = SiglipAttention(cfg.vit_hidden, cfg.vit_heads)
+        self.layer_norm2 = nn.LayerNorm(cfg.vit_hidden, eps=cfg.vit_eps)
+        self.mlp = SiglipMLP(cfg.vit_hidden, cfg.vit_mlp_dim)
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = x + self.self_attn(self.layer_norm1(x))
+        return x + self.mlp(self.layer_norm2(x))
+
+
+class SiglipEncoder(nn.Module):
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.layers = nn.ModuleList(SiglipLayer(cfg) for _ in range(cfg.vit_layers))
+
+
+class SiglipTower(nn.Module):
+    """transformers' `Siglip2VisionTransformer` without its pooling head, for images of one patch grid (a call's
+    cameras share their size): its last layer after `post_layernorm`."""
+
+    def __init__(self, cfg: GrootConfig):
+        super().__init__()
+        self.patch = cfg.patch_size
+        self.embeddings = SiglipEmbeddings(cfg)
+        self.encoder = SiglipEncoder(cfg)
+        self.post_layernorm = nn.LayerNorm(cfg.vit_hidden, eps=cfg.vit_eps)
+
+    def forward(self, images: Tensor) -> Tensor:
+        """images [B, 3, H, W] (normalised, H and W multiples of the patch) → [B, h·w, Dv], h = H/p, w = W/p."""
+        h, w = images.shape[-2] // self.patch, images.shape[-1] // self.patch
+        x = self.embeddings(patchify(images, self.patch), h, w)
+        for layer in self.encoder.layers:
+            x = layer(x)
+        return self.post_layernorm(x)
+
+
+def pixel_unshuffle_tokens(x: Tensor, h: int, w: int, factor: int) -> Tensor:
+    """Eagle's `pixel_shuffle_back`: patch tokens [B, h·w, C] → [B, (h/f)·(w/f), C·f²] (F.pixel_unshuffle's order)."""
+    B, _, C = x.shape
+    grid = x.transpose(1, 2).reshape(B, C, h, w)
+    return F.pixel_unshuffle(grid, factor).flatten(2).transpose(1, 2)
+
+
+def connector(cfg: GrootConfig) -> nn.Sequential:
+    """Eagle's `mlp1`: LayerNorm, Linear to the LLM's width, GELU, Linear."""
+    width = cfg.vit_hidden * cfg.unshuffle ** 2
+    return nn.Sequential(nn.LayerNorm(width), nn.Linear(width, cfg.backbone_embedding_dim), nn.GELU(),
+                         nn.Linear(cfg.backbone_embedding_dim, cfg.backbone_embedding_dim))
 
 
 # ----------------------------------------------------------------------------- the backbone's language model
@@ -112,6 +215,38 @@ class Qwen3Model(nn.Module):
         for layer in self.layers:
             x = layer(x, cos, sin, mask)
         return self.norm(x)
+
+
+class EagleBackbone(nn.Module):
+    """Eagle-Block2A-2B-v2 as GR00T N1.6 runs it: each image through SigLIP2, unshuffled 2 × 2 and projected by
+    `mlp1`, its tokens written over the prompt's image placeholders, then the truncated Qwen3."""
+
+    def __init__(self, cfg: GrootConfig, image_token_index: int):
+        super().__init__()
+        self.cfg, self.image_token_index = cfg, image_token_index
+        self.vision_model = SiglipTower(cfg)
+        self.mlp1 = connector(cfg)
+        self.language_model = Qwen3Model(cfg)
+
+    def image_tokens(self, images: Tensor) -> Tensor:
+        """images [n, 3, H, W] → [n, (H/2p)·(W/2p), D]: 81 tokens for a 252² image at patch 14."""
+        p, f = self.cfg.patch_size, self.cfg.unshuffle
+        x = pixel_unshuffle_tokens(self.vision_model(images), images.shape[-2] // p, images.shape[-1] // p, f)
+        return self.mlp1(x)
+
+    def forward(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+        """input_ids / attention_mask [B, N] (bool), images [n, 3, H, W] in placeholder order → (backbone_features
+        [B, N, D], image_mask [B, N]): the head's inputs."""
+        embeds = self.language_model.embed_tokens(input_ids)
+        image_mask = input_ids == self.image_token_index
+        tokens = self.image_tokens(images).reshape(-1, embeds.shape[-1])
+        if int(image_mask.sum()) != tokens.shape[0]:
+            from runtime.errors import ObservationError
+
+            raise ObservationError(f"the prompt holds {int(image_mask.sum())} image placeholders, its images make "
+                                   f"{tokens.shape[0]} tokens")
+        embeds = embeds.masked_scatter(image_mask[..., None], tokens.to(embeds.dtype))
+        return self.language_model(embeds, attention_mask), image_mask
 
 
 # ----------------------------------------------------------------------------- time

@@ -209,3 +209,54 @@ def test_truncated_language_model_matches_transformers_qwen3(head):
         got = ours(embeds, mask)
     assert (got - want).abs().max() < TOL
     assert (got[1, :6] - ours(embeds[1:, :6], mask[1:, :6])[0]).abs().max() < TOL  # padding changes no real row
+
+
+def test_vision_tower_matches_transformers_siglip2_at_a_non_square_grid(head):
+    """SigLIP2 at native aspect: transformers' Siglip2VisionModel (NaFlex, no pooling head) on the same patches,
+    its 4 × 4 position grid resized to 6 × 8 patches."""
+    from transformers import Siglip2VisionConfig, Siglip2VisionModel
+
+    from runtime.groot.model import SiglipTower, patchify
+
+    cfg = head.cfg
+    hf = Siglip2VisionModel(Siglip2VisionConfig(
+        hidden_size=cfg.vit_hidden, intermediate_size=cfg.vit_mlp_dim, num_hidden_layers=cfg.vit_layers,
+        num_attention_heads=cfg.vit_heads, patch_size=cfg.patch_size, num_patches=cfg.vit_grid ** 2,
+        layer_norm_eps=cfg.vit_eps, vision_use_head=False, attn_implementation="eager"))
+    theirs = _randomise(hf, 29).eval().vision_model
+    ours = SiglipTower(cfg)
+    missing, unexpected = ours.load_state_dict(theirs.state_dict(), strict=True)
+    assert not missing and not unexpected
+    images = torch.randn(2, 3, 6 * cfg.patch_size, 8 * cfg.patch_size, generator=torch.Generator().manual_seed(31))
+    patches = patchify(images, cfg.patch_size)
+    with torch.no_grad():
+        want = theirs(patches, torch.ones(2, 48, dtype=torch.long), torch.tensor([[6, 8], [6, 8]])).last_hidden_state
+        got = ours(images)
+    assert got.shape == (2, 48, cfg.vit_hidden) and (got - want).abs().max() < TOL
+
+
+def test_connector_tokens_follow_eagles_pixel_shuffle_back(head):
+    """2 × 2 unshuffle as Eagle's `pixel_shuffle_back` writes it (per image: [h·w, C] → [C, h, w] → unshuffle), and
+    the image tokens written over the placeholders, in order."""
+    from runtime.groot.model import EagleBackbone, pixel_unshuffle_tokens
+
+    cfg = head.cfg
+    g = torch.Generator().manual_seed(37)
+    x = torch.randn(2, 6 * 8, cfg.vit_hidden, generator=g)
+    want = torch.stack([torch.nn.functional.pixel_unshuffle(sl.transpose(0, 1).reshape(-1, 6, 8)[None], 2)[0]
+                        .flatten(1).transpose(0, 1) for sl in x])
+    assert torch.equal(pixel_unshuffle_tokens(x, 6, 8, 2), want)
+    backbone = _randomise(EagleBackbone(cfg, image_token_index=cfg.vocab_size - 1), 41).eval()
+    images = torch.randn(2, 3, 6 * cfg.patch_size, 8 * cfg.patch_size, generator=g)
+    ids = torch.randint(0, cfg.vocab_size - 1, (1, 40), generator=g)
+    ids[0, 3:15] = ids[0, 20:32] = cfg.vocab_size - 1  # two images, 12 tokens each
+    mask = torch.ones(1, 40, dtype=torch.bool)
+    with torch.no_grad():
+        feats, image_mask = backbone(ids, mask, images)
+        embeds = backbone.language_model.embed_tokens(ids)
+        embeds[0, 3:15], embeds[0, 20:32] = backbone.image_tokens(images[:1])[0], backbone.image_tokens(images[1:])[0]
+        assert torch.equal(feats, backbone.language_model(embeds, mask))
+    assert image_mask.sum() == 24 and feats.shape == (1, 40, cfg.backbone_embedding_dim)
+    from runtime.errors import ObservationError
+    with pytest.raises(ObservationError, match="24 image placeholders, its images make 12 tokens"):
+        backbone(ids, mask, images[:1])
