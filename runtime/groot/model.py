@@ -95,7 +95,8 @@ class SiglipEncoder(nn.Module):
 
 class SiglipTower(nn.Module):
     """transformers' `Siglip2VisionTransformer` without its pooling head, for images of one patch grid (a call's
-    cameras share their size): its last layer after `post_layernorm`."""
+    cameras share their size): its last layer after `post_layernorm`. Eagle's copy of SigLIP2 can also window its
+    attention and add RoPE; the released Eagle-Block2A-2B-v2 config turns both off (use_windows_attn, use_rope)."""
 
     def __init__(self, cfg: GrootConfig):
         super().__init__()
@@ -491,3 +492,34 @@ class GrootActionHead(nn.Module):
             velocity = self.action_decoder(out, embodiment_id)[:, -Hc:]
             actions = actions + dt * velocity
         return actions
+
+
+# ----------------------------------------------------------------------------- the model
+class GrootN16(nn.Module):
+    """Backbone and action head: token ids with image placeholders, the images, the state, the embodiment → actions."""
+
+    def __init__(self, cfg: GrootConfig, image_token_index: int):
+        super().__init__()
+        self.cfg = cfg
+        self.backbone = EagleBackbone(cfg, image_token_index)
+        self.action_head = GrootActionHead(cfg)
+
+    @classmethod
+    def from_config(cls, name_or_config: str | GrootConfig, seed: int = 0, image_token_index: int | None = None) -> GrootN16:
+        """A randomly initialised model (deterministic in `seed`); the image placeholder defaults to the last id."""
+        cfg = groot_config(name_or_config)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            model = cls(cfg, cfg.vocab_size - 1 if image_token_index is None else image_token_index)
+            for m in model.backbone.modules():
+                if isinstance(m, (nn.Linear, nn.Embedding)):
+                    nn.init.normal_(m.weight, std=0.02)
+        model.action_head = GrootActionHead.from_config(cfg, seed)
+        return model.to(torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32).eval()
+
+    @torch.no_grad()
+    def get_action(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor, state: Tensor,
+                   embodiment_id: Tensor, noise: Tensor) -> Tensor:
+        """[B, N] ids and bool mask, images [n, 3, H, W], state [B, 1, Ds], embodiment [B], noise [B, Hc, A] → actions."""
+        features, image_mask = self.backbone(input_ids, attention_mask, images)
+        return self.action_head.get_action(features, image_mask, attention_mask, state, embodiment_id, noise)

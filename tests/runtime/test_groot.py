@@ -260,3 +260,33 @@ def test_connector_tokens_follow_eagles_pixel_shuffle_back(head):
     from runtime.errors import ObservationError
     with pytest.raises(ObservationError, match="24 image placeholders, its images make 12 tokens"):
         backbone(ids, mask, images[:1])
+
+
+def test_isaac_layout_loads_strictly_and_refuses_what_does_not_fit():
+    from runtime.errors import CheckpointError
+    from runtime.groot.checkpoint import isaac_keys, load_isaac_state_dict
+    from runtime.groot.model import GrootN16
+
+    a, b = GrootN16.from_config("groot_tiny", seed=1), GrootN16.from_config("groot_tiny", seed=2)
+    theirs = isaac_keys(a)
+    assert {k.split(".")[0] for k in theirs} == {"backbone", "action_head"}
+    assert any(k.startswith("backbone.model.vision_model.vision_model.") for k in theirs)
+    theirs["backbone.model.language_model.lm_head.weight"] = torch.zeros(3)  # present in Isaac's, never used
+    load_isaac_state_dict(b, theirs)
+    cfg = a.cfg
+    g = torch.Generator().manual_seed(43)
+    ids = torch.randint(0, cfg.vocab_size - 1, (1, 20), generator=g)
+    ids[0, 2:14] = cfg.vocab_size - 1
+    args = (ids, torch.ones(1, 20, dtype=torch.bool), torch.randn(1, 3, 6 * cfg.patch_size, 8 * cfg.patch_size, generator=g),
+            torch.randn(1, 1, cfg.max_state_dim, generator=g), torch.tensor([1]),
+            torch.randn(1, cfg.action_horizon, cfg.max_action_dim, generator=g))
+    assert torch.equal(a.get_action(*args), b.get_action(*args))
+    broken = dict(theirs)
+    del broken["action_head.model.proj_out_2.weight"]
+    broken["action_head.extra.weight"] = torch.zeros(1)
+    broken["backbone.model.mlp1.1.weight"] = torch.zeros(2, 2)
+    with pytest.raises(CheckpointError) as e:
+        load_isaac_state_dict(b, broken, "ckpt/")
+    msg = str(e.value)
+    assert "missing keys: action_head.model.proj_out_2.weight" in msg and "unexpected keys: action_head.extra.weight" in msg
+    assert "wrong shapes: backbone.mlp1.1.weight (2, 2)" in msg and "\n" not in msg
