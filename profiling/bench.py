@@ -18,7 +18,7 @@ from runtime.family import family_of_config_name
 BENCHMARKS = {"model": "profiling.bench_model", "cache": "profiling.bench_cache", "env": "profiling.bench_env",
               "pack": "profiling.bench_pack", "serve": "profiling.bench_serve", "e2e": "profiling.evaluate",
               "precision": "profiling.bench_precision", "depth": "profiling.bench_depth", "refusal": "profiling.bench_refusal",
-              "lerobot": "profiling.bench_lerobot", "scale": "profiling.bench_scale"}
+              "lerobot": "profiling.bench_lerobot", "scale": "profiling.bench_scale", "groot": "profiling.bench_groot"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         p.error("--load applies to the serve benchmark")
     kwargs = {"load": True} if args.load else {}
     # a family other than the first keeps its model and cache benchmarks in profiling/bench_<family>.py
-    family = family_of_config_name(args.config) if args.config is not None else None
+    family = family_of_config_name(args.config) if args.config is not None and args.name != "groot" else None
     own = family is not None and importlib.util.find_spec(f"profiling.bench_{family.name}") is not None
     if own and args.name != "e2e":
         if args.name not in ("model", "cache", "breakdown"):

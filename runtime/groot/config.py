@@ -102,8 +102,8 @@ GROOT_CONFIGS: dict[str, GrootConfig] = {
                               action_horizon=8, max_seq_len=64, max_num_embodiments=3, llm_layers=2, llm_heads=4,
                               llm_kv_heads=2, llm_head_dim=8, llm_mlp_dim=64, vocab_size=96, vit_hidden=16,
                               vit_layers=2, vit_heads=2, vit_mlp_dim=32, patch_size=4, vit_grid=4),
-    # The released widths, few blocks: cache benches on 2 cores.
-    "groot_bench": GrootConfig(name="groot_bench", num_layers=4),
+    # The released widths, few layers of each part: benches on 2 cores (the shares per layer extrapolate to n16).
+    "groot_bench": GrootConfig(name="groot_bench", num_layers=8, llm_layers=4, vit_layers=4),
     # The released N1.6 head.
     "groot_n16": GrootConfig(name="groot_n16"),
 }

@@ -174,3 +174,16 @@ def test_e2e_on_metaworld_without_a_policy_trained_there_is_a_usage_error(capsys
                         seen.update(workstation=workstation, model=model) or {"methods": {}})
     assert main(["e2e", "--workstation", "metaworld", "--model", "/ckpt", "--json"]) == 0
     assert seen == {"workstation": "metaworld", "model": "/ckpt"}
+
+
+def test_groot_bench_times_each_part_and_hoisting_is_exact(capsys):
+    from profiling import bench_groot
+    from profiling.bench import main
+
+    r = bench_groot.run(quick=True, config="groot_tiny")
+    assert r["vision_ms"] > 0 and r["llm_ms"] > 0 and r["denoise_ms"] > 0 and r["hoist_identical"]
+    assert abs(r["prefill_ms"] + r["denoise_ms"] - r["call_ms"]) < 1e-6 and 0 < r["ffn_share_denoise"] < 1
+    assert r["image_tokens"] == 2 * 81 and 0 < r["n16_estimate"]["denoise_share"] < 1
+    assert main(["groot", "--quick", "--json", "--config", "groot_tiny"]) == 0
+    import json
+    assert json.loads(capsys.readouterr().out)["config"] == "groot_tiny"

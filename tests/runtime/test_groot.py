@@ -174,7 +174,7 @@ def test_named_sizes_and_refusals():
     n16 = groot_config("groot_n16")
     assert (n16.num_layers, n16.input_embedding_dim, n16.backbone_embedding_dim, n16.num_inference_timesteps) == (32, 1536, 2048, 4)
     assert [n16.cross_attends_text(i) for i in (0, 2, 4, 6)] == [True, False, True, False]
-    assert groot_config("groot_bench").input_embedding_dim == 1536 and groot_config("groot_bench").num_layers == 4
+    assert groot_config("groot_bench").input_embedding_dim == 1536 and groot_config("groot_bench").num_layers == 8
     with pytest.raises(ConfigError, match="unknown GR00T config 'huge'"):
         groot_config("huge")
     with pytest.raises(ConfigError, match="num_heads × head_dim"):

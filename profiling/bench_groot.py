@@ -1,0 +1,92 @@
+"""GR00T N1.6's dense call: `python -m profiling.bench groot [--config groot_bench|groot_n16] [--quick] [--json]`.
+
+Random weights (seeded), two square views of 18 × 18 patches (252² at patch 14; 81 tokens each after the 2 × 2
+unshuffle) in a 40-token prompt, one
+embodiment. Times, interleaved and median over the calls: the vision tower with its connector, the language model's
+prefill, the action head's 4 steps with the VLM tokens' cross-attention keys and values hoisted (computed once per
+call) and without (every step), and within the head the share of the DiT FFNs (what the Action Cache can reach).
+At `groot_bench` (few layers of each part) the per-layer times also give an estimate at the released depths.
+"""
+
+from __future__ import annotations
+
+import time
+
+import torch
+
+from profiling.timing import ModuleTimer, machine, median
+from runtime.groot.config import groot_config
+from runtime.groot.model import GrootN16
+
+VIEWS, GRID, TEXT = 2, 9, 40  # per view GRID² tokens after the unshuffle
+
+
+def bench_inputs(cfg, seed: int = 0):
+    g = torch.Generator().manual_seed(seed)
+    per_view, side = GRID ** 2, GRID * cfg.unshuffle * cfg.patch_size
+    ids = torch.randint(0, cfg.vocab_size - 1, (1, TEXT + VIEWS * per_view), generator=g)
+    ids[0, 4:4 + VIEWS * per_view] = cfg.vocab_size - 1  # the image placeholders, after a short system prefix
+    images = torch.randn(VIEWS, 3, side, side, generator=g)
+    state = torch.randn(1, 1, cfg.max_state_dim, generator=g)
+    noise = torch.randn(1, cfg.action_horizon, cfg.max_action_dim, generator=g)
+    return ids, torch.ones_like(ids, dtype=torch.bool), images, state, torch.tensor([0]), noise
+
+
+def run(quick: bool = False, config: str = "groot_bench", dtype: str = "float32") -> dict:
+    cfg = groot_config(config).replace(dtype=dtype)
+    model = GrootN16.from_config(cfg, seed=0)
+    ids, mask, images, state, emb, noise = bench_inputs(cfg)
+    bb, head = model.backbone, model.action_head
+    calls = 2 if quick else 5
+    times: dict[str, list[float]] = {k: [] for k in ("vision", "llm", "denoise", "denoise_every_step")}
+    ffn_ms: list[float] = []
+    with torch.inference_mode():
+        for i in range(calls + 1):  # the first round warms up
+            t = time.perf_counter()
+            tokens = bb.image_tokens(images)
+            t1 = time.perf_counter()
+            embeds = bb.language_model.embed_tokens(ids).masked_scatter((ids == bb.image_token_index)[..., None],
+                                                                        tokens.reshape(-1, tokens.shape[-1]))
+            feats = bb.language_model(embeds, mask)
+            t2 = time.perf_counter()
+            timer = ModuleTimer()
+            with timer.track({"ffn": [b.ff for b in head.model.transformer_blocks]}):
+                a = head.get_action(feats, ids == bb.image_token_index, mask, state, emb, noise)
+            t3 = time.perf_counter()
+            b = head.get_action(feats, ids == bb.image_token_index, mask, state, emb, noise, hoist=False)
+            t4 = time.perf_counter()
+            if i:
+                for k, v in zip(times, (t1 - t, t2 - t1, t3 - t2, t4 - t3)):
+                    times[k].append(1e3 * v)
+                ffn_ms.append(timer.totals["ffn"])
+    med = {k: median(v) for k, v in times.items()}
+    prefill = med["vision"] + med["llm"]
+    total = prefill + med["denoise"]
+    out = {"config": cfg.name, "calls": calls, "tokens": int(ids.shape[1]), "image_tokens": int((ids == bb.image_token_index).sum()),
+           "params_m": sum(p.numel() for p in model.parameters()) / 1e6,
+           "vision_ms": med["vision"], "llm_ms": med["llm"], "prefill_ms": prefill, "denoise_ms": med["denoise"],
+           "denoise_every_step_ms": med["denoise_every_step"], "call_ms": total,
+           "denoise_share": med["denoise"] / total, "ffn_share_denoise": median(ffn_ms) / med["denoise"],
+           "hoist_speedup": med["denoise_every_step"] / med["denoise"], "hoist_identical": bool(torch.equal(a, b)),
+           "machine": machine()}
+    n16 = groot_config("groot_n16")
+    if cfg.name != n16.name:  # per layer of each part, scaled to the released depths (the rest is small)
+        vision, llm = med["vision"] * n16.vit_layers / cfg.vit_layers, med["llm"] * n16.llm_layers / cfg.llm_layers
+        denoise = med["denoise"] * n16.num_layers / cfg.num_layers
+        out["n16_estimate"] = {"vision_ms": vision, "llm_ms": llm, "denoise_ms": denoise,
+                               "denoise_share": denoise / (vision + llm + denoise)}
+    return out
+
+
+def table(r: dict) -> list[tuple[str, str, str]]:
+    rows = [("tokens (image tokens)", f"{r['tokens']} ({r['image_tokens']})", ""),
+            ("vision + connector / language model ms", f"{r['vision_ms']:.0f} / {r['llm_ms']:.0f}", ""),
+            ("denoise (4 steps) ms: hoisted / every step", f"{r['denoise_ms']:.0f} / {r['denoise_every_step_ms']:.0f}",
+             f"{r['hoist_speedup']:.2f}x, identical {r['hoist_identical']}"),
+            ("denoise share of the call / FFN share of denoise",
+             f"{100 * r['denoise_share']:.1f} % / {100 * r['ffn_share_denoise']:.1f} %", "")]
+    if "n16_estimate" in r:
+        e = r["n16_estimate"]
+        rows.append(("n16 estimate: vision / LLM / denoise ms",
+                     f"{e['vision_ms']:.0f} / {e['llm_ms']:.0f} / {e['denoise_ms']:.0f}", f"denoise {100 * e['denoise_share']:.1f} %"))
+    return rows
