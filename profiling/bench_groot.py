@@ -6,6 +6,10 @@ embodiment. Times, interleaved and median over the calls: the vision tower with 
 prefill, the action head's 4 steps with the VLM tokens' cross-attention keys and values hoisted (computed once per
 call) and without (every step), and within the head the share of the DiT FFNs (what the Action Cache can reach).
 At `groot_bench` (few layers of each part) the per-layer times also give an estimate at the released depths.
+
+Then the Action Cache on the DiT FFNs at each preset's ρn (Fast 0.25, Default 0.5, Slow 0.75): masks from a dense
+replay of a reference call (other noise, the VLM tokens a little moved), the head interleaved with the dense head;
+the bound is Amdahl's from the measured FFN share with the FFN work the masks leave (anchors 0 and 2 dense).
 """
 
 from __future__ import annotations
@@ -14,8 +18,10 @@ import time
 
 import torch
 
+from profiling.bench_cache import amdahl
 from profiling.timing import ModuleTimer, machine, median
 from runtime.groot.config import groot_config
+from runtime.ratios import PRESETS, groups_for
 from runtime.groot.model import GrootN16
 
 VIEWS, GRID, TEXT = 2, 9, 40  # per view GRID² tokens after the unshuffle
@@ -75,6 +81,42 @@ def run(quick: bool = False, config: str = "groot_bench", dtype: str = "float32"
         denoise = med["denoise"] * n16.num_layers / cfg.num_layers
         out["n16_estimate"] = {"vision_ms": vision, "llm_ms": llm, "denoise_ms": denoise,
                                "denoise_share": denoise / (vision + llm + denoise)}
+    out["action_cache"] = _action_cache(head, (feats, ids == bb.image_token_index, mask, state, emb, noise), calls,
+                                        out["ffn_share_denoise"])
+    return out
+
+
+def _action_cache(head, call, calls: int, ffn_share: float) -> dict:
+    from runtime.groot.caches import CachedGrootHead
+
+    cached = CachedGrootHead(head)
+    feats, *rest, noise = call
+    g = torch.Generator().manual_seed(1)
+    ref = (feats + 0.05 * feats.std() * torch.randn(feats.shape, generator=g), *rest,
+           torch.randn(noise.shape, generator=g))
+    with torch.inference_mode():
+        entry = cached.reference(*ref, rho_n=max(r.rho_n for r in PRESETS.values()))
+        for r in PRESETS.values():
+            cached.prepare(entry, r.rho_n)
+        times: dict[str, list[float]] = {m: [] for m in ("dense", *PRESETS)}
+        actions = {}
+        for i in range(calls + 1):
+            for m in times:
+                t = time.perf_counter()
+                actions[m], _ = cached.get_action(*call, entry=None if m == "dense" else entry,
+                                                  rho_n=PRESETS[m].rho_n if m in PRESETS else 1.0)
+                if i:
+                    times[m].append(1e3 * (time.perf_counter() - t))
+    T = head.cfg.num_inference_timesteps
+    anchors = len(groups_for(T))
+    dense = median(times["dense"])
+    out: dict = {"dense_denoise_ms": dense}
+    for m, r in PRESETS.items():
+        work = (anchors + (T - anchors) * r.rho_n) / T
+        ms = median(times[m])
+        ref_a = actions["dense"]
+        out[m] = {"rho_n": r.rho_n, "denoise_ms": ms, "denoise_speedup": dense / ms, "denoise_bound": amdahl(ffn_share, work),
+                  "action_rel_l2": ((actions[m] - ref_a).norm() / ref_a.norm()).item()}
     return out
 
 
@@ -85,6 +127,10 @@ def table(r: dict) -> list[tuple[str, str, str]]:
              f"{r['hoist_speedup']:.2f}x, identical {r['hoist_identical']}"),
             ("denoise share of the call / FFN share of denoise",
              f"{100 * r['denoise_share']:.1f} % / {100 * r['ffn_share_denoise']:.1f} %", "")]
+    for m, p in r["action_cache"].items():
+        if isinstance(p, dict):
+            rows.append((f"Action Cache {m} (ρn {p['rho_n']}): head speedup (bound)", f"{p['denoise_speedup']:.2f}x",
+                         f"{p['denoise_bound']:.2f}x, rel. L2 {p['action_rel_l2']:.3f}"))
     if "n16_estimate" in r:
         e = r["n16_estimate"]
         rows.append(("n16 estimate: vision / LLM / denoise ms",

@@ -20,6 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from runtime.flow import FlowState
 from runtime.groot.config import GrootConfig, groot_config
 from runtime.rope import rope, rope_tables
 
@@ -451,6 +452,7 @@ class GrootActionHead(nn.Module):
         self.vlln = nn.LayerNorm(cfg.backbone_embedding_dim) if cfg.use_vlln else nn.Identity()
         if cfg.add_pos_embed:
             self.position_embedding = nn.Embedding(cfg.max_seq_len, Di)
+        self.flow = FlowState()  # the step being computed, for the cache wrappers around the DiT FFNs
 
     @classmethod
     def from_config(cls, name_or_config: str | GrootConfig, seed: int = 0) -> GrootActionHead:
@@ -482,7 +484,9 @@ class GrootActionHead(nn.Module):
         context = self.model.context(vl, image_mask, attention_mask) if hoist else None
         actions, B, Hc = noise, noise.shape[0], noise.shape[1]
         dt = 1.0 / cfg.num_inference_timesteps
+        self.flow.num_steps = cfg.num_inference_timesteps
         for s in range(cfg.num_inference_timesteps):
+            self.flow.step = s
             t = torch.full((B,), self.bucket(s), dtype=torch.long)
             tokens = self.action_encoder(actions, t, embodiment_id)
             if cfg.add_pos_embed:
@@ -491,6 +495,7 @@ class GrootActionHead(nn.Module):
             out = self.model(x, t, context if hoist else self.model.context(vl, image_mask, attention_mask))
             velocity = self.action_decoder(out, embodiment_id)[:, -Hc:]
             actions = actions + dt * velocity
+        self.flow.step = -1
         return actions
 
 

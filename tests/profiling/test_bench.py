@@ -184,6 +184,9 @@ def test_groot_bench_times_each_part_and_hoisting_is_exact(capsys):
     assert r["vision_ms"] > 0 and r["llm_ms"] > 0 and r["denoise_ms"] > 0 and r["hoist_identical"]
     assert abs(r["prefill_ms"] + r["denoise_ms"] - r["call_ms"]) < 1e-6 and 0 < r["ffn_share_denoise"] < 1
     assert r["image_tokens"] == 2 * 81 and 0 < r["n16_estimate"]["denoise_share"] < 1
+    ac = r["action_cache"]
+    assert 1 < ac["fast"]["denoise_bound"] > ac["default"]["denoise_bound"] > ac["slow"]["denoise_bound"] > 1
+    assert all(ac[m]["denoise_ms"] > 0 and ac[m]["action_rel_l2"] > 0 for m in ("fast", "default", "slow"))
     assert main(["groot", "--quick", "--json", "--config", "groot_tiny"]) == 0
     import json
     assert json.loads(capsys.readouterr().out)["config"] == "groot_tiny"

@@ -290,3 +290,24 @@ def test_isaac_layout_loads_strictly_and_refuses_what_does_not_fit():
     msg = str(e.value)
     assert "missing keys: action_head.model.proj_out_2.weight" in msg and "unexpected keys: action_head.extra.weight" in msg
     assert "wrong shapes: backbone.mlp1.1.weight (2, 2)" in msg and "\n" not in msg
+
+
+def test_action_cache_is_exact_at_ratio_one_and_evaluates_the_masks_between_anchors():
+    from runtime.groot.caches import CachedGrootHead
+
+    head = GrootActionHead.from_config("groot_tiny", seed=5)
+    cached = CachedGrootHead(head)
+    ref = _inputs(head.cfg, seed=6)
+    cur = _inputs(head.cfg, seed=6)
+    cur = (cur[0] + 0.05 * torch.randn(cur[0].shape, generator=torch.Generator().manual_seed(8)), *cur[1:])
+    dense, _ = cached.get_action(*cur)
+    assert torch.equal(dense, head.get_action(*cur))  # wrappers pass through without an entry
+    full = cached.reference(*ref, rho_n=1.0)
+    out, _ = cached.get_action(*cur, entry=full, rho_n=1.0)
+    assert (out - dense).abs().max() < TOL
+    entry = cached.reference(*ref, rho_n=0.5)
+    out, used = cached.get_action(*cur, entry=entry, rho_n=0.5)
+    F_ = head.cfg.mlp_dim
+    assert all(u == {0: F_, 1: F_ // 2, 2: F_, 3: F_ // 2} for u in used)  # anchors 0 and 2 dense
+    assert 0 < (out - dense).abs().max() and torch.isfinite(out).all()
+    assert not any(w.state for w in cached.wrappers)

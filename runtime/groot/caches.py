@@ -1,0 +1,131 @@
+"""The Action Cache on GR00T N1.6's DiT FFNs (paper §4.1): every row of the head's sequence ([state | action
+tokens]) changes with the flow step, so every row runs on the reference's group-shared neuron masks between the
+anchors: dense at each group's anchor step, else `ŷ = y_anchor + (h[:, M] − h_anchor[:, M]) @ W_out[:, M]ᵀ` with h
+evaluated only on the mask's neurons M (its W_in rows, bias and W_out columns gathered once per entry). With 4 steps
+and 2 groups the anchors are steps 0 and 2. At ρn = 1 a call is the dense call.
+
+The reference entry is a dense replay of the reference call: its neurons' contributions at every step and block.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from runtime.caches import PassThrough, build_masks, contributions
+from runtime.errors import CacheEntryError
+from runtime.flow import FlowState
+from runtime.groot.model import FeedForward, GrootActionHead
+from runtime.ratios import groups_for, top_count
+
+
+@dataclass
+class GrootEntry:
+    config_fingerprint: str
+    masks: list[list[Tensor]]  # [block][group] int64 [K], most important first
+    mask_ratio: float
+    _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → (W_in rows, bias, W_out cols)
+
+
+class GrootCacheFFN(nn.Module):
+    def __init__(self, inner: FeedForward, flow: FlowState):
+        super().__init__()
+        self.inner, self.flow = inner, flow
+        self.state: dict[int, tuple[int, tuple[Tensor, Tensor, Tensor]]] | None = None  # step → (group, weights)
+        self.anchors: set[int] = set()
+        self._anchor: dict[int, Tensor] = {}  # group → y_anchor − h_anchor[:, M] W_Mᵀ
+        self.neurons_used: dict[int, int] = {}
+        self.recorder = None  # (step, h) of each dense call, for the reference's contributions
+
+    def forward(self, x: Tensor) -> Tensor:  # x [B, N, D]
+        s = self.flow.step
+        if self.state is None or s not in self.state:
+            h = self.inner.activation(x)
+            if self.recorder is not None:
+                self.recorder(s, h)
+            return self.inner.net[2](h)
+        group, (w1, b1, w2) = self.state[s]
+        if s in self.anchors:
+            h = self.inner.activation(x)
+            y = self.inner.net[2](h)
+            idx = self._idx[group]
+            self._anchor[group] = y - F.linear(h.index_select(-1, idx), w2)
+            self.neurons_used[s] = h.shape[-1]
+            return y
+        h_m = F.gelu(F.linear(x, w1, b1), approximate="tanh")  # [B, N, K]
+        self.neurons_used[s] = h_m.shape[-1]
+        return self._anchor[group] + F.linear(h_m, w2)
+
+
+def install_groot_caches(head: GrootActionHead) -> list[GrootCacheFFN]:
+    """Wrap every DiT FFN (idempotent); wrappers pass through until a call sets their state."""
+    for b in head.model.transformer_blocks:
+        if not isinstance(b.ff, GrootCacheFFN):
+            b.ff = GrootCacheFFN(b.ff, head.flow)
+    return [b.ff for b in head.model.transformer_blocks]
+
+
+class CachedGrootHead:
+    """Runs the action head with a reference entry's masks at ρn; dense without one."""
+
+    def __init__(self, head: GrootActionHead, num_groups: int = 2):
+        self.head, self.num_groups = head, num_groups
+        self.wrappers = install_groot_caches(head)
+
+    @torch.no_grad()
+    def reference(self, *call, rho_n: float = 0.5) -> GrootEntry:
+        """A dense replay of the reference call (`get_action`'s inputs) → its entry: masks per block and group."""
+        cfg = self.head.cfg
+        T = cfg.num_inference_timesteps
+        c = torch.zeros(T, cfg.num_layers, cfg.mlp_dim)
+        w_out = [w.inner.net[2].weight.float() for w in self.wrappers]
+        for i, w in enumerate(self.wrappers):
+            w.recorder = lambda s, h, i=i: c[s, i].add_(contributions(h.float(), w_out[i]).sum(0))
+        try:
+            with PassThrough(self.wrappers):
+                self.head.get_action(*call)
+        finally:
+            for w in self.wrappers:
+                w.recorder = None
+        return GrootEntry(cfg.fingerprint(), build_masks(c, rho_n, groups_for(T, self.num_groups)), rho_n)
+
+    def prepare(self, entry: GrootEntry, rho_n: float) -> None:
+        k = top_count(rho_n, self.head.cfg.mlp_dim)
+        for bi, w in enumerate(self.wrappers):
+            for g, ranked in enumerate(entry.masks[bi]):
+                if (bi, g, k) not in entry._gathered:
+                    idx = ranked[:k].sort().values
+                    proj, out = w.inner.net[0].proj, w.inner.net[2]
+                    entry._gathered[(bi, g, k)] = (proj.weight.index_select(0, idx), proj.bias.index_select(0, idx),
+                                                   out.weight.index_select(1, idx).contiguous(), idx)
+
+    @torch.no_grad()
+    def get_action(self, *call, entry: GrootEntry | None = None, rho_n: float = 0.5) -> tuple[Tensor, list[dict]]:
+        """`GrootActionHead.get_action`'s inputs → (actions, per block: step → neurons evaluated)."""
+        cfg = self.head.cfg
+        T = cfg.num_inference_timesteps
+        if entry is not None:
+            if entry.config_fingerprint != cfg.fingerprint():
+                raise CacheEntryError(f"reference entry was built for GR00T config {entry.config_fingerprint}, this "
+                                      f"head is {cfg.name} ({cfg.fingerprint()}); rebuild it for this model")
+            if rho_n > entry.mask_ratio + 1e-9:
+                raise CacheEntryError(f"rho_n {rho_n} exceeds the {entry.mask_ratio} its masks were built with")
+            self.prepare(entry, rho_n)
+            groups, k = groups_for(T, self.num_groups), top_count(rho_n, cfg.mlp_dim)
+            for bi, w in enumerate(self.wrappers):
+                gathered = {g: entry._gathered[(bi, g, k)] for g in range(len(groups))}
+                w.state = {s: (g, gathered[g][:3]) for g, st in enumerate(groups) for s in st}
+                w._idx = {g: gathered[g][3] for g in gathered}
+                w.anchors = {st[0] for st in groups}
+        try:
+            out = self.head.get_action(*call)
+            used = [dict(w.neurons_used) or {s: cfg.mlp_dim for s in range(T)} for w in self.wrappers]
+        finally:
+            for w in self.wrappers:
+                w.state = None
+                w._anchor.clear()
+                w.neurons_used.clear()
+        return out, used
