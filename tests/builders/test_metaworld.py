@@ -196,3 +196,25 @@ def test_train_embedded_trains_a_metaworld_policy_with_dagger_that_loads_and_act
     bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--image-size", "100"], env=env,
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--image-size 100: π0.5's SigLIP needs a multiple of its patch, 14" in bad.stderr
+
+
+def test_the_shipped_metaworld_checkpoint_is_one_mt10_policy_that_loads_and_acts():
+    """runtime/assets/embedded_metaworld: the tiny π0.5 trained on all ten MT10 tasks by examples/train_embedded.py
+    (its training card says how), a checkpoint directory `--model` takes as it is."""
+    from pathlib import Path
+
+    from builders.metaworld_station import MT10
+    from runtime.observation import Observation
+    from runtime.policy import DensePolicy, load_bundle
+
+    ckpt = Path(__file__).resolve().parents[2] / "runtime" / "assets" / "embedded_metaworld"
+    card = json.loads((ckpt / "training.json").read_text())
+    assert card["workstation"] == "metaworld" and card["tasks"] == list(MT10) and card["steps"] == 12000
+    assert sum((ckpt / f).stat().st_size for f in ("model.safetensors",)) < 20 << 20
+    bundle = load_bundle(str(ckpt), dtype="float32")
+    assert bundle.spec.cameras == ("corner2",) and bundle.spec.state_dim == 4 and bundle.spec.image_size == 84
+    st = MetaWorldConfig(task="door-open", image_size=84).make()
+    obs = st.reset(3)
+    st.close()
+    out = DensePolicy(bundle, seed=0).infer(Observation(obs["images"], obs["state"], obs["task"]))
+    assert out["actions"].shape == (bundle.cfg.chunk_size, 4) and np.isfinite(out["actions"]).all()
