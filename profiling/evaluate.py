@@ -188,7 +188,7 @@ def run(quick: bool = False, tasks=None, episodes: int | None = None,
         threads: int | None = None) -> dict:
     """`config` names the latency config and so the family: "xvla_bench" gives the embedded X-VLA's closed-loop
     table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (MT10's first
-    three tasks by default) with `model`, a policy trained there: none ships yet, so it must be named.
+    three tasks by default) with `model`, a policy trained there (runtime/assets/embedded_metaworld is one), named.
 
     The closed loop runs as units written under `out` (None: a scratch folder; resumable; `ray` runs them on a
     cluster, see `units_quality`); the latency replay then runs here alone, after every unit has ended."""
@@ -203,7 +203,8 @@ def run(quick: bool = False, tasks=None, episodes: int | None = None,
             from runtime.errors import BadInputError
 
             raise BadInputError("--workstation metaworld needs --model CKPT, a policy trained on Meta-World "
-                                "(examples/train_embedded.py --workstation metaworld): no embedded one ships yet")
+                                "(runtime/assets/embedded_metaworld, or one from examples/train_embedded.py --workstation "
+                                "metaworld)")
     tasks = tuple(tasks) if tasks else (default_tasks[:1] if quick else default_tasks)
     episodes = episodes or (6 if quick else 50)
     from runtime.family import family_of_config_name
