@@ -27,12 +27,12 @@ import torch
 from profiling.bench_cache import DISTURBED, MAX_ATTEMPTS, amdahl, perturbed
 from profiling.timing import ModuleTimer, machine, median
 from runtime.ratios import PRESETS, groups_for, top_count
+from runtime.xvla.model import XVLA
+from runtime.xvla.config import xvla_config
 
 # The presets, and Default combined with step skipping: 4 of the 10 steps (as many as DP-Cache skips), chosen by
 # the reference (runtime/xvla/caches.py) → (ratios, steps skipped).
 CACHED = {**{name: (r, 0) for name, r in PRESETS.items()}, "default_skip": (PRESETS["default"], 4)}
-from runtime.xvla.model import XVLA
-from runtime.xvla.config import xvla_config
 
 
 def bench_inputs(cfg, seed: int = 0):

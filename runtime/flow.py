@@ -13,6 +13,17 @@ class FlowState:
     num_steps: int = 0
 
 
+class KeepSteps:
+    """A sampler hook that computes every step and keeps each step's prediction, in order (`predictions`)."""
+
+    def __init__(self):
+        self.predictions: list = []
+
+    def __call__(self, step: int, x_t, predict):
+        self.predictions.append(predict())
+        return self.predictions[-1]
+
+
 class ReuseSteps:
     """A sampler hook (`step_hook(step, x_t, predict)`): the steps in `skip` reuse the latest computed prediction
     instead of running the model; step 0 always computes."""

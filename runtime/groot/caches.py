@@ -27,14 +27,14 @@ class GrootEntry:
     config_fingerprint: str
     masks: list[list[Tensor]]  # [block][group] int64 [K], most important first
     mask_ratio: float
-    _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → (W_in rows, bias, W_out cols)
+    _gathered: dict = field(default_factory=dict, repr=False)  # (block, group, K) → (W_in rows, bias, W_out cols, idx)
 
 
 class GrootCacheFFN(nn.Module):
     def __init__(self, inner: FeedForward, flow: FlowState):
         super().__init__()
         self.inner, self.flow = inner, flow
-        self.state: dict[int, tuple[int, tuple[Tensor, Tensor, Tensor]]] | None = None  # step → (group, weights)
+        self.state: dict[int, tuple[int, tuple[Tensor, ...]]] | None = None  # step → (group, (W_in, b, W_out, idx))
         self.anchors: set[int] = set()
         self._anchor: dict[int, Tensor] = {}  # group → y_anchor − h_anchor[:, M] W_Mᵀ
         self.neurons_used: dict[int, int] = {}
@@ -47,11 +47,10 @@ class GrootCacheFFN(nn.Module):
             if self.recorder is not None:
                 self.recorder(s, h)
             return self.inner.net[2](h)
-        group, (w1, b1, w2) = self.state[s]
+        group, (w1, b1, w2, idx) = self.state[s]
         if s in self.anchors:
             h = self.inner.activation(x)
             y = self.inner.net[2](h)
-            idx = self._idx[group]
             self._anchor[group] = y - F.linear(h.index_select(-1, idx), w2)
             self.neurons_used[s] = h.shape[-1]
             return y
@@ -116,9 +115,7 @@ class CachedGrootHead:
             self.prepare(entry, rho_n)
             groups, k = groups_for(T, self.num_groups), top_count(rho_n, cfg.mlp_dim)
             for bi, w in enumerate(self.wrappers):
-                gathered = {g: entry._gathered[(bi, g, k)] for g in range(len(groups))}
-                w.state = {s: (g, gathered[g][:3]) for g, st in enumerate(groups) for s in st}
-                w._idx = {g: gathered[g][3] for g in gathered}
+                w.state = {s: (g, entry._gathered[(bi, g, k)]) for g, st in enumerate(groups) for s in st}
                 w.anchors = {st[0] for st in groups}
         try:
             out = self.head.get_action(*call)

@@ -34,7 +34,7 @@ from torch import Tensor, nn
 
 from runtime.caches import PassThrough, build_masks, contributions, drift, select_rows
 from runtime.errors import CacheEntryError
-from runtime.flow import FlowState, ReuseSteps
+from runtime.flow import FlowState, KeepSteps, ReuseSteps
 from runtime.ratios import Ratios, groups_for, top_count
 from runtime.xvla.model import XFFN, XVLA, Context, StepInvariant, base_xffn, capture_xffn
 from runtime.xvla.config import XVLAConfig
@@ -146,12 +146,7 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     kv: list[tuple[int, int, Tensor, Tensor]] = []
     for i, b in enumerate(blocks[1:], start=1):
         b.attn.recorder = lambda _m, k, v, i=i: kv.append((i, model.flow.step, k[0, :, C:C + R], v[0, :, C:C + R]))
-    preds: list[Tensor] = []
-
-    def keep(_step, _x_t, predict):
-        preds.append(predict())
-        return preds[-1]
-
+    keep = KeepSteps()
     try:
         with _dense(model), capture_xffn(model) as records:
             pred = model.denoise(ctx, proprio, domain_id, x1, steps, step_hook=keep)
@@ -168,7 +163,7 @@ def dense_capture(model: XVLA, compact: XVLACompact, steps: int | None = None) -
     for r in records:
         c[r.step, r.block] = contributions(r.h[:, :C].float(), w2[r.block]).sum(0)
     rows = model.transformer.step_invariant(model.transformer.project_context(ctx, domain_id), domain_id, C).rest[0]
-    return DenseCapture(pred, rows.clone(), k, v, c, step_changes(preds))
+    return DenseCapture(pred, rows.clone(), k, v, c, step_changes(keep.predictions))
 
 
 def step_changes(preds: list[Tensor]) -> Tensor:
@@ -181,6 +176,8 @@ def step_changes(preds: list[Tensor]) -> Tensor:
 def skipped_steps(step_change: Tensor, n: int, anchors: set[int]) -> frozenset[int]:
     """The `n` steps whose reference prediction moved least, never step 0 nor an anchor (ties: the earlier step)."""
     free = [s for s in range(1, step_change.numel()) if s not in anchors]
+    if n < 0:
+        raise CacheEntryError(f"skip_steps {n}: give 0 or more steps")
     if n > len(free):
         raise CacheEntryError(f"skip_steps {n}: only {len(free)} of {step_change.numel()} steps can be skipped "
                               "(step 0 and each step group's anchor always run)")
@@ -356,13 +353,14 @@ class CachedXVLA:
             if use_action and ratios.rho_n > entry.mask_ratio + 1e-9:
                 raise CacheEntryError(f"rho_n {ratios.rho_n} exceeds the {entry.mask_ratio} its masks were built with; "
                                       "rebuild the entry at a higher rho_n or choose a faster preset")
+            groups = groups_for(T, self.num_groups)
+            anchors = {st[0] for st in groups}
             if use_action:
                 gather_ms = self.prepare(entry, ratios.rho_n)
-                groups = groups_for(T, self.num_groups)
                 kn = top_count(ratios.rho_n, cfg.mlp_dim)
                 for bi, w in enumerate(self.wrappers):
                     w.state = _CallState({s: (g, entry._gathered[(bi, g, kn)]) for g, st in enumerate(groups) for s in st},
-                                         {st[0] for st in groups})
+                                         anchors)
             if use_context:
                 k, plans = top_count(ratios.rho_p, R), []
 
@@ -374,7 +372,7 @@ class CachedXVLA:
             if skip_steps:
                 if entry.step_change is None:
                     raise CacheEntryError("this entry holds no per-step reference predictions; rebuild it to skip steps")
-                skip = skipped_steps(entry.step_change, skip_steps, {st[0] for st in groups_for(T, self.num_groups)})
+                skip = skipped_steps(entry.step_change, skip_steps, anchors)
         t0 = time.perf_counter()
         try:
             out = self.model.denoise(ctx, proprio, domain_id, noise, T, step_hook=ReuseSteps(skip) if skip else None,

@@ -167,18 +167,14 @@ class XVLARunner(Runner):
     def flow_state(self, pack: Pack, i: int, noise: torch.Tensor, skip: int) -> torch.Tensor:
         """The prediction of step `skip − 1` of entry i's own loop from this call's noise: where X-VLA's
         sampler resumes from (x_t mixes it with the noise)."""
+        from runtime.flow import KeepSteps
         from runtime.xvla.caches import compact_call
 
-        preds = []
-
-        def keep(step, x_t, predict):
-            preds.append(predict())
-            return preds[-1]
-
+        keep = KeepSteps()
         ctx, proprio, domain, _ = compact_call(self.model, pack.compact_inputs(i))
         with torch.inference_mode():
             self.model.denoise(ctx, proprio, domain, noise.to(self.model.dtype), step_hook=keep)
-        return preds[skip - 1]
+        return keep.predictions[skip - 1]
 
     def resume(self, front: Front, state: torch.Tensor | None, noise: torch.Tensor, skip: int
                ) -> tuple[torch.Tensor, float, float]:
