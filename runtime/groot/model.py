@@ -503,23 +503,23 @@ class GrootActionHead(nn.Module):
 class GrootN16(nn.Module):
     """Backbone and action head: token ids with image placeholders, the images, the state, the embodiment → actions."""
 
-    def __init__(self, cfg: GrootConfig, image_token_index: int):
+    def __init__(self, cfg: GrootConfig, image_token_index: int, action_head: GrootActionHead | None = None):
         super().__init__()
         self.cfg = cfg
         self.backbone = EagleBackbone(cfg, image_token_index)
-        self.action_head = GrootActionHead(cfg)
+        self.action_head = GrootActionHead(cfg) if action_head is None else action_head
 
     @classmethod
     def from_config(cls, name_or_config: str | GrootConfig, seed: int = 0, image_token_index: int | None = None) -> GrootN16:
         """A randomly initialised model (deterministic in `seed`); the image placeholder defaults to the last id."""
         cfg = groot_config(name_or_config)
+        head = GrootActionHead.from_config(cfg, seed)  # built once, not a default one then replaced
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            model = cls(cfg, cfg.vocab_size - 1 if image_token_index is None else image_token_index)
+            model = cls(cfg, cfg.vocab_size - 1 if image_token_index is None else image_token_index, head)
             for m in model.backbone.modules():
                 if isinstance(m, (nn.Linear, nn.Embedding)):
                     nn.init.normal_(m.weight, std=0.02)
-        model.action_head = GrootActionHead.from_config(cfg, seed)
         return model.to(torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32).eval()
 
     @torch.no_grad()
