@@ -35,6 +35,8 @@ FPS = 80
 MAX_STEPS = 500
 MT10 = ("reach-v3", "push-v3", "pick-place-v3", "door-open-v3", "drawer-open-v3", "drawer-close-v3",
         "button-press-topdown-v3", "peg-insert-side-v3", "window-open-v3", "window-close-v3")
+# the evaluation's default tasks: the MT10 tasks the shipped policy (embedded-metaworld) clears at 100 %
+EVAL_TASKS = ("door-open-v3", "drawer-close-v3", "window-close-v3")
 INSTALL = "pip install 'metaworld==3.1.1' mujoco packaging"
 
 

@@ -560,6 +560,17 @@ WORKSTATIONS = ("synthetic", "metaworld")
 WORKSTATION_LABELS = {"synthetic": "the synthetic workstation", "metaworld": "the Meta-World workstation"}
 
 
+def eval_tasks(workstation: str) -> tuple[str, ...]:
+    """The tasks the evaluation runs on `workstation` when none are named."""
+    if workstation == "synthetic":
+        return tuple(TASKS)
+    if workstation == "metaworld":
+        from builders.metaworld_station import EVAL_TASKS
+
+        return EVAL_TASKS
+    raise BadInputError(f"unknown workstation {workstation!r}; choose one of {', '.join(WORKSTATIONS)}")
+
+
 def station_config(workstation: str, task: str, **kw):
     """The station config of `workstation` ('synthetic' | 'metaworld') for `task`, with its own defaults for
     whatever `kw` leaves out (None counts as left out)."""

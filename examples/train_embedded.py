@@ -195,7 +195,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes that collect episodes (one torch thread each; the same episodes for any number)")
-    p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla")
+    p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla; "
+                                                              "on Meta-World embedded_metaworld (π0.5)")
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
                    help="where the demonstrations run: metaworld trains on MT10 (--tasks), camera corner2 at 84², 4-D")
     p.add_argument("--image-size", type=int, default=None,
@@ -204,7 +205,10 @@ def main() -> None:
     args = p.parse_args()
     spec = family_named(args.family)
     args.config = args.config or spec.embedded_config
-    args.out = args.out or spec.embedded_dir
+    if args.out is None:  # the family's shipped policy for that workstation
+        if args.workstation != "synthetic" and args.workstation not in spec.embedded_at:
+            p.error(f"{spec.label} ships no {args.workstation} policy to replace: pass --out DIR")
+        args.out = spec.embedded_path(spec.embedded_for(args.workstation))
     for key, value in spec.embedded_recipe.items():
         if getattr(args, key) is None:
             setattr(args, key, value)

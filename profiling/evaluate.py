@@ -21,7 +21,6 @@ import numpy as np
 from profiling.baselines import METHODS, default_methods
 from profiling.timing import machine, median
 
-TASKS = ("bottle_to_pad", "stack_blocks", "handover")
 REFS_PER_REGION = 2  # reference episodes per workspace region (4 regions) in each family's pack
 
 
@@ -187,30 +186,21 @@ def run(quick: bool = False, tasks=None, episodes: int | None = None,
         resume: bool = False, workers: int | None = None, on_progress: Callable | None = None,
         threads: int | None = None) -> dict:
     """`config` names the latency config and so the family: "xvla_bench" gives the embedded X-VLA's closed-loop
-    table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (MT10's first
-    three tasks by default) with `model`, a policy trained there (runtime/assets/embedded_metaworld is one), named.
+    table, latency on `xvla_bench`. `workstation` "metaworld" runs the closed loop on Meta-World (by default the
+    three MT10 tasks the shipped policy clears, builders.workstation.eval_tasks) with `model`, by default the family's
+    policy trained there (`embedded-metaworld` for π0.5).
 
     The closed loop runs as units written under `out` (None: a scratch folder; resumable; `ray` runs them on a
     cluster, see `units_quality`); the latency replay then runs here alone, after every unit has ended."""
     t0 = time.perf_counter()
-    if workstation == "synthetic":
-        default_tasks = TASKS
-    else:
-        from builders.metaworld_station import MT10
-
-        default_tasks = MT10[:3]
-        if model is None:
-            from runtime.errors import BadInputError
-
-            raise BadInputError("--workstation metaworld needs --model CKPT, a policy trained on Meta-World "
-                                "(runtime/assets/embedded_metaworld, or one from examples/train_embedded.py --workstation "
-                                "metaworld)")
-    tasks = tuple(tasks) if tasks else (default_tasks[:1] if quick else default_tasks)
-    episodes = episodes or (6 if quick else 50)
+    from builders.workstation import eval_tasks
     from runtime.family import family_of_config_name
 
+    default_tasks = eval_tasks(workstation)
+    tasks = tuple(tasks) if tasks else (default_tasks[:1] if quick else default_tasks)
+    episodes = episodes or (6 if quick else 50)
     family = family_of_config_name(config)
-    model = model or family.embedded  # the config's family's embedded policy, by default
+    model = model or family.embedded_for(workstation)  # the config's family's policy trained there, by default
     methods = tuple(methods) if methods else default_methods(family)
     scratch = Path(tempfile.mkdtemp(prefix="rmuscle-eval-")) if out is None else None
     try:

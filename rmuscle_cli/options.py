@@ -11,9 +11,9 @@ from typing import Annotated, Optional
 import typer
 
 Model = Annotated[Optional[str], typer.Option(
-    help="'embedded', 'embedded-xvla' or a LeRobot pi05/xvla checkpoint directory (default: the model that recorded "
+    help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory (default: the model that recorded "
          "the dataset, else 'embedded').")]
-ServedModel = Annotated[str, typer.Option(help="'embedded', 'embedded-xvla' or a LeRobot pi05/xvla checkpoint directory.")]
+ServedModel = Annotated[str, typer.Option(help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory.")]
 Config = Annotated[Optional[str], typer.Option(
     help="π0.5's named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants "
          "(an X-VLA checkpoint's config.json records every size).")]

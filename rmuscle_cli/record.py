@@ -27,7 +27,7 @@ def record(
     out: Annotated[Optional[Path], typer.Option(help="Output LeRobotDataset directory.")] = None,
     episodes_per_region: Annotated[int, typer.Option(callback=opt.number(1, 10_000), help="Episodes per workspace region.")] = 2,
     regions: Annotated[Optional[int], typer.Option(callback=opt.number(1, 64), help="Workspace regions to use: 1-4 (quadrants; Meta-World: of the object's start box). Default: all.")] = None,
-    policy: Annotated[str, typer.Option(help="expert | embedded | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
+    policy: Annotated[str, typer.Option(help="expert | embedded | embedded-metaworld | CHECKPOINT_DIR | ws://HOST:PORT")] = "expert",
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     lerobot_version: opt.LeRobotVersion = None,

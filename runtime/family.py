@@ -32,6 +32,8 @@ class Family:
     label: str  # how a person reads it ("π0.5")
     embedded: str  # the `--model` name of its embedded policy
     embedded_dir: Path  # where that policy's checkpoint lies
+    # embedded policies trained on other workstations: workstation → (its `--model` name, its checkpoint directory)
+    embedded_at: dict[str, tuple[str, Path]] = {}
     tokenizer: Path  # the tokenizer shipped for its tiny configs (runtime/assets)
     tiny_config: str  # seconds on a CPU: tests and small checkpoints
     bench_config: str  # cache benches on 2 cores
@@ -43,6 +45,24 @@ class Family:
     pack_schema: dict[str, tuple[str, tuple[str, ...]]]  # its pack columns → (dtype, shape); runtime/pack.py
     pack_sizes: tuple[str, ...]  # the `sizes` attributes its packs record
     pack_attrs: tuple[str, ...]  # root attributes its packs require beyond the common ones
+
+    # -- embedded policies ---------------------------------------------------------------------------
+    def embedded_names(self) -> tuple[str, ...]:
+        """Every `--model` name of this family's shipped policies."""
+        return (self.embedded, *(name for name, _ in self.embedded_at.values()))
+
+    def embedded_path(self, name: str) -> Path:
+        """The checkpoint directory of the shipped policy `name` (one of `embedded_names()`)."""
+        return self.embedded_dir if name == self.embedded else {n: p for n, p in self.embedded_at.values()}[name]
+
+    def embedded_for(self, workstation: str) -> str:
+        """The `--model` name of this family's policy trained on `workstation`; refused where none ships."""
+        if workstation == "synthetic":
+            return self.embedded
+        if workstation not in self.embedded_at:
+            raise BadInputError(f"rMuscle ships no {self.label} policy trained on {workstation}; pass --model CKPT, "
+                                f"one trained there (examples/train_embedded.py --workstation {workstation})")
+        return self.embedded_at[workstation][0]
 
     # -- recognition and loading (torch-free until a model loads) -----------------------------------
     def check_files(self, path: Path, conf: dict, config: str | None, lerobot_version: str | None) -> None:
@@ -177,7 +197,7 @@ def family_of_model(model) -> Family:
 
 def family_of_embedded(source: str) -> Family | None:
     """The family whose embedded policy `source` names, or None."""
-    return next((f for f in map(family_named, REGISTRY) if f.embedded == str(source)), None)
+    return next((f for f in map(family_named, REGISTRY) if str(source) in f.embedded_names()), None)
 
 
 def family_of_config_name(name: str) -> Family:

@@ -81,7 +81,8 @@ class Bundle:
 def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = None,
                 tokenizer: str | Path | None = None, dtype: str | None = None,
                 lerobot_version: str | None = None) -> Bundle:
-    """`"embedded"` → the π0.5 shipped with rMuscle, `"embedded-xvla"` → its X-VLA; else a LeRobot pi05
+    """`"embedded"` → the π0.5 shipped with rMuscle, `"embedded-xvla"` → its X-VLA, `"embedded-metaworld"` → the
+    π0.5 trained on Meta-World; else a LeRobot pi05
     or xvla checkpoint directory (the family from its config.json's `type`).
 
     `dtype` ("auto", "float32", "bfloat16"; runtime/precision.py) casts the loaded model to run in
@@ -93,7 +94,7 @@ def load_bundle(source: str | Path | Bundle = EMBEDDED, config: str | None = Non
     if isinstance(source, Bundle):
         return source if dtype is None else with_precision(source, dtype)
     family = check_model(source, config, tokenizer, lerobot_version)  # from the files, before any tensor is read
-    if family.embedded == str(source):
+    if str(source) in family.embedded_names():
         bundle = embedded_bundle(str(source))
         return bundle if dtype is None else with_precision(bundle, dtype)
     if dtype is not None:
@@ -119,12 +120,12 @@ def with_precision(bundle: Bundle, dtype: str) -> Bundle:
 
 
 def embedded_bundle(name: str = EMBEDDED) -> Bundle:
-    """An embedded policy: the trained π0.5 shipped in runtime/assets/embedded, or the X-VLA in
-    assets/embedded_xvla (`training.json` beside each says how it was made): its family's `embedded_dir`.
-    Missing weights are a broken install, refused."""
+    """An embedded policy: the trained π0.5 shipped in runtime/assets/embedded, the X-VLA in
+    assets/embedded_xvla, the π0.5 trained on Meta-World in assets/embedded_metaworld (`training.json` beside each
+    says how it was made): its family's `embedded_path(name)`. Missing weights are a broken install, refused."""
     from runtime.family import family_of_embedded
 
-    where = family_of_embedded(name).embedded_dir
+    where = family_of_embedded(name).embedded_path(name)
     if not (where / "model.safetensors").is_file():
         from runtime.errors import CheckpointError
 

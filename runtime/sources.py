@@ -1,7 +1,7 @@
 """What a `--model` names, checked from its files alone: no torch, no transformers, so a command given a
 model that cannot load is refused before the seconds those imports take.
 
-`"embedded"` and `"embedded-xvla"` are the policies shipped in the package; anything else is a LeRobot
+`"embedded"`, `"embedded-xvla"` and `"embedded-metaworld"` are the policies shipped in the package; anything else is a LeRobot
 checkpoint directory (`config.json` + `model.safetensors`, as `save_pretrained` writes it) of type
 `pi05` or `xvla`.
 """
@@ -16,7 +16,8 @@ from runtime.errors import BadInputError, CheckpointError
 
 EMBEDDED = "embedded"
 EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
-EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA)
+EMBEDDED_METAWORLD = "embedded-metaworld"  # the π0.5 trained on Meta-World's MT10 (runtime/assets/embedded_metaworld)
+EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA, EMBEDDED_METAWORLD)
 EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded models see
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 

@@ -12,7 +12,7 @@ import numpy as np
 
 from runtime.family import Family
 from runtime.pack_schema import COMMON_COLUMNS, FEATURES, IMG_MASKS, MASKS, TOKEN_MASK, TOKENS
-from runtime.sources import EMBEDDED
+from runtime.sources import EMBEDDED, EMBEDDED_METAWORLD
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 TINY_TOKENIZER = ASSETS / "tiny_tokenizer.json"  # the shipped vocabulary of the tiny configs
@@ -23,6 +23,7 @@ class Pi05Family(Family):
     label = "π0.5"
     embedded = EMBEDDED
     embedded_dir = ASSETS / "embedded"
+    embedded_at = {"metaworld": (EMBEDDED_METAWORLD, ASSETS / "embedded_metaworld")}  # one network for MT10
     tokenizer = TINY_TOKENIZER
     tiny_config = "tiny"
     bench_config = "bench"

@@ -218,3 +218,14 @@ def test_the_shipped_metaworld_checkpoint_is_one_mt10_policy_that_loads_and_acts
     st.close()
     out = DensePolicy(bundle, seed=0).infer(Observation(obs["images"], obs["state"], obs["task"]))
     assert out["actions"].shape == (bundle.cfg.chunk_size, 4) and np.isfinite(out["actions"]).all()
+    # `--model embedded-metaworld` names it from anywhere, and the evaluation on Meta-World runs it by default
+    from runtime.family import family_named, family_of_embedded
+    from runtime.sources import check_model, location
+
+    named = load_bundle("embedded-metaworld", dtype="float32")
+    assert named.source == "embedded-metaworld" and named.fingerprint() == bundle.fingerprint()
+    assert check_model("embedded-metaworld").name == "pi05" and location("embedded-metaworld") == "embedded-metaworld"
+    pi05 = family_of_embedded("embedded-metaworld")
+    assert pi05.embedded_for("metaworld") == "embedded-metaworld" and pi05.embedded_for("synthetic") == "embedded"
+    with pytest.raises(BadInputError, match="ships no X-VLA policy trained on metaworld"):
+        family_named("xvla").embedded_for("metaworld")

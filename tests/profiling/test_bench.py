@@ -157,15 +157,17 @@ def test_depth_bench_times_one_dense_and_one_default_call_with_peak_rss():
 
 
 def test_e2e_on_metaworld_without_a_policy_trained_there_is_a_usage_error(capsys, monkeypatch):
-    """The evaluation's refusal reached the user as a traceback; it is the one usage line, and --model is passed on."""
+    """The evaluation's refusal reached the user as a traceback; it is the one usage line, and --model is passed on.
+    X-VLA ships no Meta-World policy (π0.5's is embedded-metaworld, the default there)."""
     import pytest
 
     from profiling import evaluate
     from profiling.bench import main
 
     with pytest.raises(SystemExit) as exc:
-        main(["e2e", "--workstation", "metaworld", "--json"])
-    assert exc.value.code == 2 and "needs --model CKPT" in capsys.readouterr().err
+        main(["e2e", "--workstation", "metaworld", "--config", "xvla_bench", "--json"])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and "ships no X-VLA policy trained on metaworld; pass --model CKPT" in err
     with pytest.raises(SystemExit) as exc:
         main(["env", "--model", "x"])
     assert exc.value.code == 2 and "env has no --model option" in capsys.readouterr().err
