@@ -196,6 +196,10 @@ def test_train_embedded_trains_a_metaworld_policy_with_dagger_that_loads_and_act
     bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--image-size", "100"], env=env,
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--image-size 100: π0.5's SigLIP needs a multiple of its patch, 14" in bad.stderr
+    # without --out it replaced the synthetic workstation's shipped policy; X-VLA ships no Meta-World one to replace
+    bad = subprocess.run([sys.executable, str(script), "--workstation", "metaworld", "--family", "xvla"], env=env,
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "X-VLA ships no metaworld policy to replace: pass --out DIR" in bad.stderr
 
 
 def test_the_shipped_metaworld_checkpoint_is_one_mt10_policy_that_loads_and_acts():
