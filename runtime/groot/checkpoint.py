@@ -60,3 +60,141 @@ def load_isaac_state_dict(model: GrootN16, theirs: dict[str, torch.Tensor], sour
                               f"layout: {'; '.join(problems)}; pick the config its config.json describes")
     model.load_state_dict({k: v.to(ours[k].dtype) for k, v in mapped.items()}, strict=True)
     return model
+
+
+# ----------------------------------------------------------------------------- a checkpoint directory
+RELEASED_BACKBONE = "nvidia/Eagle-Block2A-2B-v2"
+# Eagle-Block2A-2B-v2's constants that its weights' shapes do not carry (its config.json): SigLIP2's heads and norm
+# eps, Qwen3-1.7B's RoPE base and RMSNorm eps; used for the released widths when no Eagle config.json is given
+_RELEASED_CONSTANTS = {"vit_heads": 16, "vit_eps": 1e-6, "rope_theta": 1_000_000.0, "rms_eps": 1e-6}
+_VIT = "backbone.model.vision_model.vision_model."
+_LLM = "backbone.model.language_model.model."
+
+
+def _weight_files(path) -> list:
+    from pathlib import Path
+
+    path = Path(path)
+    if (path / "model.safetensors").is_file():
+        return [path / "model.safetensors"]
+    index = path / "model.safetensors.index.json"
+    if not index.is_file():
+        raise CheckpointError(f"{path} holds neither model.safetensors nor model.safetensors.index.json: a GR00T N1.6 "
+                              "checkpoint keeps its weights there (Isaac-GR00T's save_pretrained writes them)")
+    import json
+
+    shards = sorted(set(json.loads(index.read_text()).get("weight_map", {}).values()))
+    missing = [s for s in shards if not (path / s).is_file()]
+    if not shards or missing:
+        raise CheckpointError(f"{index} names {'no shards' if not shards else 'missing shards: ' + ', '.join(missing)}; "
+                              "copy or download the checkpoint again")
+    return [path / s for s in shards]
+
+
+def _shapes(files) -> dict[str, tuple[int, ...]]:
+    from safetensors import safe_open
+
+    out = {}
+    for f in files:
+        with safe_open(str(f), framework="pt") as g:
+            for k in g.keys():
+                out[k] = tuple(g.get_slice(k).get_shape())
+    return out
+
+
+def _count(shapes: dict, prefix: str) -> int:
+    return len({k[len(prefix):].split(".")[0] for k in shapes if k.startswith(prefix)})
+
+
+def config_from_checkpoint(path, eagle=None):
+    """A GR00T N1.6 checkpoint directory's GrootConfig: the action head's sizes from Isaac-GR00T's config.json, the
+    backbone's from its weights' shapes, and what shapes do not carry (attention heads, norm eps, RoPE base) from
+    Eagle's config.json in `eagle` (a directory), else Eagle-Block2A-2B-v2's released values at its widths."""
+    import json
+    import math
+    from pathlib import Path
+
+    from runtime.groot.config import GrootConfig
+
+    path = Path(path)
+    f = path / "config.json"
+    if not f.is_file():
+        raise CheckpointError(f"{f} is missing: a GR00T N1.6 checkpoint keeps Isaac-GR00T's Gr00tN1d6Config there")
+    conf = json.loads(f.read_text())
+    if conf.get("model_type") not in ("Gr00tN1d6", "gr00t_n1d6"):
+        raise CheckpointError(f"{f} describes a {conf.get('model_type')!r} model, not GR00T N1.6 ('Gr00tN1d6')")
+    dit = conf.get("diffusion_model_cfg") or {}
+    refusals = [(not conf.get("use_alternate_vl_dit", True), "a plain DiT head (use_alternate_vl_dit false)"),
+                (not dit.get("interleave_self_attention", True), "no interleaved self-attention"),
+                (dit.get("norm_type", "ada_norm") != "ada_norm", f"norm_type {dit.get('norm_type')!r}"),
+                (bool(conf.get("reproject_vision", False)), "reproject_vision"),
+                (conf.get("backbone_model_type", "eagle") != "eagle", f"backbone {conf.get('backbone_model_type')!r}")]
+    for bad, what in refusals:
+        if bad:
+            raise CheckpointError(f"{f}: {what}; rMuscle runs GR00T N1.6's AlternateVLDiT head on Eagle")
+    hidden = int(conf.get("hidden_size", 1024))
+    if int(dit.get("output_dim", hidden)) != hidden:
+        raise CheckpointError(f"{f}: the DiT's output_dim {dit.get('output_dim')} differs from hidden_size {hidden}")
+    shapes = _shapes(_weight_files(path))
+    need = [f"{_VIT}embeddings.patch_embedding.weight", f"{_VIT}embeddings.position_embedding.weight",
+            f"{_VIT}encoder.layers.0.mlp.fc1.weight", "backbone.model.mlp1.0.weight", f"{_LLM}embed_tokens.weight",
+            f"{_LLM}layers.0.self_attn.q_norm.weight", f"{_LLM}layers.0.self_attn.q_proj.weight",
+            f"{_LLM}layers.0.self_attn.k_proj.weight", f"{_LLM}layers.0.mlp.gate_proj.weight"]
+    absent = [k for k in need if k not in shapes]
+    if absent:
+        raise CheckpointError(f"{path}'s weights lack {', '.join(absent[:3])}: not Isaac-GR00T's Gr00tN1d6 layout")
+    vit_hidden, patch_in = shapes[need[0]]
+    patch = math.isqrt(patch_in // 3)
+    grid = math.isqrt(shapes[need[1]][0])
+    unshuffle = math.isqrt(shapes[need[3]][0] // vit_hidden)
+    vocab, width = shapes[need[4]]
+    if width != int(conf.get("backbone_embedding_dim", 2048)):
+        raise CheckpointError(f"{f}: backbone_embedding_dim {conf.get('backbone_embedding_dim', 2048)} differs from "
+                              f"the weights' LLM width {width}; re-export the checkpoint")
+    llm_head_dim = shapes[need[5]][0]
+    llm_layers = _count(shapes, f"{_LLM}layers.")
+    select = int(conf.get("select_layer", llm_layers))
+    if llm_layers != select:
+        raise CheckpointError(f"{f} selects LLM layer {select}; the weights hold {llm_layers} layers (Isaac-GR00T "
+                              "saves the LLM cut to select_layer); re-export the checkpoint")
+    constants = dict(_RELEASED_CONSTANTS)
+    eagle_conf = Path(eagle) / "config.json" if eagle is not None else None
+    if eagle_conf is not None and eagle_conf.is_file():
+        e = json.loads(eagle_conf.read_text())
+        v, t = e.get("vision_config") or {}, e.get("text_config") or {}
+        constants.update({k: type(constants[k])(x) for k, x in (("vit_heads", v.get("num_attention_heads")),
+                          ("vit_eps", v.get("layer_norm_eps")), ("rope_theta", t.get("rope_theta")),
+                          ("rms_eps", t.get("rms_norm_eps"))) if x is not None})
+    elif (vit_hidden, width) != (1152, 2048) or conf.get("model_name", RELEASED_BACKBONE) != RELEASED_BACKBONE:
+        raise CheckpointError(f"{path}'s backbone is not {RELEASED_BACKBONE} at its released widths (SigLIP2 "
+                              f"{vit_hidden}, Qwen3 {width}): pass --tokenizer DIR, its Eagle directory, whose "
+                              "config.json gives the attention heads and norms")
+    return GrootConfig(
+        name=f"checkpoint:{path.name}", hidden_size=hidden, input_embedding_dim=int(conf.get("input_embedding_dim", 1536)),
+        backbone_embedding_dim=int(conf.get("backbone_embedding_dim", 2048)), num_layers=int(dit.get("num_layers", 32)),
+        num_heads=int(dit.get("num_attention_heads", 32)), head_dim=int(dit.get("attention_head_dim", 48)),
+        attend_text_every_n_blocks=int(conf.get("attend_text_every_n_blocks", 2)),
+        max_state_dim=int(conf.get("max_state_dim", 29)), max_action_dim=int(conf.get("max_action_dim", 29)),
+        action_horizon=int(conf.get("action_horizon", 16)), max_seq_len=int(conf.get("max_seq_len", 1024)),
+        max_num_embodiments=int(conf.get("max_num_embodiments", 32)),
+        num_inference_timesteps=int(conf.get("num_inference_timesteps", 4)),
+        num_timestep_buckets=int(conf.get("num_timestep_buckets", 1000)), use_vlln=bool(conf.get("use_vlln", True)),
+        add_pos_embed=bool(conf.get("add_pos_embed", True)), llm_layers=llm_layers,
+        llm_heads=shapes[need[6]][0] // llm_head_dim, llm_kv_heads=shapes[need[7]][0] // llm_head_dim,
+        llm_head_dim=llm_head_dim, llm_mlp_dim=shapes[need[8]][0], vocab_size=vocab, rope_theta=constants["rope_theta"],
+        rms_eps=constants["rms_eps"], vit_hidden=vit_hidden, vit_layers=_count(shapes, f"{_VIT}encoder.layers."),
+        vit_heads=constants["vit_heads"], vit_mlp_dim=shapes[need[2]][0], patch_size=patch, vit_grid=grid,
+        unshuffle=unshuffle, vit_eps=constants["vit_eps"])
+
+
+def load_checkpoint(path, image_token_index: int, eagle=None) -> GrootN16:
+    """A GR00T N1.6 checkpoint directory (Isaac-GR00T's config.json + model.safetensors, or its sharded index) →
+    GrootN16, loaded strictly; `image_token_index` is the tokenizer's <IMG_CONTEXT> id (runtime.groot.preprocess)."""
+    from runtime.checkpoint import read_safetensors
+
+    cfg = config_from_checkpoint(path, eagle)
+    theirs = {}
+    for f in _weight_files(path):
+        theirs.update(read_safetensors(f))
+    model = GrootN16(cfg, image_token_index)
+    return load_isaac_state_dict(model, theirs, str(path)).eval()
