@@ -122,6 +122,11 @@ def test_an_observation_runs_through_a_tiny_groot(tmp_path):
     with torch.inference_mode():
         features, image_mask = model.backbone(inputs.input_ids, inputs.attention_mask, inputs.images)
     assert int(image_mask.sum()) == 2 * 8 and features.shape == (1, inputs.input_ids.shape[1], cfg.backbone_embedding_dim)
+    noise = torch.randn(1, cfg.action_horizon, cfg.max_action_dim, generator=torch.Generator().manual_seed(0))
+    out = model.get_action(inputs.input_ids, inputs.attention_mask, inputs.images, inputs.state, inputs.embodiment_id,
+                           noise)
+    actions = pre.processor.actions("my_arm", out[0].numpy(), pre.processor.split_state("my_arm", np.zeros(2)))
+    assert actions.shape == (4, 2) and np.isfinite(actions).all() and np.abs(actions).max() <= 1.0  # within [min, max]
 
 
 def test_what_the_inputs_cannot_be_made_from_is_refused(tmp_path):
