@@ -4,7 +4,7 @@
     python examples/evaluate.py --quick --out /tmp/eval
     python examples/evaluate.py --quick --dtype bfloat16 --out /tmp/eval16   # auto: bf16 where the CPU has it
     python examples/evaluate.py --config xvla_bench --out reports/eval_xvla   # the embedded X-VLA
-    MUJOCO_GL=egl python examples/evaluate.py --workstation metaworld --model CKPT --out reports/eval_mw
+    MUJOCO_GL=egl python examples/evaluate.py --workstation metaworld --out reports/eval_mw  # embedded-metaworld
     python examples/evaluate.py --ray auto --out reports/eval          # the closed loop on a Ray cluster
     python examples/evaluate.py --ray auto --out reports/eval --resume # after a stop: only unfinished units
 
@@ -42,9 +42,11 @@ def main() -> None:
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the policies run in (auto: bfloat16 where the CPU multiplies it natively)")
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
-                   help="where the closed loop runs (metaworld: MT10's first three tasks, MUJOCO_GL=egl headless)")
+                   help="where the closed loop runs (metaworld: door-open, drawer-close and window-close by default, "
+                        "MUJOCO_GL=egl headless)")
     p.add_argument("--model", default=None,
-                   help="the closed loop's policy (default: the config's family's embedded one; Meta-World needs one)")
+                   help="the closed loop's policy (default: the config's family's embedded one trained on the "
+                        "workstation: embedded, embedded-xvla, embedded-metaworld)")
     p.add_argument("--ray", default=None, metavar="auto|ADDRESS",
                    help="run the episodes on Ray: auto joins `ray start`'s instance or starts a local one; an address "
                         "joins that cluster (default: RMUSCLE_RAY_ADDRESS, else no Ray)")

@@ -33,7 +33,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default=None,
                    help="env/e2e: where episodes run (synthetic by default; metaworld needs MUJOCO_GL=egl headless)")
     p.add_argument("--model", default=None,
-                   help="e2e: the policy the closed loop runs (a checkpoint directory; Meta-World needs one trained there)")
+                   help="e2e: the policy the closed loop runs (default: the family's embedded one trained on the "
+                        "workstation; embedded-metaworld on Meta-World)")
     p.add_argument("--dtype", choices=("auto", "float32", "bfloat16"), default="auto",
                    help="precision the models run in (auto: bfloat16 where the CPU multiplies it natively)")
     args = p.parse_args(argv)
