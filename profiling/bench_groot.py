@@ -10,6 +10,11 @@ At `groot_bench` (few layers of each part) the per-layer times also give an esti
 Then the Action Cache on the DiT FFNs at each preset's ρn (Fast 0.25, Default 0.5, Slow 0.75): masks from a dense
 replay of a reference call (other noise, the VLM tokens a little moved), the head interleaved with the dense head;
 the bound is Amdahl's from the measured FFN share with the FFN work the masks leave (anchors 0 and 2 dense).
+
+Then the Context Cache on the Qwen3 FFNs at each preset's ρp: its reference entry from a prefill of the same prompt
+with the images a little moved; the language model interleaved with the dense one; the bound from the measured FFN
+share of the language model with the rows the cache leaves (⌈ρp·P⌉ image rows and every text row). Each preset's
+whole call (the vision tower dense, both caches) against the dense call: `<preset>.e2e_speedup` and its bound.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import torch
 from profiling.bench_cache import amdahl
 from profiling.timing import ModuleTimer, machine, median
 from runtime.groot.config import groot_config
-from runtime.ratios import PRESETS, groups_for
+from runtime.ratios import PRESETS, groups_for, top_count
 from runtime.groot.model import GrootN16
 
 VIEWS, GRID, TEXT = 2, 9, 40  # per view GRID² tokens after the unshuffle
@@ -83,6 +88,15 @@ def run(quick: bool = False, config: str = "groot_bench", dtype: str = "float32"
                                "denoise_share": denoise / (vision + llm + denoise)}
     out["action_cache"] = _action_cache(head, (feats, ids == bb.image_token_index, mask, state, emb, noise), calls,
                                         out["ffn_share_denoise"])
+    out["context_cache"] = _context_cache(bb, (ids, mask, images), calls)
+    for m in PRESETS:  # the whole call: vision dense, the language model and the head cached
+        a, c = out["action_cache"][m], out["context_cache"][m]
+        call_ms = med["vision"] + med["llm"] / c["llm_speedup"] + med["denoise"] / a["denoise_speedup"]
+        bound_ms = med["vision"] + med["llm"] / c["llm_bound"] + med["denoise"] / a["denoise_bound"]
+        out[m] = {"rho_p": c["rho_p"], "rho_n": a["rho_n"], "e2e_speedup": total / call_ms, "e2e_bound": total / bound_ms,
+                  "denoise_speedup": a["denoise_speedup"], "denoise_bound": a["denoise_bound"],
+                  "prefill_speedup": prefill / (med["vision"] + med["llm"] / c["llm_speedup"]),
+                  "prefill_bound": prefill / (med["vision"] + med["llm"] / c["llm_bound"])}
     return out
 
 
@@ -120,6 +134,43 @@ def _action_cache(head, call, calls: int, ffn_share: float) -> dict:
     return out
 
 
+def _context_cache(bb, call, calls: int) -> dict:
+    """The language model's prefill, dense and at each preset's ρp, interleaved (the same embeddings for all)."""
+    from runtime.groot.caches import CachedGrootBackbone
+
+    cached = CachedGrootBackbone(bb)
+    ids, mask, images = call
+    g = torch.Generator().manual_seed(2)
+    entry = cached.reference(ids, mask, images + 0.05 * images.std() * torch.randn(images.shape, generator=g))
+    with torch.inference_mode():
+        embeds, image_mask = bb.embed(ids, images)
+    P, N = int(image_mask.sum()), int(ids.shape[1])
+    times: dict[str, list[float]] = {m: [] for m in ("dense", *PRESETS)}
+    ffn_ms, feats = [], {}
+    with torch.inference_mode():
+        for i in range(calls + 1):  # the first round warms up
+            for m in times:
+                timer = ModuleTimer()
+                with timer.track({"ffn": [w.inner for w in cached.wrappers]} if m == "dense" else {}):
+                    t = time.perf_counter()
+                    feats[m], _ = cached.language(embeds, mask, image_mask, None if m == "dense" else entry,
+                                                  PRESETS[m].rho_p if m in PRESETS else 1.0)
+                    dt = 1e3 * (time.perf_counter() - t)
+                if i:
+                    times[m].append(dt)
+                    if m == "dense":
+                        ffn_ms.append(timer.totals["ffn"])
+    dense = median(times["dense"])
+    f = median(ffn_ms) / dense
+    out: dict = {"dense_llm_ms": dense, "ffn_share_llm": f, "image_rows": P, "rows": N}
+    for m, r in PRESETS.items():
+        ms = median(times[m])
+        out[m] = {"rho_p": r.rho_p, "llm_ms": ms, "llm_speedup": dense / ms,
+                  "llm_bound": amdahl(f, (top_count(r.rho_p, P) + N - P) / N),
+                  "feature_rel_l2": ((feats[m] - feats["dense"]).norm() / feats["dense"].norm()).item()}
+    return out
+
+
 def table(r: dict) -> list[tuple[str, str, str]]:
     rows = [("tokens (image tokens)", f"{r['tokens']} ({r['image_tokens']})", ""),
             ("vision + connector / language model ms", f"{r['vision_ms']:.0f} / {r['llm_ms']:.0f}", ""),
@@ -131,6 +182,15 @@ def table(r: dict) -> list[tuple[str, str, str]]:
         if isinstance(p, dict):
             rows.append((f"Action Cache {m} (ρn {p['rho_n']}): head speedup (bound)", f"{p['denoise_speedup']:.2f}x",
                          f"{p['denoise_bound']:.2f}x, rel. L2 {p['action_rel_l2']:.3f}"))
+    c = r["context_cache"]
+    rows.append(("language model ms / FFN share", f"{c['dense_llm_ms']:.0f} / {100 * c['ffn_share_llm']:.1f} %",
+                 f"{c['image_rows']} of {c['rows']} rows are image rows"))
+    for m in PRESETS:
+        p = c[m]
+        rows.append((f"Context Cache {m} (ρp {p['rho_p']}): LLM speedup (bound)", f"{p['llm_speedup']:.2f}x",
+                     f"{p['llm_bound']:.2f}x, feature rel. L2 {p['feature_rel_l2']:.2g}"))
+        e = r[m]
+        rows.append((f"{m}: whole call speedup (bound)", f"{e['e2e_speedup']:.2f}x", f"{e['e2e_bound']:.2f}x"))
     if "n16_estimate" in r:
         e = r["n16_estimate"]
         rows.append(("n16 estimate: vision / LLM / denoise ms",

@@ -1,4 +1,11 @@
-"""The Action Cache on GR00T N1.6's DiT FFNs (paper §4.1): every row of the head's sequence ([state | action
+"""GR00T N1.6's two caches (paper §4.1).
+
+The Context Cache on the backbone's Qwen3 FFNs: per layer, the image rows ranked by input drift
+`RMS(x − x̄) / max(RMS(x), 1e-6)` against the reference call's post-norm FFN inputs x̄; the top ⌈ρp·P⌉ image rows
+and every text row go through the FFN in one GEMM, the other image rows reuse the reference's outputs ȳ. Attention
+stays dense. At ρp = 1 a prefill is the dense prefill.
+
+The Action Cache on the DiT FFNs: every row of the head's sequence ([state | action
 tokens]) changes with the flow step, so every row runs on the reference's group-shared neuron masks between the
 anchors: dense at each group's anchor step, else `ŷ = y_anchor + (h[:, M] − h_anchor[:, M]) @ W_out[:, M]ᵀ` with h
 evaluated only on the mask's neurons M (its W_in rows, bias and W_out columns gathered once per entry). With 4 steps
@@ -15,11 +22,121 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from runtime.caches import PassThrough, build_masks, contributions
+from runtime.caches import PassThrough, build_masks, contributions, drift, select_rows
 from runtime.errors import CacheEntryError
 from runtime.flow import FlowState
-from runtime.groot.model import FeedForward, GrootActionHead
+from runtime.groot.model import EagleBackbone, FeedForward, GrootActionHead, Qwen3MLP
 from runtime.ratios import groups_for, top_count
+
+
+# ----------------------------------------------------------------------------- Context Cache
+@dataclass
+class GrootContextEntry:
+    """Per Qwen3 layer, the reference call's image rows: post-norm FFN inputs x̄ [P, D] and outputs ȳ [P, D]."""
+
+    config_fingerprint: str
+    x_ref: list[Tensor]
+    y_ref: list[Tensor]
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (*self.x_ref, *self.y_ref))
+
+
+class GrootContextFFN(nn.Module):
+    """A Qwen3 FFN that recomputes the drifted image rows and every text row; the rest reuse ȳ."""
+
+    def __init__(self, inner: Qwen3MLP):
+        super().__init__()
+        self.inner = inner
+        self.state: tuple[Tensor, Tensor, Tensor, Tensor, int] | None = None  # (image rows, text rows, x̄, ȳ, k)
+        self.recorder = None  # (x, y) of a dense call, for the reference entry
+        self.rows_recomputed = 0
+
+    def forward(self, x: Tensor) -> Tensor:  # x [1, N, D]
+        if self.state is None:
+            y = self.inner(x)
+            if self.recorder is not None:
+                self.recorder(x, y)
+            return y
+        img, txt, x_ref, y_ref, k = self.state
+        xs = x[0]
+        xv = xs.index_select(0, img)  # [P, D]
+        sel = select_rows(drift(xv, x_ref), k)  # [k]
+        y_rows = self.inner(torch.cat([xv.index_select(0, sel), xs.index_select(0, txt)]))  # [k + L, D]
+        yv = y_ref.to(x.dtype).index_copy(0, sel, y_rows[:k])
+        out = torch.empty_like(xs).index_copy_(0, img, yv).index_copy_(0, txt, y_rows[k:])
+        self.rows_recomputed = k + txt.numel()
+        return out[None]
+
+
+def install_context_caches(backbone: EagleBackbone) -> list[GrootContextFFN]:
+    """Wrap every Qwen3 FFN (idempotent); wrappers pass through until a call sets their state."""
+    for layer in backbone.language_model.layers:
+        if not isinstance(layer.mlp, GrootContextFFN):
+            layer.mlp = GrootContextFFN(layer.mlp)
+    return [layer.mlp for layer in backbone.language_model.layers]
+
+
+class CachedGrootBackbone:
+    """The backbone with the Context Cache: `forward` with a reference entry recomputes ⌈ρp·P⌉ image rows per layer."""
+
+    def __init__(self, backbone: EagleBackbone):
+        self.backbone = backbone
+        self.wrappers = install_context_caches(backbone)
+
+    @torch.no_grad()
+    def reference(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor) -> GrootContextEntry:
+        """A dense prefill of the reference call (batch 1) → its image rows' FFN inputs and outputs per layer."""
+        img = (input_ids[0] == self.backbone.image_token_index).nonzero().squeeze(1)
+        xs, ys = [], []
+        for w in self.wrappers:
+            w.recorder = lambda x, y: (xs.append(x[0, img].clone()), ys.append(y[0, img].clone()))
+        try:
+            with PassThrough(self.wrappers):
+                self.backbone(input_ids, attention_mask, images)
+        finally:
+            for w in self.wrappers:
+                w.recorder = None
+        return GrootContextEntry(self.backbone.cfg.fingerprint(), xs, ys)
+
+    @torch.no_grad()
+    def __call__(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor,
+                 entry: GrootContextEntry | None = None, rho_p: float = 0.4) -> tuple[Tensor, Tensor, list[int]]:
+        """The backbone's (features, image_mask) and, per layer, the FFN rows computed."""
+        embeds, image_mask = self.backbone.embed(input_ids, images)
+        features, rows = self.language(embeds, attention_mask, image_mask, entry, rho_p)
+        return features, image_mask, rows
+
+    @torch.no_grad()
+    def language(self, embeds: Tensor, attention_mask: Tensor, image_mask: Tensor,
+                 entry: GrootContextEntry | None = None, rho_p: float = 0.4) -> tuple[Tensor, list[int]]:
+        """The language model's prefill over `embeds` [1, N, D] (EagleBackbone.embed's) with the Context Cache."""
+        if entry is None:
+            return self.backbone.language_model(embeds, attention_mask), [int(embeds.shape[1])] * len(self.wrappers)
+        cfg = self.backbone.cfg
+        if entry.config_fingerprint != cfg.fingerprint():
+            raise CacheEntryError(f"context entry was built for GR00T config {entry.config_fingerprint}, this backbone "
+                                  f"is {cfg.name} ({cfg.fingerprint()}); rebuild it for this model")
+        if embeds.shape[0] != 1:
+            raise CacheEntryError(f"the Context Cache serves one call at a time, not a batch of {embeds.shape[0]}")
+        img, txt = image_mask[0].nonzero().squeeze(1), (~image_mask[0]).nonzero().squeeze(1)
+        P = img.numel()
+        if any(x.shape[0] != P for x in entry.x_ref) or len(entry.x_ref) != len(self.wrappers):
+            raise CacheEntryError(f"context entry holds {entry.x_ref[0].shape[0]} image rows over {len(entry.x_ref)} "
+                                  f"layers; this call has {P} over {len(self.wrappers)}")
+        k = top_count(rho_p, P)
+        for w, x_ref, y_ref in zip(self.wrappers, entry.x_ref, entry.y_ref):
+            w.state = (img, txt, x_ref, y_ref, k)
+        try:
+            features = self.backbone.language_model(embeds, attention_mask)
+            rows = [w.rows_recomputed for w in self.wrappers]
+        finally:
+            for w in self.wrappers:
+                w.state = None
+        return features, rows
+
+
+# ----------------------------------------------------------------------------- Action Cache
 
 
 @dataclass

@@ -239,6 +239,11 @@ class EagleBackbone(nn.Module):
     def forward(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
         """input_ids / attention_mask [B, N] (bool), images [n, 3, H, W] in placeholder order → (backbone_features
         [B, N, D], image_mask [B, N]): the head's inputs."""
+        embeds, image_mask = self.embed(input_ids, images)
+        return self.language_model(embeds, attention_mask), image_mask
+
+    def embed(self, input_ids: Tensor, images: Tensor) -> tuple[Tensor, Tensor]:
+        """The language model's input: token embeddings with the image tokens written over their placeholders."""
         embeds = self.language_model.embed_tokens(input_ids)
         image_mask = input_ids == self.image_token_index
         tokens = self.image_tokens(images).reshape(-1, embeds.shape[-1])
@@ -247,8 +252,7 @@ class EagleBackbone(nn.Module):
 
             raise ObservationError(f"the prompt holds {int(image_mask.sum())} image placeholders, its images make "
                                    f"{tokens.shape[0]} tokens")
-        embeds = embeds.masked_scatter(image_mask[..., None], tokens.to(embeds.dtype))
-        return self.language_model(embeds, attention_mask), image_mask
+        return embeds.masked_scatter(image_mask[..., None], tokens.to(embeds.dtype)), image_mask
 
 
 # ----------------------------------------------------------------------------- time

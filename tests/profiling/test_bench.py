@@ -189,6 +189,11 @@ def test_groot_bench_times_each_part_and_hoisting_is_exact(capsys):
     ac = r["action_cache"]
     assert 1 < ac["fast"]["denoise_bound"] > ac["default"]["denoise_bound"] > ac["slow"]["denoise_bound"] > 1
     assert all(ac[m]["denoise_ms"] > 0 and ac[m]["action_rel_l2"] > 0 for m in ("fast", "default", "slow"))
+    cc = r["context_cache"]
+    assert cc["image_rows"] == 162 and 0 < cc["ffn_share_llm"] < 1
+    assert cc["fast"]["llm_bound"] > cc["default"]["llm_bound"] > cc["slow"]["llm_bound"] > 1
+    assert all(cc[m]["feature_rel_l2"] > 0 and 1 < r[m]["e2e_bound"] for m in ("fast", "default", "slow"))
+    assert {"e2e_speedup", "denoise_speedup", "denoise_bound"} <= set(r["default"])  # the cache benches' keys
     assert main(["groot", "--quick", "--json", "--config", "groot_tiny"]) == 0
     import json
     assert json.loads(capsys.readouterr().out)["config"] == "groot_tiny"

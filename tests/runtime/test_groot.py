@@ -311,3 +311,57 @@ def test_action_cache_is_exact_at_ratio_one_and_evaluates_the_masks_between_anch
     assert all(u == {0: F_, 1: F_ // 2, 2: F_, 3: F_ // 2} for u in used)  # anchors 0 and 2 dense
     assert 0 < (out - dense).abs().max() and torch.isfinite(out).all()
     assert not any(w.state for w in cached.wrappers)
+
+
+def _backbone_call(cfg: GrootConfig, seed: int = 0, images=None):
+    """A batch-1 prompt: 3 text tokens, two 16² images (2 × 2 tokens each at patch 4), 5 text tokens."""
+    g = torch.Generator().manual_seed(seed)
+    ids = torch.randint(0, cfg.vocab_size - 1, (1, 16), generator=g)
+    ids[0, 3:11] = cfg.vocab_size - 1
+    imgs = torch.randn(2, 3, 16, 16, generator=g) if images is None else images
+    return ids, torch.ones(1, 16, dtype=torch.bool), imgs
+
+
+def test_context_cache_recomputes_drifted_image_rows_and_is_exact_where_nothing_drifted():
+    from runtime.groot.caches import CachedGrootBackbone
+    from runtime.groot.model import GrootN16
+
+    cfg = groot_config("groot_tiny")
+    model = GrootN16.from_config(cfg, seed=2)
+    cached = CachedGrootBackbone(model.backbone)
+    ids, mask, images = _backbone_call(cfg)
+    dense, image_mask, rows = cached(ids, mask, images)
+    assert rows == [16, 16] and int(image_mask.sum()) == 8
+    same = cached.reference(ids, mask, images)
+    assert len(same.x_ref) == cfg.llm_layers and same.x_ref[0].shape == (8, cfg.backbone_embedding_dim)
+    # the reference is this very call: every reused row is exact, so a prefill at any ρp is the dense one
+    for rho_p in (0.25, 1.0):
+        got, _, rows = cached(ids, mask, images, entry=same, rho_p=rho_p)
+        assert (got - dense).abs().max() <= TOL and rows == [8 + round(8 * rho_p)] * cfg.llm_layers
+    # a reference with moved images: ρp = 1 recomputes every row (exact); fewer rows approximate, closer with more
+    g = torch.Generator().manual_seed(5)
+    moved = cached.reference(ids, mask, images + 0.3 * torch.randn(images.shape, generator=g))
+    errors = []
+    for rho_p in (0.25, 0.5, 1.0):
+        got, _, rows = cached(ids, mask, images, entry=moved, rho_p=rho_p)
+        errors.append(((got - dense).norm() / dense.norm()).item())
+    assert errors[-1] <= TOL and errors[0] >= errors[1] > errors[2] and errors[0] > 1e-4
+    assert all(w.state is None for w in cached.wrappers)  # a call leaves no state behind
+
+
+def test_context_cache_refuses_an_entry_of_another_model_or_prompt():
+    from runtime.errors import CacheEntryError
+    from runtime.groot.caches import CachedGrootBackbone
+    from runtime.groot.model import GrootN16
+
+    cfg = groot_config("groot_tiny")
+    cached = CachedGrootBackbone(GrootN16.from_config(cfg).backbone)
+    ids, mask, images = _backbone_call(cfg)
+    entry = cached.reference(ids, mask, images)
+    other = CachedGrootBackbone(GrootN16.from_config(cfg.replace(llm_mlp_dim=32)).backbone)
+    with pytest.raises(CacheEntryError, match="rebuild it for this model"):
+        other(ids, mask, images, entry=entry)
+    fewer = ids.clone()
+    fewer[0, 3:7] = 0  # one image's tokens gone
+    with pytest.raises(CacheEntryError, match="holds 8 image rows over 2 layers; this call has 4"):
+        cached(fewer, mask, images[:1], entry=entry)
