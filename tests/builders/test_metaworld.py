@@ -233,3 +233,25 @@ def test_the_shipped_metaworld_checkpoint_is_one_mt10_policy_that_loads_and_acts
     assert pi05.embedded_for("metaworld") == "embedded-metaworld" and pi05.embedded_for("synthetic") == "embedded"
     with pytest.raises(BadInputError, match="ships no X-VLA policy trained on metaworld"):
         family_named("xvla").embedded_for("metaworld")
+
+
+def test_profile_sweeps_on_metaworld_with_the_policy_that_recorded_the_dataset(tmp_path):
+    """`rmuscle profile --sweep` on a Meta-World dataset: ratios from its calls, the sweep's episodes on Meta-World
+    with embedded-metaworld (the dataset's recorder), the success-latency plot."""
+    runner = CliRunner()
+    ds, out, plots = tmp_path / "ds", tmp_path / "profile.json", tmp_path / "plots"
+    r = runner.invoke(app, ["record", "--workstation", "metaworld", "--task", "drawer-close", "--out", str(ds),
+                            "--policy", "embedded-metaworld", "--episodes-per-region", "1", "--dtype", "float32",
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["profile", str(ds), "--sweep", "--sweep-episodes", "1", "--fidelity-calls", "2",
+                            "--max-calls", "12", "--out", str(out), "--plots", str(plots), "--dtype", "float32",
+                            "--json"])
+    assert r.exit_code == 0, r.output
+    prof = json.loads(out.read_text())
+    assert prof["workstation"] == "metaworld" and prof["task"] == "drawer-close-v3"
+    assert prof["model_source"] == "embedded-metaworld" and 0 < prof["rho_p"] <= 1 and 0 < prof["rho_n"] <= 1
+    sweep = prof["sweep"]["methods"]
+    assert {"vanilla", "rmuscle_default", "rmuscle_fast", "rmuscle_no_repo"} <= set(sweep)
+    assert all(m["episodes"] == 1 for m in sweep.values())
+    assert (plots / "success_latency.png").is_file()
