@@ -11,7 +11,7 @@ from runtime.errors import BadInputError
 
 @dataclass
 class ServeOptions:
-    model: str = "embedded"
+    model: str | None = None  # None: the model that built the packs (embedded without one)
     config: str | None = None
     tokenizer: Path | None = None
     packs: list[str] = field(default_factory=list)
@@ -63,6 +63,26 @@ class Serving:
             self.learner.close()
 
 
+def packs_model(packs, opts: ServeOptions) -> tuple:
+    """The model the packs were built with (their `model_source` and its load options) → (model, config, tokenizer,
+    lerobot_version); `embedded` without packs. Packs of different models are refused: pass --model."""
+    from builders.preflight import pack_model
+    from runtime.sources import EMBEDDED
+
+    chosen: dict[str, tuple] = {}
+    for p in packs:
+        c = pack_model(None, opts.config, opts.tokenizer, p.attrs, p.url, opts.lerobot_version)
+        chosen.setdefault(c.model, (p.url, c))
+    if len(chosen) > 1:
+        built = "; ".join(f"{url}: {m}" for m, (url, _) in chosen.items())
+        raise BadInputError(f"the packs were built by different models ({built}); pass --model to serve one of them "
+                            "and rebuild the others with it")
+    if not chosen:
+        return EMBEDDED, opts.config, opts.tokenizer, opts.lerobot_version
+    c = next(iter(chosen.values()))[1]
+    return c.model, c.config, c.tokenizer, c.lerobot_version
+
+
 def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=None, on_learn=None) -> Serving:
     from runtime.deploy import DeployConfig, PackRegistry
     from runtime.pack import open_pack
@@ -78,6 +98,14 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
     if opts.learn and opts.dense:
         raise BadInputError("--learn builds packs to serve; drop --dense")
     packs = [open_pack(p, storage_options(p) if storage_options else None) for p in opts.packs]  # before the model
+    refused: dict[str, str] = {}
+    if opts.pack_dir is not None:
+        from builders.learn import pack_dir_packs
+
+        found, refused = pack_dir_packs(opts.pack_dir)
+        packs += found
+    if opts.model is None:
+        opts.model, opts.config, opts.tokenizer, opts.lerobot_version = packs_model(packs, opts)
     bundle = load_bundle(opts.model, config=opts.config, tokenizer=opts.tokenizer, dtype=opts.dtype,
                          lerobot_version=opts.lerobot_version)
     if opts.camera_map:
@@ -85,12 +113,6 @@ def assemble(opts: ServeOptions, server_config, storage_options=None, on_call=No
             bundle.spec = bundle.spec.with_camera_map(opts.camera_map)
         except ValueError as exc:
             raise BadInputError(str(exc)) from None
-    refused: dict[str, str] = {}
-    if opts.pack_dir is not None:
-        from builders.learn import pack_dir_packs
-
-        found, refused = pack_dir_packs(opts.pack_dir)
-        packs += found
     base = PRESETS[opts.preset] if opts.preset else None
     source = f"preset {opts.preset}" if opts.preset else "pack"
     if opts.rho_p is not None or opts.rho_n is not None:

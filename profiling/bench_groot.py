@@ -14,7 +14,8 @@ the bound is Amdahl's from the measured FFN share with the FFN work the masks le
 Then the Context Cache on the Qwen3 FFNs at each preset's ρp: its reference entry from a prefill of the same prompt
 with the images a little moved; the language model interleaved with the dense one; the bound from the measured FFN
 share of the language model with the rows the cache leaves (⌈ρp·P⌉ image rows and every text row). Each preset's
-whole call (the vision tower dense, both caches) against the dense call: `<preset>.e2e_speedup` and its bound.
+whole call, composed from the parts' medians (the vision tower dense, the language model and the head at their
+measured speedups) against the dense call: `<preset>.e2e_speedup`, and its bound from the parts' bounds.
 """
 
 from __future__ import annotations

@@ -13,7 +13,9 @@ import typer
 Model = Annotated[Optional[str], typer.Option(
     help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory (default: the model that recorded "
          "the dataset, else 'embedded').")]
-ServedModel = Annotated[str, typer.Option(help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory.")]
+PackModel = Annotated[Optional[str], typer.Option(
+    help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory (default: the "
+         "model that built the packs, else 'embedded').")]
 Config = Annotated[Optional[str], typer.Option(
     help="π0.5's named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants "
          "(an X-VLA checkpoint's config.json records every size).")]

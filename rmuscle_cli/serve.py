@@ -42,7 +42,7 @@ def serve(
     pack: Annotated[Optional[list[str]], typer.Option("--pack", help="Task pack path or URL; repeat for several.")] = None,
     pack_dir: Annotated[Optional[Path], typer.Option(
         help="Serve every pack in this directory (the newest version of each task); --learn adds versions to it.")] = None,
-    model: opt.ServedModel = "embedded",
+    model: opt.PackModel = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     lerobot_version: opt.LeRobotVersion = None,
@@ -95,7 +95,8 @@ def serve(
     from builders.preflight import parse_camera_map
     from runtime.sources import check_model
 
-    check_model(model, config, tokenizer, lerobot_version)  # from the files: refused before torch loads
+    if model is not None:
+        check_model(model, config, tokenizer, lerobot_version)  # from the files: refused before torch loads
     cameras = parse_camera_map(camera_map, left="ROBOT_CAMERA")
     import asyncio
     import logging

@@ -255,3 +255,21 @@ def test_profile_sweeps_on_metaworld_with_the_policy_that_recorded_the_dataset(t
     assert {"vanilla", "rmuscle_default", "rmuscle_fast", "rmuscle_no_repo"} <= set(sweep)
     assert all(m["episodes"] == 1 for m in sweep.values())
     assert (plots / "success_latency.png").is_file()
+    # build-pack and serve take the dataset's recorder without --model: serve ran `embedded` and refused the pack
+    from builders.serving import ServeOptions, assemble
+    from runtime.server import ServerConfig
+
+    pack, other, ckpt = tmp_path / "pack", tmp_path / "other", tmp_path / "ckpt"
+    assert runner.invoke(app, ["build-pack", str(ds), "--out", str(pack), "--dtype", "float32"]).exit_code == 0
+    serving = assemble(ServeOptions(packs=[str(pack)], dtype="float32", verify="none"), ServerConfig(port=0))
+    try:
+        assert serving.bundle.source == "embedded-metaworld"
+    finally:
+        serving.close()
+    r = runner.invoke(app, ["new-checkpoint", "--out", str(ckpt), "--cameras", "corner2", "--state-dim", "4",
+                            "--image-size", "84", "--stats-from", str(ds)])
+    assert r.exit_code == 0, r.output
+    r = runner.invoke(app, ["build-pack", str(ds), "--model", str(ckpt), "--out", str(other), "--dtype", "float32"])
+    assert r.exit_code == 0, r.output
+    with pytest.raises(BadInputError, match="the packs were built by different models .*embedded-metaworld.*pass --model"):
+        assemble(ServeOptions(packs=[str(pack), str(other)], dtype="float32"), ServerConfig(port=0))
