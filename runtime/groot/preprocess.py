@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.arrays import to_numpy
 from runtime.errors import CheckpointError, ObservationError
 from runtime.groot.processor import CONFIG_FILE, GrootProcessor
 
@@ -110,7 +111,7 @@ def eval_transform(frame: np.ndarray, s: ImageSettings) -> np.ndarray:
     img = F.resize(img, list(s.target), antialias=True)
     img = F.center_crop(img, list(s.crop))
     img = F.resize(img, list(s.target), antialias=True)
-    return img.permute(1, 2, 0).numpy()
+    return to_numpy(img.permute(1, 2, 0))  # uint8 stays uint8
 
 
 def _template(where: Path) -> str | None:
