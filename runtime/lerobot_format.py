@@ -56,17 +56,22 @@ class LeRobotFormat:
         return d
 
 
-def safetensors_header(f: Path) -> tuple[set[str], dict]:
-    """(tensor names without the `model.` prefix, the `__metadata__` dict) from a safetensors file's header
-    alone (8-byte length + JSON): no tensor is read."""
+def read_safetensors_header(f: Path) -> dict:
+    """A safetensors file's header (8-byte length + JSON: each tensor's dtype, shape and offsets, and
+    `__metadata__`) alone: no tensor is read; a truncated or corrupt file is refused in one line."""
     try:
         with open(f, "rb") as fh:
             (n,) = struct.unpack("<Q", fh.read(8))
             if n > 100_000_000:
                 raise ValueError(f"header length {n}")
-            header = json.loads(fh.read(n))
+            return json.loads(fh.read(n))
     except (OSError, struct.error, ValueError, UnicodeDecodeError) as exc:
         raise CheckpointError(f"{f} is truncated or corrupt ({exc}); copy or download it again") from exc
+
+
+def safetensors_header(f: Path) -> tuple[set[str], dict]:
+    """(tensor names without the `model.` prefix, the `__metadata__` dict) from a safetensors file's header."""
+    header = read_safetensors_header(f)
     return {k.removeprefix("model.") for k in header if k != "__metadata__"}, dict(header.get("__metadata__") or {})
 
 

@@ -74,6 +74,8 @@ _LLM = "backbone.model.language_model.model."
 def _weight_files(path) -> list:
     from pathlib import Path
 
+    from runtime.groot.processor import read_json
+
     path = Path(path)
     if (path / "model.safetensors").is_file():
         return [path / "model.safetensors"]
@@ -81,9 +83,7 @@ def _weight_files(path) -> list:
     if not index.is_file():
         raise CheckpointError(f"{path} holds neither model.safetensors nor model.safetensors.index.json: a GR00T N1.6 "
                               "checkpoint keeps its weights there (Isaac-GR00T's save_pretrained writes them)")
-    import json
-
-    shards = sorted(set(json.loads(index.read_text()).get("weight_map", {}).values()))
+    shards = sorted(set(read_json(index, "weight index").get("weight_map", {}).values()))
     missing = [s for s in shards if not (path / s).is_file()]
     if not shards or missing:
         raise CheckpointError(f"{index} names {'no shards' if not shards else 'missing shards: ' + ', '.join(missing)}; "
@@ -92,14 +92,10 @@ def _weight_files(path) -> list:
 
 
 def _shapes(files) -> dict[str, tuple[int, ...]]:
-    from safetensors import safe_open
+    """Every tensor's shape, from the files' headers alone."""
+    from runtime.lerobot_format import read_safetensors_header
 
-    out = {}
-    for f in files:
-        with safe_open(str(f), framework="pt") as g:
-            for k in g.keys():
-                out[k] = tuple(g.get_slice(k).get_shape())
-    return out
+    return {k: tuple(v["shape"]) for f in files for k, v in read_safetensors_header(f).items() if k != "__metadata__"}
 
 
 def _count(shapes: dict, prefix: str) -> int:
@@ -110,17 +106,15 @@ def config_from_checkpoint(path, eagle=None):
     """A GR00T N1.6 checkpoint directory's GrootConfig: the action head's sizes from Isaac-GR00T's config.json, the
     backbone's from its weights' shapes, and what shapes do not carry (attention heads, norm eps, RoPE base) from
     Eagle's config.json in `eagle` (a directory), else Eagle-Block2A-2B-v2's released values at its widths."""
-    import json
     import math
     from pathlib import Path
 
     from runtime.groot.config import GrootConfig
+    from runtime.groot.processor import read_json
 
     path = Path(path)
     f = path / "config.json"
-    if not f.is_file():
-        raise CheckpointError(f"{f} is missing: a GR00T N1.6 checkpoint keeps Isaac-GR00T's Gr00tN1d6Config there")
-    conf = json.loads(f.read_text())
+    conf = read_json(f, "Gr00tN1d6Config")
     if conf.get("model_type") not in ("Gr00tN1d6", "gr00t_n1d6"):
         raise CheckpointError(f"{f} describes a {conf.get('model_type')!r} model, not GR00T N1.6 ('Gr00tN1d6')")
     dit = conf.get("diffusion_model_cfg") or {}
@@ -160,7 +154,7 @@ def config_from_checkpoint(path, eagle=None):
     constants = dict(_RELEASED_CONSTANTS)
     eagle_conf = Path(eagle) / "config.json" if eagle is not None else None
     if eagle_conf is not None and eagle_conf.is_file():
-        e = json.loads(eagle_conf.read_text())
+        e = read_json(eagle_conf, "Eagle config")
         v, t = e.get("vision_config") or {}, e.get("text_config") or {}
         constants.update({k: type(constants[k])(x) for k, x in (("vit_heads", v.get("num_attention_heads")),
                           ("vit_eps", v.get("layer_norm_eps")), ("rope_theta", t.get("rope_theta")),

@@ -31,7 +31,7 @@ import numpy as np
 
 from runtime.arrays import to_numpy
 from runtime.errors import CheckpointError, ObservationError
-from runtime.groot.processor import CONFIG_FILE, GrootProcessor
+from runtime.groot.processor import CONFIG_FILE, GrootProcessor, read_json
 
 IMAGE_FACTOR, MIN_PIXELS, MAX_PIXELS, MAX_SIDE, MAX_RATIO = 28, 4 * 28 * 28, 4096 * 28 * 28, 500 * 14, 200
 PIXELS_PER_TOKEN = 28 * 28
@@ -114,16 +114,15 @@ def eval_transform(frame: np.ndarray, s: ImageSettings) -> np.ndarray:
     return to_numpy(img.permute(1, 2, 0))  # uint8 stays uint8
 
 
-def _template(where: Path) -> str | None:
+def _template(where: Path, tokenizer_config: dict) -> str | None:
     if (where / "chat_template.jinja").is_file():
         return (where / "chat_template.jinja").read_text()
-    for name in ("chat_template.json", "tokenizer_config.json"):
-        f = where / name
-        if f.is_file():
-            template = json.loads(f.read_text()).get("chat_template")
-            if isinstance(template, str):
-                return template
-    return None
+    if (where / "chat_template.json").is_file():
+        template = read_json(where / "chat_template.json", "chat template").get("chat_template")
+        if isinstance(template, str):
+            return template
+    template = tokenizer_config.get("chat_template")
+    return template if isinstance(template, str) else None
 
 
 def render_chat(template: str, conversation: list[dict], special: dict[str, str]) -> str:
@@ -171,13 +170,14 @@ class GrootPreprocessor:
 
         checkpoint = Path(checkpoint)
         processor = GrootProcessor.from_dir(checkpoint)
-        kw = json.loads((checkpoint / CONFIG_FILE).read_text())["processor_kwargs"]
         where = Path(tokenizer) if tokenizer is not None else checkpoint
         fix = ("pass --tokenizer DIR, Eagle-Block2A-2B-v2's directory (Isaac-GR00T's "
                "gr00t/model/modules/nvidia/Eagle-Block2A-2B-v2)")
         if not (where / "tokenizer.json").is_file():
             raise CheckpointError(f"{where / 'tokenizer.json'} is missing: GR00T's prompt needs Eagle's tokenizer; {fix}")
-        template = _template(where)
+        tokenizer_config = (read_json(where / "tokenizer_config.json", "tokenizer config")
+                            if (where / "tokenizer_config.json").is_file() else {})
+        template = _template(where, tokenizer_config)
         if template is None:
             raise CheckpointError(f"{where} holds no chat template (chat_template.jinja, chat_template.json or "
                                   f"tokenizer_config.json's chat_template); {fix}")
@@ -185,15 +185,14 @@ class GrootPreprocessor:
         for t in (IMAGE_TOKEN, IMAGE_START, IMAGE_END):
             if tok.token_to_id(t) is None:
                 raise CheckpointError(f"{where / 'tokenizer.json'} has no {t} token: it is not Eagle's tokenizer; {fix}")
-        special = {}
-        if (where / "tokenizer_config.json").is_file():  # the special tokens a template may name
-            conf = json.loads((where / "tokenizer_config.json").read_text())
-            for name in ("bos_token", "eos_token", "pad_token", "unk_token"):
-                value = conf.get(name)
-                value = value.get("content") if isinstance(value, dict) else value
-                if isinstance(value, str):
-                    special[name] = value
-        return cls(processor, ImageSettings.from_kwargs(kw, checkpoint / CONFIG_FILE), tok, template, special)
+        special = {}  # the special tokens a template may name
+        for name in ("bos_token", "eos_token", "pad_token", "unk_token"):
+            value = tokenizer_config.get(name)
+            value = value.get("content") if isinstance(value, dict) else value
+            if isinstance(value, str):
+                special[name] = value
+        return cls(processor, ImageSettings.from_kwargs(processor.kwargs, checkpoint / CONFIG_FILE), tok, template,
+                   special)
 
     def frames(self, frames: list[np.ndarray]) -> list[np.ndarray]:
         """Camera frames [H, W, 3] uint8 → the frames the vision tower sees, [H', W', 3] uint8 (multiples of 28)."""

@@ -68,7 +68,8 @@ class Embodiment:
         return sum(g.dim for g in self.action)
 
 
-def _read(path: Path, what: str):
+def read_json(path: Path, what: str):
+    """A GR00T checkpoint's JSON file, or a one-line refusal: missing (naming `what` it holds) or not valid JSON."""
     if not path.is_file():
         raise CheckpointError(f"{path} is missing: a GR00T N1.6 checkpoint keeps its {what} there "
                               "(Isaac-GR00T's save_pretrained writes it beside the weights)")
@@ -92,23 +93,24 @@ class GrootProcessor:
     """Every embodiment of one checkpoint, and the switches they share."""
 
     def __init__(self, embodiments: dict[str, Embodiment], max_state_dim: int, max_action_dim: int,
-                 clip_outliers: bool, formalize_language: bool):
+                 clip_outliers: bool, formalize_language: bool, kwargs: dict | None = None):
         self.embodiments = embodiments
+        self.kwargs = kwargs or {}  # processor_config.json's processor_kwargs, as read (its image settings included)
         self.max_state_dim, self.max_action_dim = max_state_dim, max_action_dim
         self.clip_outliers, self.formalize_language = clip_outliers, formalize_language
 
     @classmethod
     def from_dir(cls, path: str | Path) -> GrootProcessor:
         path = Path(path)
-        conf = _read(path / CONFIG_FILE, "processing config")
+        conf = read_json(path / CONFIG_FILE, "processing config")
         kw = conf.get("processor_kwargs") if isinstance(conf, dict) else None
         if not isinstance(kw, dict) or not isinstance(kw.get("modality_configs"), dict):
             raise CheckpointError(f"{path / CONFIG_FILE} has no processor_kwargs.modality_configs; it is not "
                                   "Isaac-GR00T's processor config")
-        stats = _read(path / STATISTICS_FILE, "normalisation statistics")
+        stats = read_json(path / STATISTICS_FILE, "normalisation statistics")
         ids = dict(PREREGISTERED)
         if (path / EMBODIMENT_FILE).is_file():
-            ids.update(_read(path / EMBODIMENT_FILE, "embodiment ids"))
+            ids.update(read_json(path / EMBODIMENT_FILE, "embodiment ids"))
         percentiles, sincos = bool(kw.get("use_percentiles", False)), bool(kw.get("apply_sincos_state_encoding", False))
         relative = bool(kw.get("use_relative_action", False))
         max_state, max_action = int(kw.get("max_state_dim", 29)), int(kw.get("max_action_dim", 29))
@@ -128,7 +130,7 @@ class GrootProcessor:
                                       f"exceed max_state_dim {max_state} / max_action_dim {max_action}")
             embodiments[tag] = emb
         return cls(embodiments, max_state, max_action, bool(kw.get("clip_outliers", True)),
-                   bool(kw.get("formalize_language", True)))
+                   bool(kw.get("formalize_language", True)), kw)
 
     def embodiment(self, tag: str) -> Embodiment:
         if tag not in self.embodiments:

@@ -99,6 +99,13 @@ def test_what_does_not_fit_is_refused_in_one_line(tmp_path):
     save_file(part, str(shard))
     with pytest.raises(CheckpointError, match="proj_out_2"):
         load_checkpoint(tmp_path / "ckpt", 7, eagle)
+    (tmp_path / "ckpt" / "model-00002-of-00002.safetensors").write_bytes(b"not safetensors")  # a traceback before
+    with pytest.raises(CheckpointError, match="model-00002-of-00002.safetensors is truncated or corrupt"):
+        config_from_checkpoint(tmp_path / "ckpt", eagle)
+    (tmp_path / "ckpt" / "config.json").write_text("{not json")
+    with pytest.raises(CheckpointError, match="config.json is not valid JSON"):
+        config_from_checkpoint(tmp_path / "ckpt", eagle)
+    (tmp_path / "ckpt" / "config.json").write_text(json.dumps(conf))
     (tmp_path / "ckpt" / "model-00002-of-00002.safetensors").unlink()
     with pytest.raises(CheckpointError, match="missing shards: model-00002-of-00002.safetensors"):
         load_checkpoint(tmp_path / "ckpt", 7, eagle)
