@@ -22,6 +22,7 @@ from runtime.errors import BadInputError, CheckpointError
 REGISTRY = {
     "pi05": "runtime.pi05.family",
     "xvla": "runtime.xvla.family",
+    "groot": "runtime.groot.family",
 }
 
 
@@ -45,6 +46,8 @@ class Family:
     pack_schema: dict[str, tuple[str, tuple[str, ...]]]  # its pack columns → (dtype, shape); runtime/pack.py
     pack_sizes: tuple[str, ...]  # the `sizes` attributes its packs record
     pack_attrs: tuple[str, ...]  # root attributes its packs require beyond the common ones
+    model_types: tuple[str, ...] = ()  # config.json `model_type`s that name it where there is no LeRobot `type`
+    weights_files: tuple[str, ...] = ("model.safetensors",)  # any one of them holds (or indexes) its weights
 
     # -- embedded policies ---------------------------------------------------------------------------
     def embedded_names(self) -> tuple[str, ...]:
@@ -165,7 +168,7 @@ def names() -> tuple[str, ...]:
 
 
 def _known() -> str:
-    """"'pi05' or 'xvla' (π0.5, X-VLA)": the registered names, then how people read them."""
+    """"'pi05' or 'xvla' or 'groot' (π0.5, X-VLA, GR00T N1.6)": the registered names, then how people read them."""
     fams = [family_named(n) for n in REGISTRY]
     return f"{' or '.join(repr(f.name) for f in fams)} ({', '.join(f.label for f in fams)})"
 
@@ -180,10 +183,15 @@ def family_named(name: str) -> Family:
 def family_of_config(conf: dict, where: Any) -> Family:
     """The family a LeRobot `config.json` (read from `where`) describes, by its `type`; refused when unknown."""
     kind = conf.get("type")
-    if kind not in REGISTRY:
-        raise CheckpointError(f"{where} describes a {kind!r} policy, not {_known()}; pass a checkpoint of a family "
-                              "rMuscle runs")
-    return family_named(kind)
+    if kind in REGISTRY:
+        return family_named(kind)
+    if kind is None and conf.get("model_type") is not None:
+        for name in REGISTRY:
+            if conf["model_type"] in family_named(name).model_types:
+                return family_named(name)
+        kind = conf["model_type"]
+    raise CheckpointError(f"{where} describes a {kind!r} policy, not {_known()}; pass a checkpoint of a family "
+                          "rMuscle runs")
 
 
 def family_of_model(model) -> Family:

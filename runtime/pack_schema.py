@@ -20,8 +20,9 @@ IMG_MASKS = "entries/img_masks"  # π0.5
 TOKENS = "entries/tokens"  # π0.5
 TOKEN_MASK = "entries/token_mask"  # π0.5
 MASKS = "masks/indices"  # π0.5: ranked neuron masks
-PROPRIO = "entries/proprio"  # X-VLA
+PROPRIO = "entries/proprio"  # X-VLA; GR00T: the normalised state row
 DOMAIN = "entries/domain"  # X-VLA
+EMBODIMENT = "entries/embodiment"  # GR00T: the action head's per-embodiment index
 
 COMMON_COLUMNS: dict[str, tuple[str, tuple[str, ...]]] = {
     STATE: ("float32", ("N", "state_dim")),

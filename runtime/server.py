@@ -425,6 +425,7 @@ def build_server(bundle, packs, deploy, config: ServerConfig, seed: int = 0, war
             "cache": {"window": deploy.top_t * (deploy.lookahead + 1), "fallback_cosine": deploy.fallback_cosine},
             "episode_protocol": EPISODE_PROTOCOL,
             "recording": {"dataset": recorder.root.name} if recorder is not None else None,
+            **bundle.meta.get("serve_metadata", {}),  # what a family adds (GR00T: the embodiment served)
         }
 
     return PolicyServer(factory, metadata, config, health=health, on_call=on_call, recorder=recorder, spec=bundle.spec,

@@ -59,12 +59,12 @@ def check_model(source: str | Path, config: str | None = None, tokenizer: str | 
     path = Path(source)
     if not path.is_dir():
         raise CheckpointError(f"--model {path}: no such checkpoint directory; pass a LeRobot pi05 or xvla checkpoint "
-                              f"directory, or --model {EMBEDDED}")
+                              f"directory, an Isaac-GR00T N1.6 one, or --model {EMBEDDED}")
     conf = read_config(path)
     family = family_of_config(conf, path / CONFIG_FILE)
-    if not (path / WEIGHTS_FILE).is_file():
-        raise CheckpointError(f"{path / WEIGHTS_FILE} is missing: the checkpoint's weights go beside its {CONFIG_FILE} "
-                              "(LeRobot's save_pretrained writes both)")
+    if not any((path / f).is_file() for f in family.weights_files):
+        raise CheckpointError(f"{path / family.weights_files[0]} is missing: the checkpoint's weights go beside its "
+                              f"{CONFIG_FILE} (LeRobot's save_pretrained writes both)")
     if tokenizer is not None and not Path(tokenizer).exists():
         raise BadInputError(f"--tokenizer {tokenizer}: no such file")
     family.check_files(path, conf, config, lerobot_version)

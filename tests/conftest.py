@@ -138,6 +138,16 @@ def client_python() -> Path:
     return py
 
 
+def groot_checkpoint(root, seed: int = 0, config: str = "tiny"):
+    """A tiny random GR00T N1.6 for the synthetic workstation (its two cameras, 14-D state and action) in
+    Isaac-GR00T's layout, with the shipped Eagle-layout tokenizer: `rmuscle new-checkpoint --family groot`."""
+    from builders.new_checkpoint import new_checkpoint
+
+    new_checkpoint(root, family="groot", config=config, cameras=("cam_high", "cam_wrist"), state_dim=14, seed=seed,
+                   overwrite=True)
+    return root
+
+
 def xvla_checkpoint(root, seed: int = 0, domain_id: int | None = None):
     """A tiny random X-VLA for the synthetic workstation (its two cameras, 14-D state and action), saved in
     LeRobot's XVLAPolicy layout with a small BART-layout tokenizer of the workstation's instructions."""

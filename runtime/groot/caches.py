@@ -243,3 +243,205 @@ class CachedGrootHead:
                 w._anchor.clear()
                 w.neurons_used.clear()
         return out, used
+
+
+# ----------------------------------------------------------------------------- a call, a pack entry, both caches
+@dataclass
+class GrootCompact:
+    """What a pack stores per reference call: enough to replay it densely."""
+
+    image_rows: Tensor  # [P, D] the image tokens after the connector (16-bit in packs): the retrieval key
+    input_ids: Tensor  # [N] int64, image placeholders included
+    state: Tensor  # [max_state_dim] the normalised state row
+    embodiment: int
+    noise: Tensor  # [Hc, A] the reference's x0
+
+    def nbytes(self) -> int:
+        return sum(t.numel() * t.element_size() for t in (self.image_rows, self.input_ids, self.state, self.noise)) + 8
+
+
+@dataclass
+class GrootCall:
+    """One call's inputs past the vision tower (batch 1): the language model's input and the head's."""
+
+    input_ids: Tensor  # [1, N] int64
+    embeds: Tensor  # [1, N, D] token embeddings with the image tokens written over their placeholders
+    image_mask: Tensor  # [1, N] bool
+    attention_mask: Tensor  # [1, N] bool
+    state: Tensor  # [1, 1, max_state_dim]
+    embodiment_id: Tensor  # [1] int64
+
+    def image_rows(self) -> Tensor:  # [P, D]
+        return self.embeds[0, self.image_mask[0]]
+
+
+def reference_noise(cfg, seed: int) -> Tensor:
+    """A pack entry's x0 [Hc, A], drawn again from its seed (float32)."""
+    return torch.randn(1, cfg.action_horizon, cfg.max_action_dim, generator=torch.Generator().manual_seed(int(seed)))[0]
+
+
+def call_from_compact(model, compact: GrootCompact) -> GrootCall:
+    """Compact inputs → the call, in the model's dtype (the token embeddings looked up again)."""
+    backbone, dt = model.backbone, model.dtype
+    ids = compact.input_ids[None]
+    embeds = backbone.language_model.embed_tokens(ids)
+    image_mask = ids == backbone.image_token_index
+    if int(image_mask.sum()) != compact.image_rows.shape[0]:
+        raise CacheEntryError(f"a stored call holds {int(image_mask.sum())} image placeholders and "
+                              f"{compact.image_rows.shape[0]} image rows; rebuild the pack")
+    embeds = embeds.masked_scatter(image_mask[..., None], compact.image_rows.to(dt))
+    return GrootCall(ids, embeds, image_mask, torch.ones_like(ids, dtype=torch.bool), compact.state[None, None].to(dt),
+                     torch.tensor([compact.embodiment]))
+
+
+def compact_from_call(call: GrootCall, noise: Tensor) -> GrootCompact:
+    return GrootCompact(call.image_rows().clone(), call.input_ids[0].clone(), call.state[0, 0].clone(), int(call.embodiment_id[0]),
+                        noise[0].clone())
+
+
+@dataclass
+class GrootReference:
+    """A reconstructed entry: the Context Cache's image rows per Qwen3 layer and the Action Cache's masks."""
+
+    context: GrootContextEntry
+    action: GrootEntry
+
+    @property
+    def masks(self) -> list[list[Tensor]]:
+        return self.action.masks
+
+    @property
+    def _gathered(self) -> dict:
+        return self.action._gathered
+
+    def nbytes(self) -> int:
+        return self.context.nbytes() + sum(m.numel() * m.element_size() for ms in self.action.masks for m in ms)
+
+
+@dataclass
+class GrootCallStats:
+    rows_recomputed: list[int]  # per Qwen3 layer
+    visual_rows: int
+    neurons_used: list[dict]  # per DiT block: step → neurons evaluated
+    prefill_ms: float
+    denoise_ms: float
+
+
+class CachedGroot:
+    """Both caches over one GrootN16: the Context Cache in the Qwen3 prefill, the Action Cache in the DiT."""
+
+    def __init__(self, model, num_groups: int = 2):
+        self.model = model
+        self.backbone = CachedGrootBackbone(model.backbone)
+        self.head = CachedGrootHead(model.action_head, num_groups)
+
+    def prepare(self, entry: GrootReference, rho_n: float) -> float:
+        """Gather the entry's masked DiT weights (idempotent) → ms spent."""
+        import time
+
+        t = time.perf_counter()
+        self.head.prepare(entry.action, rho_n)
+        return 1e3 * (time.perf_counter() - t)
+
+    @torch.no_grad()
+    def run(self, call: GrootCall, noise: Tensor, entry: GrootReference | None, rho_p: float, rho_n: float,
+            use_context: bool = True, use_action: bool = True) -> tuple[Tensor, GrootCallStats]:
+        """One call with the caches (dense where `entry` is None or a cache is off) → (actions, stats)."""
+        import time
+
+        t0 = time.perf_counter()
+        features, rows = self.backbone.language(call.embeds, call.attention_mask, call.image_mask,
+                                                entry.context if entry is not None and use_context else None, rho_p)
+        t1 = time.perf_counter()
+        actions, used = self.head.get_action(features, call.image_mask, call.attention_mask, call.state,
+                                             call.embodiment_id, noise, entry=entry.action if entry is not None and
+                                             use_action else None, rho_n=rho_n)
+        t2 = time.perf_counter()
+        return actions, GrootCallStats(rows, int(call.image_mask.sum()), used, 1e3 * (t1 - t0), 1e3 * (t2 - t1))
+
+
+@dataclass
+class GrootCapture:
+    """A dense call with its FFNs recorded: per Qwen3 layer the image rows' FFN input and output, the DiT FFNs'
+    neuron contributions per step and block, and the actions."""
+
+    x: list[Tensor]
+    y: list[Tensor]
+    contributions: Tensor  # [T, blocks, F]
+    actions: Tensor
+
+
+@torch.no_grad()
+def dense_capture(cached: CachedGroot, call: GrootCall, noise: Tensor) -> GrootCapture:
+    head, cfg = cached.head.head, cached.model.cfg
+    img = call.image_mask[0].nonzero().squeeze(1)
+    xs, ys = [], []
+    for w in cached.backbone.wrappers:
+        w.recorder = lambda x, y: (xs.append(x[0, img].clone()), ys.append(y[0, img].clone()))
+    T = cfg.num_inference_timesteps
+    c = torch.zeros(T, cfg.num_layers, cfg.mlp_dim)
+    w_out = [w.inner.net[2].weight.float() for w in cached.head.wrappers]
+    for i, w in enumerate(cached.head.wrappers):
+        w.recorder = lambda s, h, i=i: c[s, i].add_(contributions(h.float(), w_out[i]).sum(0))
+    try:
+        with PassThrough(cached.backbone.wrappers), PassThrough(cached.head.wrappers):
+            features = cached.backbone.backbone.language_model(call.embeds, call.attention_mask)
+            actions = head.get_action(features, call.image_mask, call.attention_mask, call.state, call.embodiment_id,
+                                      noise)
+    finally:
+        for w in (*cached.backbone.wrappers, *cached.head.wrappers):
+            w.recorder = None
+    return GrootCapture(xs, ys, c, actions)
+
+
+def reconstruct_groot_entry(cached: CachedGroot, call: GrootCall, noise: Tensor, rho_n: float,
+                            num_groups: int = 2) -> GrootReference:
+    """A dense replay of the reference call → its image rows per Qwen3 layer and its masks at ρn."""
+    cap = dense_capture(cached, call, noise)
+    cfg = cached.model.cfg
+    masks = build_masks(cap.contributions, rho_n, groups_for(cfg.num_inference_timesteps, num_groups))
+    return GrootReference(GrootContextEntry(cfg.fingerprint(), cap.x, cap.y), GrootEntry(cfg.fingerprint(), masks, rho_n))
+
+
+def calibrate_groot(model, ratios, image_rows: int, text_rows: int, timer=None, seed: int = 0):
+    """One Qwen3 FFN at the prefill's shape (P image + L text rows) and one DiT FFN over a step group (its dense
+    anchor, then the masked steps), dense and through the cache wrappers at `ratios`, on synthetic rows of the
+    model's dtype: whether each cache pays on this machine."""
+    from runtime.caches import Calibration, PhaseCheck, median_ms
+
+    timer = timer or median_ms
+    cfg = model.cfg
+    g = torch.Generator().manual_seed(seed)
+    inner = model.backbone.language_model.layers[0].mlp
+    inner = inner.inner if isinstance(inner, GrootContextFFN) else inner
+    dt = inner.gate_proj.weight.dtype
+    rand = lambda *shape: torch.randn(*shape, generator=g).to(dt)  # noqa: E731
+    P, L, D = image_rows, text_rows, cfg.backbone_embedding_dim
+    vlm = GrootContextFFN(inner)
+    x = rand(1, P + L, D)
+    vlm.state = (torch.arange(P), torch.arange(P, P + L), rand(P, D), rand(P, D), top_count(ratios.rho_p, P))
+    context = PhaseCheck(timer(lambda: vlm(x)), timer(lambda: inner(x)))
+    ff = model.action_head.model.transformer_blocks[0].ff
+    ff = ff.inner if isinstance(ff, GrootCacheFFN) else ff
+    flow = FlowState(num_steps=cfg.num_inference_timesteps)
+    wrapper = GrootCacheFFN(ff, flow)
+    k = top_count(ratios.rho_n, cfg.mlp_dim)
+    idx = torch.randperm(cfg.mlp_dim, generator=g)[:k].sort().values
+    weights = (ff.net[0].proj.weight.index_select(0, idx), ff.net[0].proj.bias.index_select(0, idx),
+               ff.net[2].weight.index_select(1, idx).contiguous(), idx)
+    group = groups_for(cfg.num_inference_timesteps)[0]
+    xa = rand(1, 1 + cfg.action_horizon, cfg.input_embedding_dim)
+
+    def steps(fn):
+        def run():
+            out = []
+            for s in group:
+                flow.step = s
+                out.append(fn(xa))
+            wrapper._anchor.clear()
+            return out
+        return run
+
+    wrapper.state, wrapper.anchors = {s: (0, weights) for s in group}, {group[0]}
+    action = PhaseCheck(timer(steps(wrapper)), timer(steps(ff)))
+    return Calibration(ratios, context, action)

@@ -6,6 +6,7 @@ model `language_model.model`, whose `lm_head` GR00T never runs) and keeps the he
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from runtime.checkpoint import key_problems
@@ -67,6 +68,7 @@ RELEASED_BACKBONE = "nvidia/Eagle-Block2A-2B-v2"
 # Eagle-Block2A-2B-v2's constants that its weights' shapes do not carry (its config.json): SigLIP2's heads and norm
 # eps, Qwen3-1.7B's RoPE base and RMSNorm eps; used for the released widths when no Eagle config.json is given
 _RELEASED_CONSTANTS = {"vit_heads": 16, "vit_eps": 1e-6, "rope_theta": 1_000_000.0, "rms_eps": 1e-6}
+EAGLE_CONFIG = "eagle_config.json"
 _VIT = "backbone.model.vision_model.vision_model."
 _LLM = "backbone.model.language_model.model."
 
@@ -152,7 +154,8 @@ def config_from_checkpoint(path, eagle=None):
         raise CheckpointError(f"{f} selects LLM layer {select}; the weights hold {llm_layers} layers (Isaac-GR00T "
                               "saves the LLM cut to select_layer); re-export the checkpoint")
     constants = dict(_RELEASED_CONSTANTS)
-    eagle_conf = Path(eagle) / "config.json" if eagle is not None else None
+    # Eagle's directory, else what rMuscle writes beside the small checkpoints it makes (export_groot_checkpoint)
+    eagle_conf = Path(eagle) / "config.json" if eagle is not None else path / EAGLE_CONFIG
     if eagle_conf is not None and eagle_conf.is_file():
         e = read_json(eagle_conf, "Eagle config")
         v, t = e.get("vision_config") or {}, e.get("text_config") or {}
@@ -163,8 +166,9 @@ def config_from_checkpoint(path, eagle=None):
         raise CheckpointError(f"{path}'s backbone is not {RELEASED_BACKBONE} at its released widths (SigLIP2 "
                               f"{vit_hidden}, Qwen3 {width}): pass --tokenizer DIR, its Eagle directory, whose "
                               "config.json gives the attention heads and norms")
+    # named by what it is, not where it lies: the name is part of the fingerprint packs record
     return GrootConfig(
-        name=f"checkpoint:{path.name}", hidden_size=hidden, input_embedding_dim=int(conf.get("input_embedding_dim", 1536)),
+        name="groot_checkpoint", hidden_size=hidden, input_embedding_dim=int(conf.get("input_embedding_dim", 1536)),
         backbone_embedding_dim=int(conf.get("backbone_embedding_dim", 2048)), num_layers=int(dit.get("num_layers", 32)),
         num_heads=int(dit.get("num_attention_heads", 32)), head_dim=int(dit.get("attention_head_dim", 48)),
         attend_text_every_n_blocks=int(conf.get("attend_text_every_n_blocks", 2)),
@@ -192,3 +196,81 @@ def load_checkpoint(path, image_token_index: int, eagle=None) -> GrootN16:
         theirs.update(read_safetensors(f))
     model = GrootN16(cfg, image_token_index)
     return load_isaac_state_dict(model, theirs, str(path)).eval()
+
+
+# ----------------------------------------------------------------------------- writing one (new-checkpoint, export)
+def isaac_config(cfg) -> dict:
+    """The Gr00tN1d6Config fields Isaac-GR00T writes to config.json, at `cfg`'s sizes."""
+    return {"model_type": "Gr00tN1d6", "model_name": RELEASED_BACKBONE, "backbone_model_type": "eagle",
+            "backbone_embedding_dim": cfg.backbone_embedding_dim, "select_layer": cfg.llm_layers,
+            "reproject_vision": False, "max_state_dim": cfg.max_state_dim, "max_action_dim": cfg.max_action_dim,
+            "action_horizon": cfg.action_horizon, "hidden_size": cfg.hidden_size,
+            "input_embedding_dim": cfg.input_embedding_dim, "add_pos_embed": cfg.add_pos_embed, "use_vlln": cfg.use_vlln,
+            "max_seq_len": cfg.max_seq_len, "use_alternate_vl_dit": True,
+            "attend_text_every_n_blocks": cfg.attend_text_every_n_blocks,
+            "diffusion_model_cfg": {"num_layers": cfg.num_layers, "num_attention_heads": cfg.num_heads,
+                                    "attention_head_dim": cfg.head_dim, "norm_type": "ada_norm",
+                                    "output_dim": cfg.hidden_size, "interleave_self_attention": True},
+            "num_inference_timesteps": cfg.num_inference_timesteps, "num_timestep_buckets": cfg.num_timestep_buckets,
+            "max_num_embodiments": cfg.max_num_embodiments}
+
+
+def eagle_config(cfg) -> dict:
+    """What Eagle's config.json says that the weights' shapes do not: attention heads, norm eps, RoPE base."""
+    return {"vision_config": {"num_attention_heads": cfg.vit_heads, "layer_norm_eps": cfg.vit_eps},
+            "text_config": {"rope_theta": cfg.rope_theta, "rms_norm_eps": cfg.rms_eps}}
+
+
+def export_groot_checkpoint(model: GrootN16, out, *, cameras, state_dim: int, action_dim: int, stats: dict,
+                            image_size: int, tokenizer_dir, tag: str) -> None:
+    """`model` as Isaac-GR00T saves a fine-tuned N1.6 for one robot: config.json and model.safetensors beside the
+    processor's files (`write_processor_files`)."""
+    import json
+    from pathlib import Path
+
+    from safetensors.torch import save_file
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(isaac_config(model.cfg), indent=1) + "\n")
+    save_file({k: v.contiguous() for k, v in isaac_keys(model).items()}, str(out / "model.safetensors"))
+    write_processor_files(out, model.cfg, cameras=cameras, stats=stats, image_size=image_size,
+                          tokenizer_dir=tokenizer_dir, tag=tag)
+
+
+def write_processor_files(out, cfg, *, cameras, stats: dict, image_size: int, tokenizer_dir, tag: str) -> None:
+    """The processor's config for one embodiment `tag` (the cameras, one state group and one action group of the
+    whole vectors, q01/q99 normalised as LeRobot's quantile normaliser does, the horizon's action rows; images scaled
+    to `image_size`), its statistics from `stats` ({"observation.state" | "action": {min, max, mean, std, q01,
+    q99}}), the embodiment's projector index, and the tokenizer files in `tokenizer_dir` with Eagle's constants."""
+    import json
+    import shutil
+    from pathlib import Path
+
+    from runtime.groot.processor import CONFIG_FILE, EMBODIMENT_FILE, PREREGISTERED, STATISTICS_FILE
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    index = min(PREREGISTERED.get(tag, 0), cfg.max_num_embodiments - 1)
+
+    def modality(keys, deltas=(0,)):
+        return {"delta_indices": list(deltas), "modality_keys": list(keys), "sin_cos_embedding_keys": None,
+                "mean_std_embedding_keys": None, "action_configs": None}
+
+    kwargs = {"modality_configs": {tag: {"video": modality(cameras), "state": modality(["state"]),
+                                         "action": modality(["action"], range(cfg.action_horizon)),
+                                         "language": modality(["annotation.human.task_description"])}},
+              "use_percentiles": True, "clip_outliers": True, "apply_sincos_state_encoding": False,
+              "use_relative_action": False, "formalize_language": True, "max_state_dim": cfg.max_state_dim,
+              "max_action_dim": cfg.max_action_dim, "max_action_horizon": cfg.action_horizon,
+              "use_albumentations": True, "shortest_image_edge": int(image_size), "crop_fraction": 0.95}
+    (out / CONFIG_FILE).write_text(json.dumps({"processor_class": "Gr00tN1d6Processor", "processor_kwargs": kwargs},
+                                              indent=1) + "\n")
+    plain = {k: {s: [float(x) for x in np.asarray(v, np.float64).reshape(-1)] for s, v in st.items()}
+             for k, st in stats.items()}
+    (out / STATISTICS_FILE).write_text(json.dumps({tag: {"state": {"state": plain["observation.state"]},
+                                                         "action": {"action": plain["action"]}}}) + "\n")
+    (out / EMBODIMENT_FILE).write_text(json.dumps({tag: index}) + "\n")
+    for f in ("tokenizer.json", "tokenizer_config.json"):
+        shutil.copy(Path(tokenizer_dir) / f, out / f)
+    (out / EAGLE_CONFIG).write_text(json.dumps(eagle_config(cfg), indent=1) + "\n")

@@ -80,6 +80,22 @@ class GrootConfig:
     def mlp_dim(self) -> int:  # F: the DiT FFN's hidden width (diffusers' FeedForward, ×4)
         return 4 * self.input_embedding_dim
 
+    @property
+    def chunk_size(self) -> int:  # action rows per call (the shared code's name for the horizon)
+        return self.action_horizon
+
+    @property
+    def num_steps(self) -> int:
+        return self.num_inference_timesteps
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> GrootConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ConfigError(f"a GR00T config does not take {unknown}; rebuild the pack with this rMuscle")
+        return cls(**d)
+
     def cross_attends_text(self, idx: int) -> bool:
         """Whether even block `idx` cross-attends to the text (non-image) tokens; else to the image tokens."""
         return idx % (2 * self.attend_text_every_n_blocks) == 0
@@ -102,6 +118,15 @@ GROOT_CONFIGS: dict[str, GrootConfig] = {
                               action_horizon=8, max_seq_len=64, max_num_embodiments=3, llm_layers=2, llm_heads=4,
                               llm_kv_heads=2, llm_head_dim=8, llm_mlp_dim=64, vocab_size=96, vit_hidden=16,
                               vit_layers=2, vit_heads=2, vit_mlp_dim=32, patch_size=4, vit_grid=4),
+    # The embedded GR00T (examples/train_embedded.py --family groot): the synthetic workstation's robot (two 56-pixel
+    # cameras, 14-D state and action), SigLIP2's patch 14, the shipped tokenizer's vocabulary, Isaac-GR00T's
+    # `new_embodiment` index 10 among 12 projectors.
+    "groot_embedded": GrootConfig(name="groot_embedded", hidden_size=64, input_embedding_dim=64,
+                                  backbone_embedding_dim=64, num_layers=4, num_heads=4, head_dim=16, max_state_dim=16,
+                                  max_action_dim=16, action_horizon=10, max_seq_len=32, max_num_embodiments=12,
+                                  llm_layers=2, llm_heads=4, llm_kv_heads=2, llm_head_dim=16, llm_mlp_dim=128,
+                                  vocab_size=384, vit_hidden=32, vit_layers=2, vit_heads=2, vit_mlp_dim=64,
+                                  patch_size=14, vit_grid=4),
     # The released widths, few layers of each part: benches on 2 cores (the shares per layer extrapolate to n16).
     "groot_bench": GrootConfig(name="groot_bench", num_layers=8, llm_layers=4, vit_layers=4),
     # The released N1.6 head.

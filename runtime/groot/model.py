@@ -478,29 +478,55 @@ class GrootActionHead(nn.Module):
 
     @torch.no_grad()
     def get_action(self, backbone_features: Tensor, image_mask: Tensor, attention_mask: Tensor, state: Tensor,
-                   embodiment_id: Tensor, noise: Tensor, hoist: bool = True) -> Tensor:
+                   embodiment_id: Tensor, noise: Tensor, hoist: bool = True, step_hook=None, start_step: int = 0,
+                   start_action: Tensor | None = None) -> Tensor:
         """backbone_features [B, S, Dv] (before vlln), image_mask / attention_mask [B, S] bool, state [B, 1, Ds],
         embodiment_id [B], noise [B, Hc, A] → actions [B, Hc, A] after `num_inference_timesteps` Euler steps.
-        `hoist` False recomputes the cross-attention keys and values at every step (the unhoisted reference)."""
+        `hoist` False recomputes the cross-attention keys and values at every step (the unhoisted reference).
+        `step_hook(step, x_t, predict) → velocity` may skip `predict()` (the baselines' way in, as `Pi05.denoise`'s);
+        `start_action` with `start_step` resumes from x at that step (NIRVANA)."""
         cfg = self.cfg
         vl = self.vlln(backbone_features)
         state_features = self.state_encoder(state, embodiment_id)  # [B, 1, Di]
         context = self.model.context(vl, image_mask, attention_mask) if hoist else None
-        actions, B, Hc = noise, noise.shape[0], noise.shape[1]
+        actions, B, Hc = noise if start_action is None else start_action, noise.shape[0], noise.shape[1]
         dt = 1.0 / cfg.num_inference_timesteps
         self.flow.num_steps = cfg.num_inference_timesteps
-        for s in range(cfg.num_inference_timesteps):
+        for s in range(start_step if start_action is not None else 0, cfg.num_inference_timesteps):
             self.flow.step = s
-            t = torch.full((B,), self.bucket(s), dtype=torch.long)
-            tokens = self.action_encoder(actions, t, embodiment_id)
-            if cfg.add_pos_embed:
-                tokens = tokens + self.position_embedding(torch.arange(Hc)).unsqueeze(0)
-            x = torch.cat([state_features, tokens], dim=1)
-            out = self.model(x, t, context if hoist else self.model.context(vl, image_mask, attention_mask))
-            velocity = self.action_decoder(out, embodiment_id)[:, -Hc:]
+
+            def predict(s=s, x_t=actions):
+                t = torch.full((B,), self.bucket(s), dtype=torch.long)
+                tokens = self.action_encoder(x_t, t, embodiment_id)
+                if cfg.add_pos_embed:
+                    tokens = tokens + self.position_embedding(torch.arange(Hc)).unsqueeze(0)
+                x = torch.cat([state_features, tokens], dim=1)
+                out = self.model(x, t, context if hoist else self.model.context(vl, image_mask, attention_mask))
+                return self.action_decoder(out, embodiment_id)[:, -Hc:]
+
+            velocity = predict() if step_hook is None else step_hook(s, actions, predict)
             actions = actions + dt * velocity
         self.flow.step = -1
         return actions
+
+    def flow_loss(self, backbone_features: Tensor, image_mask: Tensor, attention_mask: Tensor, state: Tensor,
+                  embodiment_id: Tensor, actions: Tensor, action_mask: Tensor, t: Tensor, noise: Tensor) -> Tensor:
+        """Isaac-GR00T's training loss: x_t = (1 − t)·noise + t·actions, the head's velocity against actions − noise,
+        squared error over the embodiment's action dims (`action_mask` [B, Hc, A]) → scalar. t [B] in [0, 1)."""
+        cfg = self.cfg
+        vl = self.vlln(backbone_features)
+        state_features = self.state_encoder(state, embodiment_id)
+        Hc = actions.shape[1]
+        x_t = (1 - t[:, None, None]) * noise + t[:, None, None] * actions
+        buckets = (t * cfg.num_timestep_buckets).long()
+        tokens = self.action_encoder(x_t, buckets, embodiment_id)
+        if cfg.add_pos_embed:
+            tokens = tokens + self.position_embedding(torch.arange(Hc)).unsqueeze(0)
+        out = self.model(torch.cat([state_features, tokens], dim=1), buckets,
+                         self.model.context(vl, image_mask, attention_mask))
+        pred = self.action_decoder(out, embodiment_id)[:, -Hc:]
+        err = (pred - (actions - noise)) ** 2 * action_mask
+        return err.sum() / action_mask.sum().clamp(min=1)
 
 
 # ----------------------------------------------------------------------------- the model
@@ -525,6 +551,17 @@ class GrootN16(nn.Module):
                 if isinstance(m, (nn.Linear, nn.Embedding)):
                     nn.init.normal_(m.weight, std=0.02)
         return model.to(torch.bfloat16 if cfg.dtype == "bfloat16" else torch.float32).eval()
+
+    def to_precision(self, dtype: str) -> GrootN16:
+        """Run in `dtype` from now on, in place (every weight cast, as Isaac-GR00T runs bf16)."""
+        self.cfg = self.cfg.replace(dtype=dtype)
+        self.backbone.cfg = self.action_head.cfg = self.cfg
+        self.backbone.language_model.cfg = self.action_head.model.cfg = self.cfg
+        return self.to(self.dtype)
+
+    @property
+    def dtype(self) -> torch.dtype:
+        return torch.bfloat16 if self.cfg.dtype == "bfloat16" else torch.float32
 
     @torch.no_grad()
     def get_action(self, input_ids: Tensor, attention_mask: Tensor, images: Tensor, state: Tensor,

@@ -190,6 +190,23 @@ class GrootProcessor:
         return np.concatenate(parts, -1).astype(np.float32)
 
 
+def action_targets(processor: GrootProcessor, tag: str, actions: np.ndarray, state: dict[str, np.ndarray]) -> np.ndarray:
+    """`GrootProcessor.actions`' inverse, for training: the robot's actions [horizon, action_dim] → the model's rows
+    [horizon, max_action_dim] (relative groups taken from the call's raw state, normalised, clipped, zero-padded)."""
+    emb = processor.embodiment(tag)
+    actions = np.asarray(actions, dtype=np.float64)
+    parts, at = [], 0
+    for g in emb.action:
+        v = actions[..., at:at + g.dim]
+        at += g.dim
+        if g.relative_to is not None:
+            v = v - np.asarray(state[g.relative_to], dtype=np.float64).reshape(-1, g.dim)[-1]
+        parts.append(_meanstd(v, g) if g.kind == "meanstd" else np.clip(_minmax(v, g), -1.0, 1.0))
+    row = np.concatenate(parts, -1)
+    pad = np.zeros((*row.shape[:-1], processor.max_action_dim - row.shape[-1]))
+    return np.concatenate([row, pad], -1).astype(np.float32)
+
+
 def _minmax(v: np.ndarray, g: Group) -> np.ndarray:
     out = np.zeros_like(v)
     live = ~np.isclose(g.high, g.low)

@@ -21,18 +21,24 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def test_an_unknown_model_is_refused_not_taken_for_pi05():
     """Bundle.family answered "pi05" for anything that was not an X-VLA."""
-    with pytest.raises(BadInputError, match=r"a Linear is no model of a family rMuscle runs, not 'pi05' or 'xvla'"):
+    with pytest.raises(BadInputError, match=r"a Linear is no model of a family rMuscle runs, not 'pi05' or 'xvla' or 'groot'"):
         family_of_model(torch.nn.Linear(2, 2))
 
 
 def test_unknown_names_types_and_configs_are_refused_listing_the_families():
-    with pytest.raises(BadInputError, match=r"model family 'groot' is not one rMuscle runs, not 'pi05' or 'xvla' \(π0.5, X-VLA\)"):
-        family_named("groot")
+    with pytest.raises(BadInputError, match=r"model family 'act' is not one rMuscle runs, not 'pi05' or 'xvla' or "
+                                            r"'groot' \(π0.5, X-VLA, GR00T N1.6\)"):
+        family_named("act")
     with pytest.raises(CheckpointError, match=r"config.json describes a 'act' policy, not 'pi05' or 'xvla'"):
         family_of_config({"type": "act"}, "ckpt/config.json")
+    # Isaac-GR00T's config.json names its model by `model_type`, not LeRobot's `type`
+    assert family_of_config({"model_type": "Gr00tN1d6"}, "ckpt/config.json").name == "groot"
+    with pytest.raises(CheckpointError, match=r"describes a 'Gr00tN1d5' policy"):
+        family_of_config({"model_type": "Gr00tN1d5"}, "ckpt/config.json")
     with pytest.raises(BadInputError, match=r"--config 'huge' names no model config \(π0.5: .*bench.*; X-VLA: .*xvla_bench"):
         family_of_config_name("huge")
     assert family_of_config_name("xvla_bench").name == "xvla" and family_of_config_name("bench").name == "pi05"
+    assert family_of_config_name("groot_bench").name == "groot"
     assert family_of_embedded("embedded-xvla").name == "xvla" and family_of_embedded("elsewhere") is None
 
 
@@ -63,4 +69,4 @@ def test_the_registry_and_the_declarations_import_no_torch():
             "if m in sys.modules))")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert r.returncode == 0, r.stderr
-    assert r.stdout.strip() == "[]" and names() == ("pi05", "xvla")
+    assert r.stdout.strip() == "[]" and names() == ("pi05", "xvla", "groot")
