@@ -247,19 +247,23 @@ class GrootFamily(Family):
                                 tokenizer_dir=GROOT_TOKENIZER, tag=EMBODIMENT_TAG)
 
     def random_bundle(self, config: str, cameras: tuple[str, ...], state_dim: int):
-        """A bundle of random weights at `config` (benchmarks: speed only), fitted to the robot."""
-        import tempfile
+        """A bundle of random weights at `config` fitted to the robot, with the processor `export` would write for
+        unit statistics (benchmarks: speed only)."""
+        from runtime.observation import ObservationSpec
+        from runtime.policy import Bundle
+        from runtime.preprocess import Normalizer
 
-        from runtime.policy import load_bundle
-
-        out = Path(tempfile.mkdtemp(prefix="rmuscle-groot-")) / "ckpt"
+        cfg = self.fitted_config(config, cameras, state_dim, state_dim, None)
         unit = {"min": np.full(state_dim, -1.0), "max": np.full(state_dim, 1.0), "mean": np.zeros(state_dim),
                 "std": np.ones(state_dim), "q01": np.full(state_dim, -1.0), "q99": np.full(state_dim, 1.0)}
-        self.new_checkpoint(out, config, cameras, state_dim, state_dim, None, 0,
-                            {"observation.state": unit, "action": unit})
-        bundle = load_bundle(out)
-        bundle.source = f"{config} (random weights)"
-        return bundle
+        pre = self.preprocessor(cfg, {"observation.state": unit, "action": unit}, cameras)
+        emb = pre.processor.embodiment(EMBODIMENT_TAG)
+        return Bundle(self.new_model(cfg, seed=0), pre, Normalizer.identity(),
+                      ObservationSpec(tuple(cameras), self.image_size(cfg), state_dim), emb.action_dim,
+                      source=f"{config} (random weights)",
+                      meta={"embodiment": EMBODIMENT_TAG, "embodiment_id": emb.index,
+                            "serve_metadata": {"embodiment": {"tag": EMBODIMENT_TAG, "id": emb.index}}},
+                      n_action_steps=emb.horizon)
 
 
 def sole_embodiment(processor, path) -> str:

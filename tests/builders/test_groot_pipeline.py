@@ -248,3 +248,40 @@ def test_groot_runs_in_bf16_dense_and_cached(station):
     policy.warm()
     out = policy.infer(obs, episode_start=True)
     assert out["rmuscle"]["hit"] and np.all(np.isfinite(out["actions"]))
+
+
+def test_serve_record_and_learn_grow_a_groot_pack(station, tmp_path):
+    """`serve --model GROOT --pack-dir DIR --record --learn`: the instruction runs dense, the episodes reported
+    successful become a GR00T pack, later calls are served from it (success is reported by the robot: this random
+    model's own outcomes do not matter here)."""
+    from builders.rollout import PolicyActor, run_episode
+    from builders.serving import ServeOptions, assemble
+    from builders.workstation import StationConfig
+    from runtime.client import WebsocketPolicy
+    from runtime.server import BackgroundServer, ServerConfig
+
+    _, ckpt, _ = station
+    station_cfg = StationConfig(task="bottle_to_pad", image_size=56, cameras=("cam_high", "cam_wrist"), max_steps=40)
+    (tmp_path / "packs").mkdir()
+    events = []
+    serving = assemble(ServeOptions(model=str(ckpt), pack_dir=tmp_path / "packs", record=tmp_path / "rec", learn=True),
+                       ServerConfig(port=0), on_learn=events.append)
+
+    def episode(url, seed):
+        client = WebsocketPolicy(url)
+        ep = run_episode(station_cfg, PolicyActor(client), seed, seed % 4, 8, keep_frames=False)
+        client.end_episode(True)
+        client.close()
+        return ep
+
+    with BackgroundServer(serving.server) as bg:
+        first = [episode(bg.url, s) for s in (500, 501)]
+        assert {i["rmuscle"]["fallback"] for ep in first for i in ep.call_info} == {"no pack serves this instruction"}
+        serving.recorder.flush()
+        assert serving.learner.idle.wait(300)
+        assert [(e.version, e.ok) for e in events][:1] == [(1, True)], events
+        later = episode(bg.url, 500)  # the same seed: its calls' references are in the pack
+        assert {i["rmuscle"]["pack"] for i in later.call_info} == {"move_the_bottle_to_the_pad@v1"}
+        assert any(i["rmuscle"]["hit"] for i in later.call_info)
+    serving.close()
+    assert open_pack(tmp_path / "packs" / "move_the_bottle_to_the_pad.v1.zarr").family == "groot"
