@@ -10,17 +10,9 @@ import numpy as np
 import pytest
 import torch
 
+from builders.groot_tokenizer import SPECIAL, TEMPLATE
 from runtime.errors import CheckpointError, ObservationError
 from runtime.groot.preprocess import GrootPreprocessor, ImageSettings, eval_transform, render_chat, smart_resize
-
-SPECIAL = ["<|im_start|>", "<|im_end|>", "<img>", "</img>", "<IMG_CONTEXT>", "<|endoftext|>"]
-# A Qwen-style template that numbers the images as Eagle's does (<image-1>, <image-2>, …)
-TEMPLATE = ("{%- set image_count = namespace(value=0) -%}"
-            "{%- for message in messages -%}<|im_start|>{{ message['role'] }}\n"
-            "{% for content in message['content'] %}{% if content['type'] == 'image' %}"
-            "{% set image_count.value = image_count.value + 1 %}<image-{{ image_count.value }}>"
-            "{% elif content['type'] == 'text' %}{{ content['text'] }}{% endif %}{% endfor %}<|im_end|>\n"
-            "{% endfor -%}{%- if add_generation_prompt %}<|im_start|>assistant\n{% endif -%}")
 
 
 def eagle_tokenizer(where):
