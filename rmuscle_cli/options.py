@@ -11,10 +11,10 @@ from typing import Annotated, Optional
 import typer
 
 Model = Annotated[Optional[str], typer.Option(
-    help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory (default: the model that recorded "
+    help="'embedded', 'embedded-xvla', 'embedded-metaworld', 'embedded-groot' or a LeRobot pi05/xvla or Isaac-GR00T checkpoint directory (default: the model that recorded "
          "the dataset, else 'embedded').")]
 PackModel = Annotated[Optional[str], typer.Option(
-    help="'embedded', 'embedded-xvla', 'embedded-metaworld' or a LeRobot pi05/xvla checkpoint directory (default: the "
+    help="'embedded', 'embedded-xvla', 'embedded-metaworld', 'embedded-groot' or a LeRobot pi05/xvla or Isaac-GR00T checkpoint directory (default: the "
          "model that built the packs, else 'embedded').")]
 Config = Annotated[Optional[str], typer.Option(
     help="π0.5's named sizes (tiny, bench, pi05, …) for a checkpoint whose config.json names only LeRobot's variants "

@@ -25,7 +25,7 @@ app = typer.Typer()
 def validate(
     packs: Annotated[list[str], typer.Argument(metavar="PACK...", help="Pack paths or fsspec URLs.")],
     model: Annotated[Optional[str], typer.Option(
-        help="Model the pack must match: 'embedded', 'embedded-xvla', 'embedded-metaworld' or a checkpoint (default: the one that built it).")] = None,
+        help="Model the pack must match: 'embedded', 'embedded-xvla', 'embedded-metaworld', 'embedded-groot' or a checkpoint (default: the one that built it).")] = None,
     config: opt.Config = None,
     tokenizer: opt.Tokenizer = None,
     lerobot_version: opt.LeRobotVersion = None,

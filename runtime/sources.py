@@ -1,9 +1,9 @@
 """What a `--model` names, checked from its files alone: no torch, no transformers, so a command given a
 model that cannot load is refused before the seconds those imports take.
 
-`"embedded"`, `"embedded-xvla"` and `"embedded-metaworld"` are the policies shipped in the package; anything else is a LeRobot
-checkpoint directory (`config.json` + `model.safetensors`, as `save_pretrained` writes it) of type
-`pi05` or `xvla`.
+`"embedded"`, `"embedded-xvla"`, `"embedded-metaworld"` and `"embedded-groot"` are the policies shipped in the
+package; anything else is a LeRobot checkpoint directory (`config.json` + `model.safetensors`, as `save_pretrained`
+writes it) of type `pi05` or `xvla`, or an Isaac-GR00T N1.6 one (`model_type` `Gr00tN1d6`).
 """
 
 from __future__ import annotations
@@ -17,7 +17,8 @@ from runtime.errors import BadInputError, CheckpointError
 EMBEDDED = "embedded"
 EMBEDDED_XVLA = "embedded-xvla"  # the embedded X-VLA (runtime/assets/embedded_xvla)
 EMBEDDED_METAWORLD = "embedded-metaworld"  # the π0.5 trained on Meta-World's MT10 (runtime/assets/embedded_metaworld)
-EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA, EMBEDDED_METAWORLD)
+EMBEDDED_GROOT = "embedded-groot"  # the embedded GR00T N1.6 (runtime/assets/embedded_groot)
+EMBEDDED_NAMES = (EMBEDDED, EMBEDDED_XVLA, EMBEDDED_METAWORLD, EMBEDDED_GROOT)
 EMBEDDED_CAMERAS = ("cam_high", "cam_wrist")  # the workstation's cameras the embedded models see
 CONFIG_FILE, WEIGHTS_FILE = "config.json", "model.safetensors"
 

@@ -15,6 +15,7 @@ import numpy as np
 
 from runtime.family import Family
 from runtime.pack_schema import COMMON_COLUMNS, EMBODIMENT, FEATURES, PROPRIO, TOKEN_MASK, TOKENS
+from runtime.sources import EMBEDDED_GROOT
 
 ASSETS = Path(__file__).resolve().parents[1] / "assets"
 # Eagle's layout (special tokens, chat template) on a small vocabulary: builders/groot_tokenizer.py
@@ -26,7 +27,7 @@ EMBODIMENT_TAG = "new_embodiment"  # Isaac-GR00T's tag for a robot it was not pr
 class GrootFamily(Family):
     name = "groot"
     label = "GR00T N1.6"
-    embedded = "embedded-groot"
+    embedded = EMBEDDED_GROOT
     embedded_dir = ASSETS / "embedded_groot"
     tokenizer = GROOT_TOKENIZER / "tokenizer.json"
     tiny_config = "groot_tiny"

@@ -72,12 +72,23 @@ def test_new_checkpoint_writes_lerobots_layout_for_your_robot(family, tmp_path):
     made, _ = _json("new-checkpoint", "--family", family, "--cameras", "top,wrist", "--state-dim", "8",
                     "--action-dim", "7", "--out", str(tmp_path / "ckpt"))
     ckpt = tmp_path / "ckpt"
-    for f in ("config.json", "model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json", "tokenizer.json"):
-        assert (ckpt / f).is_file(), f
     conf = json.loads((ckpt / "config.json").read_text())
-    assert conf["type"] == family and conf["input_features"]["observation.state"]["shape"] == [8]
-    assert {"observation.images.top", "observation.images.wrist"} <= set(conf["input_features"])
-    assert conf["output_features"]["action"]["shape"] == [7] and made["parameters"] > 0
+    if family == "groot":  # Isaac-GR00T's layout: the robot's sizes live in the processor's files
+        for f in ("model.safetensors", "processor_config.json", "statistics.json", "embodiment_id.json",
+                  "tokenizer.json", "tokenizer_config.json"):
+            assert (ckpt / f).is_file(), f
+        assert conf["model_type"] == "Gr00tN1d6"
+        emb = json.loads((ckpt / "processor_config.json").read_text())["processor_kwargs"]["modality_configs"]
+        assert emb["new_embodiment"]["video"]["modality_keys"] == ["top", "wrist"]
+        stats = json.loads((ckpt / "statistics.json").read_text())["new_embodiment"]
+        assert len(stats["state"]["state"]["q01"]) == 8 and len(stats["action"]["action"]["q01"]) == 7
+    else:
+        for f in ("model.safetensors", "policy_preprocessor.json", "policy_postprocessor.json", "tokenizer.json"):
+            assert (ckpt / f).is_file(), f
+        assert conf["type"] == family and conf["input_features"]["observation.state"]["shape"] == [8]
+        assert {"observation.images.top", "observation.images.wrist"} <= set(conf["input_features"])
+        assert conf["output_features"]["action"]["shape"] == [7]
+    assert made["parameters"] > 0
     from runtime.policy import load_bundle
 
     bundle = load_bundle(str(ckpt))
