@@ -3,6 +3,7 @@
     python examples/train_embedded.py                      # ≈ 28 min on 2 cores, writes runtime/assets/embedded
     python examples/train_embedded.py --minutes 2 --episodes 20 --dagger-rounds 0 --out /tmp/quick
     python examples/train_embedded.py --family xvla        # the embedded X-VLA (`xvla_embedded`), assets/embedded_xvla
+    python examples/train_embedded.py --family groot --stop-after 12000   # the embedded GR00T, assets/embedded_groot
 
 `--family xvla` trains X-VLA instead, with the same recipe's stages (demonstrations, schedule,
 DAgger) and X-VLA's own loss; its checkpoint is LeRobot's XVLAPolicy layout with a BART-layout
@@ -195,8 +196,9 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=2, help="torch threads for training")
     p.add_argument("--workers", type=int, default=os.cpu_count() or 1,
                    help="processes that collect episodes (one torch thread each; the same episodes for any number)")
-    p.add_argument("--out", type=Path, default=None, help="default: runtime/assets/embedded (π0.5), embedded_xvla; "
-                                                              "on Meta-World embedded_metaworld (π0.5)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="default: runtime/assets/embedded (π0.5), embedded_xvla, embedded_groot; on Meta-World "
+                        "embedded_metaworld (π0.5)")
     p.add_argument("--workstation", choices=("synthetic", "metaworld"), default="synthetic",
                    help="where the demonstrations run: metaworld trains on MT10 (--tasks), camera corner2 at 84², 4-D")
     p.add_argument("--image-size", type=int, default=None,

@@ -48,8 +48,9 @@ class GrootFamily(Family):
     pack_sizes = ("cameras", "image_rows", "backbone_dim", "prompt_len", "max_state_dim", "state_dim", "history_len",
                   "llm_layers", "blocks", "groups")
     pack_attrs = ("model_family", "embodiment")
-    # π0.5's recipe with one DAgger round driven by the dense policy, at X-VLA's learning rates
-    embedded_recipe = {"minutes": 25.0, "episodes": 400, "lr": 3e-3, "dagger_rounds": 1, "dagger_steps": 2500,
+    # π0.5's recipe (400 demonstrations per family, 12,000 steps) with one DAgger round driven by the dense policy;
+    # the shipped weights: `--family groot --stop-after 12000` (53 min here beside other work; training.json)
+    embedded_recipe = {"minutes": 40.0, "episodes": 400, "lr": 5e-3, "dagger_rounds": 1, "dagger_steps": 3000,
                        "dagger_lr": 1e-3, "dagger_policy": ["vanilla"]}
 
     # -- recognition and loading -----------------------------------------------------------------------

@@ -285,3 +285,20 @@ def test_serve_record_and_learn_grow_a_groot_pack(station, tmp_path):
         assert any(i["rmuscle"]["hit"] for i in later.call_info)
     serving.close()
     assert open_pack(tmp_path / "packs" / "move_the_bottle_to_the_pad.v1.zarr").family == "groot"
+
+
+def test_the_embedded_groot_ships_within_its_rule_and_acts():
+    from runtime.observation import fake_observation
+    from runtime.pi05.family import FAMILY as PI05_FAMILY
+    from runtime.sources import EMBEDDED_GROOT
+
+    b = load_bundle(EMBEDDED_GROOT)
+    assert b.family == "groot" and b.source == EMBEDDED_GROOT and b.spec.cameras == ("cam_high", "cam_wrist")
+    assert b.cfg.replace(name=GROOT.embedded_config) == GROOT.config(GROOT.embedded_config)  # its sizes, from its files
+    assert b.meta["embodiment"] == "new_embodiment"
+    assert (GROOT.embedded_dir / "model.safetensors").stat().st_size <= 20 << 20
+    card = json.loads((GROOT.embedded_dir / "training.json").read_text())
+    pi05 = json.loads((PI05_FAMILY.embedded_dir / "training.json").read_text())
+    assert set(card["dense_success"]) == set(pi05["dense_success"])  # the same three task families
+    out = DensePolicy(b).infer(fake_observation(b.spec, np.random.default_rng(0)))
+    assert out["actions"].shape == (b.cfg.action_horizon, 14) and np.all(np.isfinite(out["actions"]))
