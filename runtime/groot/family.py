@@ -71,18 +71,22 @@ class GrootFamily(Family):
     def load_bundle(self, path, config, tokenizer, lerobot_version):
         from runtime.groot.checkpoint import load_checkpoint
         from runtime.groot.preprocess import GrootPreprocessor
-        from runtime.observation import ObservationSpec
-        from runtime.policy import Bundle
-        from runtime.preprocess import Normalizer
 
         path = Path(path)
         eagle = None if tokenizer is None else (Path(tokenizer) if Path(tokenizer).is_dir() else Path(tokenizer).parent)
         pre = GrootPreprocessor.from_dir(path, eagle)
         tag = sole_embodiment(pre.processor, path)
+        return self._bundle(load_checkpoint(path, pre.image_token_id, eagle), pre, tag, str(path))
+
+    def _bundle(self, model, pre, tag: str, source: str):
+        """The bundle of `model` serving embodiment `tag` of its processor: its cameras, sizes and horizon."""
+        from runtime.observation import ObservationSpec
+        from runtime.policy import Bundle
+        from runtime.preprocess import Normalizer
+
         emb = pre.processor.embodiment(tag)
-        model = load_checkpoint(path, pre.image_token_id, eagle)
         spec = ObservationSpec(tuple(emb.video), self.image_size(model.cfg, pre), emb.state_dim)
-        return Bundle(model, pre, Normalizer.identity(), spec, emb.action_dim, source=str(path),
+        return Bundle(model, pre, Normalizer.identity(), spec, emb.action_dim, source=source,
                       meta={"embodiment": tag, "embodiment_id": emb.index,
                             "serve_metadata": {"embodiment": {"tag": tag, "id": emb.index}}},
                       n_action_steps=emb.horizon)
@@ -251,21 +255,11 @@ class GrootFamily(Family):
     def random_bundle(self, config: str, cameras: tuple[str, ...], state_dim: int):
         """A bundle of random weights at `config` fitted to the robot, with the processor `export` would write for
         unit statistics (benchmarks: speed only)."""
-        from runtime.observation import ObservationSpec
-        from runtime.policy import Bundle
-        from runtime.preprocess import Normalizer
-
         cfg = self.fitted_config(config, cameras, state_dim, state_dim, None)
         unit = {"min": np.full(state_dim, -1.0), "max": np.full(state_dim, 1.0), "mean": np.zeros(state_dim),
                 "std": np.ones(state_dim), "q01": np.full(state_dim, -1.0), "q99": np.full(state_dim, 1.0)}
         pre = self.preprocessor(cfg, {"observation.state": unit, "action": unit}, cameras)
-        emb = pre.processor.embodiment(EMBODIMENT_TAG)
-        return Bundle(self.new_model(cfg, seed=0), pre, Normalizer.identity(),
-                      ObservationSpec(tuple(cameras), self.image_size(cfg), state_dim), emb.action_dim,
-                      source=f"{config} (random weights)",
-                      meta={"embodiment": EMBODIMENT_TAG, "embodiment_id": emb.index,
-                            "serve_metadata": {"embodiment": {"tag": EMBODIMENT_TAG, "id": emb.index}}},
-                      n_action_steps=emb.horizon)
+        return self._bundle(self.new_model(cfg, seed=0), pre, EMBODIMENT_TAG, f"{config} (random weights)")
 
 
 def sole_embodiment(processor, path) -> str:

@@ -10,24 +10,9 @@ import torch
 from safetensors.torch import save_file
 
 from runtime.errors import CheckpointError
-from runtime.groot.checkpoint import config_from_checkpoint, isaac_keys, load_checkpoint
+from runtime.groot.checkpoint import config_from_checkpoint, eagle_config, isaac_config, isaac_keys, load_checkpoint
 from runtime.groot.config import groot_config
 from runtime.groot.model import GrootN16
-
-
-def isaac_config(cfg) -> dict:
-    """The Gr00tN1d6Config fields Isaac-GR00T writes to config.json, at `cfg`'s sizes."""
-    return {"model_type": "Gr00tN1d6", "model_name": "nvidia/Eagle-Block2A-2B-v2", "backbone_model_type": "eagle",
-            "backbone_embedding_dim": cfg.backbone_embedding_dim, "select_layer": cfg.llm_layers,
-            "reproject_vision": False, "max_state_dim": cfg.max_state_dim, "max_action_dim": cfg.max_action_dim,
-            "action_horizon": cfg.action_horizon, "hidden_size": cfg.hidden_size,
-            "input_embedding_dim": cfg.input_embedding_dim, "add_pos_embed": True, "use_vlln": True,
-            "max_seq_len": cfg.max_seq_len, "use_alternate_vl_dit": True, "attend_text_every_n_blocks": 2,
-            "diffusion_model_cfg": {"num_layers": cfg.num_layers, "num_attention_heads": cfg.num_heads,
-                                    "attention_head_dim": cfg.head_dim, "norm_type": "ada_norm",
-                                    "output_dim": cfg.hidden_size, "interleave_self_attention": True},
-            "num_inference_timesteps": cfg.num_inference_timesteps, "num_timestep_buckets": 1000,
-            "max_num_embodiments": cfg.max_num_embodiments}
 
 
 def save_isaac(model: GrootN16, where, shards: int = 2) -> None:
@@ -48,10 +33,7 @@ def save_isaac(model: GrootN16, where, shards: int = 2) -> None:
 
 def eagle_dir(cfg, where):
     where.mkdir(parents=True, exist_ok=True)
-    (where / "config.json").write_text(json.dumps({"vision_config": {"num_attention_heads": cfg.vit_heads,
-                                                                     "layer_norm_eps": cfg.vit_eps},
-                                                   "text_config": {"rope_theta": cfg.rope_theta,
-                                                                   "rms_norm_eps": cfg.rms_eps}}))
+    (where / "config.json").write_text(json.dumps(eagle_config(cfg)))
     return where
 
 
